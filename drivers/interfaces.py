@@ -1,0 +1,46 @@
+"""One small interface (Protocol) per kind of device.
+
+The engine talks only to these; the simulator and the real drivers implement them, so the engine cannot tell them
+apart. Units are in the names: volts out, motor angles in degrees, times in seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from engine.frame import Frame
+
+
+class AnalogOut(Protocol):
+    """Two analog setpoint channels (one per motor controller), written at the control rate."""
+
+    def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
+        """Apply the two voltages at time t_s (already clamped by the caller to the configured range)."""
+        ...
+
+
+class Camera(Protocol):
+    """A frame source at the probe's frame rate."""
+
+    @property
+    def fps(self) -> float: ...
+
+    def grab(self, t_s: float) -> Frame | None:
+        """The frame acquired up to t_s, or None if no new frame is due yet."""
+        ...
+
+
+class MotorAxes(Protocol):
+    """Readback of the two servo axes (motor output-shaft angles in degrees)."""
+
+    def measured_deg(self) -> tuple[float, float]: ...
+
+
+class Laser(Protocol):
+    """A laser that fires exactly one configured pulse per fire() call."""
+
+    def interlock_ok(self) -> bool:
+        """The hardware enable input: False means the laser must not be armed."""
+        ...
+
+    def fire(self, t_s: float) -> None: ...

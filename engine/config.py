@@ -1,0 +1,273 @@
+"""Typed, strict configuration of the instrument.
+
+The instrument is described as data (config/endoscan.toml). Every model forbids unknown keys and bounds every
+number, so a typo or an impossible value stops start-up with one line that names the file and the key instead of
+being silently ignored. Defaults reproduce the instrument of the paper (shared/REFERENCE.md).
+
+Axis convention used everywhere in endoscan: the drive frame and every image share one orientation, x to the right
+(image column) and y downwards (image row), lengths in micrometres. Probe images are rotated by phi relative to the
+drive axes (see engine.servo / engine.calibration).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "endoscan.toml"
+
+
+class ConfigError(Exception):
+    """A configuration file that cannot be used; the message is one line naming the file and the key."""
+
+
+class Strict(BaseModel):
+    """Base for every configuration model: unknown keys are errors, instances are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class TubeConfig(Strict):
+    """The steel cantilever tube that carries probe and laser fibre."""
+
+    length_mm: float = Field(58.0, gt=10, le=200, description="cantilever length S_l")
+    outer_diameter_mm: float = Field(3.3, gt=0.5, le=10)
+    inner_diameter_mm: float = Field(2.7, gt=0.1, le=10)
+    elastic_modulus_gpa: float = Field(209.0, gt=1, le=500)
+    cam_distance_mm: float = Field(30.0, gt=1, le=200, description="distance a from the clamp to the cam point")
+
+    @model_validator(mode="after")
+    def _geometry_consistent(self) -> "TubeConfig":
+        if self.inner_diameter_mm >= self.outer_diameter_mm:
+            raise ValueError("inner_diameter_mm must be smaller than outer_diameter_mm")
+        if self.cam_distance_mm >= self.length_mm:
+            raise ValueError("cam_distance_mm must be smaller than length_mm")
+        return self
+
+
+class ActuatorConfig(Strict):
+    """Motor controller analog-positioning settings and the cam-roller lever geometry.
+
+    The motor-angle scale R (deg/V) follows from the controller settings exactly as in the paper:
+    R = 360 / gear_ratio / increments_per_rev * increments_range / voltage_range_v.
+    """
+
+    voltage_range_v: float = Field(20.0, gt=0, le=40, description="span of the analog input, -10..+10 V")
+    increments_range: int = Field(100_000, gt=0, description="motor increments over the voltage range")
+    increments_per_rev: int = Field(3_000, gt=0, description="hall-sensor increments per motor revolution")
+    gear_ratio: float = Field(256.0, gt=0)
+    lever_length_mm: float = Field(6.7649, gt=0.5, le=50, description="lever pivot to bearing contact")
+    v_limit_v: float = Field(10.0, gt=0, le=20, description="hard clamp on any analog output")
+
+    @property
+    def deg_per_v(self) -> float:
+        return 360.0 / self.gear_ratio / self.increments_per_rev * self.increments_range / self.voltage_range_v
+
+
+class WorkspaceConfig(Strict):
+    """The linear workspace (drive frame, um, centred on the origin) to which all planned motion is confined."""
+
+    half_width_x_um: float = Field(1850.0, gt=0, le=5000)
+    half_width_y_um: float = Field(1850.0, gt=0, le=5000)
+    tip_um_per_v: float = Field(664.0, gt=0, description="calibrated voltage-to-tip scale in the linear region")
+
+
+class RatesConfig(Strict):
+    daq_hz: float = Field(1000.0, ge=100, le=100_000, description="analog setpoint / control-loop rate")
+    can_status_hz: float = Field(200.0, gt=0, le=1000, description="motor status readback over CAN")
+
+
+class ProbeProfile(Strict):
+    """One imaging system that fits the tube's channel.
+
+    core_spacing_um is at the bundle; magnification is the distal objective's, so the spacing seen on the tissue is
+    core_spacing_um / magnification. The camera geometry describes the frames the camera delivers.
+    """
+
+    label: str
+    fov_um: float = Field(gt=10, le=5000, description="diameter of the field of view on the tissue")
+    cores: int = Field(gt=100, le=1_000_000)
+    core_spacing_um: float = Field(gt=0.5, le=50)
+    magnification: float = Field(gt=0.1, le=20)
+    resolution_um: float = Field(gt=0.1, le=50)
+    fps: float = Field(gt=0, le=2000)
+    camera_px: int = Field(gt=32, le=4096, description="square camera region of interest, pixels per side")
+    bundle_diameter_px: float = Field(gt=16, le=4096)
+    colour: bool = False
+
+    @property
+    def tissue_core_spacing_um(self) -> float:
+        return self.core_spacing_um / self.magnification
+
+    @property
+    def um_per_camera_px(self) -> float:
+        return self.fov_um / self.bundle_diameter_px
+
+    @property
+    def camera_core_spacing_px(self) -> float:
+        return self.tissue_core_spacing_um / self.um_per_camera_px
+
+    @model_validator(mode="after")
+    def _bundle_fits(self) -> "ProbeProfile":
+        if self.bundle_diameter_px > self.camera_px:
+            raise ValueError("bundle_diameter_px must not exceed camera_px")
+        return self
+
+
+class LaserConfig(Strict):
+    """Fibre-delivered CO2 laser: one super pulse per firing."""
+
+    mode: str = Field("super_pulse", pattern="^super_pulse$")
+    power_w: float = Field(3.0, gt=0, le=20)
+    pulse_ms: float = Field(40.0, gt=0, le=1000)
+    offset_x_um: float = Field(1000.0, ge=-3000, le=3000, description="laser spot minus probe centre, drive frame")
+    offset_y_um: float = Field(0.0, ge=-3000, le=3000)
+    arm_timeout_s: float = Field(20.0, gt=0, le=600)
+    spot_diameter_um: float = Field(104.0, gt=0, le=2000, description="ablated spot expected on tissue")
+    thermal_spread_um: float = Field(50.0, ge=0, le=1000, description="radial thermal damage beyond the spot")
+
+
+class Backend(str, Enum):
+    SIM = "sim"
+    CANOPEN = "canopen"
+    NIDAQ = "nidaq"
+    REPLAY = "replay"
+    GENICAM = "genicam"
+    OPENCV = "opencv"
+    DAQ_TRIGGER = "daq_trigger"
+
+
+class DevicesConfig(Strict):
+    """Which driver backs each device; the simulated instrument is the embedded default."""
+
+    motors: Backend = Backend.SIM
+    daq: Backend = Backend.SIM
+    camera: Backend = Backend.SIM
+    laser: Backend = Backend.SIM
+
+
+class MechanicsSimConfig(Strict):
+    """The simulated servo axes and their imperfections."""
+
+    bandwidth_hz: float = Field(25.0, gt=0.1, le=1000, description="position-loop natural frequency")
+    damping: float = Field(0.9, gt=0, le=5)
+    max_speed_deg_s: float = Field(900.0, gt=0, description="output-shaft speed limit")
+    max_accel_deg_s2: float = Field(40_000.0, gt=0)
+    error_rms_um: float = Field(11.0, ge=0, le=200, description="repeatable cam/lever error, RMS over the workspace")
+    error_max_um: float = Field(30.0, ge=0, le=500)
+    jitter_um: float = Field(0.3, ge=0, le=50, description="non-repeatable error per control tick (RMS)")
+
+
+class TissueSimConfig(Strict):
+    """Probe-tissue interaction: elastic drag of the tissue by contact friction, and an optional moving stage."""
+
+    phantom: str = Field("cells", description="grid, fibres, cells or a path to an image")
+    image_um_per_px: float | None = Field(None, gt=0, description="scale of an image phantom")
+    drag_gain: float = Field(0.145, ge=0, lt=1, description="fraction of probe motion the tissue follows")
+    drag_time_constant_s: float = Field(0.3, gt=0, le=60)
+    deformation: bool = True
+    disturbance_speed_um_s: float = Field(0.0, ge=0, le=10_000)
+    disturbance_range_um: float = Field(0.0, ge=0, le=2000)
+
+
+class SimulationConfig(Strict):
+    seed: int = Field(1, ge=0)
+    mechanics: MechanicsSimConfig = MechanicsSimConfig()
+    tissue: TissueSimConfig = TissueSimConfig()
+    phi_deg: float = Field(12.0, ge=-180, le=180, description="probe rotation in the scanner (unknown to the engine)")
+    background_level: float = Field(0.12, ge=0, le=1, description="bundle autofluorescence, fraction of full scale")
+    read_noise: float = Field(0.01, ge=0, le=1, description="camera read noise, fraction of full scale")
+    photons_full_scale: float = Field(800.0, gt=1, description="photo-electrons at full scale (shot noise)")
+    exposure_s: float = Field(0.0015, gt=0, le=1, description="effective exposure of a line (motion blur)")
+    bit_depth: int = Field(8, ge=8, le=16)
+
+
+class InstrumentConfig(Strict):
+    """The whole instrument."""
+
+    tube: TubeConfig = TubeConfig()
+    actuator: ActuatorConfig = ActuatorConfig()
+    workspace: WorkspaceConfig = WorkspaceConfig()
+    rates: RatesConfig = RatesConfig()
+    probe: str = Field("gastroflex_uhd", description="key of the probe in use")
+    probes: dict[str, ProbeProfile] = Field(default_factory=lambda: dict(DEFAULT_PROBES))
+    laser: LaserConfig = LaserConfig()
+    devices: DevicesConfig = DevicesConfig()
+    simulation: SimulationConfig = SimulationConfig()
+
+    @model_validator(mode="after")
+    def _probe_known(self) -> "InstrumentConfig":
+        if self.probe not in self.probes:
+            raise ValueError(f"probe {self.probe!r} is not one of probes: {sorted(self.probes)}")
+        return self
+
+    @property
+    def active_probe(self) -> ProbeProfile:
+        return self.probes[self.probe]
+
+
+DEFAULT_PROBES: dict[str, ProbeProfile] = {
+    "gastroflex_uhd": ProbeProfile(
+        label="Gastroflex UHD, 488 nm slit-scanning confocal",
+        fov_um=240.0, cores=30_000, core_spacing_um=3.0, magnification=2.5, resolution_um=2.0, fps=120.0,
+        camera_px=640, bundle_diameter_px=600.0,
+    ),
+    "dual_wavelength": ProbeProfile(
+        label="Dual-wavelength 488/660 nm slit-scanning system",
+        fov_um=240.0, cores=30_000, core_spacing_um=3.0, magnification=2.5, resolution_um=2.0, fps=60.0,
+        camera_px=640, bundle_diameter_px=600.0,
+    ),
+    "endocytoscope": ProbeProfile(
+        label="Colour endocytoscope",
+        fov_um=600.0, cores=30_000, core_spacing_um=3.0, magnification=1.0, resolution_um=6.0, fps=15.0,
+        camera_px=640, bundle_diameter_px=600.0, colour=True,
+    ),
+}
+
+
+def _format_validation_error(path: Path | str, error: ValidationError) -> str:
+    first = error.errors()[0]
+    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    message = first["msg"]
+    if first["type"] == "extra_forbidden":
+        message = "unknown key"
+    more = len(error.errors()) - 1
+    suffix = f" (and {more} more)" if more else ""
+    return f"{path}: {key}: {message}{suffix}"
+
+
+def parse_config(data: dict, source: Path | str = "<config>") -> InstrumentConfig:
+    """Validate a configuration mapping; errors become one-line ConfigError naming source and key."""
+    try:
+        return InstrumentConfig.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(_format_validation_error(source, error)) from None
+
+
+def load_config(path: Path | str | None = None) -> InstrumentConfig:
+    """Load and validate a TOML configuration file (the shipped default when path is None)."""
+    config_path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        text = config_path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{config_path}: file not found") from None
+    except OSError as error:
+        raise ConfigError(f"{config_path}: cannot read: {error.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{config_path}: not valid TOML: {error}") from None
+    return parse_config(data, config_path)
+
+
+def second_moment_of_area_mm4(tube: TubeConfig) -> float:
+    """I = pi/64 (OD^4 - ID^4), in mm^4."""
+    return math.pi / 64.0 * (tube.outer_diameter_mm**4 - tube.inner_diameter_mm**4)

@@ -49,4 +49,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under `python -m endoscan.cli` this file is __main__, a second copy of the module: run the importable one, so
+    # that the CommandError the commands import from endoscan.cli is the class main() catches.
+    from endoscan.cli import main as package_main
+
+    sys.exit(package_main())

@@ -64,7 +64,8 @@ class ActuatorConfig(Strict):
     increments_range: int = Field(100_000, gt=0, description="motor increments over the voltage range")
     increments_per_rev: int = Field(3_000, gt=0, description="hall-sensor increments per motor revolution")
     gear_ratio: float = Field(256.0, gt=0)
-    lever_length_mm: float = Field(6.7649, gt=0.5, le=50, description="lever pivot to bearing contact")
+    lever_length_mm: float = Field(6.7634485, gt=0.5, le=50, description="lever pivot to bearing centre")
+    cam_crown_radius_mm: float = Field(500.0, gt=10, le=10_000, description="crown of each cam flank")
     v_limit_v: float = Field(10.0, gt=0, le=20, description="hard clamp on any analog output")
 
     @property
@@ -78,6 +79,16 @@ class WorkspaceConfig(Strict):
     half_width_x_um: float = Field(1850.0, gt=0, le=5000)
     half_width_y_um: float = Field(1850.0, gt=0, le=5000)
     tip_um_per_v: float = Field(664.0, gt=0, description="calibrated voltage-to-tip scale in the linear region")
+    reachable_half_width_um: float = Field(
+        2000.0, gt=0, le=10_000, description="unloaded tube at (+this, -this), mechanical stops at (-this, +this)")
+    edge_blend_um: float = Field(100.0, gt=0, le=2000, description="half width of the soft lift-off / stop transition")
+
+    @model_validator(mode="after")
+    def _linear_inside_reachable(self) -> "WorkspaceConfig":
+        clear_um = self.reachable_half_width_um - self.edge_blend_um
+        if clear_um < max(self.half_width_x_um, self.half_width_y_um):
+            raise ValueError("reachable_half_width_um - edge_blend_um must be at least the linear half widths")
+        return self
 
 
 class RatesConfig(Strict):
@@ -157,12 +168,12 @@ class DevicesConfig(Strict):
 class MechanicsSimConfig(Strict):
     """The simulated servo axes and their imperfections."""
 
-    bandwidth_hz: float = Field(25.0, gt=0.1, le=1000, description="position-loop natural frequency")
+    bandwidth_hz: float = Field(40.0, gt=0.1, le=1000, description="position-loop natural frequency")
     damping: float = Field(0.9, gt=0, le=5)
     max_speed_deg_s: float = Field(900.0, gt=0, description="output-shaft speed limit")
     max_accel_deg_s2: float = Field(40_000.0, gt=0)
-    error_rms_um: float = Field(11.0, ge=0, le=200, description="repeatable cam/lever error, RMS over the workspace")
-    error_max_um: float = Field(30.0, ge=0, le=500)
+    error_median_um: float = Field(10.7, ge=0, le=200, description="repeatable cam/lever error, median over the workspace")
+    error_max_um: float = Field(30.0, ge=0, le=500, description="the repeatable error never exceeds this")
     jitter_um: float = Field(0.3, ge=0, le=50, description="non-repeatable error per control tick (RMS)")
 
 
@@ -185,6 +196,9 @@ class SimulationConfig(Strict):
     phi_deg: float = Field(12.0, ge=-180, le=180, description="probe rotation in the scanner (unknown to the engine)")
     background_level: float = Field(0.12, ge=0, le=1, description="bundle autofluorescence, fraction of full scale")
     read_noise: float = Field(0.01, ge=0, le=1, description="camera read noise, fraction of full scale")
+    dark_offset: float = Field(0.02, ge=0, le=0.5, description="camera black level, fraction of full scale")
+    signal_level: float = Field(
+        0.75, gt=0, le=2, description="signal of unit fluorescence on an average core, fraction of full scale")
     photons_full_scale: float = Field(800.0, gt=1, description="photo-electrons at full scale (shot noise)")
     exposure_s: float = Field(0.0015, gt=0, le=1, description="effective exposure of a line (motion blur)")
     bit_depth: int = Field(8, ge=8, le=16)

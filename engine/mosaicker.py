@@ -1,0 +1,176 @@
+"""Frames in, position estimates and a growing mosaic out: imaging, registration and mosaic composed over a sequence.
+
+The paper integrates the shift between each frame and the one before it, so every frame adds its registration
+error to the position and the error random-walks. Here each frame is registered against a keyframe, the last
+accepted frame that the probe has moved at least keyframe_shift_px away from; while the probe stays within that
+distance, every frame is measured against the same keyframe and adds no error at all, and along a scan the number of
+integrated steps drops by keyframe_shift_px / (shift per frame) (about 4x at 1 mm/s and 120 fps).
+
+A frame whose registration is rejected (dark, saturated, featureless, weak or ambiguous peak, disagreeing with the
+commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it: with the
+commanded motion where the engine knows it, otherwise it holds. The next frame is registered against the same
+keyframe with the motion accumulated over the gap as the prediction, so a run of bad frames never resets anything.
+After max_bridge_frames consecutive rejections the track is declared lost (the engine faults on that); if frames
+become usable again, the next good one is re-anchored at the bridged position.
+
+Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from engine.frame import Frame
+from engine.imaging import ImagingPipeline
+from engine.mosaic import InsertMode, Mosaic
+from engine.registration import Registrar, RejectReason
+
+log = logging.getLogger(__name__)
+
+
+class MosaickerConfig(BaseModel):
+    """Registration and mosaicking settings (working-pixel units unless named otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    template_px: int = Field(75, ge=8, le=1000)
+    keyframe_shift_px: float = Field(24.0, gt=0, le=60, description="move at least this far before a new keyframe")
+    search_radius_px: int = Field(12, ge=2, le=200)
+    command_tolerance_px: float = Field(8.0, gt=0, le=200)
+    min_quality: float = Field(0.5, gt=0, lt=1)
+    insert_mode: InsertMode = InsertMode.dead_leaf
+    tile_px: int = Field(256, ge=16, le=4096)
+    dark_fraction: float = Field(0.01, ge=0, lt=1, description="mean signal below this fraction of full scale: dark")
+    saturation_fraction: float = Field(0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated")
+    max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
+
+
+@dataclass(frozen=True, slots=True)
+class FrameEstimate:
+    """What one frame told us.
+
+    position_um: probe position in the mosaic frame after this frame (measured, or bridged when not accepted).
+    shift_um: measured displacement from the keyframe (None if not measured).
+    """
+
+    seq: int
+    t_s: float
+    position_um: tuple[float, float]
+    shift_um: tuple[float, float] | None
+    quality: float | None
+    accepted: bool
+    reason: RejectReason | None
+    bridged: bool
+    tracking_lost: bool
+
+
+class Mosaicker:
+    """Owns the registration state and the mosaic of one scan; not thread-safe (one acquisition thread feeds it)."""
+
+    def __init__(self, pipeline: ImagingPipeline, um_per_camera_px: float,
+                 config: MosaickerConfig | None = None) -> None:
+        self.config = config or MosaickerConfig()
+        self._pipeline = pipeline
+        self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
+        self._registrar: Registrar | None = None
+        self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        self._keyframe: np.ndarray | None = None
+        self._key_position_um = np.zeros(2)
+        self._measured_um = np.zeros(2)
+        self._position_um = np.zeros(2)
+        self._velocity_um_per_frame = np.zeros(2)
+        self._consecutive_rejects = 0
+        self.frames = 0
+        self.rejected = 0
+
+    def _make_registrar(self, dtype: np.dtype) -> Registrar:
+        """Registration thresholds in the pipeline's units: camera counts above the background."""
+        full_scale = float(np.iinfo(dtype).max)
+        return Registrar(
+            template_px=self.config.template_px, working_px=self._pipeline.working_px,
+            search_radius_px=self.config.search_radius_px, command_tolerance_px=self.config.command_tolerance_px,
+            min_quality=self.config.min_quality,
+            dark_level=self.config.dark_fraction * full_scale,
+            saturation_level=self.config.saturation_fraction * full_scale,
+        )
+
+    @property
+    def position_um(self) -> tuple[float, float]:
+        return float(self._position_um[0]), float(self._position_um[1])
+
+    @property
+    def tracking_lost(self) -> bool:
+        return self._consecutive_rejects > self.config.max_bridge_frames
+
+    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None) -> FrameEstimate:
+        """Process, register and insert one frame.
+
+        commanded_shift_um: the probe motion commanded since the previous frame, already mapped into the mosaic frame
+        (the engine knows the plan and its calibration); None when unknown (offline replay).
+        """
+        image = self._pipeline.process(frame.pixels)
+        mask = self._pipeline.mask
+        if self._registrar is None:
+            self._registrar = self._make_registrar(frame.pixels.dtype)
+        self.frames += 1
+        bridged_um = self._position_um + (np.asarray(commanded_shift_um, dtype=float)
+                                          if commanded_shift_um is not None else 0.0)
+        if self._keyframe is None or self.tracking_lost:
+            return self._anchor(frame, image, mask, bridged_um)
+
+        if commanded_shift_um is not None:
+            predicted_px = (bridged_um - self._key_position_um) / self.um_per_px
+            check_prediction = True
+        else:
+            ahead_um = self._velocity_um_per_frame * (self._consecutive_rejects + 1)
+            predicted_px = (self._measured_um + ahead_um - self._key_position_um) / self.um_per_px
+            check_prediction = False
+        result = self._registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
+                                          check_prediction=check_prediction)
+        if not result.accepted:
+            return self._reject(frame, bridged_um, result.reason, result.quality, commanded_shift_um is not None)
+
+        shift_um = np.asarray(result.shift_px) * self.um_per_px
+        measured = self._key_position_um + shift_um
+        step_um = measured - self._measured_um
+        frames_since = self._consecutive_rejects + 1
+        self._velocity_um_per_frame = step_um / frames_since
+        self._measured_um = measured
+        self._position_um = measured.copy()
+        self._consecutive_rejects = 0
+        self.mosaic.insert(image, mask, (float(measured[0]), float(measured[1])), seq=frame.seq)
+        if float(np.hypot(*result.shift_px)) >= self.config.keyframe_shift_px:
+            self._keyframe = image
+            self._key_position_um = measured.copy()
+        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),
+                             result.quality, True, None, False, False)
+
+    def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray) -> FrameEstimate:
+        """Start (or restart after a lost track) from this frame if it is usable, at the bridged position."""
+        reason = self._registrar.check_frame(image, mask)
+        if reason is not None:
+            return self._reject(frame, bridged_um, reason, None, False)
+        if self._keyframe is not None:
+            log.warning("registration track re-anchored at frame %d after %d rejected frames",
+                        frame.seq, self._consecutive_rejects)
+        self._keyframe = image
+        self._key_position_um = bridged_um.copy()
+        self._measured_um = bridged_um.copy()
+        self._position_um = bridged_um.copy()
+        self._velocity_um_per_frame = np.zeros(2)
+        self._consecutive_rejects = 0
+        self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
+        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
+
+    def _reject(self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None, quality: float | None,
+                commanded: bool) -> FrameEstimate:
+        self.rejected += 1
+        self._consecutive_rejects += 1
+        if commanded:
+            self._position_um = bridged_um
+        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, commanded,
+                             self.tracking_lost)

@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "endoscan.commands.sim",
     "endoscan.commands.bundle",
     "endoscan.commands.replay",
+    "endoscan.commands.scan",
 )
 
 

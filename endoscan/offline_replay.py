@@ -16,7 +16,7 @@ from pathlib import Path
 
 import cv2
 
-from drivers.recorded_frames import RecordedFrames, read_image
+from drivers.recorded_frames import RecordedFrames, RecordingError, read_image
 from engine.bundle_calibration import calibrate_bundle
 from engine.config import ProbeProfile
 from engine.frame import Frame
@@ -56,6 +56,8 @@ def replay(frames_path: Path, out_dir: Path, probe: ProbeProfile, background_pat
            um_per_camera_px: float | None = None, config: MosaickerConfig | None = None) -> ReplaySummary:
     """Mosaic a recording and write mosaic.ome.tif, mosaic.png, positions.csv and summary.json into out_dir."""
     recording = RecordedFrames(frames_path)
+    if background_path is not None and not background_path.is_file():
+        raise RecordingError(f"{background_path}: no such background image")
     background = read_image(background_path) if background_path is not None else None
     calibration = calibrate_bundle(background if background is not None else recording.mean_image())
     pipeline = ImagingPipeline(calibration, background=background)

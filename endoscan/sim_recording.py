@@ -44,8 +44,10 @@ def record_open_loop(config: InstrumentConfig, trajectory: Trajectory, out_dir: 
     daq_dt_s = 1.0 / config.rates.daq_hz
     start_v = kinematics.tip_um_to_volts(trajectory.xy_um[0])
     instrument.analog_out.write_v(float(start_v[0]), float(start_v[1]), instrument.world.t_s)
+    instrument.operator.lift_probe()
+    background = _grab_one(instrument.camera, instrument.world.t_s)
+    instrument.operator.lower_probe()
     instrument.world.settle(SETTLE_S)
-    background = instrument.camera.darkfield().pixels
     instrument.camera.restart()
     t0_s = instrument.world.t_s
     origin_um = instrument.truth.probe_on_tissue_um
@@ -86,6 +88,14 @@ def record_open_loop(config: InstrumentConfig, trajectory: Trajectory, out_dir: 
     (out_dir / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     log.info("recorded %d frames over %.2f s into %s", frames, trajectory.duration_s, out_dir)
     return RecordingSummary(frames=frames, duration_s=trajectory.duration_s, out_dir=out_dir)
+
+
+def _grab_one(camera, t_s: float) -> np.ndarray:
+    """The next frame the camera delivers from t_s on (a virtual clock: just ask at its exposure end)."""
+    frame = camera.grab(t_s + 1.0 / camera.fps)
+    if frame is None:
+        raise RuntimeError("the simulated camera delivered no frame")
+    return frame.pixels
 
 
 def read_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:

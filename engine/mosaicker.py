@@ -7,8 +7,9 @@ distance, every frame is measured against the same keyframe and adds no error at
 integrated steps drops by keyframe_shift_px / (shift per frame) (about 4x at 1 mm/s and 120 fps).
 
 A frame whose registration is rejected (dark, saturated, featureless, weak or ambiguous peak, disagreeing with the
-commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it: with the
-commanded motion where the engine knows it, otherwise it holds. The next frame is registered against the same
+commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it with the
+prediction: the commanded motion where the engine knows it, plus the recent motion the commands did not explain
+(extrapolated at its rate; with no command, that is the whole recent motion). The next frame is registered against the same
 keyframe with the motion accumulated over the gap as the prediction, so a run of bad frames never resets anything.
 After max_bridge_frames consecutive rejections the track is declared lost (the engine faults on that); if frames
 become usable again, the next good one is re-anchored at the bridged position.
@@ -19,7 +20,7 @@ Coordinates: the mosaic (image) frame, um, x right and y down, origin at the fir
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -42,10 +43,16 @@ class MosaickerConfig(BaseModel):
     search_radius_px: int = Field(12, ge=2, le=200)
     command_tolerance_px: float = Field(8.0, gt=0, le=200)
     min_quality: float = Field(0.5, gt=0, lt=1)
+    max_ambiguity: float = Field(
+        0.97, gt=0, le=1,
+        description="rival peak over main peak above which a shift is rejected; along a straight line (a grid "
+                    "phantom's lines, a fibre) the correlation is a ridge whose texture bumps reach 0.96 of the peak")
     insert_mode: InsertMode = InsertMode.dead_leaf
     tile_px: int = Field(256, ge=16, le=4096)
     dark_fraction: float = Field(0.01, ge=0, lt=1, description="mean signal below this fraction of full scale: dark")
     saturation_fraction: float = Field(0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated")
+    max_surprise_um_per_frame: float = Field(
+        30.0, gt=0, le=1000, description="largest departure from the prediction per frame (tissue motion) accepted")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
 
 
@@ -71,6 +78,12 @@ class FrameEstimate:
 class Mosaicker:
     """Owns the registration state and the mosaic of one scan; not thread-safe (one acquisition thread feeds it)."""
 
+    _WINDOW_MISSES = frozenset({RejectReason.peak_at_search_edge, RejectReason.no_overlap, RejectReason.weak_peak,
+                                RejectReason.disagrees_with_command})
+
+    UNEXPLAINED_GAIN = 0.5
+    """Smoothing of the per-frame motion that the commands do not explain (exponential, per accepted frame)."""
+
     def __init__(self, pipeline: ImagingPipeline, um_per_camera_px: float,
                  config: MosaickerConfig | None = None) -> None:
         self.config = config or MosaickerConfig()
@@ -79,23 +92,30 @@ class Mosaicker:
         self._registrar: Registrar | None = None
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         self._keyframe: np.ndarray | None = None
+        self._last_image: np.ndarray | None = None
         self._key_position_um = np.zeros(2)
         self._measured_um = np.zeros(2)
         self._position_um = np.zeros(2)
-        self._velocity_um_per_frame = np.zeros(2)
+        self._commanded_since_um = np.zeros(2)
+        self._unexplained_um_per_frame = np.zeros(2)
         self._consecutive_rejects = 0
         self.frames = 0
         self.rejected = 0
 
-    def _make_registrar(self, dtype: np.dtype) -> Registrar:
-        """Registration thresholds in the pipeline's units: camera counts above the background."""
-        full_scale = float(np.iinfo(dtype).max)
+    def _make_registrar(self, pixels: np.ndarray) -> Registrar:
+        """Registration thresholds in the pipeline's units: camera counts above the background.
+
+        A saturated camera pixel reads saturation_fraction of full scale before the background is subtracted, so in
+        the working frame its level is a map: the pipeline's output for a frame that is uniformly at that level.
+        """
+        full_scale = float(np.iinfo(pixels.dtype).max)
+        saturated = np.full(pixels.shape, round(self.config.saturation_fraction * full_scale), pixels.dtype)
         return Registrar(
             template_px=self.config.template_px, working_px=self._pipeline.working_px,
             search_radius_px=self.config.search_radius_px, command_tolerance_px=self.config.command_tolerance_px,
-            min_quality=self.config.min_quality,
+            min_quality=self.config.min_quality, max_ambiguity=self.config.max_ambiguity,
             dark_level=self.config.dark_fraction * full_scale,
-            saturation_level=self.config.saturation_fraction * full_scale,
+            saturation_level=self._pipeline.process(saturated),
         )
 
     @property
@@ -106,71 +126,100 @@ class Mosaicker:
     def tracking_lost(self) -> bool:
         return self._consecutive_rejects > self.config.max_bridge_frames
 
-    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None) -> FrameEstimate:
-        """Process, register and insert one frame.
+    def new_mosaic(self) -> Mosaic:
+        """Start a fresh mosaic canvas (a new scan) in the same frame, keeping the registration track."""
+        self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        return self.mosaic
+
+    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
+            insert: bool = True) -> FrameEstimate:
+        """Process, register and (with insert) add one frame to the mosaic; insert=False only tracks the probe.
 
         commanded_shift_um: the probe motion commanded since the previous frame, already mapped into the mosaic frame
-        (the engine knows the plan and its calibration); None when unknown (offline replay).
+        (the engine knows the plan and its calibration); None when unknown (offline replay). The prediction of where
+        the frame lies is the last measurement plus the commanded motion since, plus the motion the commands did not
+        explain (tissue drag and motion, or the whole motion when nothing is commanded) extrapolated at its recent
+        rate; only a known command is used to reject a frame that disagrees with it.
         """
         image = self._pipeline.process(frame.pixels)
         mask = self._pipeline.mask
         if self._registrar is None:
-            self._registrar = self._make_registrar(frame.pixels.dtype)
+            self._registrar = self._make_registrar(frame.pixels)
         self.frames += 1
-        bridged_um = self._position_um + (np.asarray(commanded_shift_um, dtype=float)
-                                          if commanded_shift_um is not None else 0.0)
+        commanded = commanded_shift_um is not None
+        if commanded:
+            self._commanded_since_um += np.asarray(commanded_shift_um, dtype=float)
+        frames_since = self._consecutive_rejects + 1
+        predicted_um = self._measured_um + self._commanded_since_um + self._unexplained_um_per_frame * frames_since
         if self._keyframe is None or self.tracking_lost:
-            return self._anchor(frame, image, mask, bridged_um)
+            return self._anchor(frame, image, mask, predicted_um, insert)
 
-        if commanded_shift_um is not None:
-            predicted_px = (bridged_um - self._key_position_um) / self.um_per_px
-            check_prediction = True
-        else:
-            ahead_um = self._velocity_um_per_frame * (self._consecutive_rejects + 1)
-            predicted_px = (self._measured_um + ahead_um - self._key_position_um) / self.um_per_px
-            check_prediction = False
+        predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
         result = self._registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
-                                          check_prediction=check_prediction)
+                                          check_prediction=commanded)
+        reference, reference_um = self._keyframe, self._key_position_um
+        if result.reason is RejectReason.no_overlap and self._last_image is not None:
+            # The probe is predicted beyond the keyframe's reach (fast motion, dropped frames): the last accepted
+            # frame is nearer.
+            reference, reference_um = self._last_image, self._measured_um
+            predicted_px = (predicted_um - reference_um) / self.um_per_px
+            result = self._registrar.register(reference, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
+                                              check_prediction=commanded)
+        if result.reason in self._WINDOW_MISSES:
+            # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
+            # moved in a way the recent motion did not foretell. Look in the whole frame; with a command, accept the
+            # result only if the motion it implies is one tissue can make.
+            result = self._registrar.register(reference, image, mask, None)
+            if result.accepted and commanded:
+                surprise_um = float(np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px
+                                               - predicted_um)))
+                if surprise_um > self.config.max_surprise_um_per_frame * frames_since:
+                    result = replace(result, reason=RejectReason.disagrees_with_command)
         if not result.accepted:
-            return self._reject(frame, bridged_um, result.reason, result.quality, commanded_shift_um is not None)
+            return self._reject(frame, predicted_um, result.reason, result.quality)
 
         shift_um = np.asarray(result.shift_px) * self.um_per_px
-        measured = self._key_position_um + shift_um
-        step_um = measured - self._measured_um
-        frames_since = self._consecutive_rejects + 1
-        self._velocity_um_per_frame = step_um / frames_since
+        measured = reference_um + shift_um
+        unexplained = (measured - self._measured_um - self._commanded_since_um) / frames_since
+        self._unexplained_um_per_frame += self.UNEXPLAINED_GAIN * (unexplained - self._unexplained_um_per_frame)
+        self._commanded_since_um = np.zeros(2)
         self._measured_um = measured
         self._position_um = measured.copy()
         self._consecutive_rejects = 0
-        self.mosaic.insert(image, mask, (float(measured[0]), float(measured[1])), seq=frame.seq)
-        if float(np.hypot(*result.shift_px)) >= self.config.keyframe_shift_px:
+        if insert:
+            self.mosaic.insert(image, mask, (float(measured[0]), float(measured[1])), seq=frame.seq)
+        self._last_image = image
+        if float(np.hypot(*(measured - self._key_position_um))) >= self.config.keyframe_shift_px * self.um_per_px:
             self._keyframe = image
             self._key_position_um = measured.copy()
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),
                              result.quality, True, None, False, False)
 
-    def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray) -> FrameEstimate:
+    def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
+                insert: bool) -> FrameEstimate:
         """Start (or restart after a lost track) from this frame if it is usable, at the bridged position."""
         reason = self._registrar.check_frame(image, mask)
         if reason is not None:
-            return self._reject(frame, bridged_um, reason, None, False)
+            return self._reject(frame, bridged_um, reason, None)
         if self._keyframe is not None:
             log.warning("registration track re-anchored at frame %d after %d rejected frames",
                         frame.seq, self._consecutive_rejects)
         self._keyframe = image
+        self._last_image = image
         self._key_position_um = bridged_um.copy()
         self._measured_um = bridged_um.copy()
         self._position_um = bridged_um.copy()
-        self._velocity_um_per_frame = np.zeros(2)
+        self._commanded_since_um = np.zeros(2)
+        self._unexplained_um_per_frame = np.zeros(2)
         self._consecutive_rejects = 0
-        self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
+        if insert:
+            self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
-    def _reject(self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None, quality: float | None,
-                commanded: bool) -> FrameEstimate:
+    def _reject(self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None,
+                quality: float | None) -> FrameEstimate:
         self.rejected += 1
         self._consecutive_rejects += 1
-        if commanded:
-            self._position_um = bridged_um
-        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, commanded,
+        self._position_um = bridged_um.copy()
+        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True,
                              self.tracking_lost)

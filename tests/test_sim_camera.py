@@ -313,7 +313,7 @@ def test_real_bundle_image_supplies_the_core_pattern(probe, sim, bundle_data_dir
     assert lit_diameter_px(frame) == pytest.approx(probe.bundle_diameter_px, rel=0.02)
 
 
-def test_bad_inputs_are_refused_with_the_reason(renderer):
+def test_bad_inputs_are_refused_with_the_reason(renderer, probe, sim):
     tissue = make_phantom("grid", seed=1)
     with pytest.raises(ValueError, match="start_um"):
         renderer.render(tissue, (float("nan"), 0.0), (0.0, 0.0), 0.0)
@@ -322,4 +322,4 @@ def test_bad_inputs_are_refused_with_the_reason(renderer):
     with pytest.raises(ValueError, match="exceeds"):
         renderer.render(tissue, (0.0, 0.0), (500.0, 0.0), 0.0)
     with pytest.raises(ValueError, match="core_pattern"):
-        BundleCameraRenderer(renderer._probe, load_config().simulation, seed=1, core_pattern=np.zeros((10, 10)))
+        BundleCameraRenderer(probe, sim, seed=1, core_pattern=np.zeros((10, 10)))

@@ -54,6 +54,18 @@ def test_grid_lines_and_squares_have_the_printed_widths(axis):
     assert profile[centre - half_period_px] < 0.2 and profile[centre + half_period_px] < 0.2
 
 
+def test_coarse_views_of_the_map_keep_the_geometry():
+    """The resampled view (here at the mosaic's 1.2 um/px) is low-passed, not aliased: widths survive."""
+    tissue = make_phantom("grid", seed=2)
+    coarse_um_per_px = 1.2
+    view = tissue.patch(-700.0, -100.0, int(1400 / coarse_um_per_px), int(200 / coarse_um_per_px), coarse_um_per_px)
+    lines, squares = half_height_runs(view.mean(axis=0), coarse_um_per_px)
+    assert len(lines) == 4 and len(squares) == 3
+    assert np.allclose(lines, GridPhantom.LINE_UM, rtol=0.02) and np.allclose(squares, GridPhantom.SQUARE_UM, rtol=0.02)
+    fine = tissue.patch(-700.0, -100.0, 2800, 400)
+    assert view.mean() == pytest.approx(fine.mean(), rel=0.01)
+
+
 def uniform_tissue(level: float = 0.8, size_px: int = 2001) -> TissueMap:
     return TissueMap(ImagePhantom(np.full((size_px, size_px), level, dtype=np.float32), 0.5), seed=3)
 

@@ -74,18 +74,16 @@ class SimCamera:
             self._next_seq += 1
         end_s = self._exposure_end_s(self._next_seq)
         self._world.step_to(end_s)
-        start_s = end_s - self._exposure_s
-        start_um = self._world.probe_on_tissue_at(start_s)
-        end_um = self._world.probe_on_tissue_at(end_s)
-        pixels = self._renderer.render(self._world.tissue, (float(start_um[0]), float(start_um[1])),
-                                       (float(end_um[0]), float(end_um[1])), self._phi_rad)
+        if self._world.probe_lifted:
+            pixels = self._renderer.render_darkfield()
+        else:
+            start_um = self._world.probe_on_tissue_at(end_s - self._exposure_s)
+            end_um = self._world.probe_on_tissue_at(end_s)
+            pixels = self._renderer.render(self._world.tissue, (float(start_um[0]), float(start_um[1])),
+                                           (float(end_um[0]), float(end_um[1])), self._phi_rad)
         frame = Frame(seq=self._next_seq, t_acq_s=end_s - self._exposure_s / 2.0, pixels=pixels, um_per_px=self._um_per_px)
         self._next_seq += 1
         return frame
-
-    def darkfield(self) -> Frame:
-        """A frame with the probe away from tissue: the bundle's own autofluorescence, for background capture."""
-        return Frame(seq=-1, t_acq_s=self._world.t_s, pixels=self._renderer.render_darkfield(), um_per_px=self._um_per_px)
 
 
 class SimLaser:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from drivers.sim.camera_render import BundleCameraRenderer
 from drivers.sim.devices import SimAnalogOut, SimCamera, SimLaser, SimMotorAxes
 from drivers.sim.tissue import make_phantom
-from drivers.sim.world import SimTruth, SimWorld
+from drivers.sim.world import SimOperator, SimTruth, SimWorld
 from engine.config import InstrumentConfig
 
 
@@ -20,6 +20,7 @@ class SimInstrument:
     camera: SimCamera
     laser: SimLaser
     truth: SimTruth
+    operator: SimOperator
     world: SimWorld
 
 
@@ -34,5 +35,5 @@ def build_sim_instrument(config: InstrumentConfig, seed: int | None = None) -> S
     camera = SimCamera(world, renderer, fps=probe.fps, um_per_px=probe.um_per_camera_px)
     return SimInstrument(
         analog_out=SimAnalogOut(world), motors=SimMotorAxes(world), camera=camera, laser=SimLaser(world),
-        truth=SimTruth(world), world=world,
+        truth=SimTruth(world), operator=SimOperator(world), world=world,
     )

@@ -132,7 +132,9 @@ class GridPhantom:
     is the centre of a square, so line centres lie at x = PERIOD_UM / 2 + k * PERIOD_UM (and the same in y) for every
     integer k; a line covers |x - centre| < LINE_UM / 2. Edges are ragged by toner (about 1 um, zero mean) and softened
     by the print (EDGE_SOFTNESS_UM), so widths measured at half height are the nominal ones. The marker coating is
-    streaky; paper and toner add fine grain.
+    streaky and soaks into the paper, whose fibres (the lens-tissue texture, PAPER_FIBRE_DEPTH deep) are what a
+    correlation can lock on inside a square: without them a square is nearly flat at 2 um resolution and the bundle's
+    own fixed pattern would win. Toner adds fine grain.
     """
 
     SQUARE_UM = 237.0
@@ -142,10 +144,16 @@ class GridPhantom:
     EDGE_RAGGEDNESS_UM = 1.0
     MARKER_LEVEL = 0.8
     TONER_RESIDUAL = 0.07
+    PAPER_FIBRE_DEPTH = 0.5
+    _FIBRE_MEAN_SAMPLE_PX = 1024
 
     def __init__(self, seed: int, um_per_px: float = MAP_UM_PER_PX) -> None:
         self._seed = seed
         self._um_per_px = um_per_px
+        self._paper = FibrePhantom(seed, um_per_px)
+        # One fixed normalisation for every tile (a per-tile mean would leave seams).
+        sample = self._paper.render_block(0, 0, self._FIBRE_MEAN_SAMPLE_PX, self._FIBRE_MEAN_SAMPLE_PX)
+        self._paper_mean = float(sample.mean())
 
     @property
     def um_per_px(self) -> float:
@@ -177,7 +185,9 @@ class GridPhantom:
         paper_cells = (self._px(2.0), self._px(5.0), self._px(12.0))
         paper = fractal_noise(bx0, by0, bw, bh, paper_cells, key + _STREAM_GRID_PAPER)
         grain = fractal_noise(bx0, by0, bw, bh, (self._px(1.5), self._px(4.0)), key + _STREAM_GRID_TONER)
-        marker = self.MARKER_LEVEL * (1.0 + 0.18 * streaks + 0.22 * paper)
+        fibres = self._paper.render_block(bx0, by0, bw, bh).astype(np.float32) / self._paper_mean
+        soak = 1.0 - self.PAPER_FIBRE_DEPTH + self.PAPER_FIBRE_DEPTH * fibres
+        marker = self.MARKER_LEVEL * (1.0 + 0.18 * streaks + 0.22 * paper) * soak
         residual = self.TONER_RESIDUAL * (1.0 + 1.2 * grain)
         values = marker * (1.0 - toner * (1.0 - residual))
         values = _soften(values.astype(np.float32), self.EDGE_SOFTNESS_UM, self._um_per_px)

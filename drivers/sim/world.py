@@ -8,6 +8,7 @@ recording tools hold.
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ class LaserShot:
 
 
 class SimWorld:
-    """Physics of the simulated instrument, stepped at physics_hz (twice the DAQ rate by default)."""
+    """Physics of the simulated instrument, stepped at physics_hz (the DAQ rate by default)."""
 
     HISTORY_S = 0.25
 
@@ -43,7 +44,7 @@ class SimWorld:
         self._mechanism = TipMechanism(config, self.kinematics, np.random.default_rng(rng.integers(2**63)))
         self._drag = TissueDrag(config.simulation.tissue)
         self._stage = StageMotion(config.simulation.tissue, np.random.default_rng(rng.integers(2**63)))
-        self._dt_s = 1.0 / (physics_hz or 2.0 * config.rates.daq_hz)
+        self._dt_s = 1.0 / (physics_hz or config.rates.daq_hz)
         self.t_s = 0.0
         self.tip_um = self._mechanism.tip_um(self.axes.angle_deg)
         self._drag.reset_contact(self.tip_um)
@@ -51,6 +52,8 @@ class SimWorld:
         self._history: deque[tuple[float, float, float]] = deque(maxlen=history_len)
         self._record()
         self.laser_shots: list[LaserShot] = []
+        self.probe_lifted = False
+        self.lock = threading.RLock()
 
     @property
     def tissue_displacement_um(self) -> np.ndarray:
@@ -67,7 +70,11 @@ class SimWorld:
         self._history.append((self.t_s, float(rel[0]), float(rel[1])))
 
     def step_to(self, t_s: float) -> None:
-        """Integrate the physics up to t_s (no-op if t_s is not ahead)."""
+        """Integrate the physics up to t_s (no-op if t_s is not ahead); devices on several threads may call it."""
+        with self.lock:
+            self._step_to(t_s)
+
+    def _step_to(self, t_s: float) -> None:
         while self.t_s + self._dt_s <= t_s + 1e-12:
             self.axes.step(self._dt_s)
             self.tip_um = self._mechanism.tip_um(self.axes.angle_deg)
@@ -78,20 +85,26 @@ class SimWorld:
 
     def probe_on_tissue_at(self, t_s: float) -> np.ndarray:
         """The probe's tissue-frame position at a recent time (linear interpolation in the physics history)."""
-        times = [entry[0] for entry in self._history]
+        with self.lock:
+            history = list(self._history)
+        times = [entry[0] for entry in history]
         if t_s >= times[-1]:
-            return np.array(self._history[-1][1:])
+            return np.array(history[-1][1:])
         if t_s <= times[0]:
-            return np.array(self._history[0][1:])
+            return np.array(history[0][1:])
         index = int(np.searchsorted(times, t_s))
-        t0, x0, y0 = self._history[index - 1]
-        t1, x1, y1 = self._history[index]
+        t0, x0, y0 = history[index - 1]
+        t1, x1, y1 = history[index]
         w = (t_s - t0) / (t1 - t0) if t1 > t0 else 0.0
         return np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)])
 
     def fire_laser(self, t_s: float) -> LaserShot:
         """Deliver one pulse where the laser fibre points now and mark the tissue there."""
-        self.step_to(t_s)
+        with self.lock:
+            return self._fire_laser(t_s)
+
+    def _fire_laser(self, t_s: float) -> LaserShot:
+        self._step_to(t_s)
         laser = self.config.laser
         spot_drive = self.tip_um + np.array([laser.offset_x_um, laser.offset_y_um])
         spot_tissue = spot_drive - self.tissue_displacement_um
@@ -102,8 +115,16 @@ class SimWorld:
 
     def settle(self, duration_s: float) -> None:
         """Let the mechanism come to rest and the tissue relax to the probe's present contact point."""
-        self.step_to(self.t_s + duration_s)
-        self._drag.reset_contact(self.tip_um)
+        with self.lock:
+            self._step_to(self.t_s + duration_s)
+            self._drag.reset_contact(self.tip_um)
+
+    def set_probe_lifted(self, lifted: bool) -> None:
+        """The operator lifts the probe off the tissue (the camera then sees only the bundle) or puts it back."""
+        with self.lock:
+            self.probe_lifted = lifted
+            if not lifted:
+                self._drag.reset_contact(self.tip_um)
 
 
 class SimTruth:
@@ -138,3 +159,17 @@ class SimTruth:
     @property
     def laser_shots(self) -> list[LaserShot]:
         return list(self._world.laser_shots)
+
+
+class SimOperator:
+    """What the person at the instrument does that no driver commands: lift the probe off the tissue and put it back
+    (to capture the darkfield background). Tests and the headless tools act as the operator through this handle."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self._world = world
+
+    def lift_probe(self) -> None:
+        self._world.set_probe_lifted(True)
+
+    def lower_probe(self) -> None:
+        self._world.set_probe_lifted(False)

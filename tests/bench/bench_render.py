@@ -85,6 +85,11 @@ def main() -> int:
               f"a {probe.fps:g} fps stream uses {mean_ms * probe.fps / 10:.0f} % of one core")
     print(f"tiles touched: {tiles} ({tiles * tissue.tile_px**2 / 2**20:.0f} MiB), "
           f"path {np.hypot(*(path[-1][1] - path[0][0])):.0f} um from start")
+    for name in ("grid", "fibres", "cells"):
+        fresh = make_phantom(name, seed=sim.seed)
+        t = time.perf_counter()
+        fresh.patch_px(0, 0, 4 * fresh.tile_px, 2 * fresh.tile_px)
+        print(f"tile rendering, {name}: {1e3 * (time.perf_counter() - t) / 8:.1f} ms per {fresh.tile_px} px tile")
     return 0
 
 

@@ -1,0 +1,615 @@
+"""The CANopen master for the instrument's two Faulhaber MCBL 3002 S CF controllers.
+
+This is the driver run against the real controllers (and, unchanged, against drivers.canopen.faulhaber_sim). It
+does what CAN does on the instrument: bring the controllers up, switch the motors' power stages on and off, reset
+faults, home, and read position and statusword back at rates.can_status_hz. The position set-values are analog
+voltages from the DAQ, configured here (SOR 1, APCMOD, LL) but never sent over CAN.
+
+start(), per controller:
+  1. NMT reset communication, then wait for the boot-up message (so a controller that booted before the master was
+     listening is also seen);
+  2. pre-operational, by SDO: device type (must be a CiA 402 drive), identity 0x1018, device name 0x1008 and
+     firmware 0x100A; guard time 0x100C and life time factor 0x100D; modes of operation 0x6060 = -1 (FAULHABER
+     mode; written directly, as canopen's BaseNode402.op_mode knows neither -1 nor a drive without 0x6502); the
+     PDO maps read back and checked against the fixed CF maps;
+  3. node guarding from the master, then NMT operational (confirmed by the guarding answers); PDOs work only now,
+     so the FAULHABER commands that need RxPDO2 come after it;
+  4. a fault left from before is reset; the drive is put in Switch On Disabled; SOR 1, LL +-range, APCMOD;
+  5. the position query (POS on the FAULHABER channel) is sent at the status rate and answered in TxPDO2.
+The fixed CF maps carry the statusword in TxPDO1 (sent on change) but no position object, hence the query.
+power_on() then walks CiA 402 to Operation Enabled by controlword (shutdown, switch on, enable operation), checking
+the statusword after each step within can.response_timeout_s.
+
+Supervision, reported once per cause through on_fault(cause) and kept in state() until reset_fault():
+  - node guarding: no answer for guard time x life time factor (150 ms by default) means the controller is lost;
+    the supervisor looks every few ms, so loss is reported within life time + one supervisor tick of the last answer;
+    a toggle bit that does not alternate, an NMT state other than operational, or an unexpected boot-up also fault;
+  - EMCY messages;
+  - the statusword leaving Operation Enabled while the motors are meant to be powered;
+  - stale readback: no position answer for can.stale_periods status periods; measured_deg() then raises.
+
+Threads: canopen calls the PDO, EMCY and guarding callbacks on its notifier thread; a supervisor thread checks
+guarding and staleness; python-can's cyclic tasks send the guard requests and position queries. on_fault may be
+called on either of the first two: it must return quickly and must not call back into this driver (the driver
+waits on the notifier thread for answers, so a blocking handler would stall it); hand the cause to the engine's own
+thread. No callback makes an SDO call. The public methods are meant for one caller thread (the engine's);
+measured_deg() and state() may be called from any thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TypeVar
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.nmt import NMT_COMMANDS, NMT_STATES
+from canopen.pdo import PdoMap
+from canopen.profiles.p402 import State402
+
+from drivers.canopen.can_log import ReceivedOnly, log_writer_for, open_traffic_log
+from drivers.canopen.cia402 import DriveState, state_from_statusword
+from drivers.canopen.faulhaber_protocol import (
+    CommandResult,
+    FaulhaberCommand,
+    SetValueSource,
+    analog_limit_increments,
+    command_name,
+)
+from drivers.canopen.object_dictionary import (
+    CIA402_PROFILE,
+    DEVICE_NAME,
+    DEVICE_TYPE,
+    FAULHABER_MODE,
+    FIXED_PDOS,
+    GUARD_TIME,
+    IDENTITY,
+    LIFE_TIME_FACTOR,
+    MODES_OF_OPERATION,
+    MODES_OF_OPERATION_DISPLAY,
+    SOFTWARE_VERSION,
+    STATUSWORD,
+    ControllerIdentity,
+    build_object_dictionary,
+)
+from engine.config import InstrumentConfig
+
+logger = logging.getLogger(__name__)
+
+FaultHandler = Callable[[str], None]
+T = TypeVar("T")
+
+#: What the EMCY codes a CF controller sends mean, beyond the class canopen names.
+EMCY_MEANINGS = {
+    0x2310: "over-current",
+    0x3210: "over-voltage",
+    0x3220: "under-voltage",
+    0x4310: "over-temperature",
+    0x8110: "CAN overrun",
+    0x8130: "life guarding error: the controller was not guarded in time",
+    0x8611: "following error",
+}
+
+_OPERATIONAL_CODE = 5
+_BOOTUP_CODE = 0
+_SUPERVISOR_TICK_S = 0.005
+
+
+class CanopenFault(RuntimeError):
+    """The motor controllers cannot do what was asked; the message names the controller and the reason."""
+
+
+class BringUpError(CanopenFault):
+    """A controller could not be brought up."""
+
+
+class ReadbackStaleError(CanopenFault):
+    """The position readback is missing or older than the configured number of status periods."""
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerState:
+    """A diagnostic snapshot of one controller as the master sees it."""
+
+    node_id: int
+    axis: str
+    nmt_state: str
+    drive_state: str
+    statusword: int | None
+    position_increments: int | None
+    readback_age_s: float | None
+    readback_count: int
+    power_requested: bool
+    identity: ControllerIdentity | None
+    faults: tuple[str, ...]
+
+
+@dataclass
+class _Controller:
+    """Per-controller bookkeeping; fields written on the notifier thread are guarded by `changed`."""
+
+    node: canopen.RemoteNode
+    axis: int
+    changed: threading.Condition = field(default_factory=threading.Condition)
+    command_lock: threading.Lock = field(default_factory=threading.Lock)
+    booted: threading.Event = field(default_factory=threading.Event)
+    identity: ControllerIdentity | None = None
+    statusword: int | None = None
+    position: tuple[int, float] | None = None
+    readback_count: int = 0
+    pending_command: int | None = None
+    answer: CommandResult | None = None
+    guard_state_code: int | None = None
+    expected_toggle: int | None = None
+    last_guard_answer_s: float | None = None
+    guarding_since_s: float | None = None
+    polling_since_s: float | None = None
+    expect_operational: bool = False
+    expect_enabled: bool = False
+    faults: list[str] = field(default_factory=list)
+    fault_keys: set[str] = field(default_factory=set)
+
+    @property
+    def name(self) -> str:
+        return f"node {self.node.id} ({'xy'[self.axis]} axis)"
+
+    @property
+    def drive_state(self) -> DriveState | None:
+        if self.statusword is None:
+            return None
+        try:
+            return state_from_statusword(self.statusword)
+        except ValueError:
+            return None
+
+
+class FaulhaberMotors:
+    """The two controllers (node_ids[0] = x axis, analog channel 1; node_ids[1] = y) as drivers.interfaces.MotorAxes."""
+
+    def __init__(self, config: InstrumentConfig, on_fault: FaultHandler | None = None,
+                 log_file: Path | str | None = None) -> None:
+        self.on_fault = on_fault
+        self._can = config.can
+        self._actuator = config.actuator
+        self._status_period_s = 1.0 / config.rates.can_status_hz
+        self._stale_s = self._can.stale_periods * self._status_period_s
+        self._guard_s = self._can.guard_time_ms / 1000.0
+        self._life_time_s = self._guard_s * self._can.life_time_factor
+        self._deg_per_increment = 360.0 / (self._actuator.increments_per_rev * self._actuator.gear_ratio)
+        self._log_path = Path(log_file) if log_file is not None else self._can.log_file
+        if self._log_path is not None:
+            log_writer_for(self._log_path)
+        self._network = canopen.Network()
+        self._controllers = tuple(
+            self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids))
+        self._poll_tasks: list[canopen.network.PeriodicMessageTask] = []
+        self._supervising = threading.Event()
+        self._supervisor: threading.Thread | None = None
+        self._started = False
+
+    def _add_controller(self, node_id: int, axis: int) -> _Controller:
+        node = canopen.RemoteNode(node_id, build_object_dictionary(node_id))
+        node.sdo.RESPONSE_TIMEOUT = self._can.response_timeout_s
+        self._network.add_node(node)
+        controller = _Controller(node, axis)
+        self._network.subscribe(0x700 + node_id, lambda _id, data, _ts: self._on_guard_answer(controller, data))
+        node.emcy.add_callback(lambda emcy: self._on_emcy(controller, emcy))
+        return controller
+
+    # ------------------------------------------------------------------------------------------------- life cycle
+
+    def start(self) -> None:
+        """Open the bus and bring both controllers up to NMT operational, configured, power stages off."""
+        if self._started:
+            raise CanopenFault("the CANopen master is already started")
+        self._started = True
+        try:
+            self._connect()
+            for controller in self._controllers:
+                self._bring_up(controller)
+            self._start_polling()
+            self._supervising.set()
+            self._supervisor = threading.Thread(target=self._supervise, name="canopen-supervisor", daemon=True)
+            self._supervisor.start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _connect(self) -> None:
+        bus_args: dict[str, object] = {"interface": self._can.interface, "channel": self._can.channel,
+                                       "bitrate": self._can.bitrate}
+        writer = None
+        if self._log_path is not None:
+            try:
+                writer = open_traffic_log(self._log_path)
+            except OSError as error:
+                raise CanopenFault(f"CAN log {self._log_path}: cannot be created: {error.strerror}") from None
+            self._network.listeners[0] = ReceivedOnly(self._network.listeners[0])
+            self._network.listeners.append(writer)
+            bus_args["receive_own_messages"] = True
+        try:
+            self._network.connect(**bus_args)
+        except (can.CanError, OSError, ValueError) as error:
+            if writer is not None:
+                writer.stop()
+            raise CanopenFault(f"cannot open CAN interface {self._can.interface!r} channel {self._can.channel!r}: "
+                               f"{error}") from None
+
+    def close(self) -> None:
+        """Power the motors off, stop supervision and guarding (disabling life guarding first), close the bus."""
+        self._supervising.clear()
+        if self._supervisor is not None:
+            self._supervisor.join()
+            self._supervisor = None
+        if self._network.bus is None:
+            return
+        if any(controller.expect_enabled for controller in self._controllers):
+            try:
+                self.power_off()
+            except CanopenFault as error:
+                logger.error("while closing: %s", error)
+        for task in self._poll_tasks:
+            task.stop()
+        self._poll_tasks.clear()
+        for controller in self._controllers:
+            if controller.guarding_since_s is not None and "guarding" not in controller.fault_keys:
+                self._disable_life_guarding(controller)
+            controller.node.nmt.stop_node_guarding()
+            controller.guarding_since_s = None
+            controller.polling_since_s = None
+            controller.expect_operational = False
+        self._network.disconnect()
+
+    def _disable_life_guarding(self, controller: _Controller) -> None:
+        """A controller left guarded by nobody would fault on its own life guarding, so guard time 0 first."""
+        try:
+            controller.node.sdo[GUARD_TIME].raw = 0
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as error:
+            logger.warning("%s: could not disable life guarding: %s", controller.name, error)
+
+    def __enter__(self) -> FaulhaberMotors:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------------------------------- bring-up
+
+    @contextmanager
+    def _step(self, controller: _Controller, what: str) -> Iterator[None]:
+        try:
+            yield
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as error:
+            raise BringUpError(f"{controller.name}: {what} failed: {error}") from None
+
+    def _bring_up(self, controller: _Controller) -> None:
+        node = controller.node
+        controller.booted.clear()
+        node.nmt.send_command(NMT_COMMANDS["RESET COMMUNICATION"])
+        if not controller.booted.wait(self._can.bootup_timeout_s):
+            raise BringUpError(
+                f"{controller.name}: no boot-up message within {self._can.bootup_timeout_s} s of NMT reset "
+                f"communication: is the controller powered, at node id {node.id} and at {self._can.bitrate} bit/s?")
+        controller.identity = self._read_identity(controller)
+        with self._step(controller, "configuring node guarding (0x100C / 0x100D)"):
+            node.sdo[GUARD_TIME].raw = self._can.guard_time_ms
+            node.sdo[LIFE_TIME_FACTOR].raw = self._can.life_time_factor
+        with self._step(controller, "selecting FAULHABER mode (0x6060 = -1)"):
+            node.sdo[MODES_OF_OPERATION].raw = FAULHABER_MODE
+            mode = node.sdo[MODES_OF_OPERATION_DISPLAY].raw
+        if mode != FAULHABER_MODE:
+            raise BringUpError(f"{controller.name}: modes of operation display is {mode}, not {FAULHABER_MODE}")
+        self._check_pdo_maps(controller)
+        node.tpdo[1].add_callback(lambda pdo: self._on_statusword(controller, pdo))
+        node.tpdo[2].add_callback(lambda pdo: self._on_result(controller, pdo))
+
+        controller.expected_toggle = 0
+        controller.last_guard_answer_s = None
+        controller.guarding_since_s = time.monotonic()
+        node.nmt.start_node_guarding(self._guard_s)
+        node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
+        self._wait(controller, lambda: controller.guard_state_code == _OPERATIONAL_CODE,
+                   self._can.response_timeout_s + 2 * self._guard_s, BringUpError, "NMT operational")
+        controller.expect_operational = True
+
+        with self._step(controller, "reading the statusword 0x6041"):
+            statusword = node.sdo[STATUSWORD].raw
+        with controller.changed:
+            if controller.statusword is None:
+                controller.statusword = statusword
+        if controller.drive_state is DriveState.FAULT:
+            self._fault_reset(controller, BringUpError)
+        self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+        self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, BringUpError)
+        limit = analog_limit_increments(self._actuator)
+        for command, argument in ((FaulhaberCommand.SOR, SetValueSource.ANALOG), (FaulhaberCommand.LL, limit),
+                                  (FaulhaberCommand.LL, -limit), (FaulhaberCommand.APCMOD, 0)):
+            self._command(controller, command, int(argument), BringUpError)
+        logger.info("%s up: %s, firmware %s", controller.name, controller.identity.device_name,
+                    controller.identity.software_version)
+
+    def _read_identity(self, controller: _Controller) -> ControllerIdentity:
+        sdo = controller.node.sdo
+        with self._step(controller, "reading the identity (0x1000, 0x1018, 0x1008, 0x100A)"):
+            identity = ControllerIdentity(
+                device_type=sdo[DEVICE_TYPE].raw, vendor_id=sdo[IDENTITY][1].raw, product_code=sdo[IDENTITY][2].raw,
+                revision=sdo[IDENTITY][3].raw, serial_number=sdo[IDENTITY][4].raw, device_name=sdo[DEVICE_NAME].raw,
+                software_version=sdo[SOFTWARE_VERSION].raw)
+        if identity.device_type & 0xFFFF != CIA402_PROFILE:
+            raise BringUpError(f"{controller.name}: device type 0x{identity.device_type:08X} is not a CiA 402 drive: "
+                               f"is this node a motor controller?")
+        return identity
+
+    def _check_pdo_maps(self, controller: _Controller) -> None:
+        node = controller.node
+        with self._step(controller, "reading the PDO configuration"):
+            node.tpdo.read()
+            node.rpdo.read()
+        for layout in FIXED_PDOS:
+            pdo = (node.tpdo if layout.transmit else node.rpdo)[layout.number]
+            mapped = tuple((var.index, var.subindex, var.length) for var in pdo.map)
+            if not pdo.enabled or pdo.cob_id != layout.cob_id(node.id) or mapped != layout.entries:
+                raise BringUpError(
+                    f"{controller.name}: {pdo.name} is {'enabled' if pdo.enabled else 'disabled'} at COB-ID "
+                    f"0x{pdo.cob_id:X} mapping {mapped}; a CF controller has 0x{layout.cob_id(node.id):X} "
+                    f"mapping {layout.entries}")
+
+    def _start_polling(self) -> None:
+        for controller in self._controllers:
+            rpdo = controller.node.rpdo[2]
+            with controller.command_lock:
+                rpdo[0].raw = FaulhaberCommand.POS
+                rpdo[1].raw = 0
+                query = bytes(rpdo.data)
+            controller.polling_since_s = time.monotonic()
+            self._poll_tasks.append(self._network.send_periodic(rpdo.cob_id, query, self._status_period_s))
+
+    # ------------------------------------------------------------------------------------------ motor commands
+
+    def power_on(self) -> None:
+        """CiA 402 to Operation Enabled on both controllers: the motors then follow their analog inputs."""
+        self._require_started()
+        for controller in self._controllers:
+            if controller.drive_state is DriveState.FAULT:
+                raise CanopenFault(f"{controller.name}: drive is in FAULT: reset the fault before powering on")
+        for controller in self._controllers:
+            if controller.drive_state is not DriveState.OPERATION_ENABLED:
+                controller.expect_enabled = False
+                if controller.drive_state is DriveState.QUICK_STOP_ACTIVE:
+                    self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+                for controlword, state in ((State402.CW_SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
+                                           (State402.CW_SWITCH_ON, DriveState.SWITCHED_ON),
+                                           (State402.CW_OPERATION_ENABLED, DriveState.OPERATION_ENABLED)):
+                    self._controlword(controller, controlword)
+                    self._wait_drive(controller, state, CanopenFault)
+            controller.expect_enabled = True
+
+    def power_off(self) -> None:
+        """Both power stages off (Switch On Disabled; a drive in FAULT is off already and stays there). The command
+        goes to both controllers before either is waited for."""
+        self._require_started()
+        for controller in self._controllers:
+            controller.expect_enabled = False
+            self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+        for controller in self._controllers:
+            if controller.drive_state is not DriveState.FAULT:
+                self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, CanopenFault)
+
+    def reset_fault(self) -> None:
+        """Fault reset on any drive in FAULT (it ends in Switch On Disabled: power_on() again) and clear the latched
+        causes; a cause still present is reported anew."""
+        self._require_started()
+        for controller in self._controllers:
+            in_fault = controller.drive_state is DriveState.FAULT
+            if in_fault:
+                controller.expect_enabled = False
+            with controller.changed:
+                controller.faults.clear()
+                controller.fault_keys.clear()
+            if in_fault:
+                self._fault_reset(controller, CanopenFault)
+
+    def home(self) -> None:
+        """HO on both controllers: the present position becomes 0. Call it with the mechanism at its centre.
+
+        Refused while a drive is enabled: in analog positioning the target is relative to home, so homing an
+        enabled axis whose analog input is not at 0 V would make it jump.
+        """
+        self._require_started()
+        for controller in self._controllers:
+            if controller.drive_state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE):
+                raise CanopenFault(
+                    f"{controller.name}: power off before homing (drive is {controller.drive_state.value})")
+        for controller in self._controllers:
+            self._command(controller, FaulhaberCommand.HO, 0, CanopenFault)
+
+    def command(self, axis: int, command: FaulhaberCommand, argument: int = 0) -> int:
+        """Send one FAULHABER command to the controller of axis 0 (x) or 1 (y), for diagnostics; returns its value."""
+        self._require_started()
+        if axis not in (0, 1):
+            raise ValueError(f"axis must be 0 (x) or 1 (y), not {axis}")
+        return self._command(self._controllers[axis], command, argument, CanopenFault).value
+
+    def _require_started(self) -> None:
+        if not self._started or self._network.bus is None:
+            raise CanopenFault("the CANopen master is not started")
+
+    def _controlword(self, controller: _Controller, controlword: int) -> None:
+        rpdo = controller.node.rpdo[1]
+        with controller.command_lock:
+            rpdo[0].raw = controlword
+            rpdo.transmit()
+
+    def _fault_reset(self, controller: _Controller, error: type[CanopenFault]) -> None:
+        self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+        self._controlword(controller, State402.CW_SWITCH_ON_DISABLED)  # bit 7 rising: fault reset
+        self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, error)
+
+    def _command(self, controller: _Controller, command: FaulhaberCommand, argument: int,
+                 error: type[CanopenFault]) -> CommandResult:
+        rpdo = controller.node.rpdo[2]
+        with controller.command_lock:
+            with controller.changed:
+                controller.pending_command = int(command)
+                controller.answer = None
+            rpdo[0].raw = command
+            rpdo[1].raw = argument
+            rpdo.transmit()
+            answer = self._wait(controller, lambda: controller.answer, self._can.response_timeout_s, error,
+                                f"an answer to {command.name} {argument}")
+            with controller.changed:
+                controller.pending_command = None
+        if not answer.ok:
+            raise error(f"{controller.name}: {command.name} {argument} refused: {answer.describe_status()}")
+        return answer
+
+    def _wait(self, controller: _Controller, predicate: Callable[[], T], timeout_s: float,
+              error: type[CanopenFault], what: str) -> T:
+        with controller.changed:
+            result = controller.changed.wait_for(predicate, timeout_s)
+        if not result:
+            raise error(f"{controller.name}: no {what} within {timeout_s:.3g} s")
+        return result
+
+    def _wait_drive(self, controller: _Controller, state: DriveState, error: type[CanopenFault]) -> None:
+        timeout_s = self._can.response_timeout_s
+        with controller.changed:
+            reached = controller.changed.wait_for(lambda: controller.drive_state is state, timeout_s)
+            statusword = controller.statusword
+        if not reached:
+            seen = controller.drive_state.value if controller.drive_state else "an undefined state"
+            raise error(f"{controller.name}: drive did not reach {state.value} within {timeout_s:.3g} s "
+                        f"(statusword 0x{statusword or 0:04X}: {seen})")
+
+    # -------------------------------------------------------------------------------------------------- readback
+
+    def measured_deg(self) -> tuple[float, float]:
+        """Output-shaft angles from the latest position answers; ReadbackStaleError if either is missing or stale."""
+        now_s = time.monotonic()
+        angles = []
+        for controller in self._controllers:
+            sample = controller.position
+            if sample is None:
+                raise ReadbackStaleError(f"{controller.name}: no position readback yet")
+            increments, t_s = sample
+            age_s = now_s - t_s
+            if age_s > self._stale_s:
+                raise ReadbackStaleError(f"{controller.name}: position readback is {age_s * 1e3:.0f} ms old "
+                                         f"(limit {self._stale_s * 1e3:.0f} ms)")
+            angles.append(increments * self._deg_per_increment)
+        return angles[0], angles[1]
+
+    def state(self) -> tuple[ControllerState, ControllerState]:
+        now_s = time.monotonic()
+        snapshots = []
+        for controller in self._controllers:
+            with controller.changed:
+                sample = controller.position
+                drive_state = controller.drive_state
+                snapshots.append(ControllerState(
+                    node_id=controller.node.id, axis="xy"[controller.axis], nmt_state=controller.node.nmt.state,
+                    drive_state=drive_state.value if drive_state else "UNKNOWN", statusword=controller.statusword,
+                    position_increments=sample[0] if sample else None,
+                    readback_age_s=now_s - sample[1] if sample else None, readback_count=controller.readback_count,
+                    power_requested=controller.expect_enabled, identity=controller.identity,
+                    faults=tuple(controller.faults)))
+        return snapshots[0], snapshots[1]
+
+    # ------------------------------------------------------------------------------- notifier-thread callbacks
+
+    def _report(self, controller: _Controller, key: str, cause: str) -> None:
+        with controller.changed:
+            if key in controller.fault_keys:
+                return
+            controller.fault_keys.add(key)
+            controller.faults.append(cause)
+        logger.error("%s", cause)
+        if self.on_fault is not None:
+            try:
+                self.on_fault(cause)
+            except Exception:
+                logger.exception("the fault handler failed on: %s", cause)
+
+    def _on_guard_answer(self, controller: _Controller, data: bytearray) -> None:
+        state_code, toggle = data[0] & 0x7F, data[0] >> 7
+        if state_code == _BOOTUP_CODE:
+            controller.booted.set()
+            if controller.expect_operational:
+                self._report(controller, "bootup", f"{controller.name}: the controller restarted (boot-up message) "
+                                                   f"and lost its configuration")
+            return
+        with controller.changed:
+            controller.last_guard_answer_s = time.monotonic()
+            controller.guard_state_code = state_code
+            toggle_ok = controller.expected_toggle is None or toggle == controller.expected_toggle
+            controller.expected_toggle = toggle ^ 1
+            controller.changed.notify_all()
+        if not toggle_ok:
+            self._report(controller, "toggle", f"{controller.name}: node-guarding toggle bit did not alternate "
+                                               f"(an answer was lost or repeated)")
+        if controller.expect_operational and state_code != _OPERATIONAL_CODE:
+            state = NMT_STATES.get(state_code, f"state {state_code}")
+            self._report(controller, "nmt", f"{controller.name}: controller reports NMT {state}, expected OPERATIONAL")
+
+    def _on_statusword(self, controller: _Controller, pdo: PdoMap) -> None:
+        with controller.changed:
+            controller.statusword = pdo[0].raw
+            drive_state = controller.drive_state
+            controller.changed.notify_all()
+        if controller.expect_enabled and drive_state is not DriveState.OPERATION_ENABLED:
+            seen = drive_state.value if drive_state else f"statusword 0x{controller.statusword:04X}"
+            self._report(controller, "drive", f"{controller.name}: drive left Operation Enabled ({seen})")
+
+    def _on_result(self, controller: _Controller, pdo: PdoMap) -> None:
+        result = CommandResult(command=pdo[0].raw, value=pdo[1].raw, status=pdo[2].raw)
+        with controller.changed:
+            if result.command == FaulhaberCommand.POS and result.ok:
+                controller.position = (result.value, time.monotonic())
+                controller.readback_count += 1
+            if result.command == controller.pending_command:
+                controller.answer = result
+                controller.changed.notify_all()
+            elif result.command != FaulhaberCommand.POS:
+                logger.warning("%s: unexpected answer to %s", controller.name, command_name(result.command))
+
+    def _on_emcy(self, controller: _Controller, emcy: EmcyError) -> None:
+        if emcy.code & 0xFF00 == 0:
+            logger.info("%s: EMCY error reset", controller.name)
+            return
+        meaning = EMCY_MEANINGS.get(emcy.code, emcy.get_desc() or "unknown error")
+        self._report(controller, f"emcy {emcy.code:04X}",
+                     f"{controller.name}: EMCY 0x{emcy.code:04X} {meaning} (error register 0x{emcy.register:02X})")
+
+    # ------------------------------------------------------------------------------------------------ supervisor
+
+    def _supervise(self) -> None:
+        while self._supervising.is_set():
+            now_s = time.monotonic()
+            for controller in self._controllers:
+                self._check_guarding(controller, now_s)
+                self._check_readback(controller, now_s)
+            time.sleep(_SUPERVISOR_TICK_S)
+
+    def _check_guarding(self, controller: _Controller, now_s: float) -> None:
+        since_s = controller.last_guard_answer_s or controller.guarding_since_s
+        if since_s is None or now_s - since_s <= self._life_time_s:
+            return
+        self._report(controller, "guarding",
+                     f"{controller.name}: no node-guarding answer for {(now_s - since_s) * 1e3:.0f} ms (life time "
+                     f"{self._can.guard_time_ms} ms x {self._can.life_time_factor}): controller lost")
+
+    def _check_readback(self, controller: _Controller, now_s: float) -> None:
+        sample = controller.position
+        since_s = sample[1] if sample else controller.polling_since_s
+        if since_s is None or now_s - since_s <= self._stale_s:
+            return
+        self._report(controller, "stale",
+                     f"{controller.name}: no position readback for {(now_s - since_s) * 1e3:.0f} ms "
+                     f"(more than {self._can.stale_periods} status periods)")

@@ -1,0 +1,839 @@
+"""The instrument's real-time engine: one object that owns the devices and runs acquisition, mosaicking, the 1 kHz
+control loop, visual servoing, scans, calibration and the laser, guarded by the instrument state machine.
+
+Threads and time. The control loop runs at absolute 1 kHz deadlines (engine.control_timing.DeadlineLoop) and the
+acquisition loop takes each camera frame through imaging, registration, the mosaic and the servo. Live (RealClock)
+they run on two threads: the control thread sleeps coarsely and spins the last fraction of a millisecond, and sees
+the pipeline only through a few values swapped under a lock (the servo's correction, the newest estimate), so a slow
+frame never delays a tick. On a VirtualClock, advance_to() interleaves the two deterministically on the caller's
+thread, as fast as the CPU allows; the logic is the same code either way.
+
+What the control loop does each tick: planned point of the current motion program (hold, move, scan) + the servo's
+correction -> clamped to the linear workspace -> inverse kinematics -> volts (clamped) -> analog output; it reads the
+encoders back, feeds the laser interlock, records a sample for the running scan, and publishes telemetry. Anything a
+driver raises becomes a fault: motion holds, the laser disarms, the scan keeps what it has.
+
+E-stop holds the tip where it was commanded at the next tick. It deliberately does not switch the motors off: the
+tube is preloaded against the cams, so an unpowered axis would let it spring back across the tissue.
+
+Frames. Scan plans and setpoints are in the drive frame; the mosaic is in the image frame, mapped to the drive frame
+with the session's calibration (ImageToDrive: L, phi). The engine never reads simulation ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from datetime import datetime, timezone
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
+from engine.bundle_calibration import calibrate_bundle
+from engine.clock import Clock, VirtualClock
+from engine.config import InstrumentConfig
+from engine.control_timing import DeadlineLoop
+from engine.events import EventKind, EventLog
+from engine.frame import Frame
+from engine.imaging import ImagingPipeline
+from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
+from engine.kinematics import Kinematics
+from engine.laser_interlock import LaserInterlock
+from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
+from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
+from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
+from engine.publish import Topic
+from engine.scan_record import ScanRecord, ScanStatus
+from engine.servo import ImageToDrive, ServoConfig, VisualServo
+from engine.trajectory import PlanError, ScanPlan, build_trajectory, check_workspace, plan_figures
+
+log = logging.getLogger(__name__)
+
+S = InstrumentState
+C = Command
+
+
+@dataclass
+class EngineDevices:
+    """The devices the engine drives, through their interfaces only."""
+
+    analog_out: AnalogOut
+    camera: Camera
+    motors: MotorAxes
+    laser: Laser
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """Operational choices of the engine that are not properties of the instrument."""
+
+    approach_speed_um_s: float = 1000.0
+    settle_s: float = 0.25
+    background_frames: int = 16
+    target_tolerance_um: float = 3.0
+    target_iterations: int = 6
+    telemetry_hz: float = 60.0
+    samples_history: int = 400
+    calibration_scan_um: float = 400.0
+    calibration_scan_speed_um_s: float = 1000.0
+    calibration_repeats: int = 3
+
+
+class Engine:
+    """See the module docstring. Commands return a Decision (accepted, reason); none blocks on motion."""
+
+    def __init__(self, config: InstrumentConfig, devices: EngineDevices, clock: Clock, *,
+                 calibration: ProbeCalibration | None = None, servo_config: ServoConfig | None = None,
+                 mosaicker_config: MosaickerConfig | None = None, settings: EngineSettings | None = None) -> None:
+        # One OpenCV thread: the pipeline then leaves the other core to the control loop, and results are the same
+        # bit for bit from run to run (OpenCV's work split changes floating-point sums).
+        cv2.setNumThreads(1)
+        self.config = config
+        self.devices = devices
+        self.clock = clock
+        self.settings = settings or EngineSettings()
+        self.kinematics = Kinematics(config)
+        self.events = EventLog(clock)
+        self.state = InstrumentStateMachine(clock, self.events)
+        self.interlock = LaserInterlock(clock, config.laser, self.events)
+        self._probe = config.active_probe
+        self._frame_period_s = 1.0 / self._probe.fps
+        self.servo = VisualServo(servo_config or ServoConfig(), clock, self._frame_period_s)
+        self._mosaicker_config = mosaicker_config or MosaickerConfig()
+        self._period_s = 1.0 / config.rates.daq_hz
+        self._lock = threading.RLock()
+        self._motion: MotionProgram = Hold(np.zeros(2))
+        self._last_cmd_um = np.zeros(2)
+        self._commanded: deque[tuple[float, float, float]] = deque(maxlen=self.settings.samples_history)
+        self._measured_um = np.zeros(2)
+        self._pipeline: ImagingPipeline | None = None
+        self._mosaicker: Mosaicker | None = None
+        self._image_to_drive: ImageToDrive | None = None
+        self.calibration = calibration
+        self._cmd_at_last_frame_um: np.ndarray | None = None
+        self._last_estimate: FrameEstimate | None = None
+        self._last_estimate_drive_um: np.ndarray | None = None
+        self._scan: ScanRecord | None = None
+        self._scan_motion: ScanMotion | None = None
+        self._scan_est_origin_um: np.ndarray | None = None
+        self._phase_deadline_s: float | None = None
+        self.scans: list[ScanRecord] = []
+        self._target_image_um: np.ndarray | None = None
+        self._target_iteration = 0
+        self._fire_end_s: float | None = None
+        self._routine: _Routine | None = None
+        self._frames_seen = 0
+        self._frame_times: deque[float] = deque(maxlen=120)
+        self._telemetry_every = max(1, round(config.rates.daq_hz / self.settings.telemetry_hz))
+        virtual = isinstance(clock, VirtualClock)
+        self.loop = DeadlineLoop(self._period_s, clock, self._virtual_tick if virtual else self._control_tick,
+                                 on_failure=lambda error: self._fault(f"control loop: {error}"))
+        self.telemetry = Topic[dict]("telemetry")
+        self.frames = Topic[Frame]("frames")
+        self.mosaic_updates = Topic[dict]("mosaic")
+        self.state_updates = Topic[dict]("state")
+        self._acquisition_thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self.acquisition_delays_s: deque[float] = deque(maxlen=5000)
+        if calibration is not None:
+            self._image_to_drive = ImageToDrive(calibration.scale, math.radians(calibration.phi_deg))
+        self._wire_state_machine()
+
+    # ----------------------------------------------------------------------------------------- state machine wiring
+
+    def _wire_state_machine(self) -> None:
+        state = self.state
+        state.on_enter(S.estop, lambda tr: self._halt("e-stop", ScanStatus.aborted))
+        state.on_enter(S.estop, lambda tr: self.interlock.estop())
+        state.on_enter(S.fault, lambda tr: self._halt("fault", ScanStatus.faulted))
+        state.on_enter(S.fault, lambda tr: self.interlock.fault(state.state_snapshot().get("fault_cause") or "fault"))
+        state.on_exit(S.laser_armed, self._leave_armed)
+        state.set_gate(C.start_scan, self._gate_scan)
+        state.set_gate(C.move_to_target, self._gate_move_to_target)
+        state.set_gate(C.arm_laser, self._gate_arm)
+        state.set_gate(C.fire_laser, self._gate_fire)
+        self.events.subscribe(lambda event: self.state_updates.publish(
+            {"event": event.as_dict(), "state": self.state.state_snapshot()}))
+
+    def _leave_armed(self, transition: Transition) -> None:
+        if transition.to_state is not S.firing:
+            self.interlock.disarm(f"left laser_armed ({transition.trigger})")
+
+    def _halt(self, why: str, scan_status: ScanStatus) -> None:
+        """Entry action of estop and fault: hold still from the next tick on, end the scan keeping its results."""
+        with self._lock:
+            self._motion = Hold(self._last_cmd_um.copy())
+            self._routine = None
+            self._fire_end_s = None
+            scan = self._scan
+            if scan is not None and not scan.finished:
+                self._end_scan_locked(scan_status)
+        log.warning("motion halted: %s", why)
+
+    # --------------------------------------------------------------------------------------------------- running
+
+    def start(self) -> None:
+        """Run live on a real clock: the control thread and the acquisition thread."""
+        if isinstance(self.clock, VirtualClock):
+            raise RuntimeError("a VirtualClock engine is stepped with advance_to(), not started")
+        self._running.set()
+        self.loop.run_in_thread()
+        self._acquisition_thread = threading.Thread(target=self._acquisition_loop, name="endoscan-acquisition",
+                                                    daemon=True)
+        self._acquisition_thread.start()
+
+    def stop(self) -> None:
+        self._running.clear()
+        self.loop.stop()
+        if self._acquisition_thread is not None:
+            self._acquisition_thread.join(timeout=2.0)
+            self._acquisition_thread = None
+
+    def advance_to(self, t_s: float) -> None:
+        """VirtualClock: run every control tick and camera frame due up to t_s, in time order."""
+        if not isinstance(self.clock, VirtualClock):
+            raise RuntimeError("advance_to() needs a VirtualClock engine")
+        self.loop.step_virtual(t_s)
+
+    def advance(self, duration_s: float) -> None:
+        self.advance_to(self.clock.now_s() + duration_s)
+
+    def run_until(self, condition: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
+        """VirtualClock: advance until condition() holds (True) or timeout_s of instrument time passes (False)."""
+        deadline = self.clock.now_s() + timeout_s
+        while self.clock.now_s() < deadline:
+            if condition():
+                return True
+            self.advance(step_s)
+        return condition()
+
+    def _virtual_tick(self, tick: int, t_s: float) -> None:
+        """On a VirtualClock the acquisition shares the tick: the camera is polled right after each control tick."""
+        self._control_tick(tick, t_s)
+        self._poll_camera()
+
+    def _acquisition_loop(self) -> None:
+        while self._running.is_set():
+            if not self._poll_camera():
+                time.sleep(0.0005)
+
+    def _poll_camera(self) -> bool:
+        try:
+            frame = self.devices.camera.grab(self.clock.now_s())
+        except Exception as error:  # a driver failure of any kind is a fault, never a crash of the loop
+            self._fault(f"camera: {error}")
+            return False
+        if frame is None:
+            return False
+        self._on_frame(frame)
+        return True
+
+    # ---------------------------------------------------------------------------------------------- control loop
+
+    def _control_tick(self, tick: int, t_s: float) -> None:
+        with self._lock:
+            motion = self._motion
+            scan_motion = self._scan_motion if self._scan is not None and not self._scan.finished else None
+        planned = motion.setpoint_um(t_s)
+        correction = self.servo.correction_at(t_s) if scan_motion is motion else np.zeros(2)
+        ws = self.config.workspace
+        commanded, clamped = clamp_to_workspace(planned + correction, ws.half_width_x_um, ws.half_width_y_um)
+        if clamped:
+            self.servo.notify_clamped(planned + correction - commanded)
+        try:
+            volts = self.kinematics.tip_um_to_volts(commanded)
+            limit = self.config.actuator.v_limit_v
+            self.devices.analog_out.write_v(float(np.clip(volts[0], -limit, limit)),
+                                            float(np.clip(volts[1], -limit, limit)), t_s)
+            measured = self.kinematics.motor_deg_to_tip_um(np.asarray(self.devices.motors.measured_deg()))
+        except Exception as error:
+            self._fault(f"motion drivers: {error}")
+            return
+        with self._lock:
+            self._last_cmd_um = commanded
+            self._measured_um = measured
+            self._commanded.append((t_s, float(commanded[0]), float(commanded[1])))
+            scan = self._scan
+            if scan is not None and scan.status is ScanStatus.running:
+                est = self._last_estimate_drive_um
+                ex, ey = (float(est[0]), float(est[1])) if est is not None else (math.nan, math.nan)
+                scan.samples.append((t_s, float(planned[0]), float(planned[1]), float(commanded[0]),
+                                     float(commanded[1]), ex, ey, float(measured[0]), float(measured[1])))
+        self.interlock.update_position(measured, t_s)
+        self.interlock.tick(t_s)
+        self._advance_programs(t_s, motion)
+        if tick % self._telemetry_every == 0:
+            self.telemetry.publish(self._telemetry(t_s, planned, commanded, measured))
+
+    def _advance_programs(self, t_s: float, motion: MotionProgram) -> None:
+        """Phase changes that follow from time: a move done, a scan done, a pulse over, an arming expired."""
+        current = self.state.current
+        if current is S.laser_armed and not self.interlock.armed:
+            self.state.request(C.disarm_laser, source="interlock", reason="arming expired or interlock tripped")
+            return
+        if current is S.firing and self._fire_end_s is not None and t_s >= self._fire_end_s:
+            self._fire_end_s = None
+            self.state.complete(S.firing)
+            return
+        if current is S.homing and motion.done(t_s):
+            self._after_settle(t_s, lambda: self.state.complete(S.homing))
+        elif current in (S.scanning, S.paused):
+            self._advance_scan(t_s, motion)
+        elif current is S.moving_to_target and motion.done(t_s):
+            self._after_settle(t_s, self._refine_target)
+        elif current is S.calibrating and self._routine is not None:
+            self._routine.advance(t_s, motion)
+
+    def _after_settle(self, t_s: float, then: Callable[[], None]) -> None:
+        if self._phase_deadline_s is None:
+            self._phase_deadline_s = t_s + self.settings.settle_s
+        elif t_s >= self._phase_deadline_s:
+            self._phase_deadline_s = None
+            then()
+
+    def _telemetry(self, t_s: float, planned: np.ndarray, commanded: np.ndarray, measured: np.ndarray) -> dict:
+        estimate = self._last_estimate
+        est_drive = self._last_estimate_drive_um
+        status = self.servo.status
+        frame_rate = 0.0
+        if len(self._frame_times) >= 2:
+            span = self._frame_times[-1] - self._frame_times[0]
+            frame_rate = (len(self._frame_times) - 1) / span if span > 0 else 0.0
+        return {
+            "t_s": t_s, "state": self.state.current.value, "desired": self.state.desired.value,
+            "planned_um": _pair(planned), "commanded_um": _pair(commanded), "measured_um": _pair(measured),
+            "estimated_um": None if est_drive is None else _pair(est_drive),
+            "servo_error_um": status.error_um, "servo_correction_um": status.correction_um,
+            "registration_quality": None if estimate is None else estimate.quality,
+            "registration_accepted": None if estimate is None else estimate.accepted,
+            "frame_rate_hz": frame_rate, "loop": self.loop.stats.snapshot(),
+            "scan_id": None if self._scan is None else self._scan.scan_id,
+            "laser": self.interlock.snapshot(t_s),
+        }
+
+    # ------------------------------------------------------------------------------------------------ acquisition
+
+    def _on_frame(self, frame: Frame) -> None:
+        self._frames_seen += 1
+        self._frame_times.append(frame.t_acq_s)
+        self.frames.publish(frame)
+        routine = self._routine
+        if routine is not None and routine.wants_frames:
+            routine.on_frame(frame)
+            return
+        mosaicker = self._mosaicker
+        if mosaicker is None:
+            return
+        commanded_now = self._commanded_at(frame.t_acq_s)
+        commanded_shift = None
+        if self._image_to_drive is not None and self._cmd_at_last_frame_um is not None and commanded_now is not None:
+            commanded_shift = tuple(self._image_to_drive.to_image(commanded_now - self._cmd_at_last_frame_um))
+        self._cmd_at_last_frame_um = commanded_now
+        scan = self._scan
+        inserting = scan is not None and scan.status is ScanStatus.running
+        estimate = mosaicker.add(frame, commanded_shift, insert=inserting)
+        to_drive = self._image_to_drive or ImageToDrive(1.0, 0.0)
+        est_drive = to_drive.to_drive(estimate.position_um)
+        with self._lock:
+            self._last_estimate = estimate
+            self._last_estimate_drive_um = est_drive
+        if routine is not None:
+            routine.on_estimate(frame, estimate, commanded_now)
+        if inserting and scan is not None:
+            self._servo_frame(scan, frame, estimate, est_drive)
+            self.acquisition_delays_s.append(self.clock.now_s() - frame.t_acq_s)
+            if estimate.accepted:
+                self.mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
+        if estimate.tracking_lost and self.state.current in (S.scanning, S.moving_to_target, S.laser_armed):
+            self._fault(f"registration lost for more than {self._mosaicker_config.max_bridge_frames} frames")
+
+    def _servo_frame(self, scan: ScanRecord, frame: Frame, estimate: FrameEstimate, est_drive: np.ndarray) -> None:
+        scan.estimates.append(estimate)
+        scan_motion = self._scan_motion
+        if scan_motion is None:
+            return
+        if self._scan_est_origin_um is None:
+            if not estimate.accepted:
+                return
+            self._scan_est_origin_um = est_drive.copy()
+        scan_t_s = scan_motion.scan_time_s(frame.t_acq_s)
+        planned = scan_motion.planned_at_scan_time(scan_t_s) - scan_motion.trajectory.xy_um[0]
+        relative = est_drive - self._scan_est_origin_um
+        if scan.plan.servo and self._image_to_drive is not None and not scan_motion.paused:
+            self.servo.update(frame.t_acq_s, relative, planned, valid=estimate.accepted)
+
+    def _commanded_at(self, t_s: float) -> np.ndarray | None:
+        with self._lock:
+            history = list(self._commanded)
+        if not history:
+            return None
+        times = np.array([h[0] for h in history])
+        index = int(np.clip(np.searchsorted(times, t_s), 0, len(history) - 1))
+        return np.array(history[index][1:])
+
+    # ------------------------------------------------------------------------------------------------- commands
+
+    def _decide(self, command: Command, source: str, **details: Any) -> Decision:
+        return self.state.request(command, source=source, **details)
+
+    def _refuse(self, command: Command, source: str, reason: str) -> Decision:
+        """A refusal decided before the state machine (an invalid argument): logged like any refusal."""
+        current = self.state.current
+        self.events.append(EventKind.refusal, f"{command.value} refused in {current.value}: {reason}",
+                           command=command.value, source=source, reason=reason)
+        return Decision(False, reason, current, current, self.state.desired)
+
+    def connect(self, source: str = "local") -> Decision:
+        return self._decide(C.connect, source)
+
+    def disconnect(self, source: str = "local") -> Decision:
+        return self._decide(C.disconnect, source)
+
+    def power_on(self, source: str = "local") -> Decision:
+        """Enable the motors and home: the tip moves to the workspace centre, then the state is ready."""
+        decision = self._decide(C.power_on, source)
+        if decision.accepted:
+            self._start_move(np.zeros(2))
+        return decision
+
+    def home(self, source: str = "local") -> Decision:
+        decision = self._decide(C.home, source)
+        if decision.accepted:
+            self._start_move(np.zeros(2))
+        return decision
+
+    def power_off(self, source: str = "local") -> Decision:
+        decision = self._decide(C.power_off, source)
+        if decision.accepted:
+            self._halt("power off", ScanStatus.aborted)
+        return decision
+
+    def estop(self, source: str = "local") -> Decision:
+        return self._decide(C.estop, source)
+
+    def reset(self, source: str = "local") -> Decision:
+        decision = self._decide(C.reset, source)
+        if decision.accepted:
+            self.interlock.reset()
+        return decision
+
+    def _fault(self, cause: str) -> None:
+        log.error("fault: %s", cause)
+        self.state.enter_fault(cause)
+
+    def _start_move(self, goal_um: np.ndarray) -> None:
+        with self._lock:
+            self._phase_deadline_s = None
+            self._motion = MoveTo(self._last_cmd_um.copy(), np.asarray(goal_um, dtype=float), self.clock.now_s(),
+                                  self.settings.approach_speed_um_s)
+
+    # ---- calibration
+
+    def capture_background(self, source: str = "local") -> Decision:
+        """Average darkfield frames (the operator holds the probe off the tissue) and calibrate the bundle on them."""
+        return self._start_routine(_BackgroundRoutine(self), source)
+
+    def calibrate_phi(self, source: str = "local") -> Decision:
+        """Repeated linear x scans; fit the rotation phi (and report the scale) between mosaic and drive axes."""
+        if self._pipeline is None:
+            return self._refuse(C.calibrate, source, "capture the darkfield background first")
+        return self._start_routine(_PhiRoutine(self), source)
+
+    def _start_routine(self, routine: "_Routine", source: str) -> Decision:
+        decision = self._decide(C.calibrate, source, routine=routine.name)
+        if decision.accepted:
+            with self._lock:
+                self._routine = routine
+            routine.begin(self.clock.now_s())
+        return decision
+
+    def _finish_routine(self, ok: bool, message: str, **details: Any) -> None:
+        with self._lock:
+            self._routine = None
+        self.events.append(EventKind.calibration, message, **details)
+        if ok:
+            self.state.complete(S.calibrating)
+        else:
+            self.state.request(C.abort_scan, source="engine", reason=message)
+
+    def install_pipeline(self, background: np.ndarray) -> None:
+        """Calibrate the bundle on a darkfield background and start tracking with a fresh mosaicker."""
+        bundle = calibrate_bundle(background)
+        self._pipeline = ImagingPipeline(bundle, background=background)
+        self._mosaicker = Mosaicker(self._pipeline, self._probe.um_per_camera_px, self._mosaicker_config)
+        self._cmd_at_last_frame_um = None
+
+    def install_calibration(self, calibration: ProbeCalibration) -> None:
+        self.calibration = calibration
+        self._image_to_drive = ImageToDrive(calibration.scale, math.radians(calibration.phi_deg))
+
+    # ---- scans
+
+    def validate_plan(self, plan: ScanPlan) -> dict:
+        """Dry-run a plan: its figures, or PlanError naming the field or the first point outside the workspace."""
+        trajectory = build_trajectory(plan, self.config)
+        check_workspace(trajectory, self.config.workspace)
+        return plan_figures(trajectory, self._probe).to_dict()
+
+    def _gate_scan(self) -> str | None:
+        if self._pipeline is None:
+            return "capture the darkfield background first"
+        if self._image_to_drive is None:
+            return "calibrate phi first"
+        return None
+
+    def start_scan(self, plan: ScanPlan, source: str = "local") -> tuple[Decision, ScanRecord | None]:
+        """Validate and start a scan: approach its start point, settle, then scan; the mosaic starts fresh."""
+        try:
+            trajectory = build_trajectory(plan, self.config)
+            check_workspace(trajectory, self.config.workspace)
+        except PlanError as error:
+            return self._refuse(C.start_scan, source, f"invalid plan: {error}"), None
+        assert self._mosaicker is not None or self._pipeline is None
+        decision = self._decide(C.start_scan, source, pattern=plan.pattern.value)
+        if not decision.accepted:
+            return decision, None
+        with self._lock:
+            mosaic = self._mosaicker.new_mosaic() if self._mosaicker is not None else None
+            record = ScanRecord(plan=trajectory.plan, figures=plan_figures(trajectory, self._probe), mosaic=mosaic)
+            self._scan = record
+            self.scans.append(record)
+            self._scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
+            self._scan_est_origin_um = None
+            self._phase_deadline_s = None
+            self._motion = MoveTo(self._last_cmd_um.copy(), trajectory.xy_um[0].copy(), self.clock.now_s(),
+                                  self.settings.approach_speed_um_s)
+            self.servo.set_enabled(plan.servo)
+            self.interlock.scanning = True
+        self.events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
+                           scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
+        return decision, record
+
+    def _advance_scan(self, t_s: float, motion: MotionProgram) -> None:
+        scan, scan_motion = self._scan, self._scan_motion
+        if scan is None or scan_motion is None or scan.finished:
+            return
+        if scan.status is ScanStatus.approaching and motion.done(t_s):
+            self._after_settle(t_s, lambda: self._begin_scanning(t_s))
+        elif scan.status is ScanStatus.running and scan_motion.done(t_s):
+            with self._lock:
+                self._end_scan_locked(ScanStatus.completed)
+            self.state.complete(S.scanning)
+
+    def _begin_scanning(self, t_s: float) -> None:
+        with self._lock:
+            scan, old = self._scan, self._scan_motion
+            if scan is None or old is None:
+                return
+            self.servo.reset()
+            self._scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
+            self._motion = self._scan_motion
+            scan.status = ScanStatus.running
+            scan.t_started_s = t_s
+            scan.origin_drive_um = _pair(self._last_cmd_um)
+
+    def _end_scan_locked(self, status: ScanStatus) -> None:
+        scan = self._scan
+        if scan is None:
+            return
+        scan.status = status
+        scan.t_ended_s = self.clock.now_s()
+        self._motion = Hold(self._last_cmd_um.copy())
+        self.interlock.scanning = False
+        self.events.append(EventKind.scan, f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
+                           status=status.value, frames=len(scan.estimates))
+
+    def pause(self, source: str = "local") -> Decision:
+        scan_motion = self._scan_motion
+        if self._scan is not None and self._scan.status is ScanStatus.approaching:
+            return self._refuse(C.pause, source, "the probe is still approaching the scan's start point")
+        decision = self._decide(C.pause, source)
+        if decision.accepted and scan_motion is not None:
+            with self._lock:
+                scan_motion.pause(self.clock.now_s())
+                if self._scan is not None:
+                    self._scan.status = ScanStatus.paused
+        return decision
+
+    def resume(self, source: str = "local") -> Decision:
+        decision = self._decide(C.resume, source)
+        if decision.accepted and self._scan_motion is not None:
+            with self._lock:
+                self._scan_motion.resume(self.clock.now_s())
+                if self._scan is not None:
+                    self._scan.status = ScanStatus.running
+        return decision
+
+    def stop_scan(self, source: str = "local") -> Decision:
+        """End the scan cleanly where it is; its mosaic and records are kept (status stopped)."""
+        decision = self._decide(C.stop_scan, source)
+        if decision.accepted:
+            with self._lock:
+                self._end_scan_locked(ScanStatus.stopped)
+        return decision
+
+    def abort_scan(self, source: str = "local") -> Decision:
+        """Abandon the scan (or calibration, or move): motion holds at once; what was recorded is kept, as aborted."""
+        decision = self._decide(C.abort_scan, source)
+        if decision.accepted:
+            with self._lock:
+                self._routine = None
+                if self._scan is not None and not self._scan.finished:
+                    self._end_scan_locked(ScanStatus.aborted)
+                self._motion = Hold(self._last_cmd_um.copy())
+        return decision
+
+    @property
+    def current_scan(self) -> ScanRecord | None:
+        return self._scan
+
+    # ---- laser
+
+    def set_target(self, x_um: float, y_um: float, source: str = "local") -> Decision:
+        """Aim the laser at a point of the mosaic (mosaic frame, um)."""
+        if not (math.isfinite(x_um) and math.isfinite(y_um)):
+            return self._refuse(C.set_target, source, "target coordinates must be finite numbers")
+        if self._mosaicker is None:
+            return self._refuse(C.set_target, source, "there is no mosaic to aim on: capture the background and scan")
+        decision = self._decide(C.set_target, source, target_um=[x_um, y_um])
+        if decision.accepted:
+            with self._lock:
+                self._target_image_um = np.array([x_um, y_um], dtype=float)
+            self.interlock.set_target(None)
+        return decision
+
+    def _gate_move_to_target(self) -> str | None:
+        if self._target_image_um is None:
+            return "set a target on the mosaic first"
+        if self._mosaicker is None or self._image_to_drive is None or self._last_estimate is None:
+            return "the probe's position on the mosaic is not known"
+        return None
+
+    def move_to_target(self, source: str = "local") -> Decision:
+        """Bring the laser fibre over the target: move by the visual error, settle, re-measure, repeat."""
+        decision = self._decide(C.move_to_target, source)
+        if decision.accepted:
+            self._target_iteration = 0
+            self.interlock.moving = True
+            self._move_by_visual_error()
+        return decision
+
+    def _visual_target_error_drive_um(self) -> np.ndarray:
+        """Drive-frame displacement that would put the probe at the aim point, from the newest estimate."""
+        assert self._image_to_drive is not None and self._target_image_um is not None and self._last_estimate
+        laser = self.config.laser
+        offset_image = self._image_to_drive.to_image(np.array([laser.offset_x_um, laser.offset_y_um]))
+        aim_image = self._target_image_um - offset_image
+        return self._image_to_drive.to_drive(aim_image - np.asarray(self._last_estimate.position_um))
+
+    def _move_by_visual_error(self) -> None:
+        error = self._visual_target_error_drive_um()
+        self._start_move(self._last_cmd_um + error)
+
+    def _refine_target(self) -> None:
+        error = self._visual_target_error_drive_um()
+        if float(np.hypot(*error)) <= self.settings.target_tolerance_um:
+            laser = self.config.laser
+            self.interlock.moving = False
+            self.interlock.set_target(self._last_cmd_um + np.array([laser.offset_x_um, laser.offset_y_um]))
+            self.events.append(EventKind.laser, "laser aimed at the target",
+                               target_um=_pair(self._target_image_um), residual_um=float(np.hypot(*error)),
+                               iterations=self._target_iteration + 1)
+            self.state.complete(S.moving_to_target)
+            return
+        self._target_iteration += 1
+        if self._target_iteration >= self.settings.target_iterations:
+            self.interlock.moving = False
+            self._fault(f"laser target not reached after {self._target_iteration} moves "
+                        f"(residual {float(np.hypot(*error)):.1f} um)")
+            return
+        self._start_move(self._last_cmd_um + error)
+
+    def _gate_arm(self) -> str | None:
+        self.interlock.hardware_enable_ok = bool(self.devices.laser.interlock_ok())
+        decision = self.interlock.arm(self.clock.now_s())
+        return None if decision.accepted else decision.reason
+
+    def arm_laser(self, source: str = "local") -> Decision:
+        return self._decide(C.arm_laser, source)
+
+    def disarm_laser(self, source: str = "local") -> Decision:
+        return self._decide(C.disarm_laser, source)
+
+    def _gate_fire(self) -> str | None:
+        decision = self.interlock.fire(self.clock.now_s())
+        return None if decision.accepted else decision.reason
+
+    def fire_laser(self, source: str = "local") -> Decision:
+        """One super pulse where the fibre points; the state reads firing for the pulse, then ready."""
+        decision = self._decide(C.fire_laser, source)
+        if not decision.accepted:
+            return decision
+        now = self.clock.now_s()
+        try:
+            self.devices.laser.fire(now)
+        except Exception as error:
+            self._fault(f"laser: {error}")
+            return decision
+        laser = self.config.laser
+        self._fire_end_s = now + laser.pulse_ms / 1000.0
+        self.events.append(EventKind.laser, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
+                           target_um=None if self._target_image_um is None else _pair(self._target_image_um),
+                           probe_drive_um=_pair(self._last_cmd_um))
+        return decision
+
+    # ---- read-outs
+
+    @property
+    def estimate(self) -> FrameEstimate | None:
+        return self._last_estimate
+
+    @property
+    def commanded_um(self) -> np.ndarray:
+        return self._last_cmd_um.copy()
+
+    @property
+    def frames_seen(self) -> int:
+        return self._frames_seen
+
+    def status(self) -> dict:
+        return {
+            "state": self.state.state_snapshot(),
+            "calibrated": {"background": self._pipeline is not None, "phi": self._image_to_drive is not None,
+                           "phi_deg": None if self.calibration is None else self.calibration.phi_deg},
+            "loop": self.loop.stats.snapshot(),
+            "laser": self.interlock.snapshot(self.clock.now_s()),
+            "scan": None if self._scan is None else self._scan.summary(),
+        }
+
+
+def _pair(vector: Any) -> tuple[float, float]:
+    return float(vector[0]), float(vector[1])
+
+
+class _Routine:
+    """A calibration routine the engine steps: from the control loop (advance) and the acquisition (on_frame)."""
+
+    name = "routine"
+    wants_frames = False
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def begin(self, t_s: float) -> None: ...
+
+    def advance(self, t_s: float, motion: MotionProgram) -> None: ...
+
+    def on_frame(self, frame: Frame) -> None: ...
+
+    def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None: ...
+
+
+class _BackgroundRoutine(_Routine):
+    """Averages frames into the darkfield background, then installs the imaging pipeline calibrated on it."""
+
+    name = "background"
+    wants_frames = True
+
+    def __init__(self, engine: Engine) -> None:
+        super().__init__(engine)
+        self._sum: np.ndarray | None = None
+        self._count = 0
+        self._dtype: np.dtype | None = None
+
+    def on_frame(self, frame: Frame) -> None:
+        pixels = frame.pixels
+        self._dtype = pixels.dtype
+        self._sum = pixels.astype(np.float64) if self._sum is None else self._sum + pixels
+        self._count += 1
+        if self._count < self.engine.settings.background_frames:
+            return
+        self.wants_frames = False
+        background = np.round(self._sum / self._count).astype(self._dtype)
+        try:
+            self.engine.install_pipeline(background)
+        except ValueError as error:
+            self.engine._finish_routine(False, f"background calibration failed: {error}")
+            return
+        bundle = self.engine._pipeline.calibration if self.engine._pipeline is not None else None
+        self.engine.background = background
+        self.engine._finish_routine(True, "darkfield background captured", frames=self._count,
+                                    bundle_center_px=None if bundle is None else list(bundle.center_px),
+                                    bundle_radius_px=None if bundle is None else bundle.radius_px)
+
+
+class _PhiRoutine(_Routine):
+    """The paper's phi calibration, fitted: repeated linear x scans, each out and back; the commanded drive
+    displacement and the mosaic's measured one of every outward leg are paired, and the rotation is fitted."""
+
+    name = "phi"
+
+    def __init__(self, engine: Engine) -> None:
+        super().__init__(engine)
+        self._legs_done = 0
+        self._start_cmd: np.ndarray | None = None
+        self._start_est: np.ndarray | None = None
+        self._pairs_drive: list[np.ndarray] = []
+        self._pairs_image: list[np.ndarray] = []
+        self._outward = True
+        self._latest_est: np.ndarray | None = None
+        self._settling = False
+
+    def begin(self, t_s: float) -> None:
+        self._leg(t_s)
+
+    def _leg(self, t_s: float) -> None:
+        engine = self.engine
+        distance = engine.settings.calibration_scan_um * (1.0 if self._outward else -1.0)
+        with engine._lock:
+            start = engine._last_cmd_um.copy()
+            engine._motion = MoveTo(start, start + np.array([distance, 0.0]), t_s,
+                                    engine.settings.calibration_scan_speed_um_s)
+        self._start_cmd = start
+        self._start_est = self._latest_est
+        self._settling = False
+
+    def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None:
+        if estimate.accepted:
+            self._latest_est = np.asarray(estimate.position_um, dtype=float)
+
+    def advance(self, t_s: float, motion: MotionProgram) -> None:
+        engine = self.engine
+        if not motion.done(t_s):
+            return
+        if not self._settling:
+            self._settling = True
+            engine._phase_deadline_s = t_s + engine.settings.settle_s
+            return
+        if engine._phase_deadline_s is not None and t_s < engine._phase_deadline_s:
+            return
+        engine._phase_deadline_s = None
+        if self._start_est is not None and self._latest_est is not None and self._start_cmd is not None:
+            self._pairs_drive.append(engine._last_cmd_um - self._start_cmd)
+            self._pairs_image.append(self._latest_est - self._start_est)
+        self._legs_done += 1
+        self._outward = not self._outward
+        if self._legs_done < 2 * engine.settings.calibration_repeats:
+            self._leg(t_s)
+            return
+        self._finish()
+
+    def _finish(self) -> None:
+        engine = self.engine
+        if len(self._pairs_drive) < 2:
+            engine._finish_routine(False, "phi calibration failed: the mosaic did not track the calibration scans")
+            return
+        fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
+        # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
+        # optics with the drag of the tissue by the probe, which is exactly what the servo has to correct.
+        calibration = ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(timezone.utc),
+                                       phi_deg=fit.phi_deg, scale=1.0, fit=fit)
+        engine.install_calibration(calibration)
+        engine._finish_routine(True, f"phi calibrated: {fit.phi_deg:.2f} deg", phi_deg=fit.phi_deg,
+                               fitted_scale=fit.scale, residual_um=fit.residual_um, legs=len(self._pairs_drive))

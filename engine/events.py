@@ -1,0 +1,210 @@
+"""The ordered record of what the instrument did, was asked to do and refused.
+
+One EventLog per session. Every state change, command (accepted or refused, with who sent it), fault, laser
+decision, scan and calibration milestone is appended here, so an operator, a supervisor or a test can answer "what
+happened, in which order, and why was that refused?" from one place. Events carry a gap-free sequence number, so
+a consumer that saw seq n and then n + 2 knows it missed one.
+
+Ordering: append() takes the log's lock, stamps the next seq and the clock time, stores the event and calls the
+listeners before releasing the lock, so t_s never decreases along seq (for a monotonic clock) and every listener
+sees every event exactly once, in seq order, whichever thread appended it.
+
+Listeners run synchronously on the appending thread, which may be the 1 kHz control thread and may hold engine
+locks (the state machine, the laser interlock). A listener must therefore be quick, never block, and never call back
+into the engine: it hands the event on, for example by publishing it on an engine.publish.Topic that the server's
+writers and viewers drain. An exception raised by a listener is logged and counted, never propagated into the engine.
+
+Memory: the log keeps the most recent max_events events (default 100 000). A typical command event takes about
+0.7 kB, and at human command rates a session produces a few thousand events, a few MB, so the bound is not reached
+in normal use; it exists so that a runaway producer (a device error re-reported every control tick) cannot take
+more than about 70 MB. When it is reached the oldest events are discarded and counted in dropped_count; listeners
+(the persistent record) have still seen them all. append() costs about 12 us, mostly the JSON copy of the details.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, TextIO
+
+from engine.clock import Clock
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MAX_EVENTS = 100_000
+
+
+class EventKind(str, Enum):
+    state = "state"
+    command = "command"
+    refusal = "refusal"
+    fault = "fault"
+    laser = "laser"
+    scan = "scan"
+    calibration = "calibration"
+    device = "device"
+    info = "info"
+
+
+@dataclass(frozen=True)
+class Event:
+    """One entry of the log. details is a read-only view of JSON values (a private copy of what was appended)."""
+
+    seq: int
+    t_s: float
+    kind: EventKind
+    message: str
+    details: Mapping[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON-able form, as written to JSON Lines and sent to clients."""
+        return {"seq": self.seq, "t_s": self.t_s, "kind": self.kind.value, "message": self.message,
+                "details": dict(self.details)}
+
+
+EventListener = Callable[[Event], None]
+
+
+def jsonable_details(details: Mapping[str, Any]) -> dict[str, Any]:
+    """A private JSON copy of event details; raises ValueError naming the first key whose value is not JSON.
+
+    Checked at append time rather than when the log is written, so the code that produced a bad value is the code
+    that fails. Non-finite floats are refused because browsers' JSON parsers reject NaN and Infinity.
+    """
+    clean: dict[str, Any] = {}
+    for key, value in details.items():
+        if not isinstance(key, str):
+            raise ValueError(f"event detail keys must be strings, got {key!r}")
+        try:
+            clean[key] = json.loads(json.dumps(value, allow_nan=False))
+        except (TypeError, ValueError) as error:
+            raise ValueError(
+                f"event detail {key!r} is not JSON-able ({type(value).__name__}): {error}") from None
+    return clean
+
+
+class EventLog:
+    """Thread-safe, ordered, bounded log of Events stamped by the injected clock."""
+
+    def __init__(self, clock: Clock, max_events: int = DEFAULT_MAX_EVENTS) -> None:
+        if max_events < 1:
+            raise ValueError(f"max_events must be at least 1, got {max_events}")
+        self._clock = clock
+        self._events: deque[Event] = deque(maxlen=max_events)
+        self._next_seq = 1
+        self._dropped_count = 0
+        self._listeners: tuple[EventListener, ...] = ()
+        self._listener_failures = 0
+        self._dispatching = False
+        self._lock = threading.RLock()
+
+    @property
+    def max_events(self) -> int:
+        return self._events.maxlen or 0
+
+    @property
+    def dropped_count(self) -> int:
+        """Events discarded from memory because the log reached max_events."""
+        return self._dropped_count
+
+    @property
+    def listener_failures(self) -> int:
+        """Exceptions raised by listeners so far (each was logged)."""
+        return self._listener_failures
+
+    @property
+    def last_seq(self) -> int:
+        """seq of the latest event, 0 before the first."""
+        return self._next_seq - 1
+
+    def __len__(self) -> int:
+        return len(self._events)
+
+    def append(self, kind: EventKind, message: str, **details: Any) -> Event:
+        """Record one event and hand it to every listener; returns the stored Event."""
+        if not isinstance(kind, EventKind):
+            raise ValueError(f"kind must be an EventKind, got {kind!r}")
+        if "\n" in message or "\r" in message:
+            raise ValueError(f"an event message is one line, got {message!r}")
+        clean = MappingProxyType(jsonable_details(details))
+        with self._lock:
+            if self._dispatching:
+                # Same thread, inside a listener: a nested append would reach the remaining listeners before the
+                # event they are still waiting for, breaking the seq order every listener relies on.
+                raise RuntimeError("an event listener must not append to the event log it listens to")
+            event = Event(self._next_seq, self._clock.now_s(), kind, message, clean)
+            self._next_seq += 1
+            if len(self._events) == self._events.maxlen:
+                self._dropped_count += 1
+            self._events.append(event)
+            self._dispatch(event)
+        return event
+
+    def _dispatch(self, event: Event) -> None:
+        self._dispatching = True
+        try:
+            for listener in self._listeners:
+                try:
+                    listener(event)
+                except Exception:
+                    self._listener_failures += 1
+                    logger.exception("event listener %r failed on event %d", listener, event.seq)
+        finally:
+            self._dispatching = False
+
+    def subscribe(self, listener: EventListener) -> Callable[[], None]:
+        """Call listener(event) after every future append; returns a function that unsubscribes it."""
+        with self._lock:
+            self._listeners = (*self._listeners, listener)
+
+        def unsubscribe() -> None:
+            with self._lock:
+                self._listeners = tuple(known for known in self._listeners if known is not listener)
+
+        return unsubscribe
+
+    def events(self, since_seq: int | None = None, kinds: Iterable[EventKind] | None = None,
+               t_from_s: float | None = None, t_to_s: float | None = None,
+               scan_id: str | None = None) -> list[Event]:
+        """Retained events in seq order that match every given filter.
+
+        since_seq: only events after it (seq > since_seq), the usual "what is new since I last looked". t_from_s and
+        t_to_s bound t_s inclusively. scan_id matches details["scan_id"].
+        """
+        wanted_kinds = frozenset(kinds) if kinds is not None else None
+        with self._lock:
+            if since_seq is None:
+                candidates = list(self._events)
+            else:
+                # New events sit at the end: walk back from the newest, so polling for the latest few is cheap.
+                newer: list[Event] = []
+                for event in reversed(self._events):
+                    if event.seq <= since_seq:
+                        break
+                    newer.append(event)
+                candidates = newer[::-1]
+        return [event for event in candidates
+                if (wanted_kinds is None or event.kind in wanted_kinds)
+                and (t_from_s is None or event.t_s >= t_from_s)
+                and (t_to_s is None or event.t_s <= t_to_s)
+                and (scan_id is None or event.details.get("scan_id") == scan_id)]
+
+    def to_jsonl(self, target: str | Path | TextIO) -> int:
+        """Write the retained events as JSON Lines (one Event.as_dict() per line) to a path or an open text file.
+
+        Returns the number of events written. A path is overwritten.
+        """
+        lines = [json.dumps(event.as_dict(), allow_nan=False) + "\n" for event in self.events()]
+        if isinstance(target, (str, Path)):
+            with open(target, "w", encoding="utf-8") as stream:
+                stream.writelines(lines)
+        else:
+            target.writelines(lines)
+        return len(lines)

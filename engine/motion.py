@@ -1,0 +1,104 @@
+"""Motion programs: what the 1 kHz control loop asks of the tip at each tick (planned setpoint, drive frame, um).
+
+A program is a pure function of time once started, so the control loop stays trivial and deterministic: the engine
+swaps programs (hold, move, scan) under a lock and the loop samples whichever is current.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from engine.trajectory import Trajectory
+
+
+class MotionProgram:
+    """Base: setpoint_um(t_s) for any t_s >= the program's start; done(t_s) when it has nothing left to do."""
+
+    def setpoint_um(self, t_s: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def done(self, t_s: float) -> bool:
+        raise NotImplementedError
+
+
+@dataclass
+class Hold(MotionProgram):
+    """Stay at one point (after an e-stop: where the tip was commanded when it was pressed)."""
+
+    position_um: np.ndarray
+
+    def setpoint_um(self, t_s: float) -> np.ndarray:
+        return self.position_um
+
+    def done(self, t_s: float) -> bool:
+        return True
+
+
+@dataclass
+class MoveTo(MotionProgram):
+    """A point-to-point move with a minimum-jerk profile: zero velocity and acceleration at both ends, so the probe
+    never jerks the tissue, peak speed 1.875 x the mean, which is kept at or below speed_um_s."""
+
+    start_um: np.ndarray
+    goal_um: np.ndarray
+    t_start_s: float
+    speed_um_s: float
+    duration_s: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        distance = float(np.hypot(*(self.goal_um - self.start_um)))
+        self.duration_s = max(1.875 * distance / self.speed_um_s, 1e-3)
+
+    def setpoint_um(self, t_s: float) -> np.ndarray:
+        tau = min(max((t_s - self.t_start_s) / self.duration_s, 0.0), 1.0)
+        s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        return self.start_um + s * (self.goal_um - self.start_um)
+
+    def done(self, t_s: float) -> bool:
+        return t_s >= self.t_start_s + self.duration_s
+
+
+@dataclass
+class ScanMotion(MotionProgram):
+    """A planned trajectory played from t_start_s; pausing freezes scan time so resume continues where it stopped."""
+
+    trajectory: Trajectory
+    t_start_s: float
+    _paused_at_s: float | None = None
+    _paused_total_s: float = 0.0
+
+    def scan_time_s(self, t_s: float) -> float:
+        end = self._paused_at_s if self._paused_at_s is not None else t_s
+        return max(0.0, end - self.t_start_s - self._paused_total_s)
+
+    def setpoint_um(self, t_s: float) -> np.ndarray:
+        return self.trajectory.position_at(self.scan_time_s(t_s))
+
+    def planned_at_scan_time(self, scan_t_s: float) -> np.ndarray:
+        """The planned point at the planned time nearest to scan_t_s (the paper's t')."""
+        index = int(self.trajectory.nearest_index(scan_t_s))
+        return self.trajectory.xy_um[index]
+
+    def pause(self, t_s: float) -> None:
+        if self._paused_at_s is None:
+            self._paused_at_s = t_s
+
+    def resume(self, t_s: float) -> None:
+        if self._paused_at_s is not None:
+            self._paused_total_s += t_s - self._paused_at_s
+            self._paused_at_s = None
+
+    @property
+    def paused(self) -> bool:
+        return self._paused_at_s is not None
+
+    def done(self, t_s: float) -> bool:
+        return self.scan_time_s(t_s) >= self.trajectory.duration_s
+
+
+def clamp_to_workspace(point_um: np.ndarray, half_x_um: float, half_y_um: float) -> tuple[np.ndarray, bool]:
+    """The point limited to the linear workspace, and whether it had to be limited."""
+    clamped = np.array([min(max(point_um[0], -half_x_um), half_x_um), min(max(point_um[1], -half_y_um), half_y_um)])
+    return clamped, bool(clamped[0] != point_um[0] or clamped[1] != point_um[1])

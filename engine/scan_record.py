@@ -1,0 +1,99 @@
+"""What a scan leaves behind: its plan, status, the control loop's samples, every frame's estimate, and its mosaic.
+
+The control loop appends one sample per tick (planned, commanded, estimated and measured tip positions, drive
+frame, um); the acquisition side appends one estimate per frame. Appends are single list appends, cheap enough for
+the 1 kHz path and safe across the two threads (each list has a single writer).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from engine.mosaic import Mosaic
+from engine.mosaicker import FrameEstimate
+from engine.trajectory import PlanFigures, ScanPlan
+
+_scan_ids = itertools.count(1)
+
+
+class ScanStatus(str, Enum):
+    approaching = "approaching"
+    running = "running"
+    paused = "paused"
+    completed = "completed"
+    stopped = "stopped"
+    aborted = "aborted"
+    faulted = "faulted"
+    interrupted = "interrupted"
+
+
+@dataclass
+class ScanRecord:
+    plan: ScanPlan
+    figures: PlanFigures
+    mosaic: Mosaic
+    scan_id: int = field(default_factory=lambda: next(_scan_ids))
+    status: ScanStatus = ScanStatus.approaching
+    t_started_s: float | None = None
+    t_ended_s: float | None = None
+    origin_drive_um: tuple[float, float] | None = None
+    samples: list[tuple[float, float, float, float, float, float, float, float, float]] = field(default_factory=list)
+    estimates: list[FrameEstimate] = field(default_factory=list)
+
+    @property
+    def finished(self) -> bool:
+        return self.status not in (ScanStatus.approaching, ScanStatus.running, ScanStatus.paused)
+
+    def sample_array(self) -> np.ndarray:
+        """(N, 9): t_s, planned x/y, commanded x/y, estimated x/y, measured x/y (drive frame, absolute um)."""
+        return np.array(self.samples, dtype=float).reshape(-1, 9)
+
+    def summary(self) -> dict:
+        rejected = sum(1 for e in self.estimates if not e.accepted)
+        duration = None
+        if self.t_started_s is not None and self.t_ended_s is not None:
+            duration = self.t_ended_s - self.t_started_s
+        return {
+            "scan_id": self.scan_id, "status": self.status.value, "plan": self.plan.model_dump(mode="json"),
+            "figures": self.figures.to_dict(), "frames": len(self.estimates), "rejected_frames": rejected,
+            "duration_s": duration, "mosaic_coverage_mm2": self.mosaic.coverage_mm2,
+        }
+
+
+TRAJECTORY_COLUMNS = ("t_s", "planned_x_um", "planned_y_um", "commanded_x_um", "commanded_y_um",
+                      "estimated_x_um", "estimated_y_um", "measured_x_um", "measured_y_um")
+
+
+def write_trajectory_csv(path: Path, record: ScanRecord, extra: dict[str, np.ndarray] | None = None) -> None:
+    """The scan's samples relative to the scan start (origin = the first sample of each kind), drive frame.
+
+    extra: more columns of the same length (for instance the simulation's ground truth, which only tools add).
+    """
+    data = record.sample_array()
+    if data.shape[0] == 0:
+        raise ValueError(f"scan {record.scan_id} has no samples to write")
+    relative = data.copy()
+    for column in range(1, 9):
+        finite = np.flatnonzero(np.isfinite(data[:, column]))
+        if finite.size:
+            relative[:, column] -= data[finite[0], column]
+    relative[:, 0] -= data[0, 0]
+    columns = list(TRAJECTORY_COLUMNS)
+    arrays = [relative[:, i] for i in range(9)]
+    for name, values in (extra or {}).items():
+        if len(values) != data.shape[0]:
+            raise ValueError(f"column {name} has {len(values)} values for {data.shape[0]} samples")
+        columns.append(name)
+        arrays.append(np.asarray(values, dtype=float))
+    with open(path, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(columns)
+        for row in zip(*arrays):
+            writer.writerow(["" if not math.isfinite(v) else f"{v:.4f}" for v in row])

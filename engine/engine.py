@@ -133,7 +133,7 @@ class Engine:
         self._telemetry_every = max(1, round(config.rates.daq_hz / self.settings.telemetry_hz))
         virtual = isinstance(clock, VirtualClock)
         self.loop = DeadlineLoop(self._period_s, clock, self._virtual_tick if virtual else self._control_tick,
-                                 on_failure=lambda error: self._fault(f"control loop: {error}"))
+                                 spin_s=0.0, on_failure=lambda error: self._fault(f"control loop: {error}"))
         self.telemetry = Topic[dict]("telemetry")
         self.frames = Topic[Frame]("frames")
         self.mosaic_updates = Topic[dict]("mosaic")
@@ -265,6 +265,14 @@ class Engine:
                 ex, ey = (float(est[0]), float(est[1])) if est is not None else (math.nan, math.nan)
                 scan.samples.append((t_s, float(planned[0]), float(planned[1]), float(commanded[0]),
                                      float(commanded[1]), ex, ey, float(measured[0]), float(measured[1])))
+        try:
+            enable_ok = bool(self.devices.laser.interlock_ok())
+        except Exception as error:
+            self._fault(f"laser: {error}")
+            return
+        # Fed every tick, not only when arming is asked for, so the interlock's arm_refusal() (which the operator's
+        # display and the aiming procedure wait on) reflects the hardware enable input as it is now.
+        self.interlock.hardware_enable_ok = enable_ok
         self.interlock.update_position(measured, t_s)
         self.interlock.tick(t_s)
         self._advance_programs(t_s, motion)

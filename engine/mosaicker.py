@@ -61,7 +61,7 @@ class FrameEstimate:
     """What one frame told us.
 
     position_um: probe position in the mosaic frame after this frame (measured, or bridged when not accepted).
-    shift_um: measured displacement from the keyframe (None if not measured).
+    shift_um: measured displacement from the reference frame (keyframe or last accepted; None if not measured).
     """
 
     seq: int
@@ -158,17 +158,13 @@ class Mosaicker:
         result = self._registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
                                           check_prediction=commanded)
         reference, reference_um = self._keyframe, self._key_position_um
-        if result.reason is RejectReason.no_overlap and self._last_image is not None:
-            # The probe is predicted beyond the keyframe's reach (fast motion, dropped frames): the last accepted
-            # frame is nearer.
-            reference, reference_um = self._last_image, self._measured_um
-            predicted_px = (predicted_um - reference_um) / self.um_per_px
-            result = self._registrar.register(reference, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
-                                              check_prediction=commanded)
         if result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
-            # moved in a way the recent motion did not foretell. Look in the whole frame; with a command, accept the
-            # result only if the motion it implies is one tissue can make.
+            # moved in a way the recent motion did not foretell. Search the whole frame, against the last accepted
+            # frame (the nearest: most overlap); with a command, accept the result only if the motion it implies is
+            # one the tissue can make.
+            if self._last_image is not None:
+                reference, reference_um = self._last_image, self._measured_um
             result = self._registrar.register(reference, image, mask, None)
             if result.accepted and commanded:
                 surprise_um = float(np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px
@@ -180,7 +176,8 @@ class Mosaicker:
 
         shift_um = np.asarray(result.shift_px) * self.um_per_px
         measured = reference_um + shift_um
-        unexplained = (measured - self._measured_um - self._commanded_since_um) / frames_since
+        step_um = (measured - self._measured_um) / frames_since
+        unexplained = step_um - self._commanded_since_um / frames_since
         self._unexplained_um_per_frame += self.UNEXPLAINED_GAIN * (unexplained - self._unexplained_um_per_frame)
         self._commanded_since_um = np.zeros(2)
         self._measured_um = measured
@@ -189,7 +186,9 @@ class Mosaicker:
         if insert:
             self.mosaic.insert(image, mask, (float(measured[0]), float(measured[1])), seq=frame.seq)
         self._last_image = image
-        if float(np.hypot(*(measured - self._key_position_um))) >= self.config.keyframe_shift_px * self.um_per_px:
+        # A new keyframe once the probe is keyframe_shift_px away, or would be after one more step like the last.
+        ahead_um = float(np.hypot(*(measured - self._key_position_um))) + float(np.hypot(*step_um))
+        if ahead_um >= self.config.keyframe_shift_px * self.um_per_px:
             self._keyframe = image
             self._key_position_um = measured.copy()
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),

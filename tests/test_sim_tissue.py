@@ -43,10 +43,14 @@ def test_grid_lines_and_squares_have_the_printed_widths(axis):
     profile = view.mean(axis=0 if axis == 1 else 1)
     lines, squares = half_height_runs(profile, s)
     assert len(lines) == 4 and len(squares) == 3
+    # The paper's print is good to +-4 um (lines) and +-6 um (squares); the paper fibres the marker soaked into move
+    # a single edge's half-height point by a micrometre or so, the median not at all.
+    assert float(np.median(lines)) == pytest.approx(GridPhantom.LINE_UM, rel=0.01)
+    assert float(np.median(squares)) == pytest.approx(GridPhantom.SQUARE_UM, rel=0.01)
     for width in lines:
-        assert width == pytest.approx(GridPhantom.LINE_UM, rel=0.02)
+        assert width == pytest.approx(GridPhantom.LINE_UM, abs=4.0)
     for width in squares:
-        assert width == pytest.approx(GridPhantom.SQUARE_UM, rel=0.02)
+        assert width == pytest.approx(GridPhantom.SQUARE_UM, abs=6.0)
     # The origin is the centre of a square: the profile is brightest-flat there and symmetric about it.
     centre = len(profile) // 2
     assert profile[centre] > 0.6

@@ -192,6 +192,10 @@ def _ablation_residual(mark: AblationMark, ix0: int, iy0: int, w_px: int, h_px: 
     return (char * (1.0 - step) + ring * step).astype(np.float32)
 
 
+class PhantomError(ValueError):
+    """A tissue phantom that cannot be made; the message names the phantom and the problem."""
+
+
 def make_phantom(name_or_path: str | Path, seed: int, image_um_per_px: float | None = None) -> TissueMap:
     """The tissue named by the configuration: "grid", "fibres", "cells", or a path to an image file.
 
@@ -200,9 +204,12 @@ def make_phantom(name_or_path: str | Path, seed: int, image_um_per_px: float | N
     name = str(name_or_path)
     if name in PROCEDURAL_PHANTOMS:
         if image_um_per_px is not None:
-            raise ValueError(f"phantom {name!r}: image_um_per_px applies only to image phantoms")
+            raise PhantomError(f"phantom {name!r}: image_um_per_px applies only to image phantoms")
         return TissueMap(PROCEDURAL_PHANTOMS[name](seed), seed)
     path = Path(name).expanduser()
     if not path.is_file():
-        raise ValueError(f"phantom {name!r} is neither one of {sorted(PROCEDURAL_PHANTOMS)} nor an existing image file")
-    return TissueMap(ImagePhantom.from_file(path, image_um_per_px), seed)
+        raise PhantomError(f"phantom {name!r} is neither one of {sorted(PROCEDURAL_PHANTOMS)} nor an existing image file")
+    try:
+        return TissueMap(ImagePhantom.from_file(path, image_um_per_px), seed)
+    except ValueError as error:
+        raise PhantomError(f"phantom {name!r}: {error}") from None

@@ -9,6 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
+from drivers.sim.tissue import PhantomError
 from endoscan.cli import CommandError
 from endoscan.commands.plan_options import add_plan_arguments, plan_from_args
 from endoscan.commands.sim_options import add_sim_arguments, config_from_args
@@ -51,7 +52,7 @@ def _scan(args: argparse.Namespace) -> int:
             write_events(session, args.out)
         finally:
             session.close()
-    except SessionError as error:
+    except (SessionError, PhantomError) as error:
         raise CommandError(str(error)) from None
     write_summary(args.out, summary)
     print(json.dumps({"scan_id": summary["scan_id"], "status": summary["status"], "frames": summary["frames"],
@@ -72,7 +73,7 @@ def _ablate(args: argparse.Namespace) -> int:
     target = _parse_target(args.target_um)
     try:
         summary = ablate(config, target, args.diameter_um, args.speed_um_s, args.out, realtime=args.realtime)
-    except SessionError as error:
+    except (SessionError, PhantomError) as error:
         raise CommandError(str(error)) from None
     print(json.dumps({"out": str(args.out), "laser": summary["laser"]}))
     return 0

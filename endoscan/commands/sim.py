@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from drivers.sim.tissue import PhantomError
+from endoscan.cli import CommandError
 from endoscan.commands.plan_options import add_plan_arguments, checked_trajectory, plan_from_args
 from endoscan.commands.sim_options import add_sim_arguments, config_from_args
 from endoscan.sim_recording import record_open_loop
@@ -25,6 +27,9 @@ def _record(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     plan = plan_from_args(args, servo=False)
     trajectory = checked_trajectory(plan, config)
-    summary = record_open_loop(config, trajectory, args.out)
+    try:
+        summary = record_open_loop(config, trajectory, args.out)
+    except PhantomError as error:
+        raise CommandError(str(error)) from None
     print(json.dumps({"frames": summary.frames, "duration_s": round(summary.duration_s, 3), "out": str(summary.out_dir)}))
     return 0

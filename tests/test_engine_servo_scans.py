@@ -1,0 +1,86 @@
+"""Scans through the whole engine on the simulated instrument: what "the visual servo works" means.
+
+Each session is the operator's procedure (endoscan.headless: home, darkfield, phi calibration) on a VirtualClock
+with fixed seeds, then the paper's 1.1 mm spiral at 1000 um/s. The tissue is dragged by the probe (deformation on,
+the default): open loop the probe's true path over the tissue shrinks; the visual servo restores it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.phantoms import GridPhantom
+from endoscan.headless import SimSession, open_session, run_scan, scan_metrics
+from engine.mosaic_export import write_ome_tiff
+from engine.scan_record import ScanRecord, ScanStatus
+from engine_sessions import covered_diameter_um, spiral
+from sim_recordings import grid_widths, read_ome_mosaic, sim_config
+
+PAPER_DIAMETER_UM = 1100.0
+WIDTH_TOLERANCE = 0.05
+
+
+@pytest.fixture(scope="module")
+def grid_session() -> SimSession:
+    session = open_session(sim_config(phantom="grid", seed=5))
+    yield session
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def grid_scan(grid_session: SimSession) -> ScanRecord:
+    record, _ = run_scan(grid_session, spiral(PAPER_DIAMETER_UM, servo=True))
+    return record
+
+
+@pytest.fixture(scope="module")
+def cells_session() -> SimSession:
+    session = open_session(sim_config(phantom="cells", seed=3))
+    yield session
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def open_loop_scan(cells_session: SimSession) -> tuple[ScanRecord, np.ndarray]:
+    return run_scan(cells_session, spiral(PAPER_DIAMETER_UM, servo=False))
+
+
+@pytest.fixture(scope="module")
+def servo_scan(cells_session: SimSession, open_loop_scan) -> tuple[ScanRecord, np.ndarray]:
+    return run_scan(cells_session, spiral(PAPER_DIAMETER_UM, servo=True))
+
+
+def test_servoed_grid_mosaic_measures_the_printed_widths(grid_session: SimSession, grid_scan: ScanRecord,
+                                                         tmp_path: Path) -> None:
+    assert grid_scan.status is ScanStatus.completed
+    path = write_ome_tiff(tmp_path / "grid.ome.tif", grid_scan.mosaic)
+    image, um_per_px = read_ome_mosaic(path)
+    # The grid lies on the tissue (drive) axes; the mosaic is rotated from them by the calibrated phi.
+    widths = grid_widths(image, um_per_px, grid_session.engine.calibration.phi_deg)
+    assert len(widths.lines_um) >= 10 and len(widths.squares_um) >= 10, widths
+    assert widths.line_um == pytest.approx(GridPhantom.LINE_UM, rel=WIDTH_TOLERANCE), widths.line_um
+    assert widths.square_um == pytest.approx(GridPhantom.SQUARE_UM, rel=WIDTH_TOLERANCE), widths.square_um
+
+
+def test_open_loop_scan_on_deforming_tissue_covers_at_least_ten_percent_less(open_loop_scan) -> None:
+    record, truth = open_loop_scan
+    assert record.status is ScanStatus.completed
+    planned = covered_diameter_um(record.sample_array()[:, 1:3])
+    true = covered_diameter_um(truth)
+    assert planned == pytest.approx(PAPER_DIAMETER_UM, rel=0.02)
+    assert true < 0.90 * planned, (true, planned)
+
+
+def test_servoed_scan_on_deforming_tissue_covers_the_plan_within_three_percent(servo_scan, cells_session) -> None:
+    record, truth = servo_scan
+    assert record.status is ScanStatus.completed
+    planned = covered_diameter_um(record.sample_array()[:, 1:3])
+    true = covered_diameter_um(truth)
+    assert true == pytest.approx(planned, rel=0.03), (true, planned)
+    metrics = scan_metrics(record, truth, cells_session.engine.config.active_probe.fov_um)
+    assert metrics["true_diameter_um"] == pytest.approx(true)
+    # Without the servo the true path also strays from the plan by tens of um; with it the error is a few um.
+    assert metrics["rms_true_minus_planned_um"] < 15.0, metrics

@@ -1,6 +1,7 @@
 """Headless sessions on the simulated instrument: the operator's whole procedure, scripted.
 
-connect -> power on (homes) -> darkfield background (the operator lifts the probe) -> phi calibration -> scan, and
+connect -> power on (homes) -> darkfield background (the operator lifts the probe) -> phi calibration (specimen
+stage still) -> scan, and
 for ablation: scan -> aim -> arm -> fire -> re-scan. On a VirtualClock this runs as fast as the CPU allows and is
 deterministic for a seed; with realtime=True it runs live. Only this module (a tool, like the tests) reads the
 simulator's ground truth, to add true_* columns and error metrics to what it writes.
@@ -18,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.sim.instrument import SimInstrument, build_sim_instrument
+from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
 from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import InstrumentConfig
 from engine.engine import Engine, EngineDevices
@@ -78,14 +79,23 @@ class SimSession:
     def close(self) -> None:
         if self.realtime:
             self.engine.stop()
+        self.sim.close()
 
 
 def open_session(config: InstrumentConfig, realtime: bool = False) -> SimSession:
     """Build the simulated instrument and an engine on it, calibrated and ready to scan."""
-    clock: Clock = RealClock() if realtime else VirtualClock()
-    sim = build_sim_instrument(config)
+    clock: Clock
+    if realtime:
+        clock = RealClock()
+        sim = start_sim_hardware(config, clock)
+    else:
+        clock = VirtualClock()
+        sim = build_sim_instrument(config)
     engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), clock)
     session = SimSession(engine, sim, clock, realtime)
+    # The specimen stage is started for the experiment once the probe is calibrated: phi fitted while the tissue
+    # moves would be tilted by the motion (and the servo would then steer a rotated path).
+    sim.operator.stop_stage()
     if realtime:
         engine.start()
     session.require(engine.connect(source="headless"), "connect")
@@ -97,6 +107,9 @@ def open_session(config: InstrumentConfig, realtime: bool = False) -> SimSession
     sim.operator.lower_probe()
     session.require(engine.calibrate_phi(source="headless"), "phi calibration")
     session.wait(session.ready, 30.0, "phi calibration")
+    if engine.calibration is None:
+        raise SessionError("phi calibration did not produce a calibration")
+    sim.operator.start_stage()
     return session
 
 

@@ -31,6 +31,12 @@ class RealClock:
     def now_s(self) -> float:
         return time.perf_counter() - self._t0
 
+    @property
+    def epoch_perf_s(self) -> float:
+        """time.perf_counter() at this clock's zero: the monotonic clock is system-wide, so another process (the
+        simulated hardware) can keep the same time."""
+        return self._t0
+
     async def sleep_until(self, t_s: float) -> None:
         remaining = t_s - self.now_s()
         if remaining > self._spin_s:

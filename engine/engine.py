@@ -80,7 +80,8 @@ class EngineSettings:
     target_iterations: int = 6
     telemetry_hz: float = 60.0
     samples_history: int = 400
-    calibration_scan_um: float = 400.0
+    calibration_scan_um: float = 800.0
+    calibration_max_residual_um: float = 15.0
     calibration_scan_speed_um_s: float = 1000.0
     calibration_repeats: int = 3
 
@@ -838,6 +839,11 @@ class _PhiRoutine(_Routine):
             engine._finish_routine(False, "phi calibration failed: the mosaic did not track the calibration scans")
             return
         fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
+        if fit.residual_um > engine.settings.calibration_max_residual_um:
+            engine._finish_routine(False, f"phi calibration refused: the scans disagree by {fit.residual_um:.1f} um "
+                                          f"(limit {engine.settings.calibration_max_residual_um:g} um); is the "
+                                          f"specimen moving?", phi_deg=fit.phi_deg, residual_um=fit.residual_um)
+            return
         # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
         # optics with the drag of the tissue by the probe, which is exactly what the servo has to correct.
         calibration = ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(timezone.utc),

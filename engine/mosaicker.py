@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
-from engine.registration import Registrar, RejectReason
+from engine.registration import Registrar, RejectReason, locate_template
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ class MosaickerConfig(BaseModel):
     saturation_fraction: float = Field(0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated")
     max_surprise_um_per_frame: float = Field(
         30.0, gt=0, le=1000, description="largest departure from the prediction per frame (tissue motion) accepted")
+    relocalise_radius_px: int = Field(60, ge=4, le=500, description="search radius in the mosaic after a gap")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
 
 
@@ -80,6 +81,9 @@ class Mosaicker:
 
     _WINDOW_MISSES = frozenset({RejectReason.peak_at_search_edge, RejectReason.no_overlap, RejectReason.weak_peak,
                                 RejectReason.disagrees_with_command})
+
+    RELOCALISE_MIN_COVERAGE = 0.8
+    """Fraction of the searched mosaic region that must hold data for a relocalisation to be tried."""
 
     UNEXPLAINED_GAIN = 0.5
     """Smoothing of the per-frame motion that the commands do not explain (exponential, per accepted frame)."""
@@ -171,6 +175,10 @@ class Mosaicker:
                                                - predicted_um)))
                 if surprise_um > self.config.max_surprise_um_per_frame * frames_since:
                     result = replace(result, reason=RejectReason.disagrees_with_command)
+        if not result.accepted and result.reason in self._WINDOW_MISSES:
+            relocated = self._relocalise(image, predicted_um)
+            if relocated is not None:
+                return self._accept_relocated(frame, image, mask, relocated, insert)
         if not result.accepted:
             return self._reject(frame, predicted_um, result.reason, result.quality)
 
@@ -193,6 +201,49 @@ class Mosaicker:
             self._key_position_um = measured.copy()
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),
                              result.quality, True, None, False, False)
+
+    def _relocalise(self, image: np.ndarray, predicted_um: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """Find the frame in the mosaic around the prediction: after a gap (dropped frames, a stall) the last frames
+        no longer overlap the new one, but the mosaic of the scan does. Returns (frame centre um, NCC) or None."""
+        if self.mosaic.bounds_um() is None:
+            return None
+        t = self.config.template_px
+        side = image.shape[0]
+        t0 = (side - t) // 2
+        template = np.ascontiguousarray(image[t0:t0 + t, t0:t0 + t])
+        if float(template.std()) <= 0.0:
+            return None
+        # The template's centre sits (t0 + (t - 1) / 2) - (side - 1) / 2 px from the frame's centre.
+        centre_offset_px = t0 + (t - 1) / 2.0 - (side - 1) / 2.0
+        reach_um = (t / 2.0 + self.config.relocalise_radius_px) * self.um_per_px
+        px, py = predicted_um + centre_offset_px * self.um_per_px
+        region, origin_um, _ = self.mosaic.render((px - reach_um, py - reach_um, px + reach_um, py + reach_um))
+        valid = np.isfinite(region)
+        if valid.mean() < self.RELOCALISE_MIN_COVERAGE:
+            return None
+        filled = np.where(valid, region, float(np.nanmean(region))).astype(np.float32)
+        located = locate_template(template, filled)
+        if located is None or located[1] < self.config.min_quality:
+            return None
+        (x, y), quality = located
+        centre = np.array([origin_um[0] + (x + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px,
+                           origin_um[1] + (y + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px])
+        return centre, quality
+
+    def _accept_relocated(self, frame: Frame, image: np.ndarray, mask: np.ndarray,
+                          relocated: tuple[np.ndarray, float], insert: bool) -> FrameEstimate:
+        measured, quality = relocated
+        log.info("frame %d relocated on the mosaic after %d rejected frames", frame.seq, self._consecutive_rejects)
+        self._keyframe = image
+        self._last_image = image
+        self._key_position_um = measured.copy()
+        self._measured_um = measured.copy()
+        self._position_um = measured.copy()
+        self._commanded_since_um = np.zeros(2)
+        self._consecutive_rejects = 0
+        if insert:
+            self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
+        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
     def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
                 insert: bool) -> FrameEstimate:

@@ -425,3 +425,15 @@ def _gaussian_peak(neighbourhood: np.ndarray) -> tuple[tuple[float, float], floa
     half_trace, root = 0.5 * (hxx + hyy), math.sqrt(max(0.0, 0.25 * (hxx - hyy) ** 2 + hxy * hxy))
     weak, strong = half_trace + root, half_trace - root
     return (min(1.0, max(-1.0, float(fx))), min(1.0, max(-1.0, float(fy)))), float(weak / strong)
+
+
+def locate_template(template: np.ndarray, region: np.ndarray) -> tuple[tuple[float, float], float] | None:
+    """Where a template's top-left corner lies in a larger region (x, y, sub-pixel) and the NCC there, or None when
+    the peak lies on the region's border (the true position may be outside it)."""
+    scores = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
+    _, peak, _, (px, py) = cv2.minMaxLoc(scores)
+    rows, cols = scores.shape
+    if not (0 < px < cols - 1 and 0 < py < rows - 1):
+        return None
+    (fx, fy), _ = _gaussian_peak(scores[py - 1 : py + 2, px - 1 : px + 2])
+    return (px + fx, py + fy), max(0.0, float(peak))

@@ -26,6 +26,11 @@ lag, optionally on a stage moving at random within +-100 um at 1.25 mm/s; 120 fp
 0.2 % of plan (open loop: 10 % small; RMS error 1.7 um against 41 um), and the RMS error under the moving stage is
 23 um against 77 um open loop (29 um without the velocity lead below).
 
+The servo trusts the mapping. It drives the measured path onto the plan, so a phi error turns the true path by as
+much about the scan's start (an error of phi_error times the distance from it, which no gain removes): on the model,
+2 deg (what the instrument's mechanical errors leave in a phi calibrated on tissue at rest) raises the RMS error under
+the moving stage to 26 um; 6.5 deg (phi calibrated while the stage moved) to 49 um, worse than the target by far.
+
 What turns the law into a controller:
 
 * Delay compensation (a Smith predictor). A frame's position is measured at its exposure time but arrives ~8 ms

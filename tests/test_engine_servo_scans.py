@@ -25,7 +25,7 @@ WIDTH_TOLERANCE = 0.05
 
 @pytest.fixture(scope="module")
 def grid_session() -> SimSession:
-    session = open_session(sim_config(phantom="grid", seed=5))
+    session = open_session(sim_config(phantom="grid", seed=3))
     yield session
     session.close()
 

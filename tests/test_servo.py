@@ -4,7 +4,8 @@ The plant (below) is the instrument as the servo sees it: the planned setpoint p
 position-controlled axes (second order, the simulator's 40 Hz and damping 0.9); the tissue under the tip is dragged
 along by 0.145 of the tip's excursion through a 0.3 s lag (the simulator's TissueDrag) and may sit on a stage moving
 at random within +-100 um at 1.25 mm/s (the simulator's StageMotion); every 1/120 s a frame measures the tip relative
-to the tissue with 0.2 um noise, and the measurement reaches the servo 8 ms after the exposure. The plan is the
+to the tissue with 0.2 um noise, and the measurement reaches the servo 8 ms after the exposure. The measurement may be
+mapped into the drive frame with a phi off by phi_error_deg: the phi calibration's error, which the servo cannot see. The plan is the
 paper's 1.1 mm Archimedean spiral at 1 mm/s, pitch 160 um. Everything is seeded, so the figures are exact.
 """
 
@@ -72,7 +73,7 @@ class Plant:
 
     def __init__(self, *, drag_gain: float = 0.145, stage: bool = False, delay_s: float = 0.008,
                  noise_um: float = 0.2, axes_bandwidth_hz: float | None = 40.0,
-                 workspace_half_width_um: float | None = None, seed: int = 7) -> None:
+                 workspace_half_width_um: float | None = None, phi_error_deg: float = 0.0, seed: int = 7) -> None:
         self.clock = VirtualClock()
         self._rng = np.random.default_rng(seed)
         tissue = TissueSimConfig(drag_gain=drag_gain, deformation=drag_gain > 0,
@@ -82,6 +83,7 @@ class Plant:
         self._drag.reset_contact(np.zeros(2))
         self._axes = _axes_step(axes_bandwidth_hz, 0.9) if axes_bandwidth_hz is not None else None
         self._delay_s, self._noise_um, self._half_width_um = delay_s, noise_um, workspace_half_width_um
+        self._miscalibration = ImageToDrive(1.0, math.radians(phi_error_deg))
         self._tip_um, self._velocity_um_s, self._relative_um = np.zeros(2), np.zeros(2), np.zeros(2)
         self._pending: list[tuple[float, float, np.ndarray, np.ndarray]] = []
         self._frames = 0
@@ -143,7 +145,8 @@ class Plant:
         """Frames exposed during this tick see the relative position interpolated to their exposure time."""
         while (t_frame_s := self._frames * FRAME_PERIOD_S) < (self._ticks + 1) * TICK_S:
             f = t_frame_s / TICK_S - self._ticks
-            seen_um = (1.0 - f) * before_um + f * after_um + self._rng.normal(0.0, self._noise_um, 2)
+            seen_um = self._miscalibration.to_drive(
+                (1.0 - f) * before_um + f * after_um + self._rng.normal(0.0, self._noise_um, 2))
             planned_um = (trajectory.xy_um[trajectory.nearest_index(t_frame_s - run_start_s)]
                           if trajectory is not None else np.zeros(2))
             if servo is not None:
@@ -364,6 +367,26 @@ def test_servo_suppresses_a_randomly_moving_stage(spiral):
     assert servo.status.rejected == 0 and servo.status.saturated == (False, False)
     unled, plant = closed_loop(ServoConfig(velocity_lead=0.0), stage=True)
     assert plant.run(unled, spiral.duration_s, spiral).rms_error_um() > 1.2 * closed.rms_error_um()
+
+
+def test_a_phi_error_turns_the_path_the_servo_follows(spiral):
+    # The servo drives the measured path onto the plan, so a measurement turned by phi_error turns the true path by as
+    # much about the scan's start: an error of 2 sin(phi_error / 2) times the distance from it, which no gain removes.
+    phi_error_deg = 6.5
+    servo, plant = closed_loop(phi_error_deg=phi_error_deg)
+    turned = plant.run(servo, spiral.duration_s, spiral)
+    radius_rms_um = float(np.sqrt(np.mean(np.sum((turned.planned_um - turned.planned_um[0]) ** 2, axis=1))))
+    chord = 2.0 * math.sin(math.radians(phi_error_deg) / 2.0)
+    assert turned.rms_error_um() == pytest.approx(chord * radius_rms_um, rel=0.05)
+    assert abs(turned.diameter_ratio() - 1.0) < 0.01
+    # Phi calibrated on the moving stage errs by about 6.5 deg, and the servo then misses the stage target (30 um RMS);
+    # calibrated at rest, the mechanical error field leaves about 2 deg, within it.
+    servo, plant = closed_loop(phi_error_deg=phi_error_deg, stage=True)
+    assert plant.run(servo, spiral.duration_s, spiral).rms_error_um() > 45.0
+    servo, plant = closed_loop(phi_error_deg=2.0, stage=True)
+    at_rest = plant.run(servo, spiral.duration_s, spiral)
+    open_loop = Plant(phi_error_deg=2.0, stage=True).run(None, spiral.duration_s, spiral)
+    assert at_rest.rms_error_um() < 28.0 and open_loop.rms_error_um() > 2.9 * at_rest.rms_error_um()
 
 
 def test_papers_literal_gains_leave_the_drag_uncorrected(spiral):

@@ -134,6 +134,19 @@ class TissueMap:
         for (tx, ty), tile in self._tiles.items():
             self._burn(tile, tx, ty, mark, index)
 
+    def prefetch(self, half_width_um: float) -> int:
+        """Make every tile within +-half_width_um of the origin now, so a live camera never waits for one (a tile
+        takes 10-20 ms to make); returns how many tiles that is."""
+        t_um = self._tile_px * self.um_per_px
+        last = math.ceil(half_width_um / t_um)
+        keys = [(tx, ty) for ty in range(-last, last) for tx in range(-last, last)]
+        if len(keys) > self._max_cached_tiles:
+            raise ValueError(f"prefetching +-{half_width_um} um needs {len(keys)} tiles, more than the cache holds "
+                             f"({self._max_cached_tiles})")
+        for tx, ty in keys:
+            self._tile(tx, ty)
+        return len(keys)
+
     def _tile(self, tx: int, ty: int) -> np.ndarray:
         tile = self._tiles.get((tx, ty))
         if tile is not None:

@@ -52,10 +52,12 @@ class StageMotion:
         self._rng = rng
         self.displacement_um = np.zeros(2)
         self._waypoint_um = self._next_waypoint()
+        self.running = True
 
     @property
     def active(self) -> bool:
-        return self._speed_um_s > 0 and self._range_um > 0
+        """Moving: configured with a speed and a range, and switched on (the operator starts it for an experiment)."""
+        return self.running and self._speed_um_s > 0 and self._range_um > 0
 
     def _next_waypoint(self) -> np.ndarray:
         return self._rng.uniform(-self._range_um, self._range_um, 2)

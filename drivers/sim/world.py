@@ -119,6 +119,10 @@ class SimWorld:
             self._step_to(self.t_s + duration_s)
             self._drag.reset_contact(self.tip_um)
 
+    def set_stage_running(self, running: bool) -> None:
+        with self.lock:
+            self._stage.running = running
+
     def set_probe_lifted(self, lifted: bool) -> None:
         """The operator lifts the probe off the tissue (the camera then sees only the bundle) or puts it back."""
         with self.lock:
@@ -173,3 +177,10 @@ class SimOperator:
 
     def lower_probe(self) -> None:
         self._world.set_probe_lifted(False)
+
+    def stop_stage(self) -> None:
+        """Hold the motorised specimen stage still (while the probe is calibrated)."""
+        self._world.set_stage_running(False)
+
+    def start_stage(self) -> None:
+        self._world.set_stage_running(True)

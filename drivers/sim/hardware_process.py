@@ -1,0 +1,340 @@
+"""The simulated instrument as separate hardware: its own process, its own real-time loop.
+
+Live, the simulator must behave like the real instrument, whose camera, DAQ and motor controllers do their work
+outside the console's process. Run in the console's own process, the simulator's rendering (a few ms of Python and
+OpenCV per frame) competes with the control loop and the pipeline for the interpreter lock, and frames come late or
+not at all. Here the physics (1 kHz) and the camera (at the probe's rate) run in a child process on the same
+monotonic clock as the engine's RealClock; the devices the engine holds are thin proxies over shared memory:
+the latest analog set-values in, encoder angles and frames out, in the same order the hardware would give them.
+
+Shared state (all float64 unless named): set-values [v1, v2, t]; state [t, angle1, angle2, lifted, pulses, alive];
+a ring of the probe's true tissue position [t, x, y] (the ground truth, for tools and tests only); a ring of frames
+(uint8/uint16 pixels) with [seq, t_acq] per slot; laser shots [t, drive x, y, tissue x, y]. Commands that are events
+rather than levels (lift or lower the probe, fire, stop) go through a queue.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+import queue
+import time
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from drivers.sim.world import LaserShot
+from engine.clock import RealClock
+from engine.config import InstrumentConfig
+from engine.frame import Frame
+
+log = logging.getLogger(__name__)
+
+FRAME_SLOTS = 8
+TRUTH_SLOTS = 4096
+MAX_SHOTS = 64
+PREFETCH_HALF_WIDTH_UM = 1300.0
+"""Tissue made before the hardware starts: a 1.1 mm scan anywhere near the centre, with drag and stage motion."""
+_STATE_T, _STATE_A1, _STATE_A2, _STATE_LIFTED, _STATE_PULSES, _STATE_ALIVE = range(6)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Names and shapes of the shared blocks, handed to the child."""
+
+    frame_shape: tuple[int, int]
+    frame_dtype: str
+    frames_name: str
+    meta_name: str
+    state_name: str
+    setpoint_name: str
+    truth_name: str
+    shots_name: str
+
+
+def _block(name: str | None, shape: tuple[int, ...], dtype: str, create: bool) -> tuple[shared_memory.SharedMemory, np.ndarray]:
+    size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
+    array = np.ndarray(shape, dtype=dtype, buffer=memory.buf)
+    if create:
+        array[...] = 0
+    return memory, array
+
+
+class SimHardwareProcess:
+    """Starts, feeds and stops the child process; the proxies below read and write its shared state."""
+
+    def __init__(self, config: InstrumentConfig, clock: RealClock, seed: int | None = None) -> None:
+        probe = config.active_probe
+        dtype = "uint8" if config.simulation.bit_depth == 8 else "uint16"
+        shape = (probe.camera_px, probe.camera_px)
+        self._blocks: list[shared_memory.SharedMemory] = []
+        frames_mem, self.frames = self._create(None, (FRAME_SLOTS, *shape), dtype)
+        meta_mem, self.frame_meta = self._create(None, (FRAME_SLOTS + 1, 2), "float64")
+        state_mem, self.state = self._create(None, (6,), "float64")
+        setpoint_mem, self.setpoint = self._create(None, (3,), "float64")
+        truth_mem, self.truth = self._create(None, (TRUTH_SLOTS + 1, 3), "float64")
+        shots_mem, self.shots = self._create(None, (MAX_SHOTS + 1, 5), "float64")
+        self.frame_meta[:FRAME_SLOTS, 0] = -1
+        layout = _Layout(shape, dtype, frames_mem.name, meta_mem.name, state_mem.name, setpoint_mem.name,
+                         truth_mem.name, shots_mem.name)
+        context = mp.get_context("spawn")
+        self.commands: mp.Queue = context.Queue()
+        self._process = context.Process(
+            target=_child_main, name="endoscan-sim-hardware", daemon=True,
+            args=(config.model_dump(mode="json"), seed, clock.epoch_perf_s, layout, self.commands),
+        )
+        self._process.start()
+        deadline = time.monotonic() + 30.0
+        while self.state[_STATE_ALIVE] == 0.0:
+            if not self._process.is_alive() or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError("the simulated instrument's process did not start")
+            time.sleep(0.01)
+
+    def _create(self, name: str | None, shape: tuple[int, ...], dtype: str) -> tuple[shared_memory.SharedMemory, np.ndarray]:
+        memory, array = _block(name, shape, dtype, create=True)
+        self._blocks.append(memory)
+        return memory, array
+
+    @property
+    def alive(self) -> bool:
+        return self._process.is_alive() and self.state[_STATE_ALIVE] == 1.0
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self.commands.put(("stop",))
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(timeout=2.0)
+        for memory in self._blocks:
+            memory.close()
+            memory.unlink()
+        self._blocks.clear()
+
+
+class ProcessAnalogOut:
+    """The DAQ outputs: the latest set-values, read by the simulated controllers at their own rate."""
+
+    def __init__(self, hardware: SimHardwareProcess, v_limit_v: float) -> None:
+        self._hardware = hardware
+        self._limit_v = v_limit_v
+
+    def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
+        if not (math.isfinite(v1_v) and math.isfinite(v2_v)):
+            raise ValueError(f"analog output refused a non-finite voltage ({v1_v}, {v2_v})")
+        if not self._hardware.alive:
+            raise RuntimeError("the simulated instrument stopped responding")
+        setpoint = self._hardware.setpoint
+        setpoint[0] = min(max(v1_v, -self._limit_v), self._limit_v)
+        setpoint[1] = min(max(v2_v, -self._limit_v), self._limit_v)
+        setpoint[2] = t_s
+
+
+class ProcessMotorAxes:
+    def __init__(self, hardware: SimHardwareProcess) -> None:
+        self._hardware = hardware
+
+    def measured_deg(self) -> tuple[float, float]:
+        state = self._hardware.state
+        return float(state[_STATE_A1]), float(state[_STATE_A2])
+
+
+class ProcessCamera:
+    """Delivers the newest frame the simulated camera finished; frames the engine did not take in time are dropped,
+    as a real camera's driver drops them."""
+
+    def __init__(self, hardware: SimHardwareProcess, fps: float, um_per_px: float) -> None:
+        self._hardware = hardware
+        self._fps = fps
+        self._um_per_px = um_per_px
+        self._last_seq = -1
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    def grab(self, t_s: float) -> Frame | None:
+        newest = int(self._hardware.frame_meta[FRAME_SLOTS, 0]) - 1
+        if newest <= self._last_seq:
+            return None
+        slot = newest % FRAME_SLOTS
+        meta = self._hardware.frame_meta
+        pixels = self._hardware.frames[slot].copy()
+        if int(meta[slot, 0]) != newest:  # overwritten while copying: take it next time
+            return None
+        self._last_seq = newest
+        return Frame(seq=newest, t_acq_s=float(meta[slot, 1]), pixels=pixels, um_per_px=self._um_per_px)
+
+
+class ProcessLaser:
+    def __init__(self, hardware: SimHardwareProcess) -> None:
+        self._hardware = hardware
+        self.interlock_closed = True
+
+    def interlock_ok(self) -> bool:
+        return self.interlock_closed
+
+    def fire(self, t_s: float) -> None:
+        if not self.interlock_closed:
+            raise RuntimeError("laser hardware enable is open: pulse refused")
+        self._hardware.commands.put(("fire", t_s))
+
+    @property
+    def pulses_delivered(self) -> int:
+        return int(self._hardware.state[_STATE_PULSES])
+
+
+class ProcessOperator:
+    def __init__(self, hardware: SimHardwareProcess) -> None:
+        self._hardware = hardware
+
+    def _wait_lifted(self, lifted: bool) -> None:
+        deadline = time.monotonic() + 2.0
+        while (self._hardware.state[_STATE_LIFTED] == 1.0) != lifted and time.monotonic() < deadline:
+            time.sleep(0.002)
+
+    def lift_probe(self) -> None:
+        self._hardware.commands.put(("lift",))
+        self._wait_lifted(True)
+
+    def lower_probe(self) -> None:
+        self._hardware.commands.put(("lower",))
+        self._wait_lifted(False)
+
+    def stop_stage(self) -> None:
+        self._hardware.commands.put(("stage", False))
+
+    def start_stage(self) -> None:
+        self._hardware.commands.put(("stage", True))
+
+
+class ProcessTruth:
+    """Ground truth from the child's rings: for tools and tests only."""
+
+    def __init__(self, hardware: SimHardwareProcess) -> None:
+        self._hardware = hardware
+
+    def probe_on_tissue_at(self, t_s: float) -> np.ndarray:
+        ring = self._hardware.truth
+        count = int(ring[TRUTH_SLOTS, 0])
+        n = min(count, TRUTH_SLOTS)
+        if n == 0:
+            return np.zeros(2)
+        order = (np.arange(count - n, count)) % TRUTH_SLOTS
+        rows = ring[order].copy()
+        times = rows[:, 0]
+        index = int(np.searchsorted(times, t_s))
+        if index <= 0:
+            return rows[0, 1:3]
+        if index >= n:
+            return rows[-1, 1:3]
+        t0, t1 = times[index - 1], times[index]
+        w = (t_s - t0) / (t1 - t0) if t1 > t0 else 0.0
+        return rows[index - 1, 1:3] + w * (rows[index, 1:3] - rows[index - 1, 1:3])
+
+    @property
+    def probe_on_tissue_um(self) -> np.ndarray:
+        ring = self._hardware.truth
+        count = int(ring[TRUTH_SLOTS, 0])
+        return ring[(count - 1) % TRUTH_SLOTS, 1:3].copy() if count else np.zeros(2)
+
+    @property
+    def laser_shots(self) -> list[LaserShot]:
+        shots = self._hardware.shots
+        count = int(shots[MAX_SHOTS, 0])
+        return [LaserShot(float(r[0]), (float(r[1]), float(r[2])), (float(r[3]), float(r[4])))
+                for r in shots[:min(count, MAX_SHOTS)]]
+
+
+def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout: _Layout, commands: mp.Queue) -> None:
+    """The simulated hardware's loop: physics at the DAQ rate, a frame at each exposure end, commands as they come."""
+    from drivers.sim.instrument import build_sim_instrument
+    from engine.config import parse_config
+
+    config = parse_config(config_data, source="simulated hardware")
+    blocks = []
+
+    def attach(name: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+        memory, array = _block(name, shape, dtype, create=False)
+        blocks.append(memory)
+        return array
+
+    frames = attach(layout.frames_name, (FRAME_SLOTS, *layout.frame_shape), layout.frame_dtype)
+    meta = attach(layout.meta_name, (FRAME_SLOTS + 1, 2), "float64")
+    state = attach(layout.state_name, (6,), "float64")
+    setpoint = attach(layout.setpoint_name, (3,), "float64")
+    truth = attach(layout.truth_name, (TRUTH_SLOTS + 1, 3), "float64")
+    shots = attach(layout.shots_name, (MAX_SHOTS + 1, 5), "float64")
+
+    def now_s() -> float:
+        return time.perf_counter() - epoch_perf_s
+
+    sim = build_sim_instrument(config, seed=seed)
+    world = sim.world
+    world.tissue.prefetch(PREFETCH_HALF_WIDTH_UM)
+    world.step_to(now_s())
+    world.settle(0.0)
+    camera = sim.camera
+    camera.restart()
+    period_s = 1.0 / config.rates.daq_hz
+    next_s = now_s()
+    frames_written = 0
+    truth_count = 0
+    state[_STATE_ALIVE] = 1.0
+    try:
+        while True:
+            try:
+                command = commands.get_nowait()
+            except queue.Empty:
+                command = None
+            if command is not None:
+                if command[0] == "stop":
+                    break
+                if command[0] == "lift":
+                    world.set_probe_lifted(True)
+                    state[_STATE_LIFTED] = 1.0
+                elif command[0] == "lower":
+                    world.set_probe_lifted(False)
+                    state[_STATE_LIFTED] = 0.0
+                elif command[0] == "stage":
+                    world.set_stage_running(bool(command[1]))
+                elif command[0] == "fire":
+                    sim.laser.fire(max(command[1], world.t_s))
+                    shot = world.laser_shots[-1]
+                    index = int(shots[MAX_SHOTS, 0])
+                    if index < MAX_SHOTS:
+                        shots[index] = (shot.t_s, *shot.spot_drive_um, *shot.spot_tissue_um)
+                    shots[MAX_SHOTS, 0] = index + 1
+                    state[_STATE_PULSES] = sim.laser.pulses_delivered
+            t = now_s()
+            world.axes.set_volts(float(setpoint[0]), float(setpoint[1]))
+            world.step_to(t)
+            angles = world.axes.measured_deg()
+            state[_STATE_A1], state[_STATE_A2] = angles
+            state[_STATE_T] = world.t_s
+            position = world.probe_on_tissue_um
+            truth[truth_count % TRUTH_SLOTS] = (world.t_s, position[0], position[1])
+            truth_count += 1
+            truth[TRUTH_SLOTS, 0] = truth_count
+            frame = camera.grab(t)
+            if frame is not None:
+                slot = frames_written % FRAME_SLOTS
+                meta[slot, 0] = -1
+                frames[slot] = frame.pixels
+                meta[slot] = (frames_written, frame.t_acq_s)
+                frames_written += 1
+                meta[FRAME_SLOTS, 0] = frames_written
+            next_s += period_s
+            delay = next_s - now_s()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_s = now_s()
+    finally:
+        state[_STATE_ALIVE] = 0.0
+        for memory in blocks:
+            memory.close()

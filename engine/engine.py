@@ -79,6 +79,8 @@ class EngineSettings:
     target_tolerance_um: float = 3.0
     target_iterations: int = 6
     telemetry_hz: float = 60.0
+    readback_every_ticks: int = 5
+    switch_interval_s: float = 0.0001
     samples_history: int = 400
     calibration_scan_um: float = 800.0
     calibration_max_residual_um: float = 15.0
@@ -113,6 +115,7 @@ class Engine:
         self._last_cmd_um = np.zeros(2)
         self._commanded: deque[tuple[float, float, float]] = deque(maxlen=self.settings.samples_history)
         self._measured_um = np.zeros(2)
+        self._measured_t_s = 0.0
         self._pipeline: ImagingPipeline | None = None
         self._mosaicker: Mosaicker | None = None
         self._image_to_drive: ImageToDrive | None = None
@@ -134,7 +137,8 @@ class Engine:
         self._telemetry_every = max(1, round(config.rates.daq_hz / self.settings.telemetry_hz))
         virtual = isinstance(clock, VirtualClock)
         self.loop = DeadlineLoop(self._period_s, clock, self._virtual_tick if virtual else self._control_tick,
-                                 spin_s=0.0, on_failure=lambda error: self._fault(f"control loop: {error}"))
+                                 spin_s=0.0, switch_interval_s=self.settings.switch_interval_s,
+                                 on_failure=lambda error: self._fault(f"control loop: {error}"))
         self.telemetry = Topic[dict]("telemetry")
         self.frames = Topic[Frame]("frames")
         self.mosaic_updates = Topic[dict]("mosaic")
@@ -252,13 +256,15 @@ class Engine:
             limit = self.config.actuator.v_limit_v
             self.devices.analog_out.write_v(float(np.clip(volts[0], -limit, limit)),
                                             float(np.clip(volts[1], -limit, limit)), t_s)
-            measured = self.kinematics.motor_deg_to_tip_um(np.asarray(self.devices.motors.measured_deg()))
+            if tick % self.settings.readback_every_ticks == 0:
+                self._measured_um = self.kinematics.motor_deg_to_tip_um(np.asarray(self.devices.motors.measured_deg()))
+                self._measured_t_s = t_s
+            measured = self._measured_um
         except Exception as error:
             self._fault(f"motion drivers: {error}")
             return
         with self._lock:
             self._last_cmd_um = commanded
-            self._measured_um = measured
             self._commanded.append((t_s, float(commanded[0]), float(commanded[1])))
             scan = self._scan
             if scan is not None and scan.status is ScanStatus.running:
@@ -274,7 +280,7 @@ class Engine:
         # Fed every tick, not only when arming is asked for, so the interlock's arm_refusal() (which the operator's
         # display and the aiming procedure wait on) reflects the hardware enable input as it is now.
         self.interlock.hardware_enable_ok = enable_ok
-        self.interlock.update_position(measured, t_s)
+        self.interlock.update_position(measured, self._measured_t_s)
         self.interlock.tick(t_s)
         self._advance_programs(t_s, motion)
         if tick % self._telemetry_every == 0:

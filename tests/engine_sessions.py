@@ -7,7 +7,6 @@ analog output write, one raises when told to. The engine cannot tell them from t
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -172,6 +171,3 @@ def covered_diameter_um(points_um: np.ndarray) -> float:
     relative = points_um - points_um[0]
     return float(2.0 * np.max(np.hypot(relative[:, 0], relative[:, 1])))
 
-
-def settle_distance_um(a: np.ndarray, b: np.ndarray) -> float:
-    return float(math.hypot(*(np.asarray(a) - np.asarray(b))))

@@ -215,6 +215,7 @@ def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: Si
     paused_writes = engine.devices.analog_out.writes_after(t_paused_s + 0.002)
     assert len(paused_writes) >= 990 and np.all(np.diff(paused_writes[:, 1:], axis=0) == 0.0)
     ready.require(engine.resume(), "resume")
+    paused_for_s = engine.clock.now_s() - t_paused_s
     engine.advance(0.1)
     resumed = record.sample_array()[len(samples):]
     # The first planned point after resuming is one tick on from the last before pausing (1 mm/s: 1 um per tick).
@@ -223,7 +224,7 @@ def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: Si
     duration_s = record.figures.duration_s
     ready.wait(lambda: record.finished, duration_s + 5.0, "scan end")
     assert record.status is ScanStatus.completed
-    assert record.t_ended_s - record.t_started_s == pytest.approx(duration_s + 1.2, abs=0.05)
+    assert record.t_ended_s - record.t_started_s == pytest.approx(duration_s + paused_for_s, abs=0.005)
 
 
 def test_stop_ends_the_scan_keeping_its_result(ready: SimSession) -> None:

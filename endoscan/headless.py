@@ -82,8 +82,12 @@ class SimSession:
         self.sim.close()
 
 
-def open_session(config: InstrumentConfig, realtime: bool = False) -> SimSession:
-    """Build the simulated instrument and an engine on it, calibrated and ready to scan."""
+def open_session(config: InstrumentConfig, realtime: bool = False, calibration_dir: Path | None = None) -> SimSession:
+    """Build the simulated instrument and an engine on it, calibrated and ready to scan.
+
+    With calibration_dir, a phi calibration saved there by an earlier session is loaded at start-up and the phi
+    scans are skipped; a new calibration is saved there. The darkfield is captured afresh every session.
+    """
     clock: Clock
     if realtime:
         clock = RealClock()
@@ -91,7 +95,8 @@ def open_session(config: InstrumentConfig, realtime: bool = False) -> SimSession
     else:
         clock = VirtualClock()
         sim = build_sim_instrument(config)
-    engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), clock)
+    engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), clock,
+                    calibration_dir=calibration_dir)
     session = SimSession(engine, sim, clock, realtime)
     # The specimen stage is started for the experiment once the probe is calibrated: phi fitted while the tissue
     # moves would be tilted by the motion (and the servo would then steer a rotated path).
@@ -105,8 +110,9 @@ def open_session(config: InstrumentConfig, realtime: bool = False) -> SimSession
     session.require(engine.capture_background(source="headless"), "background capture")
     session.wait(session.ready, 5.0, "background capture")
     sim.operator.lower_probe()
-    session.require(engine.calibrate_phi(source="headless"), "phi calibration")
-    session.wait(session.ready, 30.0, "phi calibration")
+    if engine.calibration is None:
+        session.require(engine.calibrate_phi(source="headless"), "phi calibration")
+        session.wait(session.ready, 30.0, "phi calibration")
     if engine.calibration is None:
         raise SessionError("phi calibration did not produce a calibration")
     sim.operator.start_stage()

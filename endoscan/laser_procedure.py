@@ -26,10 +26,10 @@ def aim_arm_fire(session: SimSession, target_um: tuple[float, float]) -> None:
 
 
 def ablate(config: InstrumentConfig, target_um: tuple[float, float], diameter_um: float, speed_um_s: float,
-           out_dir: Path, realtime: bool = False) -> dict:
+           out_dir: Path, realtime: bool = False, calibration_dir: Path | None = None) -> dict:
     """Writes scan1_* and scan2_* outputs, events.jsonl and summary.json into out_dir; returns the summary."""
     plan = parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s})
-    session = open_session(config, realtime=realtime)
+    session = open_session(config, realtime=realtime, calibration_dir=calibration_dir)
     try:
         first, truth_first = run_scan(session, plan)
         aim_arm_fire(session, target_um)

@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -244,8 +245,9 @@ class DeadlineLoop:
         coarse_s = deadline_s - clock.now_s() - self._spin_s
         if coarse_s > 0 and self._stop.wait(coarse_s):
             return False
+        # Spin the last fraction, yielding the interpreter lock on every turn so the pipeline's threads keep running.
         while clock.now_s() < deadline_s:
-            pass
+            time.sleep(0)
         return not self._stop.is_set()
 
     def _enter_realtime(self) -> str:

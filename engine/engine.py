@@ -27,12 +27,14 @@ import math
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
-from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import cv2
 import numpy as np
+import tifffile
 
 from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
 from engine.bundle_calibration import calibrate_bundle
@@ -47,7 +49,7 @@ from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
 from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
-from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
+from engine.probe_calibration import ProbeCalibration, find_probe_calibration, fit_image_to_drive, save_probe_calibration
 from engine.publish import Topic
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
@@ -81,6 +83,7 @@ class EngineSettings:
     telemetry_hz: float = 60.0
     readback_every_ticks: int = 5
     switch_interval_s: float = 0.0001
+    spin_s: float = 0.0
     samples_history: int = 400
     calibration_scan_um: float = 800.0
     calibration_max_residual_um: float = 15.0
@@ -92,7 +95,7 @@ class Engine:
     """See the module docstring. Commands return a Decision (accepted, reason); none blocks on motion."""
 
     def __init__(self, config: InstrumentConfig, devices: EngineDevices, clock: Clock, *,
-                 calibration: ProbeCalibration | None = None, servo_config: ServoConfig | None = None,
+                 calibration_dir: Path | None = None, servo_config: ServoConfig | None = None,
                  mosaicker_config: MosaickerConfig | None = None, settings: EngineSettings | None = None) -> None:
         # One OpenCV thread: the pipeline then leaves the other core to the control loop, and results are the same
         # bit for bit from run to run (OpenCV's work split changes floating-point sums).
@@ -119,7 +122,9 @@ class Engine:
         self._pipeline: ImagingPipeline | None = None
         self._mosaicker: Mosaicker | None = None
         self._image_to_drive: ImageToDrive | None = None
-        self.calibration = calibration
+        self.calibration: ProbeCalibration | None = None
+        self.background: np.ndarray | None = None
+        self._calibration_dir = calibration_dir
         self._cmd_at_last_frame_um: np.ndarray | None = None
         self._last_estimate: FrameEstimate | None = None
         self._last_estimate_drive_um: np.ndarray | None = None
@@ -137,7 +142,7 @@ class Engine:
         self._telemetry_every = max(1, round(config.rates.daq_hz / self.settings.telemetry_hz))
         virtual = isinstance(clock, VirtualClock)
         self.loop = DeadlineLoop(self._period_s, clock, self._virtual_tick if virtual else self._control_tick,
-                                 spin_s=0.0, switch_interval_s=self.settings.switch_interval_s,
+                                 spin_s=self.settings.spin_s, switch_interval_s=self.settings.switch_interval_s,
                                  on_failure=lambda error: self._fault(f"control loop: {error}"))
         self.telemetry = Topic[dict]("telemetry")
         self.frames = Topic[Frame]("frames")
@@ -146,9 +151,9 @@ class Engine:
         self._acquisition_thread: threading.Thread | None = None
         self._running = threading.Event()
         self.acquisition_delays_s: deque[float] = deque(maxlen=5000)
-        if calibration is not None:
-            self._image_to_drive = ImageToDrive(calibration.scale, math.radians(calibration.phi_deg))
         self._wire_state_machine()
+        if calibration_dir is not None:
+            self._load_calibration(calibration_dir)
 
     # ----------------------------------------------------------------------------------------- state machine wiring
 
@@ -327,7 +332,10 @@ class Engine:
             "servo_error_um": status.error_um, "servo_correction_um": status.correction_um,
             "registration_quality": None if estimate is None else estimate.quality,
             "registration_accepted": None if estimate is None else estimate.accepted,
-            "frame_rate_hz": frame_rate, "loop": self.loop.stats.snapshot(),
+            # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
+            # status(), never in the control loop.
+            "frame_rate_hz": frame_rate,
+            "loop": {"ticks_run": self.loop.stats.ticks_run, "ticks_missed": self.loop.stats.ticks_missed},
             "scan_id": None if self._scan is None else self._scan.scan_id,
             "laser": self.interlock.snapshot(t_s),
         }
@@ -473,6 +481,7 @@ class Engine:
             self._routine = None
         self.events.append(EventKind.calibration, message, **details)
         if ok:
+            self._save_calibration()
             self.state.complete(S.calibrating)
         else:
             self.state.request(C.abort_scan, source="engine", reason=message)
@@ -487,6 +496,38 @@ class Engine:
     def install_calibration(self, calibration: ProbeCalibration) -> None:
         self.calibration = calibration
         self._image_to_drive = ImageToDrive(calibration.scale, math.radians(calibration.phi_deg))
+
+    def _load_calibration(self, directory: Path) -> None:
+        """At start-up: the newest calibration of this probe in the directory, with its background, if there is one."""
+        if not directory.is_dir() or not any(directory.glob(f"{self.config.probe}_*.json")):
+            return
+        calibration = find_probe_calibration(directory, self.config.probe)
+        self.install_calibration(calibration)
+        details: dict[str, Any] = {"phi_deg": calibration.phi_deg, "created_utc": calibration.created_utc.isoformat()}
+        if calibration.background_file is not None:
+            background_path = directory / calibration.background_file
+            self.background = tifffile.imread(background_path)
+            self.install_pipeline(self.background)
+            details["background_file"] = calibration.background_file
+        self.events.append(EventKind.calibration, f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC "
+                                                  f"loaded", **details)
+
+    def _save_calibration(self) -> None:
+        """Persist phi, the bundle and the background (when both are known) so the next start-up loads them."""
+        directory = self._calibration_dir
+        if directory is None or self.calibration is None:
+            return
+        directory.mkdir(parents=True, exist_ok=True)
+        created = datetime.now(timezone.utc)
+        background_file = None
+        if self.background is not None:
+            background_file = f"{self.config.probe}_{created:%Y%m%dT%H%M%SZ}_background.tif"
+            tifffile.imwrite(directory / background_file, self.background, photometric="minisblack")
+        calibration = replace(self.calibration, created_utc=created, background_file=background_file,
+                              bundle=None if self._pipeline is None else self._pipeline.calibration)
+        path = save_probe_calibration(calibration, directory)
+        self.calibration = calibration
+        self.events.append(EventKind.calibration, f"calibration saved to {path.name}", file=str(path))
 
     # ---- scans
 

@@ -16,6 +16,7 @@ from endoscan.commands.sim_options import add_sim_arguments, config_from_args
 from endoscan.headless import (SessionError, open_session, run_scan, write_events, write_scan_outputs,
                                write_summary)
 from endoscan.laser_procedure import ablate
+from engine.probe_calibration import ProbeCalibrationError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,6 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _add_common(parser: argparse.ArgumentParser) -> None:
     add_sim_arguments(parser)
     parser.add_argument("--realtime", action="store_true", help="run live on the real clock")
+    parser.add_argument("--calibration-dir", type=Path,
+                        help="load the probe's phi calibration from here if present (skipping the phi scans); save new ones here")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
 
 
@@ -45,14 +48,14 @@ def _scan(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     plan = plan_from_args(args, servo=args.servo)
     try:
-        session = open_session(config, realtime=args.realtime)
+        session = open_session(config, realtime=args.realtime, calibration_dir=args.calibration_dir)
         try:
             record, truth = run_scan(session, plan)
             summary = write_scan_outputs(session, record, truth, args.out)
             write_events(session, args.out)
         finally:
             session.close()
-    except (SessionError, PhantomError) as error:
+    except (SessionError, PhantomError, ProbeCalibrationError) as error:
         raise CommandError(str(error)) from None
     write_summary(args.out, summary)
     print(json.dumps({"scan_id": summary["scan_id"], "status": summary["status"], "frames": summary["frames"],
@@ -72,8 +75,9 @@ def _ablate(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     target = _parse_target(args.target_um)
     try:
-        summary = ablate(config, target, args.diameter_um, args.speed_um_s, args.out, realtime=args.realtime)
-    except (SessionError, PhantomError) as error:
+        summary = ablate(config, target, args.diameter_um, args.speed_um_s, args.out, realtime=args.realtime,
+                         calibration_dir=args.calibration_dir)
+    except (SessionError, PhantomError, ProbeCalibrationError) as error:
         raise CommandError(str(error)) from None
     print(json.dumps({"out": str(args.out), "laser": summary["laser"]}))
     return 0

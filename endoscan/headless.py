@@ -123,7 +123,8 @@ def run_scan(session: SimSession, plan: ScanPlan) -> tuple[ScanRecord, np.ndarra
     """Scan the plan; returns its record and the true probe-on-tissue position at every control sample."""
     decision, record = session.engine.start_scan(plan, source="headless")
     session.require(decision, "scan")
-    assert record is not None
+    if record is None:
+        raise SessionError("scan: accepted but no scan record was made")
     truth = _TruthSampler(session.sim, record)
     duration_s = record.figures.duration_s
     session.wait(lambda: truth.sample() or record.finished, duration_s * 1.5 + 20.0, f"scan {record.scan_id}")

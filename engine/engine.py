@@ -37,7 +37,8 @@ import numpy as np
 import tifffile
 
 from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
-from engine.bundle_calibration import calibrate_bundle
+from engine.bundle_calibration import BundleCalibration, calibrate_bundle
+from engine.calibration_routines import BackgroundRoutine, CalibrationRoutine, PhiRoutine
 from engine.clock import Clock, VirtualClock
 from engine.config import InstrumentConfig
 from engine.control_timing import DeadlineLoop
@@ -49,7 +50,7 @@ from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
 from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
-from engine.probe_calibration import ProbeCalibration, find_probe_calibration, fit_image_to_drive, save_probe_calibration
+from engine.probe_calibration import ProbeCalibration, find_probe_calibration, save_probe_calibration
 from engine.publish import Topic
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
@@ -136,7 +137,7 @@ class Engine:
         self._target_image_um: np.ndarray | None = None
         self._target_iteration = 0
         self._fire_end_s: float | None = None
-        self._routine: _Routine | None = None
+        self._routine: CalibrationRoutine | None = None
         self._frames_seen = 0
         self._frame_times: deque[float] = deque(maxlen=120)
         self._telemetry_every = max(1, round(config.rates.daq_hz / self.settings.telemetry_hz))
@@ -450,25 +451,35 @@ class Engine:
         log.error("fault: %s", cause)
         self.state.enter_fault(cause)
 
-    def _start_move(self, goal_um: np.ndarray) -> None:
+    def _start_move(self, goal_um: np.ndarray, speed_um_s: float | None = None) -> None:
         with self._lock:
             self._phase_deadline_s = None
             self._motion = MoveTo(self._last_cmd_um.copy(), np.asarray(goal_um, dtype=float), self.clock.now_s(),
-                                  self.settings.approach_speed_um_s)
+                                  speed_um_s or self.settings.approach_speed_um_s)
+
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
+        """For calibration routines: move the tip by offset_um from where it is commanded; returns the start."""
+        start = self.commanded_um
+        self._start_move(start + np.asarray(offset_um, dtype=float), speed_um_s)
+        return start
+
+    @property
+    def bundle_calibration(self) -> BundleCalibration | None:
+        return None if self._pipeline is None else self._pipeline.calibration
 
     # ---- calibration
 
     def capture_background(self, source: str = "local") -> Decision:
         """Average darkfield frames (the operator holds the probe off the tissue) and calibrate the bundle on them."""
-        return self._start_routine(_BackgroundRoutine(self), source)
+        return self._start_routine(BackgroundRoutine(self), source)
 
     def calibrate_phi(self, source: str = "local") -> Decision:
         """Repeated linear x scans; fit the rotation phi (and report the scale) between mosaic and drive axes."""
         if self._pipeline is None:
             return self._refuse(C.calibrate, source, "capture the darkfield background first")
-        return self._start_routine(_PhiRoutine(self), source)
+        return self._start_routine(PhiRoutine(self), source)
 
-    def _start_routine(self, routine: "_Routine", source: str) -> Decision:
+    def _start_routine(self, routine: CalibrationRoutine, source: str) -> Decision:
         decision = self._decide(C.calibrate, source, routine=routine.name)
         if decision.accepted:
             with self._lock:
@@ -476,7 +487,8 @@ class Engine:
             routine.begin(self.clock.now_s())
         return decision
 
-    def _finish_routine(self, ok: bool, message: str, **details: Any) -> None:
+    def finish_routine(self, ok: bool, message: str, **details: Any) -> None:
+        """A calibration routine's end: logged, saved when it succeeded, and the state leaves calibrating."""
         with self._lock:
             self._routine = None
         self.events.append(EventKind.calibration, message, **details)
@@ -489,6 +501,7 @@ class Engine:
     def install_pipeline(self, background: np.ndarray) -> None:
         """Calibrate the bundle on a darkfield background and start tracking with a fresh mosaicker."""
         bundle = calibrate_bundle(background)
+        self.background = background
         self._pipeline = ImagingPipeline(bundle, background=background)
         self._mosaicker = Mosaicker(self._pipeline, self._probe.um_per_camera_px, self._mosaicker_config)
         self._cmd_at_last_frame_um = None
@@ -506,8 +519,7 @@ class Engine:
         details: dict[str, Any] = {"phi_deg": calibration.phi_deg, "created_utc": calibration.created_utc.isoformat()}
         if calibration.background_file is not None:
             background_path = directory / calibration.background_file
-            self.background = tifffile.imread(background_path)
-            self.install_pipeline(self.background)
+            self.install_pipeline(tifffile.imread(background_path))
             details["background_file"] = calibration.background_file
         self.events.append(EventKind.calibration, f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC "
                                                   f"loaded", **details)
@@ -551,12 +563,12 @@ class Engine:
             check_workspace(trajectory, self.config.workspace)
         except PlanError as error:
             return self._refuse(C.start_scan, source, f"invalid plan: {error}"), None
-        assert self._mosaicker is not None or self._pipeline is None
         decision = self._decide(C.start_scan, source, pattern=plan.pattern.value)
         if not decision.accepted:
             return decision, None
         with self._lock:
-            mosaic = self._mosaicker.new_mosaic() if self._mosaicker is not None else None
+            # The gate refused the scan without a pipeline, and install_pipeline sets pipeline and mosaicker together.
+            mosaic = self._mosaicker.new_mosaic()
             record = ScanRecord(plan=trajectory.plan, figures=plan_figures(trajectory, self._probe), mosaic=mosaic)
             self._scan = record
             self.scans.append(record)
@@ -681,8 +693,10 @@ class Engine:
         return decision
 
     def _visual_target_error_drive_um(self) -> np.ndarray:
-        """Drive-frame displacement that would put the probe at the aim point, from the newest estimate."""
-        assert self._image_to_drive is not None and self._target_image_um is not None and self._last_estimate
+        """Drive-frame displacement that would put the probe at the aim point, from the newest estimate (the
+        move_to_target gate has made sure all three are known)."""
+        if self._image_to_drive is None or self._target_image_um is None or self._last_estimate is None:
+            raise RuntimeError("laser aiming needs a calibration, a target and a position estimate")
         laser = self.config.laser
         offset_image = self._image_to_drive.to_image(np.array([laser.offset_x_um, laser.offset_y_um]))
         aim_image = self._target_image_um - offset_image
@@ -771,130 +785,3 @@ class Engine:
 
 def _pair(vector: Any) -> tuple[float, float]:
     return float(vector[0]), float(vector[1])
-
-
-class _Routine:
-    """A calibration routine the engine steps: from the control loop (advance) and the acquisition (on_frame)."""
-
-    name = "routine"
-    wants_frames = False
-
-    def __init__(self, engine: Engine) -> None:
-        self.engine = engine
-
-    def begin(self, t_s: float) -> None: ...
-
-    def advance(self, t_s: float, motion: MotionProgram) -> None: ...
-
-    def on_frame(self, frame: Frame) -> None: ...
-
-    def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None: ...
-
-
-class _BackgroundRoutine(_Routine):
-    """Averages frames into the darkfield background, then installs the imaging pipeline calibrated on it."""
-
-    name = "background"
-    wants_frames = True
-
-    def __init__(self, engine: Engine) -> None:
-        super().__init__(engine)
-        self._sum: np.ndarray | None = None
-        self._count = 0
-        self._dtype: np.dtype | None = None
-
-    def on_frame(self, frame: Frame) -> None:
-        pixels = frame.pixels
-        self._dtype = pixels.dtype
-        self._sum = pixels.astype(np.float64) if self._sum is None else self._sum + pixels
-        self._count += 1
-        if self._count < self.engine.settings.background_frames:
-            return
-        self.wants_frames = False
-        background = np.round(self._sum / self._count).astype(self._dtype)
-        try:
-            self.engine.install_pipeline(background)
-        except ValueError as error:
-            self.engine._finish_routine(False, f"background calibration failed: {error}")
-            return
-        bundle = self.engine._pipeline.calibration if self.engine._pipeline is not None else None
-        self.engine.background = background
-        self.engine._finish_routine(True, "darkfield background captured", frames=self._count,
-                                    bundle_center_px=None if bundle is None else list(bundle.center_px),
-                                    bundle_radius_px=None if bundle is None else bundle.radius_px)
-
-
-class _PhiRoutine(_Routine):
-    """The paper's phi calibration, fitted: repeated linear x scans, each out and back; the commanded drive
-    displacement and the mosaic's measured one of every outward leg are paired, and the rotation is fitted."""
-
-    name = "phi"
-
-    def __init__(self, engine: Engine) -> None:
-        super().__init__(engine)
-        self._legs_done = 0
-        self._start_cmd: np.ndarray | None = None
-        self._start_est: np.ndarray | None = None
-        self._pairs_drive: list[np.ndarray] = []
-        self._pairs_image: list[np.ndarray] = []
-        self._outward = True
-        self._latest_est: np.ndarray | None = None
-        self._settling = False
-
-    def begin(self, t_s: float) -> None:
-        self._leg(t_s)
-
-    def _leg(self, t_s: float) -> None:
-        engine = self.engine
-        distance = engine.settings.calibration_scan_um * (1.0 if self._outward else -1.0)
-        with engine._lock:
-            start = engine._last_cmd_um.copy()
-            engine._motion = MoveTo(start, start + np.array([distance, 0.0]), t_s,
-                                    engine.settings.calibration_scan_speed_um_s)
-        self._start_cmd = start
-        self._start_est = self._latest_est
-        self._settling = False
-
-    def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None:
-        if estimate.accepted:
-            self._latest_est = np.asarray(estimate.position_um, dtype=float)
-
-    def advance(self, t_s: float, motion: MotionProgram) -> None:
-        engine = self.engine
-        if not motion.done(t_s):
-            return
-        if not self._settling:
-            self._settling = True
-            engine._phase_deadline_s = t_s + engine.settings.settle_s
-            return
-        if engine._phase_deadline_s is not None and t_s < engine._phase_deadline_s:
-            return
-        engine._phase_deadline_s = None
-        if self._start_est is not None and self._latest_est is not None and self._start_cmd is not None:
-            self._pairs_drive.append(engine._last_cmd_um - self._start_cmd)
-            self._pairs_image.append(self._latest_est - self._start_est)
-        self._legs_done += 1
-        self._outward = not self._outward
-        if self._legs_done < 2 * engine.settings.calibration_repeats:
-            self._leg(t_s)
-            return
-        self._finish()
-
-    def _finish(self) -> None:
-        engine = self.engine
-        if len(self._pairs_drive) < 2:
-            engine._finish_routine(False, "phi calibration failed: the mosaic did not track the calibration scans")
-            return
-        fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
-        if fit.residual_um > engine.settings.calibration_max_residual_um:
-            engine._finish_routine(False, f"phi calibration refused: the scans disagree by {fit.residual_um:.1f} um "
-                                          f"(limit {engine.settings.calibration_max_residual_um:g} um); is the "
-                                          f"specimen moving?", phi_deg=fit.phi_deg, residual_um=fit.residual_um)
-            return
-        # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
-        # optics with the drag of the tissue by the probe, which is exactly what the servo has to correct.
-        calibration = ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(timezone.utc),
-                                       phi_deg=fit.phi_deg, scale=1.0, fit=fit)
-        engine.install_calibration(calibration)
-        engine._finish_routine(True, f"phi calibrated: {fit.phi_deg:.2f} deg", phi_deg=fit.phi_deg,
-                               fitted_scale=fit.scale, residual_um=fit.residual_um, legs=len(self._pairs_drive))

@@ -44,3 +44,19 @@ class Laser(Protocol):
         ...
 
     def fire(self, t_s: float) -> None: ...
+
+
+class DigitalOut(Protocol):
+    """One digital output line (the laser trigger), driven from software."""
+
+    def set_line(self, value: bool, t_s: float) -> None:
+        """Drive the line high (True) or low (False); t_s is the engine time the edge belongs to."""
+        ...
+
+
+class DigitalIn(Protocol):
+    """One digital input line (the laser's hardware enable), read on demand."""
+
+    def read(self) -> bool:
+        """The line's logical level now (True means asserted)."""
+        ...

@@ -1,0 +1,92 @@
+"""The simulated instrument as separate hardware: its own process on the engine's clock, reached through proxies."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from drivers.sim.instrument import start_sim_hardware
+from engine.clock import RealClock
+from engine.config import load_config
+
+
+@pytest.fixture(scope="module")
+def hardware():
+    config = load_config()
+    clock = RealClock()
+    sim = start_sim_hardware(config, clock, seed=7)
+    yield sim, clock, config
+    sim.close()
+
+
+def _frames_for(sim, clock, duration_s: float) -> list:
+    frames = []
+    end = clock.now_s() + duration_s
+    while clock.now_s() < end:
+        frame = sim.camera.grab(clock.now_s())
+        if frame is not None:
+            frames.append(frame)
+        time.sleep(0.001)
+    return frames
+
+
+def test_frames_arrive_at_the_probe_rate_on_the_engines_clock(hardware):
+    sim, clock, config = hardware
+    frames = _frames_for(sim, clock, 1.0)
+    assert len(frames) >= 0.8 * config.active_probe.fps
+    seqs = [f.seq for f in frames]
+    assert seqs == sorted(set(seqs))
+    times = np.array([f.t_acq_s for f in frames])
+    assert np.all(np.diff(times) > 0)
+    # Acquired in the last moments on the same clock: the child keeps the parent's time.
+    assert 0.0 < clock.now_s() - times[-1] < 0.1
+    assert frames[0].pixels.shape == (640, 640) and frames[0].pixels.dtype == np.uint8
+
+
+def test_setpoints_move_the_axes_and_the_encoders_report_it(hardware):
+    sim, clock, config = hardware
+    sim.analog_out.write_v(1.0, -0.5, clock.now_s())
+    time.sleep(0.4)
+    a1, a2 = sim.motors.measured_deg()
+    deg_per_v = config.actuator.deg_per_v
+    assert a1 == pytest.approx(1.0 * deg_per_v, abs=0.01) and a2 == pytest.approx(-0.5 * deg_per_v, abs=0.01)
+    sim.analog_out.write_v(0.0, 0.0, clock.now_s())
+    time.sleep(0.4)
+    assert np.allclose(sim.motors.measured_deg(), (0.0, 0.0), atol=0.01)
+    with pytest.raises(ValueError, match="non-finite"):
+        sim.analog_out.write_v(float("nan"), 0.0, clock.now_s())
+
+
+def test_lifting_the_probe_shows_the_darkfield_and_the_laser_marks_once_per_pulse(hardware):
+    sim, clock, _ = hardware
+    on_tissue = np.mean([f.pixels.mean() for f in _frames_for(sim, clock, 0.1)])
+    sim.operator.lift_probe()
+    time.sleep(0.05)
+    lifted = np.mean([f.pixels.mean() for f in _frames_for(sim, clock, 0.1)])
+    sim.operator.lower_probe()
+    assert lifted < 0.8 * on_tissue
+    sim.laser.fire(clock.now_s())
+    deadline = time.monotonic() + 2.0
+    while sim.laser.pulses_delivered < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sim.laser.pulses_delivered == 1
+    shots = sim.truth.laser_shots
+    assert len(shots) == 1
+    # The fibre sits 1000 um to the +x side of the probe (config laser offset).
+    assert shots[0].spot_drive_um[0] - 1000.0 == pytest.approx(0.0, abs=40.0)
+
+
+def test_the_ground_truth_follows_the_tip_over_the_dragged_tissue(hardware):
+    sim, clock, config = hardware
+    before_s = clock.now_s()
+    start = sim.truth.probe_on_tissue_at(before_s)
+    sim.analog_out.write_v(0.5, 0.0, before_s)
+    time.sleep(0.6)
+    moved = sim.truth.probe_on_tissue_at(clock.now_s()) - start
+    # 0.5 V is 332 um of tip motion; the tissue follows 14.5 % of it (drag), the mechanism errs by up to 30 um.
+    expected_um = 0.5 * config.workspace.tip_um_per_v * (1.0 - config.simulation.tissue.drag_gain)
+    assert moved[0] == pytest.approx(expected_um, abs=40.0)
+    assert abs(moved[1]) < 40.0
+    sim.analog_out.write_v(0.0, 0.0, clock.now_s())

@@ -50,6 +50,7 @@ from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
 from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
+from engine.vision_process import ProcessMosaicker
 from engine.probe_calibration import ProbeCalibration, find_probe_calibration, save_probe_calibration
 from engine.publish import Topic
 from engine.scan_record import ScanRecord, ScanStatus
@@ -121,7 +122,7 @@ class Engine:
         self._measured_um = np.zeros(2)
         self._measured_t_s = 0.0
         self._pipeline: ImagingPipeline | None = None
-        self._mosaicker: Mosaicker | None = None
+        self._mosaicker: Mosaicker | ProcessMosaicker | None = None
         self._image_to_drive: ImageToDrive | None = None
         self.calibration: ProbeCalibration | None = None
         self.background: np.ndarray | None = None
@@ -205,6 +206,11 @@ class Engine:
         if self._acquisition_thread is not None:
             self._acquisition_thread.join(timeout=2.0)
             self._acquisition_thread = None
+        self._close_mosaicker()
+
+    def _close_mosaicker(self) -> None:
+        if isinstance(self._mosaicker, ProcessMosaicker):
+            self._mosaicker.close()
 
     def advance_to(self, t_s: float) -> None:
         """VirtualClock: run every control tick and camera frame due up to t_s, in time order."""
@@ -503,7 +509,12 @@ class Engine:
         bundle = calibrate_bundle(background)
         self.background = background
         self._pipeline = ImagingPipeline(bundle, background=background)
-        self._mosaicker = Mosaicker(self._pipeline, self._probe.um_per_camera_px, self._mosaicker_config)
+        self._close_mosaicker()
+        if isinstance(self.clock, VirtualClock):
+            self._mosaicker = Mosaicker(self._pipeline, self._probe.um_per_camera_px, self._mosaicker_config)
+        else:
+            self._mosaicker = ProcessMosaicker(self._pipeline, background, self._probe.um_per_camera_px,
+                                               self._mosaicker_config)
         self._cmd_at_last_frame_um = None
 
     def install_calibration(self, calibration: ProbeCalibration) -> None:

@@ -97,6 +97,8 @@ class Mosaicker:
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
+        self.last_processed: np.ndarray | None = None
+        """The working image of the frame added last (what was inserted, when it was)."""
         self._key_position_um = np.zeros(2)
         self._measured_um = np.zeros(2)
         self._position_um = np.zeros(2)
@@ -146,6 +148,7 @@ class Mosaicker:
         rate; only a known command is used to reject a frame that disagrees with it.
         """
         image = self._pipeline.process(frame.pixels)
+        self.last_processed = image
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)

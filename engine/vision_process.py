@@ -1,0 +1,127 @@
+"""The image pipeline in a process of its own, for live runs.
+
+Live, the 1 kHz control loop and the per-frame pipeline (imaging, registration: about a millisecond of Python and
+OpenCV per frame) would share one interpreter lock, so each delays the other. ProcessMosaicker keeps the Mosaicker's
+interface but runs it in a worker process: the acquisition thread copies the raw frame into shared memory, sends a
+short message and waits on a pipe (holding no lock) for the estimate and, for an inserted frame, the processed working
+image, which it inserts into the engine's own copy of the mosaic (what scans keep and export). The worker keeps its
+own mosaic too, for relocalising after a gap. On a VirtualClock the engine uses the in-process Mosaicker, so runs stay
+deterministic.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
+
+import numpy as np
+
+from engine.frame import Frame
+from engine.imaging import ImagingPipeline
+from engine.mosaic import Mosaic
+from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
+
+_REPLY_TIMEOUT_S = 5.0
+
+
+class VisionProcessError(RuntimeError):
+    """The image pipeline's worker process failed or stopped answering."""
+
+
+class ProcessMosaicker:
+    """A Mosaicker whose work happens in a worker process; see the module docstring."""
+
+    def __init__(self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float,
+                 config: MosaickerConfig | None = None) -> None:
+        self.config = config or MosaickerConfig()
+        self._mask = pipeline.mask
+        self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
+        self.mosaic = self._fresh_mosaic()
+        shape = pipeline.calibration.image_shape
+        self._frame_memory = shared_memory.SharedMemory(create=True, size=int(np.prod(shape)) * 2)
+        self._shape = shape
+        context = mp.get_context("spawn")
+        self._connection, child_end = context.Pipe()
+        self._process = context.Process(
+            target=_worker_main, name="endoscan-vision", daemon=True,
+            args=(background, um_per_camera_px, self.config.model_dump(mode="json"), self._frame_memory.name,
+                  child_end),
+        )
+        self._process.start()
+        if not self._connection.poll(30.0) or self._connection.recv() != "ready":
+            self.close()
+            raise VisionProcessError("the image pipeline's worker process did not start")
+
+    def _fresh_mosaic(self) -> Mosaic:
+        return Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+
+    def new_mosaic(self) -> Mosaic:
+        self._connection.send(("new_mosaic",))
+        self.mosaic = self._fresh_mosaic()
+        return self.mosaic
+
+    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
+            insert: bool = True) -> FrameEstimate:
+        pixels = frame.pixels
+        view = np.ndarray(pixels.shape, dtype=pixels.dtype, buffer=self._frame_memory.buf)
+        view[...] = pixels
+        shift = None if commanded_shift_um is None else (float(commanded_shift_um[0]), float(commanded_shift_um[1]))
+        self._connection.send(("frame", frame.seq, frame.t_acq_s, frame.um_per_px, pixels.dtype.str, pixels.shape,
+                               shift, insert))
+        if not self._connection.poll(_REPLY_TIMEOUT_S):
+            raise VisionProcessError(f"the image pipeline did not answer within {_REPLY_TIMEOUT_S:g} s")
+        reply = self._connection.recv()
+        if isinstance(reply, str):
+            raise VisionProcessError(reply)
+        estimate, image = reply
+        if image is not None:
+            self.mosaic.insert(image, self._mask, estimate.position_um, seq=frame.seq)
+        return estimate
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            try:
+                self._connection.send(("stop",))
+            except (BrokenPipeError, OSError):
+                pass
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+        self._frame_memory.close()
+        self._frame_memory.unlink()
+
+
+def _worker_main(background: np.ndarray, um_per_camera_px: float, config_data: dict, frame_memory_name: str,
+                 connection: Connection) -> None:
+    """The worker: the same pipeline and Mosaicker the engine would run in-process."""
+    import cv2
+
+    from engine.bundle_calibration import calibrate_bundle
+
+    cv2.setNumThreads(1)
+    pipeline = ImagingPipeline(calibrate_bundle(background), background=background)
+    mosaicker = Mosaicker(pipeline, um_per_camera_px, MosaickerConfig.model_validate(config_data))
+    memory = shared_memory.SharedMemory(name=frame_memory_name)
+    connection.send("ready")
+    try:
+        while True:
+            message = connection.recv()
+            if message[0] == "stop":
+                break
+            if message[0] == "new_mosaic":
+                mosaicker.new_mosaic()
+                continue
+            _, seq, t_acq_s, um_per_px, dtype, shape, shift, insert = message
+            pixels = np.ndarray(shape, dtype=np.dtype(dtype), buffer=memory.buf).copy()
+            try:
+                estimate = mosaicker.add(Frame(seq, t_acq_s, pixels, um_per_px), shift, insert)
+            except Exception as error:  # reported to the engine, which faults with it
+                connection.send(f"image pipeline: {error}")
+                continue
+            image = mosaicker.last_processed if (insert and estimate.accepted) else None
+            connection.send((estimate, image))
+    except (EOFError, OSError):
+        pass
+    finally:
+        memory.close()

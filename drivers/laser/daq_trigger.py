@@ -97,8 +97,9 @@ class DaqTriggerLaser:
             if not self._enable.read():
                 raise LaserRefusedError("laser hardware enable is open: pulse refused")
             rise = _Rise(t_s=t_s)
-            self._watchdog = threading.Thread(target=self._end_pulse, args=(rise,), name="laser-pulse-watchdog")
-            self._watchdog.start()
+            watchdog = threading.Thread(target=self._end_pulse, args=(rise,), name="laser-pulse-watchdog")
+            watchdog.start()
+            self._watchdog = watchdog
             # The pulse is timed from just before the write, so the line is never high for longer than pulse_s
             # plus the falling edge's latency.
             rise.perf_s = time.perf_counter()

@@ -6,7 +6,7 @@ being silently ignored. Defaults reproduce the instrument of the paper (shared/R
 
 Axis convention used everywhere in endoscan: the drive frame and every image share one orientation, x to the right
 (image column) and y downwards (image row), lengths in micrometres. Probe images are rotated by phi relative to the
-drive axes (see engine.servo / engine.calibration).
+drive axes (see engine.servo and engine.probe_calibration).
 """
 
 from __future__ import annotations

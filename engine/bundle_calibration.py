@@ -29,6 +29,8 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from engine.config import validation_error_line
+
 CALIBRATION_FORMAT = "endoscan.bundle_calibration"
 CALIBRATION_FORMAT_VERSION = 1
 
@@ -211,10 +213,7 @@ def load_calibration(path: Path | str) -> BundleCalibration:
     try:
         document = _CalibrationFile.model_validate(data)
     except ValidationError as error:
-        first = error.errors()[0]
-        key = ".".join(str(part) for part in first["loc"]) or "(top level)"
-        message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise BundleCalibrationError(f"{source}: {key}: {message}") from None
+        raise BundleCalibrationError(f"{source}: {validation_error_line(error)}") from None
     try:
         return BundleCalibration(
             center_px=(document.center_x_px, document.center_y_px),

@@ -272,15 +272,13 @@ DEFAULT_PROBES: dict[str, ProbeProfile] = {
 }
 
 
-def _format_validation_error(path: Path | str, error: ValidationError) -> str:
+def validation_error_line(error: ValidationError, top_level: str = "(top level)", unknown: str = "unknown key") -> str:
+    """A pydantic error as one line, "key: message (and N more)": every strict model in endoscan reports this way."""
     first = error.errors()[0]
-    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
-    message = first["msg"]
-    if first["type"] == "extra_forbidden":
-        message = "unknown key"
+    key = ".".join(str(part) for part in first["loc"]) or top_level
+    message = unknown if first["type"] == "extra_forbidden" else first["msg"]
     more = len(error.errors()) - 1
-    suffix = f" (and {more} more)" if more else ""
-    return f"{path}: {key}: {message}{suffix}"
+    return f"{key}: {message}" + (f" (and {more} more)" if more else "")
 
 
 def parse_config(data: dict, source: Path | str = "<config>") -> InstrumentConfig:
@@ -288,7 +286,7 @@ def parse_config(data: dict, source: Path | str = "<config>") -> InstrumentConfi
     try:
         return InstrumentConfig.model_validate(data)
     except ValidationError as error:
-        raise ConfigError(_format_validation_error(source, error)) from None
+        raise ConfigError(f"{source}: {validation_error_line(error)}") from None
 
 
 def load_config(path: Path | str | None = None) -> InstrumentConfig:

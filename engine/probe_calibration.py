@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError
 
 from engine.bundle_calibration import BundleCalibration, BundleCalibrationError
+from engine.config import validation_error_line
 from engine.servo import ImageToDrive
 
 logger = logging.getLogger(__name__)
@@ -274,10 +275,7 @@ def _parse(source: Path, text: str, data: object) -> ProbeCalibration:
     try:
         document = _CalibrationDocument.model_validate_json(text)
     except ValidationError as error:
-        first = error.errors()[0]
-        key = ".".join(str(part) for part in first["loc"]) or "(top level)"
-        message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise ProbeCalibrationError(f"{source}: {key}: {message}") from None
+        raise ProbeCalibrationError(f"{source}: {validation_error_line(error)}") from None
     try:
         bundle = None if document.bundle is None else BundleCalibration(
             center_px=(document.bundle.center_x_px, document.bundle.center_y_px),

@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from pydantic_core import PydanticCustomError
 
-from engine.config import InstrumentConfig, ProbeProfile, WorkspaceConfig
+from engine.config import InstrumentConfig, ProbeProfile, WorkspaceConfig, validation_error_line
 
 DEFAULT_PITCH_FOV_FRACTION = 2.0 / 3.0
 MAX_POINTS = 5_000_000
@@ -121,11 +121,7 @@ def parse_plan(data: Mapping[str, Any]) -> ScanPlan:
     try:
         return ScanPlan.model_validate(dict(data))
     except ValidationError as error:
-        first = error.errors()[0]
-        field = ".".join(str(part) for part in first["loc"]) or "plan"
-        message = "unknown field" if first["type"] == "extra_forbidden" else first["msg"]
-        more = len(error.errors()) - 1
-        raise PlanError(f"{field}: {message}" + (f" (and {more} more)" if more else "")) from None
+        raise PlanError(validation_error_line(error, top_level="plan", unknown="unknown field")) from None
 
 
 # --- paths parametrised by arc length --------------------------------------------------------------------------

@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "endoscan.commands.bundle",
     "endoscan.commands.replay",
     "endoscan.commands.scan",
+    "endoscan.commands.doctor",
 )
 
 

@@ -164,6 +164,23 @@ class DevicesConfig(Strict):
     camera: Backend = Backend.SIM
     laser: Backend = Backend.SIM
 
+    @model_validator(mode="after")
+    def _backends_fit_devices(self) -> "DevicesConfig":
+        for device, backend in self:
+            if backend not in DEVICE_BACKENDS[device]:
+                choices = ", ".join(choice.value for choice in DEVICE_BACKENDS[device])
+                raise ValueError(f"{device}: backend {backend.value!r} cannot drive it; one of: {choices}")
+        return self
+
+
+#: The backends that can drive each device of DevicesConfig.
+DEVICE_BACKENDS: dict[str, tuple[Backend, ...]] = {
+    "motors": (Backend.SIM, Backend.CANOPEN),
+    "daq": (Backend.SIM, Backend.NIDAQ),
+    "camera": (Backend.SIM, Backend.REPLAY, Backend.OPENCV, Backend.GENICAM),
+    "laser": (Backend.SIM, Backend.DAQ_TRIGGER),
+}
+
 
 class MechanicsSimConfig(Strict):
     """The simulated servo axes and their imperfections."""
@@ -228,6 +245,68 @@ class CanConfig(Strict):
         return self
 
 
+# NI-DAQmx physical-channel syntax, checked here so that a typo stops start-up with the key named instead of
+# surfacing as a driver error when the first device opens.
+_NI_DEVICE = r"[A-Za-z][A-Za-z0-9_-]*"
+_NI_AO_CHANNEL = rf"^{_NI_DEVICE}/ao[0-9]+$"
+_NI_DIGITAL_LINE = rf"^{_NI_DEVICE}/port[0-9]+/line[0-9]+$"
+
+
+class DaqConfig(Strict):
+    """The DAQ's channel wiring (defaults: the instrument's PCIe-6321 as Dev1)."""
+
+    motor1_ao: str = Field("Dev1/ao0", pattern=_NI_AO_CHANNEL,
+                           description="analog set value of motor controller 1")
+    motor2_ao: str = Field("Dev1/ao1", pattern=_NI_AO_CHANNEL,
+                           description="analog set value of motor controller 2")
+    laser_trigger_line: str = Field("Dev1/port0/line0", pattern=_NI_DIGITAL_LINE,
+                                    description="digital output to the laser's trigger input (high = emit)")
+    laser_enable_line: str = Field("Dev1/port0/line1", pattern=_NI_DIGITAL_LINE,
+                                   description="digital input from the laser's hardware enable (interlock)")
+    laser_enable_active_high: bool = Field(True, description="False when the enable input is wired active-low")
+    io_timeout_s: float = Field(0.01, gt=0, le=10,
+                                   description="longest an on-demand write or read may block before it is an error")
+
+    @model_validator(mode="after")
+    def _distinct_channels(self) -> DaqConfig:
+        if self.motor1_ao == self.motor2_ao:
+            raise ValueError(f"motor1_ao and motor2_ao are both {self.motor1_ao!r}: each motor needs its own channel")
+        if self.laser_trigger_line == self.laser_enable_line:
+            raise ValueError(f"laser_trigger_line and laser_enable_line are both {self.laser_trigger_line!r}: "
+                             "a line cannot be both the trigger output and the enable input")
+        return self
+
+
+class CameraKind(str, Enum):
+    SIM = "sim"
+    REPLAY = "replay"
+    OPENCV = "opencv"
+    GENICAM = "genicam"
+
+
+class CameraConfig(Strict):
+    """One camera. fps and um_per_px left unset take the source's own rate and the active probe's scale."""
+
+    kind: CameraKind = CameraKind.SIM
+    path: Path | None = Field(None, description="replay: the recording (TIFF stack, folder of images or video)")
+    device: int | str | None = Field(None, description="opencv: device index or device/file path")
+    cti_file: Path | None = Field(None, description="genicam: the vendor's GenTL producer (.cti)")
+    fps: float | None = Field(None, gt=0, le=10_000)
+    um_per_px: float | None = Field(None, gt=0, le=100)
+    realtime: bool = Field(True, description="replay: at the recording's rate (True) or as fast as possible")
+
+    @model_validator(mode="after")
+    def _source_matches_kind(self) -> "CameraConfig":
+        required = {CameraKind.REPLAY: "path", CameraKind.OPENCV: "device", CameraKind.GENICAM: "cti_file"}
+        needed = required.get(self.kind)
+        if needed is not None and getattr(self, needed) is None:
+            raise ValueError(f"{needed} is required for camera kind {self.kind.value!r}")
+        for field_name in required.values():
+            if field_name != needed and getattr(self, field_name) is not None:
+                raise ValueError(f"{field_name} does not apply to camera kind {self.kind.value!r}")
+        return self
+
+
 class InstrumentConfig(Strict):
     """The whole instrument."""
 
@@ -240,12 +319,22 @@ class InstrumentConfig(Strict):
     laser: LaserConfig = LaserConfig()
     devices: DevicesConfig = DevicesConfig()
     can: CanConfig = CanConfig()
+    daq: DaqConfig = DaqConfig()
+    camera: CameraConfig = CameraConfig()
     simulation: SimulationConfig = SimulationConfig()
 
     @model_validator(mode="after")
     def _probe_known(self) -> "InstrumentConfig":
         if self.probe not in self.probes:
             raise ValueError(f"probe {self.probe!r} is not one of probes: {sorted(self.probes)}")
+        return self
+
+    @model_validator(mode="after")
+    def _camera_named_once(self) -> "InstrumentConfig":
+        # devices.camera picks the backend, camera.kind describes its source: two names for one camera must agree.
+        if self.devices.camera.value != self.camera.kind.value:
+            raise ValueError(f"devices.camera is {self.devices.camera.value!r} but camera.kind is "
+                             f"{self.camera.kind.value!r}: they name the same camera and must agree")
         return self
 
     @property

@@ -1,0 +1,146 @@
+"""`endoscan doctor` and the device wiring behind it: the simulated instrument checked through its real CANopen path,
+and every kind of missing device reported in one line instead of a traceback."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import canopen
+import pytest
+
+from drivers.canopen.object_dictionary import FAULHABER_VENDOR_ID
+from drivers.daq.nidaq import PACKAGE_MISSING_MESSAGE
+from drivers.daq.setpoint_limits import output_limit_v
+from endoscan.cli import main
+from endoscan.commands.doctor import CAMERA_MEASURE_S, DEVICES
+from endoscan.devices import DeviceUnavailable, open_devices
+from engine.clock import VirtualClock
+from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
+from engine.engine import EngineDevices
+
+
+@pytest.fixture(autouse=True)
+def prompt_can_shutdown(monkeypatch: pytest.MonkeyPatch) -> None:
+    """canopen joins each bus's receive thread for up to this long on disconnect; the doctor's buses are idle."""
+    monkeypatch.setattr(canopen.Network, "NOTIFIER_SHUTDOWN_TIMEOUT", 0)
+
+
+def write_config(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "endoscan.toml"
+    path.write_text(text)
+    return path
+
+
+def run_doctor(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, list[str]]:
+    """Exit status, stdout, and the doctor's own stderr lines (OpenCV may add lines of its own)."""
+    status = main(["doctor", *args])
+    captured = capsys.readouterr()
+    return status, captured.out, [line for line in captured.err.splitlines() if line.startswith("endoscan doctor:")]
+
+
+def by_device(out: str) -> dict[str, dict]:
+    return {report["device"]: report for report in json.loads(out)}
+
+
+def test_doctor_finds_every_device_of_the_simulated_instrument_working(capsys):
+    config = load_config()
+    status, out, errors = run_doctor(capsys, "--json")
+    assert (status, errors) == (0, [])
+    reports = by_device(out)
+    assert list(reports) == list(DEVICES)
+    assert all(report["ok"] and report["backend"] == "sim" for report in reports.values())
+
+    controllers = reports["motors"]["details"]["controllers"]
+    assert [(c["node_id"], c["axis"]) for c in controllers] == [(config.can.node_ids[0], "x"),
+                                                                (config.can.node_ids[1], "y")]
+    for controller in controllers:
+        assert controller["nmt_state"] == "OPERATIONAL"
+        assert controller["cia402_states"] == {"brought_up": "SWITCH ON DISABLED", "power_on": "OPERATION ENABLED",
+                                               "power_off": "SWITCH ON DISABLED"}
+        assert controller["identity"]["vendor_id"] == f"0x{FAULHABER_VENDOR_ID:08X}"
+        assert int(controller["identity"]["device_type"], 16) & 0xFFFF == 402
+        assert controller["identity"]["firmware"]
+        assert controller["position_readbacks"] >= 1 and controller["position_increments"] == 0
+    serials = {controller["identity"]["serial_number"] for controller in controllers}
+    assert len(serials) == 2
+
+    limit_v = output_limit_v(config.actuator)
+    assert reports["daq"]["details"]["output_range_v"] == [-limit_v, limit_v]
+
+    camera = reports["camera"]["details"]
+    probe = config.active_probe
+    assert (camera["width_px"], camera["height_px"], camera["dtype"]) == (probe.camera_px, probe.camera_px, "uint8")
+    assert camera["stated_fps"] == probe.fps
+    # Frames the camera delivers in the measuring window: never more than its rate allows.
+    assert 2 <= camera["frames"] <= CAMERA_MEASURE_S * probe.fps + 1
+    assert 0 < camera["measured_fps"] <= probe.fps * 1.01
+
+    assert reports["laser"]["details"] == {"interlock_closed": True, "pulse_ms": config.laser.pulse_ms}
+
+
+def test_a_missing_ni_daq_fails_only_the_daq_and_exits_2(tmp_path, capsys):
+    path = write_config(tmp_path, '[devices]\ndaq = "nidaq"\n')
+    status, out, errors = run_doctor(capsys, "--config", str(path), "--json")
+    reports = by_device(out)
+    assert status == 2
+    assert reports["daq"] == {"device": "daq", "backend": "nidaq", "ok": False, "error": PACKAGE_MISSING_MESSAGE}
+    assert errors == [f"endoscan doctor: daq (nidaq): {PACKAGE_MISSING_MESSAGE}"]
+    assert [device for device, report in reports.items() if report["ok"]] == ["motors", "camera", "laser"]
+
+
+def test_an_opencv_camera_that_is_not_there_is_named_in_one_line(tmp_path, capsys):
+    device = tmp_path / "video9"
+    path = write_config(tmp_path, f'[devices]\ncamera = "opencv"\n[camera]\nkind = "opencv"\ndevice = "{device}"\n')
+    status, out, errors = run_doctor(capsys, "--config", str(path), "--device", "camera")
+    assert status == 2
+    assert out.split() == ["camera", "opencv", "FAILED"]
+    assert errors == [f"endoscan doctor: camera (opencv): camera {str(device)!r}: cannot be opened by OpenCV"]
+
+
+def test_a_can_interface_that_does_not_exist_is_named_in_one_line(tmp_path, capsys):
+    path = write_config(tmp_path, '[devices]\nmotors = "canopen"\n[can]\ninterface = "socketcan"\nchannel = "vcan9"\n')
+    status, out, errors = run_doctor(capsys, "--config", str(path), "--device", "motors", "--json")
+    [report] = json.loads(out)
+    assert (status, report["device"], report["backend"], report["ok"]) == (2, "motors", "canopen", False)
+    assert report["error"].startswith("cannot open CAN interface 'socketcan' channel 'vcan9': ")
+    assert errors == [f"endoscan doctor: motors (canopen): {report['error']}"]
+
+
+def test_open_devices_on_a_virtual_clock_drives_the_in_process_simulated_instrument():
+    config = InstrumentConfig()
+    devices = open_devices(config, VirtualClock())
+    try:
+        assert isinstance(devices, EngineDevices) and devices.sim is not None
+        devices.analog_out.write_v(1.0, -0.5, 0.0)
+        devices.analog_out.write_v(1.0, -0.5, 1.0)
+        x_deg, y_deg = devices.motors.measured_deg()
+        # One second after the step the servo has settled on its command: deg_per_v per volt.
+        assert (x_deg, y_deg) == pytest.approx((config.actuator.deg_per_v, -0.5 * config.actuator.deg_per_v), abs=0.01)
+        frame = devices.camera.grab(1.0)
+        assert frame is not None and frame.pixels.shape == (640, 640)
+        assert devices.laser.interlock_ok()
+    finally:
+        devices.close()
+
+
+def test_open_devices_reports_a_missing_device_as_device_unavailable():
+    config = parse_config({"devices": {"daq": "nidaq"}})
+    with pytest.raises(DeviceUnavailable) as raised:
+        open_devices(config, VirtualClock())
+    assert (raised.value.device, raised.value.cause) == ("daq", PACKAGE_MISSING_MESSAGE)
+    assert str(raised.value) == f"daq (nidaq): {PACKAGE_MISSING_MESSAGE}"
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"devices": {"motors": "nidaq"}}, "devices: Value error, motors: backend 'nidaq' cannot drive it; one of: sim, "
+                                       "canopen"),
+    ({"devices": {"camera": "opencv"}}, "(top level): Value error, devices.camera is 'opencv' but camera.kind is "
+                                        "'sim': they name the same camera and must agree"),
+    ({"daq": {"motor1_ao": "Dev1/ao0", "motor2_ao": "Dev1/ao0"}},
+     "daq: Value error, motor1_ao and motor2_ao are both 'Dev1/ao0': each motor needs its own channel"),
+])
+def test_device_configuration_that_cannot_work_stops_at_load(data, message):
+    with pytest.raises(ConfigError) as raised:
+        parse_config(data, "endoscan.toml")
+    assert str(raised.value) == f"endoscan.toml: {message}"

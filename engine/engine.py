@@ -248,7 +248,11 @@ class Engine:
             return False
         if frame is None:
             return False
-        self._on_frame(frame)
+        try:
+            self._on_frame(frame)
+        except Exception as error:  # the pipeline must never die silently: the instrument stops, with the cause
+            log.exception("frame %d could not be processed", frame.seq)
+            self._fault(f"image pipeline: {error}")
         return True
 
     # ---------------------------------------------------------------------------------------------- control loop

@@ -30,6 +30,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from engine.config import validation_error_line
+from engine.json_files import read_json_document
 
 CALIBRATION_FORMAT = "endoscan.bundle_calibration"
 CALIBRATION_FORMAT_VERSION = 1
@@ -192,16 +193,7 @@ def save_calibration(calibration: BundleCalibration, path: Path | str) -> None:
 def load_calibration(path: Path | str) -> BundleCalibration:
     """Read a file written by `save_calibration`; any problem raises BundleCalibrationError naming file and key."""
     source = Path(path)
-    try:
-        text = source.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BundleCalibrationError(f"{source}: file not found") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise BundleCalibrationError(f"{source}: cannot read: {error}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise BundleCalibrationError(f"{source}: not valid JSON: {error}") from None
+    _, data = read_json_document(source, BundleCalibrationError)
     if not isinstance(data, dict):
         raise BundleCalibrationError(f"{source}: expected a JSON object, got {type(data).__name__}")
     if data.get("format") != CALIBRATION_FORMAT:

@@ -31,6 +31,7 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationErro
 
 from engine.bundle_calibration import BundleCalibration, BundleCalibrationError
 from engine.config import validation_error_line
+from engine.json_files import read_json_document
 from engine.servo import ImageToDrive
 
 logger = logging.getLogger(__name__)
@@ -251,19 +252,6 @@ def save_probe_calibration(calibration: ProbeCalibration, path: Path | str) -> P
     return target
 
 
-def _read_document(source: Path) -> tuple[str, object]:
-    try:
-        text = source.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ProbeCalibrationError(f"{source}: file not found") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ProbeCalibrationError(f"{source}: cannot read: {error}") from None
-    try:
-        return text, json.loads(text)
-    except json.JSONDecodeError as error:
-        raise ProbeCalibrationError(f"{source}: not valid JSON: {error}") from None
-
-
 def _parse(source: Path, text: str, data: object) -> ProbeCalibration:
     if not isinstance(data, dict):
         raise ProbeCalibrationError(f"{source}: expected a JSON object, got {type(data).__name__}")
@@ -292,7 +280,7 @@ def _parse(source: Path, text: str, data: object) -> ProbeCalibration:
 def load_probe_calibration(path: Path | str) -> ProbeCalibration:
     """Read a file written by save_probe_calibration; any problem raises ProbeCalibrationError naming file and key."""
     source = Path(path)
-    text, data = _read_document(source)
+    text, data = read_json_document(source, ProbeCalibrationError)
     return _parse(source, text, data)
 
 
@@ -308,7 +296,7 @@ def find_probe_calibration(directory: Path | str, probe: str) -> ProbeCalibratio
         raise ProbeCalibrationError(f"{folder}: calibration directory not found")
     found: list[ProbeCalibration] = []
     for source in sorted(folder.glob("*.json")):
-        text, data = _read_document(source)
+        text, data = read_json_document(source, ProbeCalibrationError)
         if not (isinstance(data, dict) and data.get("format") == CALIBRATION_FORMAT):
             logger.debug("%s: not a probe calibration, passed over", source)
             continue

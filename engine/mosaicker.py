@@ -9,8 +9,12 @@ integrated steps drops by keyframe_shift_px / (shift per frame) (about 4x at 1 m
 A frame whose registration is rejected (dark, saturated, featureless, weak or ambiguous peak, disagreeing with the
 commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it with the
 prediction: the commanded motion where the engine knows it, plus the recent motion the commands did not explain
-(extrapolated at its rate; with no command, that is the whole recent motion). The next frame is registered against the same
-keyframe with the motion accumulated over the gap as the prediction, so a run of bad frames never resets anything.
+(extrapolated at its rate, per second of the frames' acquisition times so that frames the camera dropped do not
+skew it, and over at most max_extrapolation_s: tissue does not keep moving in a straight line; with no command, that
+is the whole recent motion). The next frame is registered against the same keyframe with the motion accumulated over
+the gap as the prediction, so a run of bad frames never resets anything. A gap across which the probe went beyond any
+reference frame's reach, onto tissue the mosaic does not hold yet, is bridged by the commanded motion: the frame is
+placed at the prediction and the track goes on from it.
 After max_bridge_frames consecutive rejections the track is declared lost (the engine faults on that); if frames
 become usable again, the next good one is re-anchored at the bridged position.
 
@@ -51,8 +55,12 @@ class MosaickerConfig(BaseModel):
     tile_px: int = Field(256, ge=16, le=4096)
     dark_fraction: float = Field(0.01, ge=0, lt=1, description="mean signal below this fraction of full scale: dark")
     saturation_fraction: float = Field(0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated")
-    max_surprise_um_per_frame: float = Field(
-        30.0, gt=0, le=1000, description="largest departure from the prediction per frame (tissue motion) accepted")
+    max_surprise_um_s: float = Field(
+        3600.0, gt=0, le=100_000,
+        description="largest departure from the prediction (tissue motion) accepted, per second since the last "
+                    "accepted frame (30 um a frame at 120 fps)")
+    max_extrapolation_s: float = Field(
+        0.05, ge=0, le=5, description="longest gap over which the unexplained motion is extrapolated")
     relocalise_radius_px: int = Field(60, ge=4, le=500, description="search radius in the mosaic after a gap")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
 
@@ -103,7 +111,8 @@ class Mosaicker:
         self._measured_um = np.zeros(2)
         self._position_um = np.zeros(2)
         self._commanded_since_um = np.zeros(2)
-        self._unexplained_um_per_frame = np.zeros(2)
+        self._unexplained_um_s = np.zeros(2)
+        self._last_accepted_t_s: float | None = None
         self._consecutive_rejects = 0
         self.frames = 0
         self.rejected = 0
@@ -156,8 +165,9 @@ class Mosaicker:
         commanded = commanded_shift_um is not None
         if commanded:
             self._commanded_since_um += np.asarray(commanded_shift_um, dtype=float)
-        frames_since = self._consecutive_rejects + 1
-        predicted_um = self._measured_um + self._commanded_since_um + self._unexplained_um_per_frame * frames_since
+        since_s = 0.0 if self._last_accepted_t_s is None else max(frame.t_acq_s - self._last_accepted_t_s, 0.0)
+        predicted_um = (self._measured_um + self._commanded_since_um
+                        + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s))
         if self._keyframe is None or self.tracking_lost:
             return self._anchor(frame, image, mask, predicted_um, insert)
 
@@ -176,20 +186,27 @@ class Mosaicker:
             if result.accepted and commanded:
                 surprise_um = float(np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px
                                                - predicted_um)))
-                if surprise_um > self.config.max_surprise_um_per_frame * frames_since:
+                if surprise_um > self.config.max_surprise_um_s * since_s:
                     result = replace(result, reason=RejectReason.disagrees_with_command)
         if not result.accepted and result.reason in self._WINDOW_MISSES:
             relocated = self._relocalise(image, predicted_um)
             if relocated is not None:
                 return self._accept_relocated(frame, image, mask, relocated, insert)
+            if commanded and self._beyond_reach(predicted_um):
+                # Across a gap (the pipeline stalled, the camera dropped frames) the probe went further than any
+                # reference frame can overlap, onto tissue the mosaic does not hold yet: nothing can be registered,
+                # so the known commanded motion places the frame, and the track goes on from it.
+                return self._anchor(frame, image, mask, predicted_um, insert)
         if not result.accepted:
             return self._reject(frame, predicted_um, result.reason, result.quality)
 
         shift_um = np.asarray(result.shift_px) * self.um_per_px
         measured = reference_um + shift_um
-        step_um = (measured - self._measured_um) / frames_since
-        unexplained = step_um - self._commanded_since_um / frames_since
-        self._unexplained_um_per_frame += self.UNEXPLAINED_GAIN * (unexplained - self._unexplained_um_per_frame)
+        step_um = measured - self._measured_um
+        if since_s > 0.0:
+            unexplained_um_s = (step_um - self._commanded_since_um) / since_s
+            self._unexplained_um_s += self.UNEXPLAINED_GAIN * (unexplained_um_s - self._unexplained_um_s)
+        self._last_accepted_t_s = frame.t_acq_s
         self._commanded_since_um = np.zeros(2)
         self._measured_um = measured
         self._position_um = measured.copy()
@@ -204,6 +221,11 @@ class Mosaicker:
             self._key_position_um = measured.copy()
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),
                              result.quality, True, None, False, False)
+
+    def _beyond_reach(self, predicted_um: np.ndarray) -> bool:
+        """Whether the predicted position is too far from the last accepted frame for a whole-frame registration."""
+        reach_um = (self._pipeline.working_px - self.config.template_px) / 2.0 * self.um_per_px
+        return float(np.hypot(*(predicted_um - self._measured_um))) > reach_um
 
     def _relocalise(self, image: np.ndarray, predicted_um: np.ndarray) -> tuple[np.ndarray, float] | None:
         """Find the frame in the mosaic around the prediction: after a gap (dropped frames, a stall) the last frames
@@ -243,6 +265,7 @@ class Mosaicker:
         self._measured_um = measured.copy()
         self._position_um = measured.copy()
         self._commanded_since_um = np.zeros(2)
+        self._last_accepted_t_s = frame.t_acq_s
         self._consecutive_rejects = 0
         if insert:
             self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
@@ -263,7 +286,8 @@ class Mosaicker:
         self._measured_um = bridged_um.copy()
         self._position_um = bridged_um.copy()
         self._commanded_since_um = np.zeros(2)
-        self._unexplained_um_per_frame = np.zeros(2)
+        self._unexplained_um_s = np.zeros(2)
+        self._last_accepted_t_s = frame.t_acq_s
         self._consecutive_rejects = 0
         if insert:
             self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)

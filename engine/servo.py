@@ -45,7 +45,12 @@ What turns the law into a controller:
 * Velocity lead: the predicted disturbance is extrapolated along its recent velocity over velocity_lead times the
   latency (processing delay + actuation lag + half the ramp + half a frame), which removes most of the lag behind a
   disturbance moving at constant speed. The velocity is the median of the last three differences over two frames,
-  which neither turns frame-to-frame noise into an oscillation nor follows a single aberrant measurement.
+  which neither turns frame-to-frame noise into an oscillation nor follows a single aberrant measurement. The lead
+  is for fresh measurements only: it fades out as the median delay of the recent measurements grows from
+  max_lead_delay_s to twice that. Extrapolated further, the velocity's noise and the axes' unmodelled dynamics grow
+  into an oscillation (live on the simulated instrument, with frames arriving 15-30 ms after exposure, a full lead
+  lost registration in most 1.1 mm scans; without it, they completed). The horizon uses that median, not each
+  frame's own delay, so a jittery pipeline does not make the lead jump from frame to frame.
 * Exact discretisation: each update closes the fraction 1 - exp(-kp_per_s dt) of the predicted error, so a longer
   gap between frames never makes an update overshoot.
 * Holding on rejected registrations: the correction stays and nothing integrates.
@@ -86,6 +91,8 @@ _HISTORY_POINTS = 256
 # A gap between measurements counts as at most this many frame periods, so the servo resumes gently after a stall.
 _MAX_STEP_FRAMES = 3.0
 _ZERO = (0.0, 0.0)
+# The lead's horizon uses the median delay of the last quarter second of measurements at 120 fps.
+_DELAY_POINTS = 31
 # The disturbance's velocity is the median of three differences over two frames each: five measurements.
 _VELOCITY_POINTS = 5
 
@@ -101,6 +108,10 @@ class ServoConfig(Strict):
     ramp_frames: float = Field(0.5, ge=0, le=2, description="frame periods over which a new correction is ramped in")
     velocity_lead: float = Field(
         0.5, ge=0, le=1.5, description="fraction of the latency over which the disturbance's velocity is extrapolated")
+    max_lead_delay_s: float = Field(
+        0.008, gt=0, le=0.1,
+        description="measurement delay (median of recent frames) up to which the lead is used in full; it fades out "
+                    "linearly to nothing at twice this")
 
 
 class ImageToDrive:
@@ -227,6 +238,7 @@ class VisualServo:
         self._history: deque[tuple[float, float, float]] = deque([(now_s, 0.0, 0.0)], maxlen=_HISTORY_POINTS)
         self._ramp = _Ramp(now_s, _ZERO, now_s, _ZERO)
         self._disturbances: deque[tuple[float, np.ndarray]] = deque(maxlen=_VELOCITY_POINTS)
+        self._delays_s: deque[float] = deque(maxlen=_DELAY_POINTS)
         self._updates = 0
         self._rejected = 0
         self._clamped_frames = 0
@@ -316,7 +328,7 @@ class VisualServo:
             self._clamped_frames += 1
         applied_then_um = self._applied_at(t_meas_s - self.config.actuation_lag_s)
         disturbance_um = error_um + applied_then_um
-        lead_s = self.config.velocity_lead * (now_s - t_meas_s + self._lead_latency_s)
+        lead_s = self._lead_s(now_s - t_meas_s)
         predicted_um = disturbance_um + self._disturbance_velocity(disturbance_um, t_meas_s) * lead_s - self._target_um
         self._step(predicted_um, dt_s, clamp_excess_um, now_s)
 
@@ -370,6 +382,14 @@ class VisualServo:
         self._history.append((now_s, *_pair(start_um)))
         self._history.append((now_s + ramp_s, *_pair(target_um)))
         self._ramp = _Ramp(now_s, _pair(start_um), now_s + ramp_s, _pair(target_um))
+
+    def _lead_s(self, delay_s: float) -> float:
+        """How far ahead the disturbance is extrapolated: see "Velocity lead" in the module docstring."""
+        self._delays_s.append(delay_s)
+        typical_delay_s = float(np.median(self._delays_s))
+        limit_s = self.config.max_lead_delay_s
+        weight = min(max(2.0 - typical_delay_s / limit_s, 0.0), 1.0)
+        return weight * self.config.velocity_lead * (typical_delay_s + self._lead_latency_s)
 
     def _disturbance_velocity(self, disturbance_um: np.ndarray, t_meas_s: float) -> np.ndarray:
         """Median of the last three velocities of the disturbance over two frames (zero until there are enough).

@@ -129,8 +129,11 @@ def test_a_failing_tick_stops_the_thread_and_reports():
     reported: list[BaseException] = []
     failed = threading.Event()
 
+    failing_tick: list[int] = []
+
     def tick(k: int, deadline_s: float) -> None:
-        if k == 5:
+        if k >= 5:  # on a loaded machine tick 5 itself may be missed
+            failing_tick.append(k)
             raise RuntimeError("DAQ write failed")
 
     def on_failure(error: BaseException) -> None:
@@ -143,4 +146,4 @@ def test_a_failing_tick_stops_the_thread_and_reports():
     assert isinstance(loop.failure, RuntimeError) and reported == [loop.failure]
     assert loop.scheduler == "SCHED_OTHER (no real-time requested)"
     loop.stop()
-    assert loop.stats.ticks_run + loop.stats.ticks_missed == 5
+    assert failing_tick and loop.stats.ticks_run + loop.stats.ticks_missed == failing_tick[0]

@@ -3,7 +3,8 @@
 The simulated instrument runs as separate hardware in its own process (drivers.sim.hardware_process), as the real
 camera, DAQ and controllers do outside the console. Prints the control loop's lateness p50/p99/max and missed ticks,
 the delay from a frame's acquisition (middle of its exposure) to the servo correction that uses it (p50/p95, plus one
-control period until the next tick applies it), frames received vs expected, and the scan's error figures.
+control period until the next tick applies it) and the console's share of it (from the camera delivering the frame),
+frames received vs expected, and the scan's error figures.
 
     python tests/bench/bench_engine_realtime.py [--diameter-um 1100] [--speed-um-s 1000]
 """
@@ -34,6 +35,7 @@ def main() -> None:
                                                       "speed_um_s": args.speed_um_s}))
         timing = engine.loop.stats.snapshot()
         delays_ms = np.array(engine.acquisition_delays_s) * 1e3
+        pipeline_ms = np.array(engine.pipeline_delays_s) * 1e3
         metrics = scan_metrics(record, truth, config.active_probe.fov_um)
     finally:
         session.close()
@@ -50,6 +52,9 @@ def main() -> None:
         print(f"frame to servo correction: p50 {np.percentile(delays_ms, 50):.1f} ms, "
               f"p95 {np.percentile(delays_ms, 95):.1f} ms (+ up to {period_ms:.0f} ms to the next tick); "
               f"frame period {1e3 / config.active_probe.fps:.1f} ms")
+        print(f"  of which the console's share (camera delivering the frame to the correction): "
+              f"p50 {np.percentile(pipeline_ms, 50):.1f} ms, p95 {np.percentile(pipeline_ms, 95):.1f} ms; the rest is "
+              f"the simulated camera's rendering and readout")
     print("scan figures:", json.dumps({k: (round(v, 1) if isinstance(v, float) else v) for k, v in metrics.items()}))
 
 

@@ -31,9 +31,33 @@ class Camera(Protocol):
 
 
 class MotorAxes(Protocol):
-    """Readback of the two servo axes (motor output-shaft angles in degrees)."""
+    """The two servo axes' motor controllers: their power stages, the encoders' zero, fault reset, and the readback
+    (motor output-shaft angles in degrees). The set-values reach the motors through AnalogOut, not here.
 
-    def measured_deg(self) -> tuple[float, float]: ...
+    The commands may take a few bus round trips (milliseconds); the engine calls them from the thread of the command
+    that needs them, never from its control loop. Each raises, naming the controller, when it cannot be done.
+    """
+
+    def power_on(self) -> None:
+        """Both drives to operation: the axes then follow their analog set-values."""
+        ...
+
+    def power_off(self) -> None:
+        """Both power stages off (a drive in fault stays in fault); the axes are no longer driven."""
+        ...
+
+    def home(self) -> None:
+        """Take the present position as the encoders' zero; only with the drives off, the mechanism at rest."""
+        ...
+
+    def reset_fault(self) -> None:
+        """Clear the drives' faults; they end with their power stages off."""
+        ...
+
+    def measured_deg(self) -> tuple[float, float]:
+        """The newest encoder angles. Raises when the readback is missing or stale, and once for each fault a
+        controller reported since the last call, so that the reader (the engine's control loop) faults on it."""
+        ...
 
 
 class Laser(Protocol):

@@ -3,7 +3,9 @@
 The engine sees only the interfaces of drivers.interfaces; which driver stands behind each one is data
 (engine.config.DevicesConfig). Devices of backend "sim" all come from one simulated instrument, built the first time
 one of them is asked for: in this process on a VirtualClock (deterministic, faster than real time), as separate
-hardware in its own process on a RealClock (live). Every other backend is the real driver.
+hardware in its own process on a RealClock (live). Its motors are simulated Faulhaber controllers behind the real
+CANopen master on a python-can virtual bus (drivers.sim.instrument), so "sim" and "canopen" run the same driver.
+Every other backend is the real driver.
 
 A device that cannot be opened (driver package missing, camera absent, CAN interface missing, a controller that does
 not come up) raises DeviceUnavailable, whose message is one line naming the device, its backend and the cause, so
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 from drivers.cameras.config import make_camera
 from drivers.cameras.errors import CameraUnavailableError
 from drivers.canopen.faulhaber_master import CanopenFault, FaultHandler, FaulhaberMotors
+from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.daq.nidaq import DaqUnavailableError, NiAnalogOut, open_laser_lines
 from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
 from drivers.laser.daq_trigger import DaqTriggerLaser
@@ -80,15 +83,18 @@ class DeviceBuilder:
         return self._sim
 
     def sim(self) -> SimInstrument:
-        """The simulated instrument behind every "sim" device (built on first use)."""
+        """The simulated instrument behind every "sim" device (built on first use, its motor controllers up)."""
         if self._sim is None:
-            if isinstance(self.clock, VirtualClock):
-                self._sim = build_sim_instrument(self.config)
-            elif isinstance(self.clock, RealClock):
-                self._sim = start_sim_hardware(self.config, self.clock)
-            else:
-                raise TypeError(f"the simulated instrument runs on a VirtualClock or a RealClock, not "
-                                f"{type(self.clock).__name__}")
+            try:
+                if isinstance(self.clock, VirtualClock):
+                    self._sim = build_sim_instrument(self.config)
+                elif isinstance(self.clock, RealClock):
+                    self._sim = start_sim_hardware(self.config, self.clock)
+                else:
+                    raise TypeError(f"the simulated instrument runs on a VirtualClock or a RealClock, not "
+                                    f"{type(self.clock).__name__}")
+            except _UNAVAILABLE_ERRORS as error:
+                raise DeviceUnavailable("simulated instrument", Backend.SIM, _one_line(str(error))) from error
             self._stack.callback(self._sim.close)
         return self._sim
 
@@ -101,16 +107,32 @@ class DeviceBuilder:
             return analog_out
 
     def motors(self) -> MotorAxes:
-        """The motors' readback; on CANopen the controllers are brought up with their power stages off."""
+        """The motor controllers, brought up over CANopen with their power stages off."""
         with self._opening("motors") as backend:
             if backend is Backend.SIM:
-                return self.sim().motors
+                return self._sim_motors()
             return self.faulhaber_motors()
+
+    def motor_master(self) -> FaulhaberMotors:
+        """The CANopen master behind the motors, for diagnostics: the simulated instrument's, or the real bus's."""
+        with self._opening("motors") as backend:
+            if backend is Backend.SIM:
+                return self._sim_motors().master
+            return self.faulhaber_motors()
+
+    def _sim_motors(self) -> SimCanopenMotors:
+        motors = self.sim().motors
+        if motors is None:
+            raise RuntimeError("the simulated instrument was built without its motor controllers")
+        return motors
 
     def faulhaber_motors(self) -> FaulhaberMotors:
         """The CANopen master on the configured interface, started (the controllers up, power stages off)."""
         with self._opening("motors"):
-            motors = FaulhaberMotors(self.config, on_fault=self._on_motor_fault)
+            if not isinstance(self.clock, RealClock):
+                raise DeviceUnavailable("motors", Backend.CANOPEN, "real motor controllers run on the real clock, "
+                                                                   f"not a {type(self.clock).__name__}")
+            motors = FaulhaberMotors(self.config, on_fault=self._on_motor_fault, clock=self.clock)
             motors.start()
             self._stack.callback(motors.close)
             return motors

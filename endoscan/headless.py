@@ -19,10 +19,11 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
+from drivers.sim.instrument import SimInstrument
+from endoscan.devices import DeviceUnavailable, InstrumentDevices, open_devices
 from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import InstrumentConfig
-from engine.engine import Engine, EngineDevices
+from engine.engine import Engine
 from engine.instrument_state import Decision, InstrumentState
 from engine.mosaic_export import write_ome_tiff, write_png
 from engine.scan_record import ScanRecord, write_trajectory_csv
@@ -42,9 +43,13 @@ class SimSession:
     """An engine on the simulated instrument, with the ground-truth sampler the tools use."""
 
     engine: Engine
-    sim: SimInstrument
+    sim: SimInstrument | None
+    """The simulated instrument when [devices] names any "sim" device (its operator and ground truth)."""
     clock: Clock
     realtime: bool
+    devices: InstrumentDevices | None = None
+    """What opened the engine's devices (endoscan.devices), closed with the session; without it the session closes
+    the simulated instrument it was given."""
 
     def wait(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
         """Let the instrument run until condition() holds; SessionError naming `what` after timeout_s."""
@@ -79,7 +84,36 @@ class SimSession:
     def close(self) -> None:
         if self.realtime:
             self.engine.stop()
-        self.sim.close()
+        if self.devices is not None:
+            self.devices.close()
+        elif self.sim is not None:
+            self.sim.close()
+
+
+def build_session(config: InstrumentConfig, realtime: bool = False,
+                  calibration_dir: Path | None = None) -> SimSession:
+    """The instrument [devices] names (endoscan.devices: the simulated one by default, its motors behind the CANopen
+    driver) and an engine on it, nothing commanded yet; live (realtime) the engine is started.
+
+    The specimen stage is stopped: phi fitted while the tissue moves would be tilted by the motion (and the servo
+    would then steer a rotated path), so the stage is started for the experiment once the probe is calibrated.
+    The console server (`endoscan serve`) runs this live and leaves the procedure to its clients.
+    """
+    clock: Clock = RealClock() if realtime else VirtualClock()
+    try:
+        devices = open_devices(config, clock)
+    except DeviceUnavailable as error:
+        raise SessionError(f"opening the instrument: {error}") from None
+    try:
+        engine = Engine(config, devices, clock, calibration_dir=calibration_dir)
+    except BaseException:
+        devices.close()
+        raise
+    if devices.sim is not None:
+        devices.sim.operator.stop_stage()
+    if realtime:
+        engine.start()
+    return SimSession(engine, devices.sim, clock, realtime, devices)
 
 
 def open_session(config: InstrumentConfig, realtime: bool = False, calibration_dir: Path | None = None) -> SimSession:
@@ -88,21 +122,12 @@ def open_session(config: InstrumentConfig, realtime: bool = False, calibration_d
     With calibration_dir, a phi calibration saved there by an earlier session is loaded at start-up and the phi
     scans are skipped; a new calibration is saved there. The darkfield is captured afresh every session.
     """
-    clock: Clock
-    if realtime:
-        clock = RealClock()
-        sim = start_sim_hardware(config, clock)
-    else:
-        clock = VirtualClock()
-        sim = build_sim_instrument(config)
-    engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), clock,
-                    calibration_dir=calibration_dir)
-    session = SimSession(engine, sim, clock, realtime)
-    # The specimen stage is started for the experiment once the probe is calibrated: phi fitted while the tissue
-    # moves would be tilted by the motion (and the servo would then steer a rotated path).
-    sim.operator.stop_stage()
-    if realtime:
-        engine.start()
+    session = build_session(config, realtime, calibration_dir)
+    engine, sim = session.engine, session.sim
+    if sim is None:
+        session.close()
+        raise SessionError("the scripted procedure needs the simulated instrument's operator (to lift the probe for "
+                           "the darkfield): configure the devices as \"sim\" in [devices]")
     session.require(engine.connect(source="headless"), "connect")
     session.require(engine.power_on(source="headless"), "power on")
     session.wait(session.ready, 10.0, "homing")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from drivers.sim.instrument import build_sim_instrument
+from drivers.sim.instrument import SimInstrument, build_sim_instrument
 from engine.config import InstrumentConfig
 from engine.kinematics import Kinematics
 from engine.trajectory import Trajectory
@@ -40,6 +40,15 @@ def record_open_loop(config: InstrumentConfig, trajectory: Trajectory, out_dir: 
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     instrument = build_sim_instrument(config)
+    try:
+        instrument.motors.power_on()  # the motor controllers are brought up with their power stages off
+        return _record(instrument, config, trajectory, out_dir)
+    finally:
+        instrument.close()
+
+
+def _record(instrument: SimInstrument, config: InstrumentConfig, trajectory: Trajectory,
+            out_dir: Path) -> RecordingSummary:
     kinematics = Kinematics(config)
     daq_dt_s = 1.0 / config.rates.daq_hz
     start_v = kinematics.tip_um_to_volts(trajectory.xy_um[0])

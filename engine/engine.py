@@ -47,6 +47,7 @@ from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
 from engine.kinematics import Kinematics
+from engine.kinematics_tables import kinematics_tables
 from engine.laser_interlock import LaserInterlock
 from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
@@ -107,6 +108,7 @@ class Engine:
         self.clock = clock
         self.settings = settings or EngineSettings()
         self.kinematics = Kinematics(config)
+        self._inverse_table, self._forward_table = kinematics_tables(config)
         self.events = EventLog(clock)
         self.state = InstrumentStateMachine(clock, self.events)
         self.interlock = LaserInterlock(clock, config.laser, self.events)
@@ -153,6 +155,10 @@ class Engine:
         self._acquisition_thread: threading.Thread | None = None
         self._running = threading.Event()
         self.acquisition_delays_s: deque[float] = deque(maxlen=5000)
+        """Per servoed frame: from its acquisition (mid-exposure) to the correction computed from it."""
+        self.pipeline_delays_s: deque[float] = deque(maxlen=5000)
+        """Per servoed frame: from the camera delivering it to the correction (the console's own share)."""
+        self._frame_received_s = 0.0
         self._wire_state_machine()
         if calibration_dir is not None:
             self._load_calibration(calibration_dir)
@@ -170,6 +176,9 @@ class Engine:
         state.set_gate(C.move_to_target, self._gate_move_to_target)
         state.set_gate(C.arm_laser, self._gate_arm)
         state.set_gate(C.fire_laser, self._gate_fire)
+        state.set_gate(C.connect, self._gate_connect)
+        state.set_gate(C.power_on, self._gate_power_on)
+        state.set_gate(C.reset, self._gate_reset)
         self.events.subscribe(lambda event: self.state_updates.publish(
             {"event": event.as_dict(), "state": self.state.state_snapshot()}))
 
@@ -248,6 +257,7 @@ class Engine:
             return False
         if frame is None:
             return False
+        self._frame_received_s = self.clock.now_s()
         try:
             self._on_frame(frame)
         except Exception as error:  # the pipeline must never die silently: the instrument stops, with the cause
@@ -268,12 +278,11 @@ class Engine:
         if clamped:
             self.servo.notify_clamped(planned + correction - commanded)
         try:
-            volts = self.kinematics.tip_um_to_volts(commanded)
+            v1, v2 = self._inverse_table.volts(float(commanded[0]), float(commanded[1]))
             limit = self.config.actuator.v_limit_v
-            self.devices.analog_out.write_v(float(np.clip(volts[0], -limit, limit)),
-                                            float(np.clip(volts[1], -limit, limit)), t_s)
+            self.devices.analog_out.write_v(min(max(v1, -limit), limit), min(max(v2, -limit), limit), t_s)
             if tick % self.settings.readback_every_ticks == 0:
-                self._measured_um = self.kinematics.motor_deg_to_tip_um(np.asarray(self.devices.motors.measured_deg()))
+                self._measured_um = np.array(self._forward_table.tip_um(*self.devices.motors.measured_deg()))
                 self._measured_t_s = t_s
             measured = self._measured_um
         except Exception as error:
@@ -381,7 +390,9 @@ class Engine:
             routine.on_estimate(frame, estimate, commanded_now)
         if inserting and scan is not None:
             self._servo_frame(scan, frame, estimate, est_drive)
-            self.acquisition_delays_s.append(self.clock.now_s() - frame.t_acq_s)
+            now_s = self.clock.now_s()
+            self.acquisition_delays_s.append(now_s - frame.t_acq_s)
+            self.pipeline_delays_s.append(now_s - self._frame_received_s)
             if estimate.accepted:
                 self.mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
         if estimate.tracking_lost and self.state.current in (S.scanning, S.moving_to_target, S.laser_armed):
@@ -430,32 +441,66 @@ class Engine:
         return self._decide(C.disconnect, source)
 
     def power_on(self, source: str = "local") -> Decision:
-        """Enable the motors and home: the tip moves to the workspace centre, then the state is ready."""
+        """Enable the motors and home: the tip moves to the workspace centre, then the state is ready.
+
+        The motor controllers are enabled first (refused, naming the controller, if they cannot be)."""
         decision = self._decide(C.power_on, source)
         if decision.accepted:
             self._start_move(np.zeros(2))
         return decision
 
     def home(self, source: str = "local") -> Decision:
+        """Move the tip back to the workspace centre; the enabled controllers follow their analog set-values (the
+        encoders' zero is the mechanism's rest position, set at connect)."""
         decision = self._decide(C.home, source)
         if decision.accepted:
             self._start_move(np.zeros(2))
         return decision
 
     def power_off(self, source: str = "local") -> Decision:
+        """Hold still and switch the motor controllers' power stages off; if they do not confirm, fault."""
         decision = self._decide(C.power_off, source)
         if decision.accepted:
             self._halt("power off", ScanStatus.aborted)
+            failure = self._motor_command("power off", self.devices.motors.power_off)
+            if failure is not None:
+                self._fault(failure)
         return decision
 
     def estop(self, source: str = "local") -> Decision:
         return self._decide(C.estop, source)
 
     def reset(self, source: str = "local") -> Decision:
+        """Leave fault or e-stop for idle: the controllers' faults are reset and their power stages left off."""
         decision = self._decide(C.reset, source)
         if decision.accepted:
             self.interlock.reset()
         return decision
+
+    # ---- motor controllers: commanded from the command's thread, never from the control loop (CAN round trips)
+
+    def _gate_connect(self) -> str | None:
+        """The drives are off, so the preloaded tube rests at the mechanism's centre: that is the encoders' zero."""
+        return self._motor_command("zeroing the encoders", self.devices.motors.home)
+
+    def _gate_power_on(self) -> str | None:
+        failure = self._motor_command("power on", self.devices.motors.power_on)
+        if failure is not None:
+            self._motor_command("power off", self.devices.motors.power_off)  # a drive that did come on goes off
+        return failure
+
+    def _gate_reset(self) -> str | None:
+        return (self._motor_command("fault reset", self.devices.motors.reset_fault)
+                or self._motor_command("power off", self.devices.motors.power_off))
+
+    def _motor_command(self, what: str, command: Callable[[], None]) -> str | None:
+        """Run one motor-controller command; None, or the failure as a refusal or fault cause naming it."""
+        try:
+            command()
+        except Exception as error:  # any driver failure, named; never an exception out of a command
+            log.warning("motors: %s failed: %s", what, error)
+            return f"motors: {what} failed: {error}"
+        return None
 
     def _fault(self, cause: str) -> None:
         log.error("fault: %s", cause)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import threading
+import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import canopen
 import pytest
@@ -31,6 +32,7 @@ from drivers.canopen.object_dictionary import (
 )
 from drivers.canopen.servo_channel import ServoAxesDrive
 from drivers.sim.mechanics import ServoAxes
+from engine.clock import VirtualClock
 from engine.config import ActuatorConfig, InstrumentConfig
 
 canopen.Network.NOTIFIER_SHUTDOWN_TIMEOUT = 0
@@ -42,12 +44,13 @@ TIMEOUT_S = 1.0
 class Bench:
     """One simulated controller and a bare canopen master on their own virtual channel."""
 
-    def __init__(self) -> None:
+    def __init__(self, now_s: Callable[[], float] | None = None, stepped: bool = False) -> None:
         channel = f"sim-test-{uuid.uuid4().hex}"
         config = InstrumentConfig()
         self.axes = ServoAxes(config)
         self.drive = ServoAxesDrive(self.axes, config.actuator)
-        self.controller = FaulhaberControllerSim(NODE_ID, self.drive.channel(0), channel=channel)
+        self.controller = FaulhaberControllerSim(NODE_ID, self.drive.channel(0), channel=channel, now_s=now_s,
+                                                 stepped=stepped)
         self.network = canopen.Network()
         self.node = self.network.add_node(NODE_ID, build_object_dictionary(NODE_ID))
         self.node.sdo.RESPONSE_TIMEOUT = TIMEOUT_S
@@ -133,6 +136,34 @@ def test_life_guarding_faults_the_drive_when_the_master_stops_guarding(bench: Be
     assert emcy is not None
     assert bench.controller.drive_state is DriveState.FAULT
     assert bench.node.sdo[ERROR_REGISTER].raw == 0x11  # generic + communication
+
+
+def test_a_stepped_controller_judges_life_guarding_in_the_time_it_is_stepped_in() -> None:
+    """Stepped (the simulated world on a VirtualClock), no timer runs: hours of wall time mean nothing, instrument
+    time past guard time x life time factor since the last guard request faults the drive."""
+    clock = VirtualClock()
+    rig = Bench(now_s=clock.now_s, stepped=True)
+    try:
+        rig.controller.start()
+        assert rig.booted.wait(TIMEOUT_S)
+        rig.node.sdo[GUARD_TIME].raw = 20
+        rig.node.sdo[LIFE_TIME_FACTOR].raw = 2
+        rig.operational()  # one guard request, at instrument time 0
+        time.sleep(0.1)    # far past the 40 ms life time in wall time
+        clock.advance(0.04)
+        rig.controller.tick(clock.now_s())
+        assert rig.controller.drive_state is DriveState.SWITCH_ON_DISABLED
+        clock.advance(0.001)
+        rig.controller.tick(clock.now_s())
+        assert rig.node.emcy.wait(0x8130, timeout=TIMEOUT_S) is not None
+        assert rig.controller.drive_state is DriveState.FAULT
+    finally:
+        rig.close()
+
+
+def test_a_free_running_controller_refuses_to_be_stepped(bench: Bench) -> None:
+    with pytest.raises(RuntimeError, match="node 5: tick\\(\\) drives a stepped controller"):
+        bench.controller.tick(0.0)
 
 
 def test_cia402_state_machine_follows_the_controlword_only_when_operational(bench: Bench) -> None:

@@ -15,6 +15,7 @@ from drivers.canopen.cia402 import DriveState
 from drivers.canopen.faulhaber_master import BringUpError, CanopenFault, FaulhaberMotors, ReadbackStaleError
 from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
 from drivers.canopen.object_dictionary import FAULHABER_VENDOR_ID
+from drivers.canopen.servo_channel import ServoAxesDrive
 from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.mechanics import ServoAxes
 from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
@@ -36,7 +37,8 @@ class Rig:
         self.axes = ServoAxes(config)
         self.faults: queue.Queue[tuple[float, str]] = queue.Queue()
         self.motors = SimCanopenMotors(
-            self.axes, config, on_fault=lambda cause: self.faults.put((time.monotonic(), cause)), log_file=log_file)
+            ServoAxesDrive(self.axes, config.actuator), config,
+            on_fault=lambda cause: self.faults.put((time.monotonic(), cause)), log_file=log_file)
 
     @property
     def master(self) -> FaulhaberMotors:

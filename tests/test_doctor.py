@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import can
 import canopen
 import pytest
 
@@ -79,6 +80,28 @@ def test_doctor_finds_every_device_of_the_simulated_instrument_working(capsys):
     assert reports["laser"]["details"] == {"interlock_closed": True, "pulse_ms": config.laser.pulse_ms}
 
 
+def test_doctor_logs_the_motors_can_traffic_for_python_can_to_read(tmp_path, capsys):
+    log_path = tmp_path / "doctor.asc"
+    status, _, errors = run_doctor(capsys, "--device", "motors", "--can-log", str(log_path))
+    assert (status, errors) == (0, [])
+    frames = list(can.LogReader(log_path))
+    ids = {(frame.arbitration_id, frame.is_remote_frame) for frame in frames}
+    for node_id in (1, 2):
+        assert {(0x600 + node_id, False), (0x580 + node_id, False), (0x700 + node_id, True),
+                (0x180 + node_id, False)} <= ids
+        # The CiA 402 walk the doctor does: enable operation, then disable voltage, by RxPDO1.
+        controlwords = [bytes(f.data) for f in frames if f.arbitration_id == 0x200 + node_id]
+        assert b"\x0f\x00" in controlwords and controlwords[-1] == b"\x00\x00"
+
+
+def test_a_can_log_that_is_neither_asc_nor_blf_is_refused_in_one_line(tmp_path, capsys):
+    status, _, errors = run_doctor(capsys, "--can-log", str(tmp_path / "doctor.log"))
+    assert status == 2
+    assert errors == [f"endoscan doctor: --can-log CAN log {tmp_path / 'doctor.log'}: the file name must end in "
+                      f".asc or .blf, not '.log'"]
+    assert not (tmp_path / "doctor.log").exists()
+
+
 def test_a_missing_ni_daq_fails_only_the_daq_and_exits_2(tmp_path, capsys):
     path = write_config(tmp_path, '[devices]\ndaq = "nidaq"\n')
     status, out, errors = run_doctor(capsys, "--config", str(path), "--json")
@@ -112,6 +135,7 @@ def test_open_devices_on_a_virtual_clock_drives_the_in_process_simulated_instrum
     devices = open_devices(config, VirtualClock())
     try:
         assert isinstance(devices, EngineDevices) and devices.sim is not None
+        devices.motors.power_on()  # brought up through CANopen with the power stages off
         devices.analog_out.write_v(1.0, -0.5, 0.0)
         devices.analog_out.write_v(1.0, -0.5, 1.0)
         x_deg, y_deg = devices.motors.measured_deg()

@@ -84,3 +84,22 @@ def test_servoed_scan_on_deforming_tissue_covers_the_plan_within_three_percent(s
     assert metrics["true_diameter_um"] == pytest.approx(true)
     # Without the servo the true path also strays from the plan by tens of um; with it the error is a few um.
     assert metrics["rms_true_minus_planned_um"] < 15.0, metrics
+
+
+@pytest.fixture(scope="module")
+def stage_session() -> SimSession:
+    """The specimen on a stage moving at random within +-100 um at 1.25 mm/s (still during the phi calibration)."""
+    session = open_session(sim_config(phantom="cells", seed=3, disturbance_speed_um_s=1250.0,
+                                      disturbance_range_um=100.0))
+    yield session
+    session.close()
+
+
+def test_servo_follows_the_plan_on_a_randomly_moving_stage(stage_session: SimSession) -> None:
+    fov_um = stage_session.engine.config.active_probe.fov_um
+    open_record, open_truth = run_scan(stage_session, spiral(PAPER_DIAMETER_UM, servo=False))
+    servo_record, servo_truth = run_scan(stage_session, spiral(PAPER_DIAMETER_UM, servo=True))
+    open_rms_um = scan_metrics(open_record, open_truth, fov_um)["rms_true_minus_planned_um"]
+    servo_rms_um = scan_metrics(servo_record, servo_truth, fov_um)["rms_true_minus_planned_um"]
+    assert servo_rms_um < 30.0, (servo_rms_um, open_rms_um)
+    assert open_rms_um > 3.0 * servo_rms_um, (servo_rms_um, open_rms_um)

@@ -17,6 +17,7 @@ def hardware():
     config = load_config()
     clock = RealClock()
     sim = start_sim_hardware(config, clock, seed=7)
+    sim.motors.power_on()  # the motor controllers come up with their power stages off
     yield sim, clock, config
     sim.close()
 

@@ -15,7 +15,8 @@ start(), per controller:
   3. node guarding from the master, then NMT operational (confirmed by the guarding answers); PDOs work only now,
      so the FAULHABER commands that need RxPDO2 come after it;
   4. a fault left from before is reset; the drive is put in Switch On Disabled; SOR 1, LL +-range, APCMOD;
-  5. the position query (POS on the FAULHABER channel) is sent at the status rate and answered in TxPDO2.
+  5. the position query (POS on the FAULHABER channel) is sent at the status rate and answered in TxPDO2; start()
+     returns once each controller has answered it.
 The fixed CF maps carry the statusword in TxPDO1 (sent on change) but no position object, hence the query.
 power_on() then walks CiA 402 to Operation Enabled by controlword (shutdown, switch on, enable operation), checking
 the statusword after each step within can.response_timeout_s.
@@ -26,13 +27,25 @@ Supervision, reported once per cause through on_fault(cause) and kept in state()
     a toggle bit that does not alternate, an NMT state other than operational, or an unexpected boot-up also fault;
   - EMCY messages;
   - the statusword leaving Operation Enabled while the motors are meant to be powered;
-  - stale readback: no position answer for can.stale_periods status periods; measured_deg() then raises.
+  - stale readback: no position answer for can.stale_periods status periods.
+Each cause also reaches whoever reads the position: measured_deg() raises it once (ControllerFault, or
+ReadbackStaleError for a stale readback). The engine reads the readback on its control thread every few ticks and
+faults on anything a driver raises, so a controller fault stops the instrument on the engine's own thread within a
+few control periods, without a callback from the CAN threads into the engine.
 
-Threads: canopen calls the PDO, EMCY and guarding callbacks on its notifier thread; a supervisor thread checks
-guarding and staleness; python-can's cyclic tasks send the guard requests and position queries. on_fault may be
-called on either of the first two: it must return quickly and must not call back into this driver (the driver
-waits on the notifier thread for answers, so a blocking handler would stall it); hand the cause to the engine's own
-thread. No callback makes an SDO call. The public methods are meant for one caller thread (the engine's);
+Time. Every age (guarding, readback) is measured on the Clock the master is given (a RealClock of its own if none),
+i.e. in the instrument's time. Free-running (the default, for the real controllers): python-can's cyclic tasks send
+the guard requests and position queries (with SocketCAN the kernel's broadcast manager sends them, whatever this
+process is doing) and a supervisor thread checks guarding and staleness, on the wall clock. Stepped (stepped=True,
+for the simulated instrument, drivers.canopen.sim_bus): there are no such threads; whoever advances the
+instrument's time calls step_to(t_s) at each status period, which sends what is due, waits for the answers and
+supervises at t_s. On a VirtualClock the instrument's time stands still during a step, so on the simulated bus an
+answer arrives in no instrument time at all, and a run is as deterministic as the world it is stepped by.
+
+Threads: canopen calls the PDO, EMCY and guarding callbacks on its notifier thread; the supervisor thread (or the
+caller of step_to()) checks guarding and staleness. on_fault may be called on any of them: it must return quickly and
+must not call back into this driver (the driver waits on the notifier thread for answers, so a blocking handler
+would stall it). No callback makes an SDO call. The public methods are meant for one caller thread (the engine's);
 measured_deg() and state() may be called from any thread.
 """
 
@@ -45,7 +58,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import can
 import canopen
@@ -63,6 +76,7 @@ from drivers.canopen.faulhaber_protocol import (
     analog_limit_increments,
     command_name,
 )
+from drivers.canopen.network import new_network
 from drivers.canopen.object_dictionary import (
     CIA402_PROFILE,
     DEVICE_NAME,
@@ -79,12 +93,20 @@ from drivers.canopen.object_dictionary import (
     ControllerIdentity,
     build_object_dictionary,
 )
+from engine.clock import RealClock
 from engine.config import InstrumentConfig
 
 logger = logging.getLogger(__name__)
 
 FaultHandler = Callable[[str], None]
 T = TypeVar("T")
+
+
+class TimeSource(Protocol):
+    """What the master needs of a clock (every engine.clock.Clock is one): the instrument's time in seconds."""
+
+    def now_s(self) -> float: ...
+
 
 #: What the EMCY codes a CF controller sends mean, beyond the class canopen names.
 EMCY_MEANINGS = {
@@ -100,6 +122,11 @@ EMCY_MEANINGS = {
 _OPERATIONAL_CODE = 5
 _BOOTUP_CODE = 0
 _SUPERVISOR_TICK_S = 0.005
+_STALE_KEY = "stale"
+_GUARDING_KEY = "guarding"
+#: Tolerance when comparing instrument times with the cyclic schedule and the age limits: stepped times are float
+#: sums of the physics step, and an age exactly at its limit must not be judged differently from run to run.
+_SCHEDULE_EPS_S = 1e-9
 
 
 class CanopenFault(RuntimeError):
@@ -112,6 +139,10 @@ class BringUpError(CanopenFault):
 
 class ReadbackStaleError(CanopenFault):
     """The position readback is missing or older than the configured number of status periods."""
+
+
+class ControllerFault(CanopenFault):
+    """A controller fault the supervision reported (EMCY, a lost node, a drive that left Operation Enabled)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +175,8 @@ class _Controller:
     statusword: int | None = None
     position: tuple[int, float] | None = None
     readback_count: int = 0
+    query: bytes = b""
+    guard_count: int = 0
     pending_command: int | None = None
     answer: CommandResult | None = None
     guard_state_code: int | None = None
@@ -174,8 +207,10 @@ class FaulhaberMotors:
     """The two controllers (node_ids[0] = x axis, analog channel 1; node_ids[1] = y) as drivers.interfaces.MotorAxes."""
 
     def __init__(self, config: InstrumentConfig, on_fault: FaultHandler | None = None,
-                 log_file: Path | str | None = None) -> None:
+                 log_file: Path | str | None = None, clock: TimeSource | None = None, stepped: bool = False) -> None:
         self.on_fault = on_fault
+        self._now_s = (clock or RealClock()).now_s
+        self._stepped = stepped
         self._can = config.can
         self._actuator = config.actuator
         self._status_period_s = 1.0 / config.rates.can_status_hz
@@ -186,13 +221,17 @@ class FaulhaberMotors:
         self._log_path = Path(log_file) if log_file is not None else self._can.log_file
         if self._log_path is not None:
             log_writer_for(self._log_path)
-        self._network = canopen.Network()
+        self._network = new_network()
         self._controllers = tuple(
             self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids))
         self._poll_tasks: list[canopen.network.PeriodicMessageTask] = []
         self._supervising = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._started = False
+        self._next_query_s = 0.0
+        self._next_guard_s = 0.0
+        self._undelivered: list[tuple[str, str]] = []
+        self._undelivered_lock = threading.Lock()
 
     def _add_controller(self, node_id: int, axis: int) -> _Controller:
         node = canopen.RemoteNode(node_id, build_object_dictionary(node_id))
@@ -216,8 +255,9 @@ class FaulhaberMotors:
                 self._bring_up(controller)
             self._start_polling()
             self._supervising.set()
-            self._supervisor = threading.Thread(target=self._supervise, name="canopen-supervisor", daemon=True)
-            self._supervisor.start()
+            if not self._stepped:
+                self._supervisor = threading.Thread(target=self._supervise, name="canopen-supervisor", daemon=True)
+                self._supervisor.start()
         except BaseException:
             self.close()
             raise
@@ -259,7 +299,7 @@ class FaulhaberMotors:
             task.stop()
         self._poll_tasks.clear()
         for controller in self._controllers:
-            if controller.guarding_since_s is not None and "guarding" not in controller.fault_keys:
+            if controller.guarding_since_s is not None and _GUARDING_KEY not in controller.fault_keys:
                 self._disable_life_guarding(controller)
             controller.node.nmt.stop_node_guarding()
             controller.guarding_since_s = None
@@ -312,9 +352,15 @@ class FaulhaberMotors:
 
         controller.expected_toggle = 0
         controller.last_guard_answer_s = None
-        controller.guarding_since_s = time.monotonic()
-        node.nmt.start_node_guarding(self._guard_s)
-        node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
+        controller.guarding_since_s = self._now_s()
+        if self._stepped:
+            # One request here; step_to() sends the rest. Frames are handled in order, so the answer reports the
+            # state the NMT command left.
+            node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
+            self._send_guard_request(controller)
+        else:
+            node.nmt.start_node_guarding(self._guard_s)
+            node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
         self._wait(controller, lambda: controller.guard_state_code == _OPERATIONAL_CODE,
                    self._can.response_timeout_s + 2 * self._guard_s, BringUpError, "NMT operational")
         controller.expect_operational = True
@@ -362,14 +408,77 @@ class FaulhaberMotors:
                     f"mapping {layout.entries}")
 
     def _start_polling(self) -> None:
+        now_s = self._now_s()
         for controller in self._controllers:
             rpdo = controller.node.rpdo[2]
             with controller.command_lock:
                 rpdo[0].raw = FaulhaberCommand.POS
                 rpdo[1].raw = 0
-                query = bytes(rpdo.data)
-            controller.polling_since_s = time.monotonic()
-            self._poll_tasks.append(self._network.send_periodic(rpdo.cob_id, query, self._status_period_s))
+                controller.query = bytes(rpdo.data)
+            controller.polling_since_s = now_s
+            if self._stepped:
+                self._network.send_message(rpdo.cob_id, controller.query)
+            else:
+                self._poll_tasks.append(
+                    self._network.send_periodic(rpdo.cob_id, controller.query, self._status_period_s))
+        # The first readback is there when start() returns, so a reader never sees "no readback yet".
+        for controller in self._controllers:
+            self._wait(controller, lambda: controller.readback_count > 0, self._can.response_timeout_s,
+                       BringUpError, "answer to the position query (POS)")
+        self._next_query_s = now_s + self._status_period_s
+        self._next_guard_s = now_s + self._guard_s
+
+    def _send_guard_request(self, controller: _Controller) -> None:
+        self._network.send_message(0x700 + controller.node.id, b"", remote=True)
+
+    # --------------------------------------------------------------------------------------------- stepped time
+
+    def step_to(self, t_s: float) -> None:
+        """A stepped master's cyclic work up to instrument time t_s (see the module docstring).
+
+        Sends the position queries (every status period) and guard requests (every guard time) that are due, waits
+        for their answers, then judges guarding and readback age at t_s. Call it at each status period; a call that
+        skips periods sends what is due once, as frames lost on a busy bus would be. Does nothing before start()
+        and after close().
+
+        The wait is in wall time, up to can.response_timeout_s: on the in-process bus an answer takes well under a
+        millisecond, but a loaded machine may not schedule the receiving threads for a while, and waiting keeps the
+        run deterministic. A late answer only leaves that period's reading missing; a silent controller costs the
+        wait at every period until its readback is reported stale (can.stale_periods), and is not waited for after.
+        """
+        if not self._stepped:
+            raise CanopenFault("step_to() drives a stepped master; this one runs on its own threads")
+        if not self._supervising.is_set():
+            return
+        query_due = t_s + _SCHEDULE_EPS_S >= self._next_query_s
+        while t_s + _SCHEDULE_EPS_S >= self._next_query_s:
+            self._next_query_s += self._status_period_s
+        guard_due = t_s + _SCHEDULE_EPS_S >= self._next_guard_s
+        while t_s + _SCHEDULE_EPS_S >= self._next_guard_s:
+            self._next_guard_s += self._guard_s
+        awaited: list[tuple[_Controller, int, int]] = []
+        for controller in self._controllers:
+            with controller.changed:
+                counts = (controller.readback_count + int(query_due), controller.guard_count + int(guard_due))
+                silent = bool(controller.fault_keys & {_STALE_KEY, _GUARDING_KEY})
+            if query_due:
+                self._network.send_message(controller.node.rpdo[2].cob_id, controller.query)
+            if guard_due:
+                self._send_guard_request(controller)
+            if (query_due or guard_due) and not silent:
+                awaited.append((controller, *counts))
+        deadline_s = time.monotonic() + self._can.response_timeout_s
+        for controller, readbacks, guard_answers in awaited:
+            with controller.changed:
+                answered = controller.changed.wait_for(
+                    lambda: controller.readback_count >= readbacks and controller.guard_count >= guard_answers,
+                    max(0.0, deadline_s - time.monotonic()))
+            if not answered:
+                logger.warning("%s: no answer within %.3g s of wall time at instrument time %.3f s", controller.name,
+                               self._can.response_timeout_s, t_s)
+        for controller in self._controllers:
+            self._check_guarding(controller, t_s)
+            self._check_readback(controller, t_s)
 
     # ------------------------------------------------------------------------------------------ motor commands
 
@@ -404,8 +513,10 @@ class FaulhaberMotors:
 
     def reset_fault(self) -> None:
         """Fault reset on any drive in FAULT (it ends in Switch On Disabled: power_on() again) and clear the latched
-        causes; a cause still present is reported anew."""
+        causes (also those measured_deg() has not raised yet); a cause still present is reported anew."""
         self._require_started()
+        with self._undelivered_lock:
+            self._undelivered.clear()
         for controller in self._controllers:
             in_fault = controller.drive_state is DriveState.FAULT
             if in_fault:
@@ -491,23 +602,27 @@ class FaulhaberMotors:
     # -------------------------------------------------------------------------------------------------- readback
 
     def measured_deg(self) -> tuple[float, float]:
-        """Output-shaft angles from the latest position answers; ReadbackStaleError if either is missing or stale."""
-        now_s = time.monotonic()
+        """Output-shaft angles from the latest position answers.
+
+        Raises each fault the supervision reported once, in order (ControllerFault; ReadbackStaleError for a
+        readback older than can.stale_periods status periods), and ReadbackStaleError while there is no readback
+        yet. The age is judged by the supervision, on its schedule, not by the reader.
+        """
+        with self._undelivered_lock:
+            undelivered = self._undelivered.pop(0) if self._undelivered else None
+        if undelivered is not None:
+            key, cause = undelivered
+            raise (ReadbackStaleError if key == _STALE_KEY else ControllerFault)(cause)
         angles = []
         for controller in self._controllers:
             sample = controller.position
             if sample is None:
                 raise ReadbackStaleError(f"{controller.name}: no position readback yet")
-            increments, t_s = sample
-            age_s = now_s - t_s
-            if age_s > self._stale_s:
-                raise ReadbackStaleError(f"{controller.name}: position readback is {age_s * 1e3:.0f} ms old "
-                                         f"(limit {self._stale_s * 1e3:.0f} ms)")
-            angles.append(increments * self._deg_per_increment)
+            angles.append(sample[0] * self._deg_per_increment)
         return angles[0], angles[1]
 
     def state(self) -> tuple[ControllerState, ControllerState]:
-        now_s = time.monotonic()
+        now_s = self._now_s()
         snapshots = []
         for controller in self._controllers:
             with controller.changed:
@@ -530,6 +645,8 @@ class FaulhaberMotors:
                 return
             controller.fault_keys.add(key)
             controller.faults.append(cause)
+        with self._undelivered_lock:
+            self._undelivered.append((key, cause))
         logger.error("%s", cause)
         if self.on_fault is not None:
             try:
@@ -546,7 +663,8 @@ class FaulhaberMotors:
                                                    f"and lost its configuration")
             return
         with controller.changed:
-            controller.last_guard_answer_s = time.monotonic()
+            controller.last_guard_answer_s = self._now_s()
+            controller.guard_count += 1
             controller.guard_state_code = state_code
             toggle_ok = controller.expected_toggle is None or toggle == controller.expected_toggle
             controller.expected_toggle = toggle ^ 1
@@ -571,8 +689,9 @@ class FaulhaberMotors:
         result = CommandResult(command=pdo[0].raw, value=pdo[1].raw, status=pdo[2].raw)
         with controller.changed:
             if result.command == FaulhaberCommand.POS and result.ok:
-                controller.position = (result.value, time.monotonic())
+                controller.position = (result.value, self._now_s())
                 controller.readback_count += 1
+                controller.changed.notify_all()
             if result.command == controller.pending_command:
                 controller.answer = result
                 controller.changed.notify_all()
@@ -590,26 +709,34 @@ class FaulhaberMotors:
     # ------------------------------------------------------------------------------------------------ supervisor
 
     def _supervise(self) -> None:
+        last_s = self._now_s()
         while self._supervising.is_set():
-            now_s = time.monotonic()
-            for controller in self._controllers:
-                self._check_guarding(controller, now_s)
-                self._check_readback(controller, now_s)
             time.sleep(_SUPERVISOR_TICK_S)
+            now_s = self._now_s()
+            # A tick that comes late means this process was not scheduled (the machine is loaded); the answers that
+            # arrived meanwhile still wait in the receive queue, unread, so judge as of when the tick was due. A
+            # controller that is really lost stays silent, and is reported at the next tick that runs on time.
+            late_s = max(0.0, now_s - last_s - _SUPERVISOR_TICK_S)
+            last_s = now_s
+            for controller in self._controllers:
+                self._check_guarding(controller, now_s - late_s)
+                self._check_readback(controller, now_s - late_s)
 
     def _check_guarding(self, controller: _Controller, now_s: float) -> None:
-        since_s = controller.last_guard_answer_s or controller.guarding_since_s
-        if since_s is None or now_s - since_s <= self._life_time_s:
+        since_s = controller.last_guard_answer_s
+        if since_s is None:
+            since_s = controller.guarding_since_s
+        if since_s is None or now_s - since_s <= self._life_time_s + _SCHEDULE_EPS_S:
             return
-        self._report(controller, "guarding",
+        self._report(controller, _GUARDING_KEY,
                      f"{controller.name}: no node-guarding answer for {(now_s - since_s) * 1e3:.0f} ms (life time "
                      f"{self._can.guard_time_ms} ms x {self._can.life_time_factor}): controller lost")
 
     def _check_readback(self, controller: _Controller, now_s: float) -> None:
         sample = controller.position
         since_s = sample[1] if sample else controller.polling_since_s
-        if since_s is None or now_s - since_s <= self._stale_s:
+        if since_s is None or now_s - since_s <= self._stale_s + _SCHEDULE_EPS_S:
             return
-        self._report(controller, "stale",
+        self._report(controller, _STALE_KEY,
                      f"{controller.name}: no position readback for {(now_s - since_s) * 1e3:.0f} ms "
                      f"(more than {self._can.stale_periods} status periods)")

@@ -17,9 +17,15 @@ real controller has its own CAN interface, and it behaves as the master must exp
 - Faults: inject_fault(code) raises an EMCY with that code and enters FAULT; a fault reset (controlword bit 7 rising)
   clears it and sends the EMCY error reset. go_silent() kills the controller's CAN side outright.
 
-Threads: canopen delivers NMT commands, SDO requests, RxPDOs and guard requests on the network's notifier thread; a
-timer thread watches life guarding and the statusword. One lock serialises them and the test-facing methods. The
-simulation makes no SDO call of its own, so nothing waits on the notifier thread it runs on.
+Time: free-running (the default), a timer thread at tick_hz watches life guarding and the statusword on the
+monotonic clock, as the real controller's firmware does. Stepped (stepped=True, for a simulated world on a
+VirtualClock, which runs faster or slower than the wall clock): there is no timer thread; whoever steps the
+simulated world calls tick(t_s) at each status period of instrument time, and the guard requests are stamped with
+now_s() (the world's time), so life guarding is judged in instrument time like everything else in that world.
+
+Threads: canopen delivers NMT commands, SDO requests, RxPDOs and guard requests on the network's notifier thread; the
+timer thread (or the caller of tick()) watches life guarding and the statusword. One lock serialises them and the
+test-facing methods. The simulation makes no SDO call of its own, so nothing waits on the notifier thread it runs on.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ from drivers.canopen.faulhaber_protocol import (
     FaulhaberCommand,
     SetValueSource,
 )
+from drivers.canopen.network import new_network
 from drivers.canopen.object_dictionary import (
     CONTROLWORD,
     DEVICE_NAME,
@@ -71,7 +78,7 @@ from drivers.canopen.object_dictionary import (
     ControllerIdentity,
     build_object_dictionary,
 )
-from drivers.canopen.servo_channel import ServoAxisChannel
+from drivers.canopen.servo_channel import MotorChannel
 
 logger = logging.getLogger(__name__)
 
@@ -138,21 +145,27 @@ class _GuardRequestListener(can.Listener):
 class FaulhaberControllerSim:
     """One simulated controller; start() is its power switch."""
 
-    def __init__(self, node_id: int, motor: ServoAxisChannel, channel: str, interface: str = "virtual",
+    def __init__(self, node_id: int, motor: MotorChannel, channel: str, interface: str = "virtual",
                  bitrate: int = 1_000_000, tick_hz: float = 200.0, identity: ControllerIdentity | None = None,
-                 target_window_increments: int = 20) -> None:
+                 target_window_increments: int = 20, now_s: Callable[[], float] | None = None,
+                 stepped: bool = False) -> None:
         self.node_id = node_id
         self.identity = identity or default_identity(node_id)
         self._motor = motor
-        self._bus_args = {"interface": interface, "channel": channel, "bitrate": bitrate}
+        # Acceptance filter, as a CAN controller's hardware has: NMT (0x000) and the COB-IDs of this node only, so
+        # the other controller's traffic is dropped in the bus's receive and never dispatched.
+        filters = [{"can_id": 0x000, "can_mask": 0x7FF}, {"can_id": node_id, "can_mask": 0x07F}]
+        self._bus_args = {"interface": interface, "channel": channel, "bitrate": bitrate, "can_filters": filters}
         self._tick_s = 1.0 / tick_hz
+        self._now_s = now_s or time.monotonic
+        self._stepped = stepped
         self._target_window = target_window_increments
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._timer: threading.Thread | None = None
         self._silent = False
 
-        self._network = canopen.Network()
+        self._network = new_network()
         self._network.listeners.append(_GuardRequestListener(0x700 + node_id, self._on_guard_request))
         self._node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
         self._nmt = _ControllerNmt(node_id, self._on_nmt_command)
@@ -174,8 +187,19 @@ class FaulhaberControllerSim:
         self._network.connect(**self._bus_args)
         with self._lock:
             self._boot()
-        self._timer = threading.Thread(target=self._run_timer, name=f"faulhaber-sim-{self.node_id}", daemon=True)
-        self._timer.start()
+        if not self._stepped:
+            self._timer = threading.Thread(target=self._run_timer, name=f"faulhaber-sim-{self.node_id}",
+                                           daemon=True)
+            self._timer.start()
+
+    def tick(self, t_s: float) -> None:
+        """A stepped controller's status period at instrument time t_s: life guarding, then the statusword."""
+        if not self._stepped:
+            raise RuntimeError(f"node {self.node_id}: tick() drives a stepped controller; this one runs its own timer")
+        with self._lock:
+            if not self._silent and self._network.bus is not None:
+                self._check_life_guarding(t_s)
+                self._publish_statusword()
 
     def close(self) -> None:
         self._stop.set()
@@ -271,7 +295,7 @@ class FaulhaberControllerSim:
         with self._lock:
             if self._silent:
                 return
-            self._last_guard_request_s = time.monotonic()
+            self._last_guard_request_s = self._now_s()
             try:
                 self._network.send_message(0x700 + self.node_id, bytes([self._nmt.state_code | (self._toggle << 7)]))
             except (can.CanError, RuntimeError) as error:
@@ -279,11 +303,11 @@ class FaulhaberControllerSim:
                 return
             self._toggle ^= 1
 
-    def _check_life_guarding(self) -> None:
+    def _check_life_guarding(self, now_s: float) -> None:
         life_time_s = self._guard_time_ms * self._life_time_factor / 1000.0
         if life_time_s <= 0 or self._last_guard_request_s is None:
             return
-        if time.monotonic() - self._last_guard_request_s > life_time_s:
+        if now_s - self._last_guard_request_s > life_time_s:
             logger.warning("node %d: not guarded for %.0f ms: life guarding event", self.node_id, life_time_s * 1e3)
             self._last_guard_request_s = None
             self._enter_fault(LIFE_GUARD_EMCY)
@@ -470,9 +494,16 @@ class FaulhaberControllerSim:
     # ------------------------------------------------------------------------------------------------ timer
 
     def _run_timer(self) -> None:
+        last_s = self._now_s()
         while not self._stop.wait(self._tick_s):
+            now_s = self._now_s()
+            # A tick that comes late means this process was not scheduled, and the guard requests that arrived
+            # meanwhile still wait in the receive queue: judge life guarding as of when the tick was due. A real
+            # controller has a processor of its own; the simulated one shares the console's.
+            late_s = max(0.0, now_s - last_s - self._tick_s)
+            last_s = now_s
             with self._lock:
                 if self._silent:
                     return
-                self._check_life_guarding()
+                self._check_life_guarding(now_s - late_s)
                 self._publish_statusword()

@@ -1,4 +1,8 @@
-"""The simulated devices: the same interfaces as the hardware drivers (drivers.interfaces), backed by SimWorld."""
+"""The simulated devices: the same interfaces as the hardware drivers (drivers.interfaces), backed by SimWorld.
+
+The motors are not here: the simulated instrument reaches them through the CANopen driver and simulated Faulhaber
+controllers (drivers.canopen.sim_bus), as the real instrument does.
+"""
 
 from __future__ import annotations
 
@@ -25,16 +29,6 @@ class SimAnalogOut:
         v2 = min(max(v2_v, -self._limit_v), self._limit_v)
         self._world.axes.set_volts(v1, v2)
         self.last_v = (v1, v2)
-
-
-class SimMotorAxes:
-    """Encoder readback of the two simulated servo axes."""
-
-    def __init__(self, world: SimWorld) -> None:
-        self._world = world
-
-    def measured_deg(self) -> tuple[float, float]:
-        return self._world.axes.measured_deg()
 
 
 class SimCamera:

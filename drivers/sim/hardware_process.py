@@ -7,10 +7,14 @@ not at all. Here the physics (1 kHz) and the camera (at the probe's rate) run in
 monotonic clock as the engine's RealClock; the devices the engine holds are thin proxies over shared memory:
 the latest analog set-values in, encoder angles and frames out, in the same order the hardware would give them.
 
-Shared state (all float64 unless named): set-values [v1, v2, t]; state [t, angle1, angle2, lifted, pulses, alive];
+Shared state (all float64 unless named): a ring of set-values [t, v1, v2] with a write count (the DAQ's output
+buffer: the child applies every sample at its own time, as hardware-timed analog output does, however late the
+child's loop runs after a long frame render); state [t, angle1, angle2, lifted, pulses, alive];
 a ring of the probe's true tissue position [t, x, y] (the ground truth, for tools and tests only); a ring of frames
-(uint8/uint16 pixels) with [seq, t_acq] per slot; laser shots [t, drive x, y, tissue x, y]. Commands that are events
-rather than levels (lift or lower the probe, fire, stop) go through a queue.
+(uint8/uint16 pixels) with [write index, t_acq, camera seq] per slot (the camera's own frame counter, so the
+engine sees the frames the camera dropped); laser shots [t, drive x, y, tissue x, y]. Commands that are events
+rather than levels (lift or lower the probe, fire, stop, the motor controllers' power stages) go through a queue.
+The motor controllers themselves stay in the engine's process, on its CAN bus (drivers.canopen.process_channel).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import os
 import queue
 import time
 from dataclasses import dataclass
@@ -35,6 +40,8 @@ log = logging.getLogger(__name__)
 FRAME_SLOTS = 8
 TRUTH_SLOTS = 4096
 MAX_SHOTS = 64
+SETPOINT_SLOTS = 256
+"""Set-values buffered for the child: a quarter second at 1 kHz, far more than a frame render holds its loop up."""
 PREFETCH_HALF_WIDTH_UM = 1300.0
 """Tissue made before the hardware starts: a 1.1 mm scan anywhere near the centre, with drag and stage motion."""
 _STATE_T, _STATE_A1, _STATE_A2, _STATE_LIFTED, _STATE_PULSES, _STATE_ALIVE = range(6)
@@ -72,9 +79,9 @@ class SimHardwareProcess:
         shape = (probe.camera_px, probe.camera_px)
         self._blocks: list[shared_memory.SharedMemory] = []
         frames_mem, self.frames = self._create(None, (FRAME_SLOTS, *shape), dtype)
-        meta_mem, self.frame_meta = self._create(None, (FRAME_SLOTS + 1, 2), "float64")
+        meta_mem, self.frame_meta = self._create(None, (FRAME_SLOTS + 1, 3), "float64")
         state_mem, self.state = self._create(None, (6,), "float64")
-        setpoint_mem, self.setpoint = self._create(None, (3,), "float64")
+        setpoint_mem, self.setpoint = self._create(None, (SETPOINT_SLOTS + 1, 3), "float64")
         truth_mem, self.truth = self._create(None, (TRUTH_SLOTS + 1, 3), "float64")
         shots_mem, self.shots = self._create(None, (MAX_SHOTS + 1, 5), "float64")
         self.frame_meta[:FRAME_SLOTS, 0] = -1
@@ -117,21 +124,23 @@ class SimHardwareProcess:
 
 
 class ProcessAnalogOut:
-    """The DAQ outputs: the latest set-values, read by the simulated controllers at their own rate."""
+    """The DAQ outputs: set-values queued with their output times, as a hardware-timed analog output buffer."""
 
     def __init__(self, hardware: SimHardwareProcess, v_limit_v: float) -> None:
         self._hardware = hardware
         self._limit_v = v_limit_v
+        self._written = 0
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
         if not (math.isfinite(v1_v) and math.isfinite(v2_v)):
             raise ValueError(f"analog output refused a non-finite voltage ({v1_v}, {v2_v})")
         if not self._hardware.alive:
             raise RuntimeError("the simulated instrument stopped responding")
-        setpoint = self._hardware.setpoint
-        setpoint[0] = min(max(v1_v, -self._limit_v), self._limit_v)
-        setpoint[1] = min(max(v2_v, -self._limit_v), self._limit_v)
-        setpoint[2] = t_s
+        ring = self._hardware.setpoint
+        ring[self._written % SETPOINT_SLOTS] = (t_s, min(max(v1_v, -self._limit_v), self._limit_v),
+                                                min(max(v2_v, -self._limit_v), self._limit_v))
+        self._written += 1
+        ring[SETPOINT_SLOTS, 0] = self._written  # published after the sample: the child never reads a torn one
 
 
 class ProcessMotorAxes:
@@ -144,14 +153,14 @@ class ProcessMotorAxes:
 
 
 class ProcessCamera:
-    """Delivers the newest frame the simulated camera finished; frames the engine did not take in time are dropped,
-    as a real camera's driver drops them."""
+    """Delivers the simulated camera's frames in order from its ring of FRAME_SLOTS buffers; frames the engine did
+    not take before the ring came round are lost, as a real camera driver's are when its buffers run out."""
 
     def __init__(self, hardware: SimHardwareProcess, fps: float, um_per_px: float) -> None:
         self._hardware = hardware
         self._fps = fps
         self._um_per_px = um_per_px
-        self._last_seq = -1
+        self._last_index = -1
 
     @property
     def fps(self) -> float:
@@ -159,15 +168,20 @@ class ProcessCamera:
 
     def grab(self, t_s: float) -> Frame | None:
         newest = int(self._hardware.frame_meta[FRAME_SLOTS, 0]) - 1
-        if newest <= self._last_seq:
+        if newest <= self._last_index:
             return None
-        slot = newest % FRAME_SLOTS
+        # The oldest frame not taken yet, as a camera driver's buffer queue delivers them; one the child may be
+        # overwriting (a full ring behind) is skipped.
+        index = max(self._last_index + 1, newest - FRAME_SLOTS + 2)
+        slot = index % FRAME_SLOTS
         meta = self._hardware.frame_meta
         pixels = self._hardware.frames[slot].copy()
-        if int(meta[slot, 0]) != newest:  # overwritten while copying: take it next time
+        t_acq_s, camera_seq = float(meta[slot, 1]), int(meta[slot, 2])
+        if int(meta[slot, 0]) != index:  # overwritten while copying: it is lost, the next one is taken next time
+            self._last_index = index
             return None
-        self._last_seq = newest
-        return Frame(seq=newest, t_acq_s=float(meta[slot, 1]), pixels=pixels, um_per_px=self._um_per_px)
+        self._last_index = index
+        return Frame(seq=camera_seq, t_acq_s=t_acq_s, pixels=pixels, um_per_px=self._um_per_px)
 
 
 class ProcessLaser:
@@ -264,16 +278,16 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
         return array
 
     frames = attach(layout.frames_name, (FRAME_SLOTS, *layout.frame_shape), layout.frame_dtype)
-    meta = attach(layout.meta_name, (FRAME_SLOTS + 1, 2), "float64")
+    meta = attach(layout.meta_name, (FRAME_SLOTS + 1, 3), "float64")
     state = attach(layout.state_name, (6,), "float64")
-    setpoint = attach(layout.setpoint_name, (3,), "float64")
+    setpoint = attach(layout.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64")
     truth = attach(layout.truth_name, (TRUTH_SLOTS + 1, 3), "float64")
     shots = attach(layout.shots_name, (MAX_SHOTS + 1, 5), "float64")
 
     def now_s() -> float:
         return time.perf_counter() - epoch_perf_s
 
-    sim = build_sim_instrument(config, seed=seed)
+    sim = build_sim_instrument(config, seed=seed, motor_controllers=False)
     world = sim.world
     world.tissue.prefetch(PREFETCH_HALF_WIDTH_UM)
     world.step_to(now_s())
@@ -284,9 +298,14 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
     next_s = now_s()
     frames_written = 0
     truth_count = 0
+    setpoints_read = 0
+    parent_pid = os.getppid()
     state[_STATE_ALIVE] = 1.0
     try:
         while True:
+            if os.getppid() != parent_pid:  # a killed console must not leave its instrument running
+                log.warning("the console's process is gone: the simulated instrument stops")
+                break
             try:
                 command = commands.get_nowait()
             except queue.Empty:
@@ -302,6 +321,8 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
                     state[_STATE_LIFTED] = 0.0
                 elif command[0] == "stage":
                     world.set_stage_running(bool(command[1]))
+                elif command[0] == "motors_powered":  # the motor controllers, in the engine's process
+                    world.axes.enabled = bool(command[1])
                 elif command[0] == "fire":
                     sim.laser.fire(max(command[1], world.t_s))
                     shot = world.laser_shots[-1]
@@ -311,7 +332,13 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
                     shots[MAX_SHOTS, 0] = index + 1
                     state[_STATE_PULSES] = sim.laser.pulses_delivered
             t = now_s()
-            world.axes.set_volts(float(setpoint[0]), float(setpoint[1]))
+            setpoints_written = int(setpoint[SETPOINT_SLOTS, 0])
+            setpoints_read = max(setpoints_read, setpoints_written - SETPOINT_SLOTS)
+            while setpoints_read < setpoints_written:
+                t_out, v1, v2 = setpoint[setpoints_read % SETPOINT_SLOTS]
+                world.step_to(min(max(float(t_out), world.t_s), t))
+                world.axes.set_volts(float(v1), float(v2))
+                setpoints_read += 1
             world.step_to(t)
             angles = world.axes.measured_deg()
             state[_STATE_A1], state[_STATE_A2] = angles
@@ -325,7 +352,7 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
                 slot = frames_written % FRAME_SLOTS
                 meta[slot, 0] = -1
                 frames[slot] = frame.pixels
-                meta[slot] = (frames_written, frame.t_acq_s)
+                meta[slot] = (frames_written, frame.t_acq_s, frame.seq)
                 frames_written += 1
                 meta[FRAME_SLOTS, 0] = frames_written
             next_s += period_s

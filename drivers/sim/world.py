@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,9 @@ class SimWorld:
         self.laser_shots: list[LaserShot] = []
         self.probe_lifted = False
         self.lock = threading.RLock()
+        self.step_listeners: list[Callable[[float], None]] = []
+        """Called with the world's time after every physics step (under the lock): the simulated devices that keep
+        their own time (the motor controllers' status periods) follow the world's clock through it."""
 
     @property
     def tissue_displacement_um(self) -> np.ndarray:
@@ -82,6 +86,8 @@ class SimWorld:
             self._stage.step(self._dt_s)
             self.t_s += self._dt_s
             self._record()
+            for listener in self.step_listeners:
+                listener(self.t_s)
 
     def probe_on_tissue_at(self, t_s: float) -> np.ndarray:
         """The probe's tissue-frame position at a recent time (linear interpolation in the physics history)."""

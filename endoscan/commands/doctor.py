@@ -2,8 +2,9 @@
 
 Each device is checked on its own, so one missing device does not hide the state of the others:
   - motors: the two controllers brought up over CANopen, walked to Operation Enabled and back, with their NMT and
-    CiA 402 states, identity and firmware. The simulated motors are checked through the simulated Faulhaber
-    controllers on a CANopen virtual bus, so the whole CANopen path of the real instrument runs;
+    CiA 402 states, identity and firmware. The simulated instrument's motors are its simulated Faulhaber
+    controllers on a CANopen virtual bus, so the whole CANopen path of the real instrument runs; --can-log FILE
+    keeps the traffic (.asc or .blf);
   - daq: the analog outputs' range and channels;
   - camera: resolution and frame rate, measured over CAMERA_MEASURE_S of frames;
   - laser: the state of the hardware-enable (interlock) input.
@@ -19,16 +20,17 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from drivers.cameras.errors import CameraUnavailableError
+from drivers.canopen.can_log import log_writer_for
 from drivers.canopen.faulhaber_master import CanopenFault, ControllerState, FaulhaberMotors
-from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.daq.setpoint_limits import output_limit_v
-from drivers.sim.mechanics import ServoAxes
+from endoscan.cli import CommandError
 from endoscan.devices import DeviceBuilder, DeviceUnavailable
 from engine.clock import RealClock
-from engine.config import Backend, load_config
+from engine.config import Backend, InstrumentConfig, load_config, parse_config
 
 DEVICES = ("motors", "daq", "camera", "laser")
 CAMERA_MEASURE_S = 0.5
@@ -58,11 +60,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", action="append", choices=DEVICES,
                         help="check only this device (repeatable); default: all four")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--can-log", type=Path, help="write the motors' CAN traffic to this .asc or .blf file")
     parser.set_defaults(handler=_doctor)
 
 
-def _doctor(args: argparse.Namespace) -> int:
+def _config(args: argparse.Namespace) -> InstrumentConfig:
     config = load_config(args.config)
+    if args.can_log is None:
+        return config
+    try:
+        log_writer_for(args.can_log)
+    except ValueError as error:
+        raise CommandError(f"--can-log {error}") from None
+    data = config.model_dump(mode="json")
+    data["can"]["log_file"] = str(args.can_log)
+    return parse_config(data, source="command line")
+
+
+def _doctor(args: argparse.Namespace) -> int:
+    config = _config(args)
     devices = [device for device in DEVICES if args.device is None or device in args.device]
     with ExitStack() as stack:
         builder = DeviceBuilder(config, RealClock())
@@ -93,15 +109,7 @@ def check_device(device: str, builder: DeviceBuilder, stack: ExitStack) -> Devic
 
 
 def _check_motors(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
-    config = builder.config
-    if config.devices.motors is Backend.SIM:
-        sim_motors = SimCanopenMotors(ServoAxes(config), config)
-        sim_motors.start()
-        stack.callback(sim_motors.close)
-        master = sim_motors.master
-    else:
-        master = builder.faulhaber_motors()
-    return {"controllers": _exercise_drives(master)}
+    return {"controllers": _exercise_drives(builder.motor_master())}
 
 
 def _exercise_drives(master: FaulhaberMotors) -> list[dict[str, Any]]:

@@ -1,0 +1,21 @@
+"""The canopen Network as the master and the simulated controllers open it.
+
+canopen's notifier waits up to NOTIFIER_CYCLE (1 s by default) for a frame before it looks whether it should stop,
+and disconnect() joins it for up to NOTIFIER_SHUTDOWN_TIMEOUT before closing the bus. A short cycle makes closing
+prompt (for a few idle wake-ups a second, on any interface), and the join is kept: a receive thread still running
+when its bus closes raises in that thread ("Cannot operate on a closed bus").
+"""
+
+from __future__ import annotations
+
+import canopen
+
+NOTIFIER_CYCLE_S = 0.05
+NOTIFIER_SHUTDOWN_TIMEOUT_S = 1.0
+
+
+def new_network() -> canopen.Network:
+    network = canopen.Network()
+    network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+    network.NOTIFIER_SHUTDOWN_TIMEOUT = NOTIFIER_SHUTDOWN_TIMEOUT_S
+    return network

@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "endoscan.commands.replay",
     "endoscan.commands.scan",
     "endoscan.commands.doctor",
+    "endoscan.commands.serve",
 )
 
 

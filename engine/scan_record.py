@@ -23,6 +23,15 @@ from engine.trajectory import PlanFigures, ScanPlan
 _scan_ids = itertools.count(1)
 
 
+def number_scans_from(first_id: int) -> None:
+    """Give the next scan the id first_id (and count on from there), once at start-up before any scan: a console
+    that keeps its scans across restarts (in a database) numbers them in one sequence, so an id names one scan."""
+    global _scan_ids
+    if first_id < 1:
+        raise ValueError(f"scan ids start at 1, got {first_id}")
+    _scan_ids = itertools.count(first_id)
+
+
 class ScanStatus(str, Enum):
     approaching = "approaching"
     running = "running"

@@ -1,0 +1,62 @@
+"""The FastAPI application of one running server (its OpenAPI schema at /docs and /openapi.json)."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from server import routes_control, routes_laser, routes_logs, routes_scans, ws
+from server.guard import ApiError, CommandGuard, command_name
+from server.runtime import ServerRuntime
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+def create_app(runtime: ServerRuntime) -> FastAPI:
+    """The app over a started runtime; its streaming pumps run for the app's lifespan."""
+    guard = CommandGuard(runtime)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await runtime.hub.start()
+        yield
+        await runtime.hub.stop()
+
+    app = FastAPI(title="endoscan console", version="0.1.0", lifespan=lifespan,
+                  description="The robotic endomicroscopy scanner's console API. Roles: surgeon, automation, "
+                              "observer; instrument commands need the control lease. Errors: {\"detail\": "
+                              "{\"error\", \"reason\"}}; POST /api/sim/* are simulation-only operator actions.")
+
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, error: ApiError):
+        return error.response()
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, error: RequestValidationError):
+        if request.method != "GET":
+            principal = guard.authenticate(request.headers.get("authorization"), request.query_params.get("token"))
+            first = error.errors()[0] if error.errors() else {}
+            where = ".".join(str(part) for part in first.get("loc", ()))
+            body = error.body if isinstance(error.body, (dict, list, str, int, float, bool)) else None
+            guard.audit(principal, command_name(request), body, 422, f"{where}: {first.get('msg', 'invalid')}")
+        return await request_validation_exception_handler(request, error)
+
+    for module in (routes_control, routes_scans, routes_laser, routes_logs, ws):
+        app.include_router(module.build_router(guard))
+
+    def console() -> FileResponse:
+        index = WEB_DIR / "index.html"
+        if not index.is_file():
+            raise ApiError(404, "no_console", f"the web console is not installed ({index} is missing)")
+        return FileResponse(index)
+
+    app.add_api_route("/", console, methods=["GET"], include_in_schema=False)
+    app.add_api_route("/observer", console, methods=["GET"], include_in_schema=False)
+    app.mount("/static", StaticFiles(directory=WEB_DIR, check_dir=False), name="static")
+    return app

@@ -1,0 +1,130 @@
+"""The WebSocket endpoints: /ws/state, /ws/telemetry, /ws/images (see server.streams for what each carries).
+
+Authentication: the token as ?token= (browsers cannot set headers on a WebSocket) or an Authorization header.
+A connection without a valid token is accepted and closed at once with code 4401 and the reason, so a browser
+can show why (a refused handshake reaches its script only as code 1006). Client -> server messages are JSON
+text: {"type": "subscribe", "frame_hz": 15, "tiles": true, "telemetry_hz": 30} sets the client's own decimation
+(any subset of the fields; answered {"type": "subscribed", ...}), {"type": "ping"} is answered {"type": "pong"}.
+Anything else gets {"type": "error", "reason": ...} and the stream goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+
+from fastapi import APIRouter, WebSocket
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from engine.config import validation_error_line
+from server.guard import CommandGuard
+from server.messages import to_json
+from server.streams import Channel, Outbox, StreamClient, new_client
+
+log = logging.getLogger(__name__)
+
+UNAUTHENTICATED_CLOSE_CODE = 4401
+
+
+class SubscribeMessage(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    type: str
+    frame_hz: float | None = Field(None, ge=0, le=120, description="live frames per second (0: none)")
+    tiles: bool | None = Field(None, description="mosaic tiles on /ws/images")
+    telemetry_hz: float | None = Field(None, gt=0, le=1000, description="telemetry samples per second")
+
+
+def _reply(client: StreamClient, text: str) -> str:
+    """The answer to one client message."""
+    try:
+        message = json.loads(text)
+    except json.JSONDecodeError as error:
+        return to_json({"type": "error", "reason": f"not JSON: {error}"})
+    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
+        return to_json({"type": "error", "reason": 'a message is a JSON object with a "type" string'})
+    if message["type"] == "ping":
+        return to_json({"type": "pong"})
+    if message["type"] != "subscribe":
+        return to_json({"type": "error", "reason": f"unknown message type {message['type']!r}; "
+                                                   "known: subscribe, ping"})
+    try:
+        subscribe = SubscribeMessage.model_validate(message)
+    except ValidationError as error:
+        return to_json({"type": "error", "reason": f"subscribe: {validation_error_line(error)}"})
+    if subscribe.frame_hz is not None:
+        client.frame_hz = subscribe.frame_hz
+    if subscribe.tiles is not None:
+        client.tiles = subscribe.tiles
+    if subscribe.telemetry_hz is not None:
+        client.telemetry_hz = subscribe.telemetry_hz
+    return to_json({"type": "subscribed", **client.subscription()})
+
+
+async def _send(websocket: WebSocket, outbox: Outbox) -> None:
+    while True:
+        for message in await outbox.take():
+            if isinstance(message, bytes):
+                await websocket.send_bytes(message)
+            else:
+                await websocket.send_text(message)
+
+
+async def _receive(websocket: WebSocket, client: StreamClient) -> None:
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        text = message.get("text")
+        if text is None:
+            client.outbox.put(to_json({"type": "error", "reason": "binary messages are not understood: send JSON "
+                                                                  "text"}))
+        else:
+            client.outbox.put(_reply(client, text))
+
+
+def build_router(guard: CommandGuard) -> APIRouter:
+    runtime = guard.runtime
+    router = APIRouter()
+
+    async def serve(websocket: WebSocket, channel: Channel) -> None:
+        principal = guard.authenticate(websocket.headers.get("authorization"), websocket.query_params.get("token"))
+        await websocket.accept()
+        if principal is None:
+            await websocket.send_text(to_json({"type": "error", "error": "unauthenticated",
+                                               "reason": "a valid token is required (?token=...)"}))
+            await websocket.close(code=UNAUTHENTICATED_CLOSE_CODE, reason="unauthenticated")
+            return
+        hub = runtime.hub
+        client = new_client(principal, channel)
+        if channel is Channel.state:
+            client.outbox.put(to_json({"type": "hello", "session": runtime.session_document(principal),
+                                       "state": runtime.state_document(), "lease": runtime.lease.state.as_dict()}))
+        hub.add(client)
+        tasks = [asyncio.create_task(_send(websocket, client.outbox)),
+                 asyncio.create_task(_receive(websocket, client))]
+        try:
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                if not task.cancelled() and task.exception() is not None:
+                    log.debug("%s stream of %s ended: %r", channel.value, principal.name, task.exception())
+        finally:
+            hub.remove(client)
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    @router.websocket("/ws/state")
+    async def state_stream(websocket: WebSocket) -> None:
+        await serve(websocket, Channel.state)
+
+    @router.websocket("/ws/telemetry")
+    async def telemetry_stream(websocket: WebSocket) -> None:
+        await serve(websocket, Channel.telemetry)
+
+    @router.websocket("/ws/images")
+    async def image_stream(websocket: WebSocket) -> None:
+        await serve(websocket, Channel.images)
+
+    return router

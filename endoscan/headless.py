@@ -123,9 +123,18 @@ def open_session(config: InstrumentConfig, realtime: bool = False, calibration_d
     scans are skipped; a new calibration is saved there. The darkfield is captured afresh every session.
     """
     session = build_session(config, realtime, calibration_dir)
+    try:
+        _prepare(session)
+    except BaseException:  # a failed procedure must not leave the instrument's processes and threads running
+        session.close()
+        raise
+    return session
+
+
+def _prepare(session: SimSession) -> None:
+    """The operator's procedure up to ready: connect, power on and home, darkfield, phi calibration."""
     engine, sim = session.engine, session.sim
     if sim is None:
-        session.close()
         raise SessionError("the scripted procedure needs the simulated instrument's operator (to lift the probe for "
                            "the darkfield): configure the devices as \"sim\" in [devices]")
     session.require(engine.connect(source="headless"), "connect")
@@ -141,7 +150,6 @@ def open_session(config: InstrumentConfig, realtime: bool = False, calibration_d
     if engine.calibration is None:
         raise SessionError("phi calibration did not produce a calibration")
     sim.operator.start_stage()
-    return session
 
 
 def run_scan(session: SimSession, plan: ScanPlan) -> tuple[ScanRecord, np.ndarray]:

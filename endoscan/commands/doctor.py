@@ -34,6 +34,7 @@ from engine.config import Backend, InstrumentConfig, load_config, parse_config
 
 DEVICES = ("motors", "daq", "camera", "laser")
 CAMERA_MEASURE_S = 0.5
+_CAMERA_BUFFER_DRAIN_FRAMES = 64
 _CAMERA_POLL_S = 0.002
 
 
@@ -160,6 +161,10 @@ def _check_daq(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
 def _check_camera(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
     camera = builder.camera()
     clock = builder.clock
+    # Frames the driver buffered before the measurement are taken first, so that only the window's own count.
+    for _ in range(_CAMERA_BUFFER_DRAIN_FRAMES):
+        if camera.grab(clock.now_s()) is None:
+            break
     frames = []
     end_s = clock.now_s() + CAMERA_MEASURE_S
     while (now_s := clock.now_s()) < end_s:

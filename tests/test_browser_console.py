@@ -17,7 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect, sync_playwright
-from playwright.sync_api import TimeoutError as PlaywrightTimeout
+from playwright.sync_api import Error as PlaywrightError
 
 from browser_support import (DESKTOP, TABLET_LANDSCAPE, TABLET_PORTRAIT, bright_pixel_count, estop_uncovered, hold,
                              launch_chromium, open_console, pinch, screenshot, shown_state, small_touch_targets, tablet,
@@ -349,7 +349,7 @@ def arm_and_fire(page: Page, rest: httpx.Client, attempts: int = 4) -> None:
             screenshot(page, "10_laser_armed")
             page.tap("#laser-disarm", force=True, timeout=3000)
             break
-        except PlaywrightTimeout:
+        except PlaywrightError:  # a timeout, or the armed card gone between seeing FIRE and the tap
             print(f"arming {attempt + 1} ended by the interlock: {last_laser_event(rest)}")
     wait_state(page, "ready", 5.0)
     assert not page.is_visible("#armed-banner")
@@ -360,7 +360,7 @@ def arm_and_fire(page: Page, rest: httpx.Client, attempts: int = 4) -> None:
             # FIRE is tapped as soon as it shows (no waiting for the page to settle): the time a surgeon takes.
             page.wait_for_selector("#laser-fire", state="visible", timeout=3000)
             page.tap("#laser-fire", force=True, timeout=2000)
-        except PlaywrightTimeout:
+        except PlaywrightError:
             print(f"arming {attempt + 1} ended before FIRE could be tapped: {last_laser_event(rest)}")
             continue
         wait_state(page, "ready", 5.0)

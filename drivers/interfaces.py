@@ -6,7 +6,7 @@ apart. Units are in the names: volts out, motor angles in degrees, times in seco
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from engine.frame import Frame
 
@@ -16,6 +16,23 @@ class AnalogOut(Protocol):
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
         """Apply the two voltages at time t_s (already clamped by the caller to the configured range)."""
+        ...
+
+
+class AnalogOutOpener(Protocol):
+    """A picklable recipe that opens the same analog outputs again in another process."""
+
+    def open(self) -> AnalogOut:
+        ...
+
+
+@runtime_checkable
+class HandoverAnalogOut(AnalogOut, Protocol):
+    """Analog outputs that another process can take over: live, the engine then runs its 1 kHz loop in a process of
+    its own (engine.control_process), which opens the outputs with this recipe and is from then on their only
+    writer."""
+
+    def opener_for_process(self) -> AnalogOutOpener:
         ...
 
 

@@ -229,7 +229,7 @@ def write_scan_outputs(session: SimSession, record: ScanRecord, truth_um: np.nda
     write_trajectory_csv(out_dir / f"{prefix}trajectory.csv", record,
                          extra={"true_x_um": relative_truth[:, 0], "true_y_um": relative_truth[:, 1]})
     summary = record.summary()
-    summary["control_loop"] = session.engine.loop.stats.snapshot()
+    summary["control_loop"] = session.engine.loop_stats.snapshot()
     summary["simulation"] = scan_metrics(record, truth_um, session.engine.config.active_probe.fov_um)
     return summary
 

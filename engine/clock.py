@@ -24,8 +24,9 @@ class Clock(Protocol):
 class RealClock:
     """Monotonic wall time. sleep_until sleeps coarsely, then spins the last fraction for sub-ms deadlines."""
 
-    def __init__(self, spin_s: float = 0.0003) -> None:
-        self._t0 = time.perf_counter()
+    def __init__(self, spin_s: float = 0.0003, epoch_perf_s: float | None = None) -> None:
+        """epoch_perf_s: another RealClock's epoch_perf_s, to keep its time in this process."""
+        self._t0 = time.perf_counter() if epoch_perf_s is None else epoch_perf_s
         self._spin_s = spin_s
 
     def now_s(self) -> float:

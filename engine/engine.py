@@ -36,12 +36,13 @@ import cv2
 import numpy as np
 import tifffile
 
-from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
+from drivers.interfaces import AnalogOut, Camera, HandoverAnalogOut, Laser, MotorAxes
 from engine.bundle_calibration import BundleCalibration, calibrate_bundle
 from engine.calibration_routines import BackgroundRoutine, CalibrationRoutine, PhiRoutine
-from engine.clock import Clock, VirtualClock
+from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import InstrumentConfig
-from engine.control_timing import DeadlineLoop
+from engine.control_process import ControlProcess, commanded_of, excess_of, planned_of
+from engine.control_timing import DeadlineLoop, LoopTimingStats
 from engine.events import EventKind, EventLog
 from engine.frame import Frame
 from engine.imaging import ImagingPipeline
@@ -49,13 +50,14 @@ from engine.instrument_state import Command, Decision, InstrumentState, Instrume
 from engine.kinematics import Kinematics
 from engine.kinematics_tables import kinematics_tables
 from engine.laser_interlock import LaserInterlock
-from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion, clamp_to_workspace
+from engine.motion import Hold, MotionProgram, MoveTo, ScanMotion
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
 from engine.vision_process import ProcessMosaicker
 from engine.probe_calibration import ProbeCalibration, find_probe_calibration, save_probe_calibration
 from engine.publish import Topic
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
+from engine.setpoint import SetpointKernel
 from engine.trajectory import PlanError, ScanPlan, build_trajectory, check_workspace, plan_figures
 
 log = logging.getLogger(__name__)
@@ -87,6 +89,13 @@ class EngineSettings:
     readback_every_ticks: int = 5
     switch_interval_s: float = 0.0001
     spin_s: float = 0.0
+    control_process: bool = True
+    """Live, run the 1 kHz loop in a process of its own (engine.control_process) when the analog outputs can be
+    handed over; otherwise on a thread of the engine's process."""
+    control_process_spin_s: float = 0.0002
+    """The control process spins this long before each deadline (it has a core's scheduler to itself, not a lock)."""
+    control_stall_s: float = 0.05
+    """No tick record from the control process for this long: it has stopped, and the engine faults."""
     samples_history: int = 400
     calibration_scan_um: float = 800.0
     calibration_max_residual_um: float = 15.0
@@ -108,7 +117,8 @@ class Engine:
         self.clock = clock
         self.settings = settings or EngineSettings()
         self.kinematics = Kinematics(config)
-        self._inverse_table, self._forward_table = kinematics_tables(config)
+        self._forward_table = kinematics_tables(config)[1]
+        self._setpoint_kernel = SetpointKernel(config)
         self.events = EventLog(clock)
         self.state = InstrumentStateMachine(clock, self.events)
         self.interlock = LaserInterlock(clock, config.laser, self.events)
@@ -153,6 +163,8 @@ class Engine:
         self.mosaic_updates = Topic[dict]("mosaic")
         self.state_updates = Topic[dict]("state")
         self._acquisition_thread: threading.Thread | None = None
+        self._control_process: ControlProcess | None = None
+        self._supervisor_thread: threading.Thread | None = None
         self._running = threading.Event()
         self.acquisition_delays_s: deque[float] = deque(maxlen=5000)
         """Per servoed frame: from its acquisition (mid-exposure) to the correction computed from it."""
@@ -189,7 +201,7 @@ class Engine:
     def _halt(self, why: str, scan_status: ScanStatus) -> None:
         """Entry action of estop and fault: hold still from the next tick on, end the scan keeping its results."""
         with self._lock:
-            self._motion = Hold(self._last_cmd_um.copy())
+            self._hold_here()
             self._routine = None
             self._fire_end_s = None
             scan = self._scan
@@ -204,13 +216,30 @@ class Engine:
         if isinstance(self.clock, VirtualClock):
             raise RuntimeError("a VirtualClock engine is stepped with advance_to(), not started")
         self._running.set()
-        self.loop.run_in_thread()
+        analog_out = self.devices.analog_out
+        if self.settings.control_process and isinstance(analog_out, HandoverAnalogOut) and isinstance(self.clock, RealClock):
+            with self._lock:
+                self._control_process = ControlProcess(
+                    self.config, analog_out.opener_for_process(), self.clock, self._motion, self.servo.ramp,
+                    spin_s=self.settings.control_process_spin_s)
+                self.servo.on_ramp = self._control_process.publish_ramp
+            self._supervisor_thread = threading.Thread(target=self._supervise_control_process,
+                                                       name="endoscan-supervisor", daemon=True)
+            self._supervisor_thread.start()
+        else:
+            self.loop.run_in_thread()
         self._acquisition_thread = threading.Thread(target=self._acquisition_loop, name="endoscan-acquisition",
                                                     daemon=True)
         self._acquisition_thread.start()
 
     def stop(self) -> None:
         self._running.clear()
+        if self._supervisor_thread is not None:
+            self._supervisor_thread.join(timeout=2.0)
+            self._supervisor_thread = None
+        if self._control_process is not None:
+            self.servo.on_ramp = None
+            self._control_process.close()
         self.loop.stop()
         if self._acquisition_thread is not None:
             self._acquisition_thread.join(timeout=2.0)
@@ -268,19 +297,54 @@ class Engine:
     # ---------------------------------------------------------------------------------------------- control loop
 
     def _control_tick(self, tick: int, t_s: float) -> None:
+        """One tick run by the engine itself: the set-point out, then the rest of the tick's work."""
         with self._lock:
             motion = self._motion
-            scan_motion = self._scan_motion if self._scan is not None and not self._scan.finished else None
+            servo_on = self._servo_applies_to(motion)
         planned = motion.setpoint_um(t_s)
-        correction = self.servo.correction_at(t_s) if scan_motion is motion else np.zeros(2)
-        ws = self.config.workspace
-        commanded, clamped = clamp_to_workspace(planned + correction, ws.half_width_x_um, ws.half_width_y_um)
-        if clamped:
-            self.servo.notify_clamped(planned + correction - commanded)
+        setpoint = self._setpoint_kernel.setpoint(planned, self.servo.correction_at(t_s) if servo_on else np.zeros(2))
         try:
-            v1, v2 = self._inverse_table.volts(float(commanded[0]), float(commanded[1]))
-            limit = self.config.actuator.v_limit_v
-            self.devices.analog_out.write_v(min(max(v1, -limit), limit), min(max(v2, -limit), limit), t_s)
+            self.devices.analog_out.write_v(setpoint.v1_v, setpoint.v2_v, t_s)
+        except Exception as error:
+            self._fault(f"motion drivers: {error}")
+            return
+        self._after_setpoint(tick, t_s, motion, planned, setpoint.commanded_um, setpoint.excess_um)
+
+    def _servo_applies_to(self, motion: MotionProgram) -> bool:
+        """The servo's correction is added while the scan's own motion plays (not while approaching or holding)."""
+        return self._scan is not None and not self._scan.finished and motion is self._scan_motion
+
+    def _supervise_control_process(self) -> None:
+        """Live with the loop in its own process: each tick's record handled at its deadline, a failed or stalled
+        loop a fault."""
+        process = self._control_process
+        last_record_s = self.clock.now_s()
+        faulted = False
+        while self._running.is_set():
+            rows = process.drain()
+            now_s = self.clock.now_s()
+            if len(rows):
+                last_record_s = now_s
+            with self._lock:
+                motion = self._motion
+            for row in rows:
+                self._after_setpoint(int(row[0]), float(row[1]), motion, planned_of(row), commanded_of(row),
+                                     excess_of(row))
+            if not faulted and process.failure is not None:
+                faulted = True
+                self._fault(f"control loop: {process.failure}")
+            elif not faulted and now_s - last_record_s > self.settings.control_stall_s:
+                faulted = True
+                self._fault(f"control loop: no tick for {1e3 * (now_s - last_record_s):.0f} ms")
+            time.sleep(0.001)
+
+    def _after_setpoint(self, tick: int, t_s: float, motion: MotionProgram, planned: np.ndarray,
+                        commanded: np.ndarray, excess: np.ndarray) -> None:
+        """The rest of tick `tick` (deadline t_s) once its set-point is out: readback, records, laser interlock,
+        phase changes, telemetry."""
+        if excess[0] != 0.0 or excess[1] != 0.0:
+            self.servo.notify_clamped(excess)
+        try:
             if tick % self.settings.readback_every_ticks == 0:
                 self._measured_um = np.array(self._forward_table.tip_um(*self.devices.motors.measured_deg()))
                 self._measured_t_s = t_s
@@ -289,7 +353,7 @@ class Engine:
             self._fault(f"motion drivers: {error}")
             return
         with self._lock:
-            self._last_cmd_um = commanded
+            self._last_cmd_um = commanded.copy()
             self._commanded.append((t_s, float(commanded[0]), float(commanded[1])))
             scan = self._scan
             if scan is not None and scan.status is ScanStatus.running:
@@ -355,7 +419,7 @@ class Engine:
             # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
             # status(), never in the control loop.
             "frame_rate_hz": frame_rate,
-            "loop": {"ticks_run": self.loop.stats.ticks_run, "ticks_missed": self.loop.stats.ticks_missed},
+            "loop": {"ticks_run": self.loop_stats.ticks_run, "ticks_missed": self.loop_stats.ticks_missed},
             "scan_id": None if self._scan is None else self._scan.scan_id,
             "laser": self.interlock.snapshot(t_s),
         }
@@ -502,6 +566,18 @@ class Engine:
             return f"motors: {what} failed: {error}"
         return None
 
+    def _set_motion(self, program: MotionProgram) -> None:
+        """Make program the current motion (or tell the loop a paused or resumed scan changed); under self._lock."""
+        self._motion = program
+        if self._control_process is not None:
+            self._control_process.send_program(program, self._servo_applies_to(program))
+
+    def _hold_here(self) -> None:
+        """Hold where the tip is commanded at the next tick (e-stop, fault, abort, a scan's end); under self._lock."""
+        self._motion = Hold(self._last_cmd_um.copy())
+        if self._control_process is not None:
+            self._control_process.hold_here()
+
     def _fault(self, cause: str) -> None:
         log.error("fault: %s", cause)
         self.state.enter_fault(cause)
@@ -509,8 +585,8 @@ class Engine:
     def _start_move(self, goal_um: np.ndarray, speed_um_s: float | None = None) -> None:
         with self._lock:
             self._phase_deadline_s = None
-            self._motion = MoveTo(self._last_cmd_um.copy(), np.asarray(goal_um, dtype=float), self.clock.now_s(),
-                                  speed_um_s or self.settings.approach_speed_um_s)
+            self._set_motion(MoveTo(self._last_cmd_um.copy(), np.asarray(goal_um, dtype=float), self.clock.now_s(),
+                                    speed_um_s or self.settings.approach_speed_um_s))
 
     def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
         """For calibration routines: move the tip by offset_um from where it is commanded; returns the start."""
@@ -635,8 +711,8 @@ class Engine:
             self._scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
             self._scan_est_origin_um = None
             self._phase_deadline_s = None
-            self._motion = MoveTo(self._last_cmd_um.copy(), trajectory.xy_um[0].copy(), self.clock.now_s(),
-                                  self.settings.approach_speed_um_s)
+            self._set_motion(MoveTo(self._last_cmd_um.copy(), trajectory.xy_um[0].copy(), self.clock.now_s(),
+                                    self.settings.approach_speed_um_s))
             self.servo.set_enabled(plan.servo)
             self.interlock.scanning = True
         self.events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
@@ -661,7 +737,7 @@ class Engine:
                 return
             self.servo.reset()
             self._scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
-            self._motion = self._scan_motion
+            self._set_motion(self._scan_motion)
             scan.status = ScanStatus.running
             scan.t_started_s = t_s
             scan.origin_drive_um = _pair(self._last_cmd_um)
@@ -672,7 +748,7 @@ class Engine:
             return
         scan.status = status
         scan.t_ended_s = self.clock.now_s()
-        self._motion = Hold(self._last_cmd_um.copy())
+        self._hold_here()
         self.interlock.scanning = False
         self.events.append(EventKind.scan, f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
                            status=status.value, frames=len(scan.estimates))
@@ -685,6 +761,7 @@ class Engine:
         if decision.accepted and scan_motion is not None:
             with self._lock:
                 scan_motion.pause(self.clock.now_s())
+                self._set_motion(self._motion)
                 if self._scan is not None:
                     self._scan.status = ScanStatus.paused
         return decision
@@ -694,6 +771,7 @@ class Engine:
         if decision.accepted and self._scan_motion is not None:
             with self._lock:
                 self._scan_motion.resume(self.clock.now_s())
+                self._set_motion(self._motion)
                 if self._scan is not None:
                     self._scan.status = ScanStatus.running
         return decision
@@ -714,7 +792,7 @@ class Engine:
                 self._routine = None
                 if self._scan is not None and not self._scan.finished:
                     self._end_scan_locked(ScanStatus.aborted)
-                self._motion = Hold(self._last_cmd_um.copy())
+                self._hold_here()
         return decision
 
     @property
@@ -825,6 +903,16 @@ class Engine:
         return self._last_estimate
 
     @property
+    def loop_stats(self) -> LoopTimingStats:
+        """The 1 kHz loop's timing, wherever it runs."""
+        return self.loop.stats if self._control_process is None else self._control_process.stats
+
+    @property
+    def loop_scheduler(self) -> str:
+        """How the 1 kHz loop is scheduled, and where."""
+        return self.loop.scheduler if self._control_process is None else self._control_process.scheduler
+
+    @property
     def commanded_um(self) -> np.ndarray:
         return self._last_cmd_um.copy()
 
@@ -837,7 +925,7 @@ class Engine:
             "state": self.state.state_snapshot(),
             "calibrated": {"background": self._pipeline is not None, "phi": self._image_to_drive is not None,
                            "phi_deg": None if self.calibration is None else self.calibration.phi_deg},
-            "loop": self.loop.stats.snapshot(),
+            "loop": self.loop_stats.snapshot(),
             "laser": self.interlock.snapshot(self.clock.now_s()),
             "scan": None if self._scan is None else self._scan.summary(),
         }

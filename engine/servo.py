@@ -77,7 +77,7 @@ import math
 import threading
 from collections import deque
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -177,8 +177,12 @@ class ServoStatus:
 
 
 @dataclass(frozen=True, slots=True)
-class _Ramp:
-    """The applied correction: c0 at t0_s, moving linearly to c1 at t1_s, then held."""
+class CorrectionRamp:
+    """The applied correction: c0 at t0_s, moving linearly to c1 at t1_s, then held.
+
+    Six numbers describe it completely, so the control loop can run in another process from a copy in shared memory
+    (engine.control_process) and still apply the correction at each tick exactly as correction_at() would.
+    """
 
     t0_s: float
     c0_um: tuple[float, float]
@@ -225,6 +229,8 @@ class VisualServo:
         self._lead_latency_s = config.actuation_lag_s + (self._ramp_s + frame_period_s) / 2.0
         self._enabled = enabled
         self._clamp_lock = threading.Lock()
+        self.on_ramp: Callable[[CorrectionRamp], None] | None = None
+        """Told of every new ramp (on the thread that made it): how a control loop elsewhere gets the correction."""
         self.reset()
 
     # --- scan lifecycle ------------------------------------------------------------------------------------------
@@ -236,7 +242,7 @@ class VisualServo:
         self._integral_um_s = np.zeros(2)
         self._last_t_meas_s: float | None = None
         self._history: deque[tuple[float, float, float]] = deque([(now_s, 0.0, 0.0)], maxlen=_HISTORY_POINTS)
-        self._ramp = _Ramp(now_s, _ZERO, now_s, _ZERO)
+        self._set_ramp(CorrectionRamp(now_s, _ZERO, now_s, _ZERO))
         self._disturbances: deque[tuple[float, np.ndarray]] = deque(maxlen=_VELOCITY_POINTS)
         self._delays_s: deque[float] = deque(maxlen=_DELAY_POINTS)
         self._updates = 0
@@ -381,7 +387,17 @@ class VisualServo:
             self._history.pop()
         self._history.append((now_s, *_pair(start_um)))
         self._history.append((now_s + ramp_s, *_pair(target_um)))
-        self._ramp = _Ramp(now_s, _pair(start_um), now_s + ramp_s, _pair(target_um))
+        self._set_ramp(CorrectionRamp(now_s, _pair(start_um), now_s + ramp_s, _pair(target_um)))
+
+    def _set_ramp(self, ramp: CorrectionRamp) -> None:
+        self._ramp = ramp
+        if self.on_ramp is not None:
+            self.on_ramp(ramp)
+
+    @property
+    def ramp(self) -> CorrectionRamp:
+        """The correction being applied now and where it is going."""
+        return self._ramp
 
     def _lead_s(self, delay_s: float) -> float:
         """How far ahead the disturbance is extrapolated: see "Velocity lead" in the module docstring."""

@@ -165,7 +165,7 @@ class ScanArchiver:
             now = time.time()
             summary = self.summary(record, partial=not final)
             if final:
-                summary["control_loop"] = self._engine.loop.stats.snapshot()
+                summary["control_loop"] = self._engine.loop_stats.snapshot()
             _replace(directory / "summary.json",
                      lambda path: path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8"), ".json")
             self._store.update_scan(record.scan_id, record.status.value, summary, summary["started_at"],

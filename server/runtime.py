@@ -218,7 +218,7 @@ class ServerRuntime:
                         "sim": dict(self.sim_state),
                         "probe": self.config.probe},
             "calibration": status["calibrated"],
-            "timing": {**status["loop"], "scheduler": engine.loop.scheduler,
+            "timing": {**status["loop"], "scheduler": engine.loop_scheduler,
                        "frames_seen": engine.frames_seen,
                        "frame_rate_hz": None if telemetry is None else telemetry["frame_rate_hz"],
                        "frame_to_correction_p50_ms": float(np.percentile(delays_ms, 50)) if delays_ms.size else None,

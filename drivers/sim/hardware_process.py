@@ -26,6 +26,7 @@ import os
 import queue
 import time
 from dataclasses import dataclass
+from typing import Callable
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -87,6 +88,7 @@ class SimHardwareProcess:
         self.frame_meta[:FRAME_SLOTS, 0] = -1
         layout = _Layout(shape, dtype, frames_mem.name, meta_mem.name, state_mem.name, setpoint_mem.name,
                          truth_mem.name, shots_mem.name)
+        self.layout = layout
         context = mp.get_context("spawn")
         self.commands: mp.Queue = context.Queue()
         self._process = context.Process(
@@ -123,24 +125,71 @@ class SimHardwareProcess:
         self._blocks.clear()
 
 
+class _SetpointRing:
+    """Writes set-values into the child's ring, continuing from the count already published there (so a writer in
+    another process can take over from this one)."""
+
+    def __init__(self, ring: np.ndarray, v_limit_v: float, alive: Callable[[], bool]) -> None:
+        self._ring = ring
+        self._limit_v = v_limit_v
+        self._alive = alive
+        self._written = int(ring[SETPOINT_SLOTS, 0])
+
+    def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
+        if not (math.isfinite(v1_v) and math.isfinite(v2_v)):
+            raise ValueError(f"analog output refused a non-finite voltage ({v1_v}, {v2_v})")
+        if not self._alive():
+            raise RuntimeError("the simulated instrument stopped responding")
+        ring = self._ring
+        ring[self._written % SETPOINT_SLOTS] = (t_s, min(max(v1_v, -self._limit_v), self._limit_v),
+                                                min(max(v2_v, -self._limit_v), self._limit_v))
+        self._written += 1
+        ring[SETPOINT_SLOTS, 0] = self._written  # published after the sample: the child never reads a torn one
+
+
 class ProcessAnalogOut:
     """The DAQ outputs: set-values queued with their output times, as a hardware-timed analog output buffer."""
 
     def __init__(self, hardware: SimHardwareProcess, v_limit_v: float) -> None:
         self._hardware = hardware
         self._limit_v = v_limit_v
-        self._written = 0
+        self._ring = _SetpointRing(hardware.setpoint, v_limit_v, lambda: hardware.alive)
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
-        if not (math.isfinite(v1_v) and math.isfinite(v2_v)):
-            raise ValueError(f"analog output refused a non-finite voltage ({v1_v}, {v2_v})")
-        if not self._hardware.alive:
-            raise RuntimeError("the simulated instrument stopped responding")
-        ring = self._hardware.setpoint
-        ring[self._written % SETPOINT_SLOTS] = (t_s, min(max(v1_v, -self._limit_v), self._limit_v),
-                                                min(max(v2_v, -self._limit_v), self._limit_v))
-        self._written += 1
-        ring[SETPOINT_SLOTS, 0] = self._written  # published after the sample: the child never reads a torn one
+        self._ring.write_v(v1_v, v2_v, t_s)
+
+    def opener_for_process(self) -> SetpointRingOpener:
+        layout = self._hardware.layout
+        return SetpointRingOpener(layout.setpoint_name, layout.state_name, self._limit_v)
+
+
+@dataclass(frozen=True)
+class SetpointRingOpener:
+    """Opens the set-value ring from another process (the control loop's): an AnalogOutOpener."""
+
+    setpoint_name: str
+    state_name: str
+    v_limit_v: float
+
+    def open(self) -> SetpointRingOut:
+        return SetpointRingOut(self)
+
+
+class SetpointRingOut:
+    """The set-value ring as seen from another process; it is then the ring's only writer."""
+
+    def __init__(self, opener: SetpointRingOpener) -> None:
+        self._setpoint_memory, setpoint = _block(opener.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64", create=False)
+        self._state_memory, state = _block(opener.state_name, (6,), "float64", create=False)
+        self._ring = _SetpointRing(setpoint, opener.v_limit_v, lambda: state[_STATE_ALIVE] == 1.0)
+
+    def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
+        self._ring.write_v(v1_v, v2_v, t_s)
+
+    def close(self) -> None:
+        del self._ring
+        self._setpoint_memory.close()
+        self._state_memory.close()
 
 
 class ProcessMotorAxes:

@@ -30,10 +30,10 @@ def main() -> None:
     session = open_session(config, realtime=True)
     try:
         engine = session.engine
-        before = engine.loop.stats.snapshot()
+        before = engine.loop_stats.snapshot()
         record, truth = run_scan(session, parse_plan({"pattern": "spiral", "diameter_um": args.diameter_um,
                                                       "speed_um_s": args.speed_um_s}))
-        timing = engine.loop.stats.snapshot()
+        timing = engine.loop_stats.snapshot()
         delays_ms = np.array(engine.acquisition_delays_s) * 1e3
         pipeline_ms = np.array(engine.pipeline_delays_s) * 1e3
         metrics = scan_metrics(record, truth, config.active_probe.fov_um)
@@ -47,7 +47,7 @@ def main() -> None:
     print(f"control loop: lateness p50 {timing['lateness_p50_us']:.0f} us, p99 {timing['lateness_p99_us']:.0f} us, "
           f"max {timing['lateness_max_us']:.0f} us; missed ticks {timing['ticks_missed'] - before['ticks_missed']} "
           f"of {timing['ticks_run'] - before['ticks_run']}; tick duration p50 {timing['duration_p50_us']:.0f} us, "
-          f"p99 {timing['duration_p99_us']:.0f} us; scheduler {engine.loop.scheduler}")
+          f"p99 {timing['duration_p99_us']:.0f} us; scheduler {engine.loop_scheduler}")
     if delays_ms.size:
         print(f"frame to servo correction: p50 {np.percentile(delays_ms, 50):.1f} ms, "
               f"p95 {np.percentile(delays_ms, 95):.1f} ms (+ up to {period_ms:.0f} ms to the next tick); "

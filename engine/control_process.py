@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from drivers.interfaces import AnalogOutOpener
+from engine.child_process import stop_worker
 from engine.clock import RealClock
 from engine.config import InstrumentConfig, parse_config
 from engine.control_timing import DeadlineLoop, LoopTimingStats
@@ -150,15 +151,7 @@ class ControlProcess:
         return self._drained
 
     def close(self) -> None:
-        if self._process.is_alive():
-            try:
-                self._connection.send(("stop",))
-            except (BrokenPipeError, OSError):
-                pass
-            self._process.join(timeout=5.0)
-            if self._process.is_alive():
-                self._process.terminate()
-                self._process.join(timeout=2.0)
+        stop_worker(self._process, self._connection)
         self._connection.close()
         del self._records, self._ramp
         for memory in (self._records_memory, self._ramp_memory):

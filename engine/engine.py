@@ -3,10 +3,13 @@ control loop, visual servoing, scans, calibration and the laser, guarded by the 
 
 Threads and time. The control loop runs at absolute 1 kHz deadlines (engine.control_timing.DeadlineLoop) and the
 acquisition loop takes each camera frame through imaging, registration, the mosaic and the servo. Live (RealClock)
-they run on two threads: the control thread sleeps coarsely and spins the last fraction of a millisecond, and sees
-the pipeline only through a few values swapped under a lock (the servo's correction, the newest estimate), so a slow
-frame never delays a tick. On a VirtualClock, advance_to() interleaves the two deterministically on the caller's
-thread, as fast as the CPU allows; the logic is the same code either way.
+the set-point part of each tick runs in a process of its own (engine.control_process) when the analog outputs can be
+handed over to it, as the simulated instrument's can: there no thread of the engine's process (acquisition, CAN,
+console server) can hold up a tick, and a supervisor thread here does the rest of each tick's work from the records
+it drains every millisecond or two. Otherwise the control thread sleeps coarsely and spins the last fraction of a
+millisecond. Either way the loop sees the pipeline only through a few values (the servo's correction ramp, the newest
+estimate), so a slow frame never delays a tick. On a VirtualClock, advance_to() interleaves the two
+deterministically on the caller's thread, as fast as the CPU allows; the logic is the same code either way.
 
 What the control loop does each tick: planned point of the current motion program (hold, move, scan) + the servo's
 correction -> clamped to the linear workspace -> inverse kinematics -> volts (clamped) -> analog output; it reads the

@@ -17,6 +17,7 @@ from multiprocessing.connection import Connection
 
 import numpy as np
 
+from engine.child_process import stop_worker
 from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaic import Mosaic
@@ -80,14 +81,7 @@ class ProcessMosaicker:
         return estimate
 
     def close(self) -> None:
-        if self._process.is_alive():
-            try:
-                self._connection.send(("stop",))
-            except (BrokenPipeError, OSError):
-                pass
-            self._process.join(timeout=5.0)
-            if self._process.is_alive():
-                self._process.terminate()
+        stop_worker(self._process, self._connection)
         self._frame_memory.close()
         self._frame_memory.unlink()
 

@@ -4,8 +4,10 @@ the 3D view's address."""
 from __future__ import annotations
 
 from enum import Enum
+from typing import Any, Callable
 
 from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel
 
 from server.api_models import LeaseRequest, SimProbe, SimStage
 from server.auth import Principal
@@ -93,25 +95,26 @@ def build_router(guard: CommandGuard) -> APIRouter:
                                                  "actions are done by hand")
         return sim.operator
 
+    def operate(request: Request, principal: Principal, body: BaseModel, state_key: str, value: bool,
+                action: Callable[[Any], None]) -> dict:
+        """Run one of the simulated operator's actions under the guard and note its outcome in the sim state."""
+        def act() -> dict:
+            action(sim_operator())
+            runtime.sim_state[state_key] = value
+            return dict(runtime.sim_state)
+        return guard.run(request, principal, body.model_dump(), act)
+
     @router.post("/sim/probe", tags=["simulation"])
     def sim_probe(request: Request, body: SimProbe, principal: Principal = authenticated) -> dict:
         """SIMULATION ONLY: the operator lifts the probe off the tissue (or lowers it back), as for the darkfield."""
-        def act() -> dict:
-            operator = sim_operator()
-            operator.lift_probe() if body.lifted else operator.lower_probe()
-            runtime.sim_state["probe_lifted"] = body.lifted
-            return dict(runtime.sim_state)
-        return guard.run(request, principal, body.model_dump(), act)
+        return operate(request, principal, body, "probe_lifted", body.lifted,
+                       lambda operator: operator.lift_probe() if body.lifted else operator.lower_probe())
 
     @router.post("/sim/stage", tags=["simulation"])
     def sim_stage(request: Request, body: SimStage, principal: Principal = authenticated) -> dict:
         """SIMULATION ONLY: start or stop the specimen stage's random motion (configured in the simulation)."""
-        def act() -> dict:
-            operator = sim_operator()
-            operator.start_stage() if body.moving else operator.stop_stage()
-            runtime.sim_state["stage_moving"] = body.moving
-            return dict(runtime.sim_state)
-        return guard.run(request, principal, body.model_dump(), act)
+        return operate(request, principal, body, "stage_moving", body.moving,
+                       lambda operator: operator.start_stage() if body.moving else operator.stop_stage())
 
     @router.get("/viewer", tags=["session"])
     def viewer(principal: Principal = authenticated) -> dict:

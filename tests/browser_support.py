@@ -5,9 +5,12 @@ artifacts/browser/ (ignored by git) for a person to look at. The server side is 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
-from playwright.sync_api import Browser, BrowserContext, Page, Playwright
+import pytest
+
+from playwright.sync_api import Browser, BrowserContext, Page, Playwright, sync_playwright
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -24,6 +27,15 @@ def launch_chromium(playwright: Playwright) -> Browser:
     if not CHROMIUM.is_file():
         raise FileNotFoundError(f"the browser tests need Chromium at {CHROMIUM} (apt-get install -y chromium)")
     return playwright.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox", "--disable-gpu"])
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    """One headless Chromium for a test module (imported by the browser test modules as their fixture)."""
+    with sync_playwright() as playwright:
+        chromium = launch_chromium(playwright)
+        yield chromium
+        chromium.close()
 
 
 def tablet(browser: Browser, viewport: dict[str, int] = TABLET_LANDSCAPE, *, touch: bool = True,

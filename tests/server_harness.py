@@ -461,3 +461,12 @@ def token_server(tmp_path_factory: pytest.TempPathFactory, server_calibration_di
     calibration = shutil.copytree(server_calibration_dir, base / "calibration")  # its own: it may recalibrate
     with running_server(base, tokens=ROLES, calibration_dir=calibration, viewer=True) as server:
         yield server
+
+
+@pytest.fixture()
+def alice(token_server: ServerHandle) -> Iterator[httpx.Client]:
+    """The surgeon holding the lease, the instrument ready; the lease is released afterwards."""
+    with token_server.client("alice") as client:
+        bring_to_ready(client)
+        yield client
+        client.post("/api/lease/release")

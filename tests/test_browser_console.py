@@ -16,16 +16,16 @@ from pathlib import Path
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, Page, expect, sync_playwright
+from playwright.sync_api import Browser, Page, expect
 from playwright.sync_api import Error as PlaywrightError
 
-from browser_support import (DESKTOP, TABLET_LANDSCAPE, TABLET_PORTRAIT, bright_pixel_count, estop_uncovered, hold,
-                             launch_chromium, open_console, pinch, screenshot, shown_state, small_touch_targets, tablet,
+from browser_support import (DESKTOP, TABLET_LANDSCAPE, TABLET_PORTRAIT, bright_pixel_count, browser, estop_uncovered,
+                             hold, open_console, pinch, screenshot, shown_state, small_touch_targets, tablet,
                              wait_state, watch_console)
 from server_harness import (ServerHandle, bring_to_ready, command, running_server, server_calibration_dir,
                             state, wait_for)
 
-__all__ = ["server_calibration_dir"]
+__all__ = ["browser", "server_calibration_dir"]
 
 SPIRAL_UM = 800.0
 SCAN_PLAN = {"pattern": "spiral", "diameter_um": SPIRAL_UM, "speed_um_s": 1000.0, "centre_um": [0.0, 0.0]}
@@ -46,14 +46,6 @@ def server(tmp_path_factory: pytest.TempPathFactory, server_calibration_dir: Pat
 def rest(server: ServerHandle) -> Iterator[httpx.Client]:
     with server.client() as client:
         yield client
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as playwright:
-        chromium = launch_chromium(playwright)
-        yield chromium
-        chromium.close()
 
 
 @pytest.fixture

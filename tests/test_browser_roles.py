@@ -7,10 +7,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from playwright.sync_api import Browser, Page, expect, sync_playwright
+from playwright.sync_api import Browser, Page, expect
 
-from browser_support import launch_chromium, screenshot, tablet
+from browser_support import browser, screenshot, tablet
 from server_harness import ServerHandle, running_server
+
+__all__ = ["browser"]  # a fixture, used by name
 
 USERS = {"sue": "surgeon", "otto": ("automation", False), "olga": "observer"}
 
@@ -19,14 +21,6 @@ USERS = {"sue": "surgeon", "otto": ("automation", False), "olga": "observer"}
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
     with running_server(tmp_path_factory.mktemp("browser-roles"), tokens=USERS) as handle:
         yield handle
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as playwright:
-        chromium = launch_chromium(playwright)
-        yield chromium
-        chromium.close()
 
 
 @pytest.fixture

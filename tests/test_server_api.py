@@ -16,19 +16,10 @@ import numpy as np
 import pytest
 import tifffile
 
-from server_harness import (ENGINE_FAILURES, SMALL_SPIRAL, bring_to_ready, command, scan_completed,
+from server_harness import (ENGINE_FAILURES, SMALL_SPIRAL, alice, bring_to_ready, command, scan_completed,
                             server_calibration_dir, state, token_server, wait_for)
 
-__all__ = ["server_calibration_dir", "token_server"]  # fixtures used through token_server
-
-
-@pytest.fixture()
-def alice(token_server):
-    """The surgeon holding the lease, the instrument ready; the lease is released afterwards."""
-    with token_server.client("alice") as client:
-        bring_to_ready(client)
-        yield client
-        client.post("/api/lease/release")
+__all__ = ["alice", "server_calibration_dir", "token_server"]  # fixtures used through token_server
 
 
 def test_a_harness_plans_starts_and_completes_a_scan_and_downloads_its_results(alice):

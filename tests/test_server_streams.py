@@ -19,10 +19,10 @@ import tifffile
 from websockets.sync.client import connect
 
 from server.messages import unpack
-from server_harness import (ENGINE_FAILURES, bring_to_ready, command, scan_completed,
+from server_harness import (ENGINE_FAILURES, alice, command, scan_completed,
                             server_calibration_dir, state, token_server)
 
-__all__ = ["server_calibration_dir", "token_server"]
+__all__ = ["alice", "server_calibration_dir", "token_server"]
 
 
 def receive_for(websocket, duration_s: float) -> list:
@@ -43,14 +43,6 @@ def json_messages(messages: list) -> list[dict]:
 
 def binary_messages(messages: list) -> list[tuple[dict, bytes]]:
     return [unpack(message) for message in messages if isinstance(message, bytes)]
-
-
-@pytest.fixture()
-def alice(token_server):
-    with token_server.client("alice") as client:
-        bring_to_ready(client)
-        yield client
-        client.post("/api/lease/release")
 
 
 def test_state_channel_says_hello_then_streams_lease_changes_events_and_state(token_server, alice):
@@ -96,8 +88,8 @@ def test_malformed_client_messages_are_answered_and_the_stream_goes_on(token_ser
         assert "not JSON" in errors[0]["reason"] and "bogus" in errors[2]["reason"]
         assert "frame_hz" in errors[3]["reason"]
         assert {"type": "pong"} in json_messages(messages)
-        # The stream carries on after the errors.
-        after = receive_for(websocket, 1.0)
+        # The stream carries on after the errors (the state channel sends its snapshot once a second when idle).
+        after = receive_for(websocket, 2.5)
     wanted = {"telemetry": lambda m: isinstance(m, str) and '"telemetry"' in m,
               "images": lambda m: isinstance(m, bytes),
               "state": lambda m: isinstance(m, str) and '"state"' in m}[channel]

@@ -54,3 +54,17 @@ export function fitCanvas(canvas) {
   canvas.height = height;
   return true;
 }
+
+/** A function that runs callback at the next display frame, once however often it is called before then: views
+    ask to be redrawn on every message and still paint at most once a frame. */
+export function onNextFrame(callback) {
+  let requested = false;
+  return () => {
+    if (requested) return;
+    requested = true;
+    requestAnimationFrame(() => {
+      requested = false;
+      callback();
+    });
+  };
+}

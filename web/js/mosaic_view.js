@@ -5,7 +5,7 @@
    Coordinates: tile (tx, ty) holds mosaic pixels gx in [tx * tile_px, (tx + 1) * tile_px) (likewise y); pixel g is
    centred on origin_um + g * um_per_px, so a tile's left edge lies half a pixel before its first pixel's centre. */
 
-import { fitCanvas } from "./dom.js";
+import { fitCanvas, onNextFrame } from "./dom.js";
 
 const TAP_SLOP_PX = 10;
 const TAP_MAX_MS = 700;
@@ -47,7 +47,7 @@ export class MosaicView {
     this.targetSpotUm = 104;
     this.stale = false;
     this.pendingShown = [];
-    this.frameRequested = false;
+    this.drawAtNextFrame = onNextFrame(() => this.draw());
     this.pointers = new Map();
     this.gesture = null;
     this.installGestures();
@@ -252,12 +252,7 @@ export class MosaicView {
   requestDraw(what = "all") {
     if (what !== "overlay") this.tilesDirty = true;
     if (what !== "tiles") this.overlayDirty = true;
-    if (this.frameRequested) return;
-    this.frameRequested = true;
-    requestAnimationFrame(() => {
-      this.frameRequested = false;
-      this.draw();
-    });
+    this.drawAtNextFrame();
   }
 
   draw() {

@@ -1,6 +1,6 @@
 /* The live probe frame: the newest decoded frame drawn to fit, repainted once per display frame at most. */
 
-import { fitCanvas } from "./dom.js";
+import { fitCanvas, onNextFrame } from "./dom.js";
 
 export class ProbeView {
   /** onDrawn(frameHeader, nowMs) after each repaint that showed a new frame. */
@@ -12,7 +12,7 @@ export class ProbeView {
     this.header = null;
     this.fresh = false;
     this.latestSeq = -1;
-    this.frameRequested = false;
+    this.drawAtNextFrame = onNextFrame(() => this.draw());
     this.stale = false;
     new ResizeObserver(() => this.requestDraw()).observe(canvas);
   }
@@ -36,12 +36,7 @@ export class ProbeView {
   }
 
   requestDraw() {
-    if (this.frameRequested) return;
-    this.frameRequested = true;
-    requestAnimationFrame(() => {
-      this.frameRequested = false;
-      this.draw();
-    });
+    this.drawAtNextFrame();
   }
 
   draw() {

@@ -1,7 +1,7 @@
 /* The map of the linear workspace (drive frame, um, x right, y down) on which the surgeon taps the scan's centre. It
    shows the workspace limits, the planned path swept by the probe's field of view, and where the tip is now. */
 
-import { fitCanvas } from "./dom.js";
+import { fitCanvas, onNextFrame } from "./dom.js";
 
 const MARGIN_PX = 30;
 const GRID_UM = 500;
@@ -24,7 +24,7 @@ export class WorkspaceMap {
     this.refused = false;
     this.enabled = true;
     this.dragging = false;
-    this.frameRequested = false;
+    this.drawAtNextFrame = onNextFrame(() => this.draw());
     this.installPointer();
     new ResizeObserver(() => this.requestDraw()).observe(canvas);
   }
@@ -100,12 +100,7 @@ export class WorkspaceMap {
   }
 
   requestDraw() {
-    if (this.frameRequested) return;
-    this.frameRequested = true;
-    requestAnimationFrame(() => {
-      this.frameRequested = false;
-      this.draw();
-    });
+    this.drawAtNextFrame();
   }
 
   draw() {

@@ -447,7 +447,7 @@ class Engine:
         self._cmd_at_last_frame_um = commanded_now
         scan = self._scan
         inserting = scan is not None and scan.status is ScanStatus.running
-        estimate = mosaicker.add(frame, commanded_shift, insert=inserting)
+        estimate = mosaicker.add(frame, commanded_shift, insert=inserting, defer_insert=True)
         to_drive = self._image_to_drive or ImageToDrive(1.0, 0.0)
         est_drive = to_drive.to_drive(estimate.position_um)
         with self._lock:
@@ -460,8 +460,9 @@ class Engine:
             now_s = self.clock.now_s()
             self.acquisition_delays_s.append(now_s - frame.t_acq_s)
             self.pipeline_delays_s.append(now_s - self._frame_received_s)
-            if estimate.accepted:
-                self.mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
+        mosaicker.finish_insert()  # after the servo: the correction does not wait for the mosaic
+        if inserting and scan is not None and estimate.accepted:
+            self.mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
         if estimate.tracking_lost and self.state.current in (S.scanning, S.moving_to_target, S.laser_armed):
             self._fault(f"registration lost for more than {self._mosaicker_config.max_bridge_frames} frames")
 

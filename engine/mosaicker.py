@@ -114,6 +114,7 @@ class Mosaicker:
         self._unexplained_um_s = np.zeros(2)
         self._last_accepted_t_s: float | None = None
         self._consecutive_rejects = 0
+        self._pending_insert: tuple[np.ndarray, np.ndarray, tuple[float, float], int] | None = None
         self.frames = 0
         self.rejected = 0
 
@@ -143,12 +144,16 @@ class Mosaicker:
 
     def new_mosaic(self) -> Mosaic:
         """Start a fresh mosaic canvas (a new scan) in the same frame, keeping the registration track."""
+        self.finish_insert()
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         return self.mosaic
 
     def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
-            insert: bool = True) -> FrameEstimate:
+            insert: bool = True, *, defer_insert: bool = False) -> FrameEstimate:
         """Process, register and (with insert) add one frame to the mosaic; insert=False only tracks the probe.
+
+        defer_insert: the frame goes into the mosaic at finish_insert() (or the next add), so that a caller who needs
+        the estimate first (the servo) has it one mosaic insertion sooner.
 
         commanded_shift_um: the probe motion commanded since the previous frame, already mapped into the mosaic frame
         (the engine knows the plan and its calibration); None when unknown (offline replay). The prediction of where
@@ -156,6 +161,22 @@ class Mosaicker:
         explain (tissue drag and motion, or the whole motion when nothing is commanded) extrapolated at its recent
         rate; only a known command is used to reject a frame that disagrees with it.
         """
+        self.finish_insert()
+        estimate = self._register(frame, commanded_shift_um, insert)
+        if not defer_insert:
+            self.finish_insert()
+        return estimate
+
+    def finish_insert(self) -> bool:
+        """Insert the frame whose insertion add() deferred; whether there was one."""
+        pending, self._pending_insert = self._pending_insert, None
+        if pending is None:
+            return False
+        image, mask, position_um, seq = pending
+        self.mosaic.insert(image, mask, position_um, seq=seq)
+        return True
+
+    def _register(self, frame: Frame, commanded_shift_um: tuple[float, float] | None, insert: bool) -> FrameEstimate:
         image = self._pipeline.process(frame.pixels)
         self.last_processed = image
         mask = self._pipeline.mask
@@ -212,7 +233,7 @@ class Mosaicker:
         self._position_um = measured.copy()
         self._consecutive_rejects = 0
         if insert:
-            self.mosaic.insert(image, mask, (float(measured[0]), float(measured[1])), seq=frame.seq)
+            self._pending_insert = (image, mask, (float(measured[0]), float(measured[1])), frame.seq)
         self._last_image = image
         # A new keyframe once the probe is keyframe_shift_px away, or would be after one more step like the last.
         ahead_um = float(np.hypot(*(measured - self._key_position_um))) + float(np.hypot(*step_um))
@@ -268,7 +289,7 @@ class Mosaicker:
         self._last_accepted_t_s = frame.t_acq_s
         self._consecutive_rejects = 0
         if insert:
-            self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
+            self._pending_insert = (image, mask, self.position_um, frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
     def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
@@ -290,7 +311,7 @@ class Mosaicker:
         self._last_accepted_t_s = frame.t_acq_s
         self._consecutive_rejects = 0
         if insert:
-            self.mosaic.insert(image, mask, self.position_um, seq=frame.seq)
+            self._pending_insert = (image, mask, self.position_um, frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
     def _reject(self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None,

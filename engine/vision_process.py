@@ -3,15 +3,17 @@
 Live, the 1 kHz control loop and the per-frame pipeline (imaging, registration: about a millisecond of Python and
 OpenCV per frame) would share one interpreter lock, so each delays the other. ProcessMosaicker keeps the Mosaicker's
 interface but runs it in a worker process: the acquisition thread copies the raw frame into shared memory, sends a
-short message and waits on a pipe (holding no lock) for the estimate and, for an inserted frame, the processed working
-image, which it inserts into the engine's own copy of the mosaic (what scans keep and export). The worker keeps its
-own mosaic too, for relocalising after a gap. On a VirtualClock the engine uses the in-process Mosaicker, so runs stay
+short message and waits on a pipe (holding no lock) for the estimate, which the worker sends as soon as it has
+registered the frame; then (at finish_insert(), once the servo has the estimate) for an inserted frame's processed
+working image, which it inserts into the engine's own copy of the mosaic (what scans keep and export). The worker
+keeps its own mosaic too, for relocalising after a gap. On a VirtualClock the engine uses the in-process Mosaicker, so runs stay
 deterministic.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+from typing import Any
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
 
@@ -39,6 +41,7 @@ class ProcessMosaicker:
         self._mask = pipeline.mask
         self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
         self.mosaic = self._fresh_mosaic()
+        self._awaiting_image: FrameEstimate | None = None
         shape = pipeline.calibration.image_shape
         self._frame_memory = shared_memory.SharedMemory(create=True, size=int(np.prod(shape)) * 2)
         self._shape = shape
@@ -58,27 +61,44 @@ class ProcessMosaicker:
         return Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
 
     def new_mosaic(self) -> Mosaic:
+        self.finish_insert()
         self._connection.send(("new_mosaic",))
         self.mosaic = self._fresh_mosaic()
         return self.mosaic
 
     def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
-            insert: bool = True) -> FrameEstimate:
+            insert: bool = True, *, defer_insert: bool = False) -> FrameEstimate:
+        self.finish_insert()
         pixels = frame.pixels
         view = np.ndarray(pixels.shape, dtype=pixels.dtype, buffer=self._frame_memory.buf)
         view[...] = pixels
         shift = None if commanded_shift_um is None else (float(commanded_shift_um[0]), float(commanded_shift_um[1]))
         self._connection.send(("frame", frame.seq, frame.t_acq_s, frame.um_per_px, pixels.dtype.str, pixels.shape,
                                shift, insert))
+        estimate = self._reply()
+        if isinstance(estimate, str):
+            raise VisionProcessError(estimate)
+        self._awaiting_image = estimate
+        if not defer_insert:
+            self.finish_insert()
+        return estimate
+
+    def finish_insert(self) -> bool:
+        """Take the worker's working image of the last frame (sent after its estimate) into this mosaic, if it was
+        inserted there; whether it was."""
+        estimate, self._awaiting_image = self._awaiting_image, None
+        if estimate is None:
+            return False
+        image = self._reply()
+        if image is None:
+            return False
+        self.mosaic.insert(image, self._mask, estimate.position_um, seq=estimate.seq)
+        return True
+
+    def _reply(self) -> Any:
         if not self._connection.poll(_REPLY_TIMEOUT_S):
             raise VisionProcessError(f"the image pipeline did not answer within {_REPLY_TIMEOUT_S:g} s")
-        reply = self._connection.recv()
-        if isinstance(reply, str):
-            raise VisionProcessError(reply)
-        estimate, image = reply
-        if image is not None:
-            self.mosaic.insert(image, self._mask, estimate.position_um, seq=frame.seq)
-        return estimate
+        return self._connection.recv()
 
     def close(self) -> None:
         stop_worker(self._process, self._connection)
@@ -109,12 +129,12 @@ def _worker_main(background: np.ndarray, um_per_camera_px: float, config_data: d
             _, seq, t_acq_s, um_per_px, dtype, shape, shift, insert = message
             pixels = np.ndarray(shape, dtype=np.dtype(dtype), buffer=memory.buf).copy()
             try:
-                estimate = mosaicker.add(Frame(seq, t_acq_s, pixels, um_per_px), shift, insert)
+                estimate = mosaicker.add(Frame(seq, t_acq_s, pixels, um_per_px), shift, insert, defer_insert=True)
             except Exception as error:  # reported to the engine, which faults with it
                 connection.send(f"image pipeline: {error}")
                 continue
-            image = mosaicker.last_processed if (insert and estimate.accepted) else None
-            connection.send((estimate, image))
+            connection.send(estimate)  # first: the servo waits for it, not for the mosaic
+            connection.send(mosaicker.last_processed if mosaicker.finish_insert() else None)
     except (EOFError, OSError):
         pass
     finally:

@@ -29,10 +29,11 @@ class AnalogOutOpener(Protocol):
 @runtime_checkable
 class HandoverAnalogOut(AnalogOut, Protocol):
     """Analog outputs that another process can take over: live, the engine then runs its 1 kHz loop in a process of
-    its own (engine.control_process), which opens the outputs with this recipe and is from then on their only
+    its own (engine.control_process), which opens the outputs with the recipe and is from then on their only
     writer."""
 
-    def opener_for_process(self) -> AnalogOutOpener:
+    def hand_over(self) -> AnalogOutOpener:
+        """Release the outputs for another process (this object writes no more) and say how to open them there."""
         ...
 
 

@@ -223,7 +223,7 @@ class Engine:
         if self.settings.control_process and isinstance(analog_out, HandoverAnalogOut) and isinstance(self.clock, RealClock):
             with self._lock:
                 self._control_process = ControlProcess(
-                    self.config, analog_out.opener_for_process(), self.clock, self._motion, self.servo.ramp,
+                    self.config, analog_out.hand_over(), self.clock, self._motion, self.servo.ramp,
                     spin_s=self.settings.control_process_spin_s)
                 self.servo.on_ramp = self._control_process.publish_ramp
             self._supervisor_thread = threading.Thread(target=self._supervise_control_process,

@@ -35,7 +35,7 @@ def hardware():
 @pytest.fixture()
 def loop(hardware) -> Iterator[ControlProcess]:
     sim, clock, config = hardware
-    process = ControlProcess(config, sim.analog_out.opener_for_process(), clock, Hold(np.zeros(2)), ZERO_RAMP,
+    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP,
                              spin_s=0.0002)
     yield process
     process.close()
@@ -57,6 +57,8 @@ def test_each_tick_sends_the_programs_setpoint_at_its_own_deadline_and_the_tip_g
     loop.send_program(move, servo_on=False)
     rows = _collect(loop, 0.8)
     assert "in its own process" in loop.scheduler
+    with pytest.raises(RuntimeError, match="handed over"):  # one writer only: the loop's process
+        sim.analog_out.write_v(0.0, 0.0, clock.now_s())
     # Deadlines on the one grid t0 + k * period: no drift, whatever each tick's lateness.
     ks, ts = rows[:, 0], rows[:, 1]
     assert np.all(np.diff(ks) >= 1)
@@ -123,7 +125,7 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
     config = load_config()
     clock = RealClock()
     sim = start_sim_hardware(config, clock, seed=4)
-    process = ControlProcess(config, sim.analog_out.opener_for_process(), clock, Hold(np.zeros(2)), ZERO_RAMP,
+    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP,
                              spin_s=0.0002)
     try:
         _collect(process, 0.1)

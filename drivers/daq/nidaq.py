@@ -14,6 +14,7 @@ Writes and reads are bounded by DaqConfig.io_timeout_s so a stalled card is an e
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -72,21 +73,45 @@ class NiAnalogOut:
         self._timeout_s = daq.io_timeout_s
         self._sample_v = np.zeros(2)
         self.last_v: tuple[float, float] = (0.0, 0.0)
+        self._config = (daq, actuator)
+        self._released = False
         self.write_v(0.0, 0.0, 0.0)
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
         """Apply both setpoints now (on-demand); t_s is the control tick they belong to."""
+        if self._released:
+            raise RuntimeError("the analog outputs were released (closed, or handed over to the control loop)")
         v1, v2 = limit_setpoints_v(v1_v, v2_v, self._limit_v)
         self._sample_v[0], self._sample_v[1] = v1, v2
         self._writer.write_one_sample(self._sample_v, timeout=self._timeout_s)
         self.last_v = (v1, v2)
 
+    def hand_over(self) -> NiAnalogOutOpener:
+        """Release the channels (at 0 V: the engine hands over before anything moves) for the control loop's process,
+        which opens them again: NI-DAQmx reserves a channel for one task at a time."""
+        self.close()
+        return NiAnalogOutOpener(*self._config)
+
     def close(self) -> None:
         """Leave both controllers at 0 V (the centred tube) before releasing the channels."""
+        if self._released:
+            return
         try:
             self.write_v(0.0, 0.0, 0.0)
         finally:
+            self._released = True
             self._task.close()
+
+
+@dataclass(frozen=True)
+class NiAnalogOutOpener:
+    """Opens the analog outputs again in another process (an AnalogOutOpener)."""
+
+    daq: DaqConfig
+    actuator: ActuatorConfig
+
+    def open(self) -> NiAnalogOut:
+        return NiAnalogOut(self.daq, self.actuator)
 
 
 class NiDigitalOut:

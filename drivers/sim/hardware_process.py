@@ -154,11 +154,15 @@ class ProcessAnalogOut:
         self._hardware = hardware
         self._limit_v = v_limit_v
         self._ring = _SetpointRing(hardware.setpoint, v_limit_v, lambda: hardware.alive)
+        self._handed_over = False
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
+        if self._handed_over:
+            raise RuntimeError("the analog outputs were handed over to the control loop's process")
         self._ring.write_v(v1_v, v2_v, t_s)
 
-    def opener_for_process(self) -> SetpointRingOpener:
+    def hand_over(self) -> SetpointRingOpener:
+        self._handed_over = True
         layout = self._hardware.layout
         return SetpointRingOpener(layout.setpoint_name, layout.state_name, self._limit_v)
 

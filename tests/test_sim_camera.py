@@ -4,6 +4,7 @@ each measured from rendered frames."""
 from __future__ import annotations
 
 import math
+import time
 
 import cv2
 import numpy as np
@@ -12,7 +13,7 @@ import tifffile
 from scipy.optimize import curve_fit
 from scipy.special import ndtr
 
-from drivers.sim.camera_render import BundleCameraRenderer
+from drivers.sim.camera_render import NOISE_BANK_SLOTS, BundleCameraRenderer, _NoiseBank
 from drivers.sim.phantoms import ImagePhantom
 from drivers.sim.tissue import TissueMap, make_phantom
 from engine.config import ProbeProfile, SimulationConfig, load_config
@@ -323,3 +324,58 @@ def test_bad_inputs_are_refused_with_the_reason(renderer, probe, sim):
         renderer.render(tissue, (0.0, 0.0), (500.0, 0.0), 0.0)
     with pytest.raises(ValueError, match="core_pattern"):
         BundleCameraRenderer(probe, sim, seed=1, core_pattern=np.zeros((10, 10)))
+
+
+def test_noise_bank_is_standard_normal_and_a_function_of_seed_and_frame():
+    shape = (640, 640)
+    bank = _NoiseBank(seed=21, shape=shape)
+    noise = np.stack([bank.standard_normal(n) for n in range(4)]).astype(np.float64)
+    assert noise.shape == (4, *shape)
+    assert abs(noise.mean()) < 0.005
+    assert noise.std() == pytest.approx(1.0, abs=0.005)
+    beyond_3_sigma = np.mean(np.abs(noise) > 3.0)
+    assert beyond_3_sigma == pytest.approx(2.0 * ndtr(-3.0), rel=0.1)
+    assert np.abs(noise).max() > 4.5  # Gaussian tails, not a truncated table
+    # Frame n's noise depends on (seed, n) only, not on which frames were asked for before.
+    again = _NoiseBank(seed=21, shape=shape)
+    assert np.array_equal(again.standard_normal(11), bank.standard_normal(11))
+    assert np.array_equal(again.standard_normal(2), noise[2])
+    other = _NoiseBank(seed=22, shape=shape).standard_normal(2)
+    assert abs(np.corrcoef(other.ravel(), noise[2].ravel())[0, 1]) < 0.01
+
+
+def test_frames_closer_than_the_bank_slots_share_no_noise():
+    bank = _NoiseBank(seed=3, shape=(64, 64))
+    windows = [bank.standard_normal(n) for n in range(20, 20 + NOISE_BANK_SLOTS)]
+    for i, a in enumerate(windows):
+        for b in windows[i + 1:]:
+            assert not np.shares_memory(a, b)
+
+
+def test_averaged_darkfields_lose_their_noise_as_one_over_the_frame_count(probe, sim):
+    """Frame-to-frame independence over many more frames than the bank's slots: two means of 24 darkfields each
+    differ by sqrt(2 / 24) of one frame's noise."""
+    camera = BundleCameraRenderer(probe, sim, seed=5)
+    frames = np.stack([camera.render_darkfield() for _ in range(50)]).astype(np.float64)
+    inside = np.hypot(*np.indices((640, 640)) - 319.5) < 280
+    frame_variance = np.var((frames[48] - frames[49])[inside]) / 2.0
+    means_variance = np.var((frames[:24].mean(axis=0) - frames[24:48].mean(axis=0))[inside])
+    assert means_variance == pytest.approx(2.0 * frame_variance / 24.0, rel=0.1)
+
+
+def test_frames_do_not_depend_on_tiles_being_made_in_the_background(probe, sim):
+    """The renderer asks a map that makes tiles in the background for the tissue around a moving probe; the frames
+    are the same as from a map that makes every tile when a frame needs it."""
+    path_um = [((float(x), 20.0), (float(x) + 3.0, 21.0)) for x in range(0, 200, 40)]
+    background = make_phantom("cells", seed=6)
+    background.render_in_background()
+    on_demand = make_phantom("cells", seed=6)
+    first, second = BundleCameraRenderer(probe, sim, seed=4), BundleCameraRenderer(probe, sim, seed=4)
+    for start, end in path_um:
+        assert np.array_equal(first.render(background, start, end, 0.3), second.render(on_demand, start, end, 0.3))
+    deadline = time.monotonic() + 20.0
+    while background.tiles_wanted:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    # Made ahead: the tiles within RENDER_AHEAD_S of travel (at 2 mm/s, 300 um) beyond what the frames needed.
+    assert background.cached_tiles > on_demand.cached_tiles

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -217,3 +218,52 @@ def test_cells_have_cell_sized_nuclei():
     assert 4.0 < np.median(diameters_um) < 10.0
     spacing_um, _ = cKDTree(centroids[1:][single] * s).query(centroids[1:][single] * s, k=[2])
     assert 8.0 < np.median(spacing_um) < 20.0
+
+
+def wait_for_background_tiles(tissue: TissueMap, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while tissue.tiles_wanted:
+        assert time.monotonic() < deadline, "the background thread did not make the tiles asked for"
+        time.sleep(0.01)
+
+
+def test_tiles_made_in_the_background_equal_those_made_on_demand():
+    background = make_phantom("cells", seed=8)
+    background.render_in_background()
+    # 300 um of reach around (100, -50) um: the 3 x 3 tiles of 256 um that the square overlaps.
+    background.render_ahead(100.0, -50.0, 300.0)
+    wait_for_background_tiles(background)
+    assert background.cached_tiles == 9
+    on_demand = make_phantom("cells", seed=8)
+    block = (-512, -1024, 1536, 1536)  # map px: exactly those tiles
+    assert np.array_equal(background.patch_px(*block), on_demand.patch_px(*block))
+    assert background.cached_tiles == 9  # all of it was made already
+
+
+def test_render_ahead_does_nothing_unless_asked_to_render_in_background():
+    tissue = make_phantom("fibres", seed=8)
+    tissue.render_ahead(0.0, 0.0, 500.0)
+    time.sleep(0.05)
+    assert tissue.cached_tiles == 0 and tissue.tiles_wanted == 0
+
+
+def test_marks_reach_tiles_being_made_in_the_background():
+    background = make_phantom("fibres", seed=9)
+    background.render_in_background()
+    background.render_ahead(0.0, 0.0, 600.0)
+    background.mark_ablation(-150.0, 40.0, 104.0, 50.0)  # while the thread makes the tiles it reaches
+    wait_for_background_tiles(background)
+    on_demand = make_phantom("fibres", seed=9)
+    on_demand.mark_ablation(-150.0, 40.0, 104.0, 50.0)
+    block = (-700, -500, 900, 900)
+    assert np.array_equal(background.patch_px(*block), on_demand.patch_px(*block))
+
+
+def test_a_later_request_replaces_the_earlier_one():
+    tissue = make_phantom("grid", seed=3)
+    tissue.render_in_background()
+    tissue.render_ahead(5000.0, 5000.0, 2000.0)  # far more than the thread makes before the next request
+    tissue.render_ahead(0.0, 0.0, 10.0)
+    wait_for_background_tiles(tissue)
+    # The four tiles that meet at the origin, and at most the far one the thread had begun.
+    assert 4 <= tissue.cached_tiles <= 5

@@ -22,7 +22,7 @@ import math
 
 import cv2
 import numpy as np
-from scipy.special import ndtr, ndtri
+from scipy.special import ndtr
 
 from drivers.sim.bundle_optics import BundleOptics, build_bundle_optics
 from drivers.sim.tissue import TissueMap
@@ -32,7 +32,13 @@ _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 # Paths shorter than this (map px) are not smeared: the optical blur already spreads a point over several pixels.
 _MIN_SMEAR_PX = 0.25
 _KERNEL_SIGMAS = 3.5
+RENDER_AHEAD_S = 0.15
+"""How far ahead of the probe (in time at its present speed) tissue is asked for: a tile takes 10-50 ms to make,
+and turning into a new row of tiles can ask for three or four at once."""
 _NOISE_STREAM = 0x0015E
+_NOISE_SLOT_STREAM = 1
+NOISE_BANK_SLOTS = 8
+"""Consecutive frames that share no noise values (each slot holds 2 frames' worth: 3.3 MB at 640 x 640 px)."""
 _CORE_MAP_ROW = 256
 
 
@@ -55,11 +61,13 @@ class BundleCameraRenderer:
         self._read_variance_dn2 = (sim.read_noise * full_scale) ** 2
         self._sigma_um = probe.resolution_um / _FWHM_PER_SIGMA
         self._core_reach_px = float(np.hypot(*self._optics.core_offsets_px.T).max())
+        # Tissue a frame reads around the probe centre: the cores' reach plus the optical blur's.
+        self._view_reach_um = self._core_reach_px * probe.um_per_camera_px + _KERNEL_SIGMAS * self._sigma_um
+        self._exposure_s = sim.exposure_s
         shape = (probe.camera_px, probe.camera_px)
-        self._noise = _NormalNoise(seed, shape)
+        self._noise = _NoiseBank(seed, shape)
         self._signal = np.empty(shape, dtype=np.float32)
         self._sigma = np.empty(shape, dtype=np.float32)
-        self._normal = np.empty(shape, dtype=np.float32)
         # Core offsets laid out as a 2-channel image (cv2.remap needs maps narrower than 32768 px), padded with
         # cores at the centre whose samples are dropped.
         rows = self._optics.cores // _CORE_MAP_ROW + 1
@@ -90,7 +98,17 @@ class BundleCameraRenderer:
             raise ValueError(f"exposure path of {path_um:.1f} um exceeds the {self._probe.fov_um:g} um field of view: "
                              "start_um and end_um must bracket one exposure")
         tissue_at_cores = self._sample_cores(tissue, start, end, phi_rad)
+        self._ask_for_tissue_ahead(tissue, start, end, path_um)
         return self._expose(self._coupling_dn @ tissue_at_cores + self._glow_dn)
+
+    def _ask_for_tissue_ahead(self, tissue: TissueMap, start: np.ndarray, end: np.ndarray, path_um: float) -> None:
+        """Ask the map for the tissue around the probe that it can reach within RENDER_AHEAD_S at its present speed
+        (used when the map makes tiles in the background). Every direction: a spiral scan turns too tightly for a
+        straight look ahead."""
+        if path_um == 0.0:
+            return
+        ahead_um = path_um * RENDER_AHEAD_S / self._exposure_s
+        tissue.render_ahead(float(end[0]), float(end[1]), self._view_reach_um + ahead_um)
 
     def render_darkfield(self) -> np.ndarray:
         """A frame with no tissue signal: the bundle's autofluorescence and the camera's noise."""
@@ -152,7 +170,7 @@ class BundleCameraRenderer:
         variance = cv2.addWeighted(signal, self._shot_variance_per_dn, signal, 0.0, self._read_variance_dn2,
                                    dst=self._sigma)
         sigma = cv2.sqrt(variance, dst=self._sigma)
-        normal = self._noise.standard_normal(self._frame_index, self._normal)
+        normal = self._noise.standard_normal(self._frame_index)
         noise = cv2.multiply(sigma, normal, dst=self._sigma)
         frame = cv2.addWeighted(signal, 1.0, noise, 1.0, self._dark_dn, dtype=self._frame_depth)
         if self._clip_to_full_scale:
@@ -161,31 +179,34 @@ class BundleCameraRenderer:
         return frame
 
 
-class _NormalNoise:
-    """Fresh standard-normal noise for each frame, at a fraction of the cost of numpy's normal generator.
+class _NoiseBank:
+    """Standard-normal noise for each frame, drawn once: a frame takes a window of a precomputed bank.
 
-    Each pixel takes two random bytes, each looked up in a table of the 256 equal-probability quantiles of the
-    normal distribution; their scaled sum has unit variance, is symmetric and reaches past 4 sigma, which is as
-    close to Gaussian as an 8- to 16-bit camera can show. Frame n's bytes are the raw output of a small fast
-    generator (SFC64) seeded by (seed, n), so any frame can be reproduced on its own.
+    Drawing 400 000 fresh normals per frame costs more than the rest of the exposure; here frame n's noise is a
+    view, at no cost, into one of NOISE_BANK_SLOTS slots of 2 frames' worth of normals each: slot n mod
+    NOISE_BANK_SLOTS, at an offset within it drawn from (seed, n). So frame n's noise is a function of (seed, n)
+    alone; every pixel's noise is independent from frame to frame (two frames put the same bank value on the same
+    pixel only if their offsets coincide, one chance in a frame's pixel count), and frames fewer than
+    NOISE_BANK_SLOTS apart share no bank values at all. Frames a multiple of NOISE_BANK_SLOTS apart (67 ms at
+    120 fps) do share part of their noise, shifted by a random number of pixels: a weak correlation at one random
+    displacement, far below the tissue's own in the smoothed images registration compares. The slots are drawn
+    (numpy's normal generator, seeded by (seed, slot)) when the bank is made, so no frame waits for them.
     """
 
     def __init__(self, seed: int, shape: tuple[int, int]) -> None:
-        quantiles = ndtri((np.arange(256) + 0.5) / 256.0)
-        quantiles /= quantiles.std() * math.sqrt(2.0)
-        self._table = quantiles.astype(np.float32).reshape(1, 256)
         self._seed = seed
         self._shape = shape
         self._pixels = shape[0] * shape[1]
-        self._words = (2 * self._pixels + 7) // 8
-        self._second = np.empty(shape, dtype=np.float32)
+        self._slots = [np.random.default_rng([seed, _NOISE_STREAM, _NOISE_SLOT_STREAM, index])
+                       .standard_normal(2 * self._pixels, dtype=np.float32) for index in range(NOISE_BANK_SLOTS)]
+        for slot in self._slots:
+            slot.setflags(write=False)
 
-    def standard_normal(self, frame_index: int, out: np.ndarray) -> np.ndarray:
-        bits = np.random.SFC64([self._seed, _NOISE_STREAM, frame_index])
-        draws = bits.random_raw(self._words).view(np.uint8)[:2 * self._pixels].reshape(2, *self._shape)
-        cv2.LUT(draws[0], self._table, dst=out)
-        cv2.LUT(draws[1], self._table, dst=self._second)
-        return cv2.add(out, self._second, dst=out)
+    def standard_normal(self, frame_index: int) -> np.ndarray:
+        """Frame frame_index's standard normals, shape as the frame: a read-only view into the bank."""
+        slot = self._slots[frame_index % NOISE_BANK_SLOTS]
+        offset = int(np.random.SFC64([self._seed, _NOISE_STREAM, frame_index]).random_raw()) % (self._pixels + 1)
+        return slot[offset:offset + self._pixels].reshape(self._shape)
 
 
 def _smeared_gaussian(length_px: float, sigma_px: float) -> np.ndarray:

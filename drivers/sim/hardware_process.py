@@ -319,6 +319,10 @@ class ProcessTruth:
 
 def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout: _Layout, commands: mp.Queue) -> None:
     """The simulated hardware's loop: physics at the DAQ rate, a frame at each exposure end, commands as they come."""
+    import gc
+
+    import cv2
+
     from drivers.sim.instrument import build_sim_instrument
     from engine.config import parse_config
 
@@ -343,6 +347,13 @@ def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout
     sim = build_sim_instrument(config, seed=seed, motor_controllers=False)
     world = sim.world
     world.tissue.prefetch(PREFETCH_HALF_WIDTH_UM)
+    # Beyond the prefetched tissue, tiles are made ahead of the probe in a thread rather than in a frame's time.
+    world.tissue.render_in_background()
+    # One OpenCV thread: on a machine whose cores the console's processes share, a second one adds more CPU time
+    # than it saves wall time. And the start-up's objects frozen out of the garbage collector, whose full passes
+    # over them took 20-30 ms of the loop's time.
+    cv2.setNumThreads(1)
+    gc.freeze()
     world.step_to(now_s())
     world.settle(0.0)
     camera = sim.camera

@@ -9,11 +9,18 @@ creating a map costs nothing and memory holds only the tiles a scan has touched 
 recently used dropped first; a dropped tile is rendered again identically when needed). Laser marks are kept as a
 list and applied, in order, both to tiles already rendered and to every tile rendered later, so a tile's pixels do
 not depend on whether it was rendered before or after a mark.
+
+A tile takes tens of ms to make, several frame periods of a live camera. A live instrument therefore has the map
+make tiles ahead of the probe in a background thread (render_in_background, then render_ahead with the region the
+probe is heading for); the thread's tiles are the same as those made on demand, so frames do not depend on when a
+tile was made. Laser marks are made only by the caller's thread; the lock guards the cache and the mark list.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +29,8 @@ import cv2
 import numpy as np
 
 from drivers.sim.phantoms import PROCEDURAL_PHANTOMS, ImagePhantom, TileSource, value_noise
+
+log = logging.getLogger(__name__)
 
 TILE_PX = 512
 DEFAULT_MAX_CACHED_TILES = 1024  # 256 MiB of uint8 tiles: more than a whole 3.7 mm scan with drag and stage motion
@@ -63,6 +72,12 @@ class TissueMap:
         self._max_cached_tiles = max_cached_tiles
         self._tiles: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._marks: list[AblationMark] = []
+        # Background rendering: tiles asked for ahead of the probe, in order, and the one the thread is making.
+        self._lock = threading.Condition()
+        self._in_background = False
+        self._wanted: OrderedDict[tuple[int, int], None] = OrderedDict()
+        self._making: tuple[int, int] | None = None
+        self._worker: threading.Thread | None = None
 
     @property
     def um_per_px(self) -> float:
@@ -80,6 +95,12 @@ class TissueMap:
     @property
     def ablation_marks(self) -> tuple[AblationMark, ...]:
         return tuple(self._marks)
+
+    @property
+    def tiles_wanted(self) -> int:
+        """Tiles asked for by render_ahead and not made yet (the one being made included)."""
+        with self._lock:
+            return len(self._wanted) + (self._making is not None)
 
     def patch_px(self, ix0: int, iy0: int, w_px: int, h_px: int) -> np.ndarray:
         """The (h_px, w_px) uint8 block of map pixels whose top-left pixel is (ix0, iy0)."""
@@ -129,10 +150,11 @@ class TissueMap:
         if thermal_spread_um < 0:
             raise ValueError(f"mark_ablation: thermal_spread_um must not be negative, got {thermal_spread_um}")
         mark = AblationMark(float(x_um), float(y_um), float(diameter_um), float(thermal_spread_um))
-        index = len(self._marks)
-        self._marks.append(mark)
-        for (tx, ty), tile in self._tiles.items():
-            self._burn(tile, tx, ty, mark, index)
+        with self._lock:
+            index = len(self._marks)
+            self._marks.append(mark)
+            for (tx, ty), tile in self._tiles.items():
+                self._burn(tile, tx, ty, mark, index)
 
     def prefetch(self, half_width_um: float) -> int:
         """Make every tile within +-half_width_um of the origin now, so a live camera never waits for one (a tile
@@ -147,16 +169,80 @@ class TissueMap:
             self._tile(tx, ty)
         return len(keys)
 
+    def render_in_background(self) -> None:
+        """From now on, make the tiles render_ahead asks for in a background thread (started when there is work,
+        ended when there is none or when the program's main thread has ended)."""
+        self._in_background = True
+
+    def render_ahead(self, x_um: float, y_um: float, reach_um: float) -> None:
+        """Ask for the tiles within reach_um (a square) of (x_um, y_um) to be made soon, nearest first; this replaces
+        what was asked for before, so tiles the probe has moved away from are not made. Tiles already made are
+        skipped. Does nothing unless render_in_background was called."""
+        if not self._in_background:
+            return
+        t_um = self._tile_px * self.um_per_px
+        keys = [(tx, ty) for ty in range(math.floor((y_um - reach_um) / t_um), math.floor((y_um + reach_um) / t_um) + 1)
+                for tx in range(math.floor((x_um - reach_um) / t_um), math.floor((x_um + reach_um) / t_um) + 1)]
+        keys.sort(key=lambda key: math.hypot((key[0] + 0.5) * t_um - x_um, (key[1] + 0.5) * t_um - y_um))
+        with self._lock:
+            self._wanted.clear()
+            for key in keys:
+                if key not in self._tiles and key != self._making:
+                    self._wanted[key] = None
+            if self._wanted and self._worker is None:
+                # Not a daemon: the interpreter must not stop it in the middle of OpenCV (that aborts the process).
+                self._worker = threading.Thread(target=self._make_wanted_tiles, name="tissue-tiles")
+                self._worker.start()
+
+    def _make_wanted_tiles(self) -> None:
+        main_thread = threading.main_thread()
+        while True:
+            with self._lock:
+                if not main_thread.is_alive():  # the program is ending: it needs no more tissue
+                    self._wanted.clear()
+                if not self._wanted:
+                    self._worker = None
+                    return
+                key, _ = self._wanted.popitem(last=False)
+                if key in self._tiles:
+                    continue
+                self._making = key
+            try:
+                block = self._render(*key)
+            except Exception:
+                log.exception("tissue tile %s could not be made in the background; it is made when needed", key)
+                block = None
+            with self._lock:
+                if block is not None and key not in self._tiles:
+                    self._insert(key, block)
+                self._making = None
+                self._lock.notify_all()
+
     def _tile(self, tx: int, ty: int) -> np.ndarray:
-        tile = self._tiles.get((tx, ty))
-        if tile is not None:
-            self._tiles.move_to_end((tx, ty))
-            return tile
+        key = (tx, ty)
+        with self._lock:
+            while self._making == key:  # the background thread is making it: wait rather than make it twice
+                self._lock.wait()
+            tile = self._tiles.get(key)
+            if tile is not None:
+                self._tiles.move_to_end(key)
+                return tile
+            self._wanted.pop(key, None)
+        block = self._render(tx, ty)
+        with self._lock:
+            tile = self._tiles.get(key)
+            return tile if tile is not None else self._insert(key, block)
+
+    def _render(self, tx: int, ty: int) -> np.ndarray:
+        """The phantom's pixels of tile (tx, ty), before any laser mark."""
         t = self._tile_px
-        tile = np.ascontiguousarray(self._source.render_block(tx * t, ty * t, t, t), dtype=np.uint8)
+        return np.ascontiguousarray(self._source.render_block(tx * t, ty * t, t, t), dtype=np.uint8)
+
+    def _insert(self, key: tuple[int, int], tile: np.ndarray) -> np.ndarray:
+        """Burn every mark into a freshly made tile and cache it (with the lock held)."""
         for index, mark in enumerate(self._marks):
-            self._burn(tile, tx, ty, mark, index)
-        self._tiles[(tx, ty)] = tile
+            self._burn(tile, key[0], key[1], mark, index)
+        self._tiles[key] = tile
         if len(self._tiles) > self._max_cached_tiles:
             self._tiles.popitem(last=False)
         return tile

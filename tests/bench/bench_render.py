@@ -3,9 +3,16 @@
 Run from the repository root: python tests/bench/bench_render.py [--frames 600] [--phantom cells]
 
 Prints the start-up cost (phantom, renderer, first frame), then renders a probe sweeping a spiral at scan speed
-(each frame smeared over its exposure path) and reports frames/s, ms per frame (mean, median, 99th percentile,
-tile rendering included, as the instrument sees it), the fraction of one core a stream at the probe's frame rate
-uses, and the same for frames whose tissue tiles are already cached (the steady-state renderer cost).
+(each frame smeared over its exposure path) three times: on a fresh map whose tiles are made on demand, when a frame
+first needs them; on a fresh map that makes tiles ahead of the probe in a background thread, as the live
+instrument's does, with frames paced at the probe's frame rate as the camera asks for them; and over tiles already
+cached (the steady-state renderer cost). For each: ms per frame of the caller's thread, wall clock (mean, median,
+99th percentile, max: what the instrument waits) and CPU time (mean, median: what it costs), and the fraction of one
+core a stream at the probe's frame rate takes (from the mean CPU time; the wall clock also counts time the thread
+waits for a core the machine's other work holds), and the same for the whole process, the tile thread's work
+included. Last, the cost of making one tile of each phantom.
+Like the simulated instrument's process, it runs OpenCV on one thread and freezes the start-up objects out of the
+garbage collector's reach.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads: a one-
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -27,7 +35,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drivers.sim.camera_render import BundleCameraRenderer  # noqa: E402
-from drivers.sim.tissue import make_phantom  # noqa: E402
+from drivers.sim.tissue import TissueMap, make_phantom  # noqa: E402
 from engine.config import load_config  # noqa: E402
 
 SPIRAL_PITCH_UM = 150.0
@@ -67,24 +75,42 @@ def main() -> int:
     print(f"start-up: phantom {1e3 * (t1 - t0):.1f} ms, renderer {1e3 * (t2 - t1):.1f} ms, "
           f"first frame {1e3 * (t3 - t2):.1f} ms, total {1e3 * (t3 - t0):.1f} ms")
 
-    def timed_pass() -> np.ndarray:
-        times = np.empty(args.frames)
-        for k, (start, end) in enumerate(path):
-            t = time.perf_counter()
-            renderer.render(tissue, tuple(start), tuple(end), phi_rad)
-            times[k] = time.perf_counter() - t
-        return times * 1e3
+    gc.freeze()
 
-    first = timed_pass()
+    def timed_pass(tissue_map: TissueMap, paced: bool) -> tuple[np.ndarray, np.ndarray, float]:
+        """Wall-clock and CPU ms of each frame, and the CPU ms per frame of the whole process (the tile thread's
+        included); paced: one frame per frame period, as the camera asks for them."""
+        wall_ms, cpu_ms = np.empty(args.frames), np.empty(args.frames)
+        process_s = time.process_time()
+        next_s = time.perf_counter()
+        for k, (start, end) in enumerate(path):
+            if paced:
+                next_s += 1.0 / probe.fps
+                time.sleep(max(0.0, next_s - time.perf_counter()))
+            t, c = time.perf_counter(), time.thread_time()
+            renderer.render(tissue_map, tuple(start), tuple(end), phi_rad)
+            cpu_ms[k], wall_ms[k] = 1e3 * (time.thread_time() - c), 1e3 * (time.perf_counter() - t)
+        return wall_ms, cpu_ms, 1e3 * (time.process_time() - process_s) / args.frames
+
+    on_demand = timed_pass(tissue, paced=False)
     tiles = tissue.cached_tiles
-    cached = timed_pass()
-    for label, times_ms in (("scanning (tiles rendered on demand)", first), ("tiles cached", cached)):
-        mean_ms = float(times_ms.mean())
-        print(f"{label}: {args.frames} frames, {1e3 / mean_ms:.0f} frames/s, {mean_ms:.2f} ms/frame "
-              f"(median {np.median(times_ms):.2f}, p99 {np.percentile(times_ms, 99):.2f}, max {times_ms.max():.1f}); "
-              f"a {probe.fps:g} fps stream uses {mean_ms * probe.fps / 10:.0f} % of one core")
-    print(f"tiles touched: {tiles} ({tiles * tissue.tile_px**2 / 2**20:.0f} MiB), "
-          f"path {np.hypot(*(path[-1][1] - path[0][0])):.0f} um from start")
+    ahead = make_phantom(args.phantom, seed=sim.seed)
+    ahead.render_in_background()
+    # The instrument starts with the tissue under the probe made (its start-up prefetch): so does this pass.
+    ahead.patch_px(*(np.floor(path[0][0] / ahead.um_per_px).astype(int) - ahead.tile_px // 2), ahead.tile_px,
+                   ahead.tile_px)
+    in_background = timed_pass(ahead, paced=True)
+    cached = timed_pass(tissue, paced=False)
+    for label, (wall_ms, cpu_ms, process_ms) in (("tiles made on demand", on_demand),
+                                                 ("tiles made ahead, paced", in_background), ("tiles cached", cached)):
+        cpu_mean_ms = float(cpu_ms.mean())
+        print(f"{label}: {args.frames} frames, wall {wall_ms.mean():.2f} ms/frame (median {np.median(wall_ms):.2f}, "
+              f"p99 {np.percentile(wall_ms, 99):.2f}, max {wall_ms.max():.1f}), CPU {cpu_mean_ms:.2f} ms/frame "
+              f"(median {np.median(cpu_ms):.2f}); a {probe.fps:g} fps stream uses {cpu_mean_ms * probe.fps / 10:.0f} % "
+              f"of one core (wall: {wall_ms.mean() * probe.fps / 10:.0f} %, whole process with any tile thread: "
+              f"{process_ms * probe.fps / 10:.0f} %)")
+    print(f"tiles touched: {tiles} ({tiles * tissue.tile_px**2 / 2**20:.0f} MiB) on demand, {ahead.cached_tiles} "
+          f"made ahead; path {np.hypot(*(path[-1][1] - path[0][0])):.0f} um from start")
     for name in ("grid", "fibres", "cells"):
         fresh = make_phantom(name, seed=sim.seed)
         t = time.perf_counter()

@@ -63,8 +63,9 @@ def test_each_tick_sends_the_programs_setpoint_at_its_own_deadline_and_the_tip_g
     ks, ts = rows[:, 0], rows[:, 1]
     assert np.all(np.diff(ks) >= 1)
     assert np.allclose(np.diff(ts), np.diff(ks) * loop.period_s, atol=1e-9)
+    # Every tick index from the first on either ran or was counted missed (a late start skips the first few).
     ran = len(rows) + loop.stats.ticks_missed
-    assert ran == pytest.approx(int(ks[-1] - ks[0]) + 1, abs=1)
+    assert ran == pytest.approx(int(ks[-1]) + 1, abs=1)
     assert 700 <= ran <= 900
     # After the move message, every tick commands exactly what the program says for its deadline.
     followed = rows[ts > move.t_start_s + 0.005]

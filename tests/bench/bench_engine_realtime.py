@@ -54,7 +54,7 @@ def main() -> None:
               f"frame period {1e3 / config.active_probe.fps:.1f} ms")
         print(f"  of which the console's share (camera delivering the frame to the correction): "
               f"p50 {np.percentile(pipeline_ms, 50):.1f} ms, p95 {np.percentile(pipeline_ms, 95):.1f} ms; the rest is "
-              f"the simulated camera's rendering and readout")
+              f"the simulated camera's delivery (rendering, its process's loop, waiting for a core)")
     print("scan figures:", json.dumps({k: (round(v, 1) if isinstance(v, float) else v) for k, v in metrics.items()}))
 
 

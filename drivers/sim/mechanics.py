@@ -15,6 +15,7 @@ import numpy as np
 
 from engine.config import InstrumentConfig, MechanicsSimConfig
 from engine.kinematics import Kinematics
+from engine.kinematics_tables import kinematics_tables
 
 
 class ServoAxes:
@@ -77,6 +78,8 @@ class MechanicalError:
         directions = rng.uniform(0.0, 2.0 * math.pi, self._WAVES)
         self._k = np.stack([np.cos(directions), np.sin(directions)], axis=1) * (2.0 * math.pi / wavelengths_um)[:, None]
         self._phase = rng.uniform(0.0, 2.0 * math.pi, (2, self._WAVES))
+        self._waves = [(float(kx), float(ky), float(px), float(py))
+                       for (kx, ky), px, py in zip(self._k, self._phase[0], self._phase[1])]
         self._scale = 1.0
         if mech.error_median_um > 0:
             hx, hy = config.workspace.half_width_x_um, config.workspace.half_width_y_um
@@ -94,7 +97,10 @@ class MechanicalError:
 
     def error_um(self, tip_um: np.ndarray) -> np.ndarray:
         """Error to add to the nominal tip position (..., 2); magnitude soft-limited to error_max_um."""
-        error = self._raw(np.asarray(tip_um, dtype=float)) * self._scale
+        tip_um = np.asarray(tip_um, dtype=float)
+        if tip_um.shape == (2,):
+            return np.array(self._error_at(float(tip_um[0]), float(tip_um[1])))
+        error = self._raw(tip_um) * self._scale
         if self._max_um <= 0:
             return error * 0.0
         magnitude = np.linalg.norm(error, axis=-1, keepdims=True)
@@ -102,16 +108,44 @@ class MechanicalError:
         return np.where(magnitude > 0, error * limited / np.maximum(magnitude, 1e-12), 0.0)
 
 
+    def _error_at(self, x_um: float, y_um: float) -> tuple[float, float]:
+        """error_um() of one point in plain floats: the physics asks for one at every step, where numpy's per-call
+        overhead would cost some 60 us."""
+        if self._max_um <= 0:
+            return 0.0, 0.0
+        ex = ey = 0.0
+        for kx, ky, phase_x, phase_y in self._waves:
+            arg = kx * x_um + ky * y_um
+            ex += math.cos(arg + phase_x)
+            ey += math.cos(arg + phase_y)
+        ex, ey = ex * self._scale, ey * self._scale
+        magnitude = math.hypot(ex, ey)
+        if magnitude <= 0:
+            return 0.0, 0.0
+        factor = self._max_um * math.tanh(magnitude / self._max_um) / max(magnitude, 1e-12)
+        return ex * factor, ey * factor
+
+
 class TipMechanism:
-    """Motor angles -> true tip position: the kinematic model plus the mechanism's errors."""
+    """Motor angles -> true tip position: the kinematic model plus the mechanism's errors.
+
+    The nominal position of one pair of angles comes from the kinematics' forward table (engine.kinematics_tables:
+    within 0.05 um of the exact model, far below the mechanism's own errors), because the physics asks for it at
+    every step: the exact model's numpy calls made it about 30 % of a core at 1 kHz.
+    """
 
     def __init__(self, config: InstrumentConfig, kinematics: Kinematics, rng: np.random.Generator) -> None:
         self._kinematics = kinematics
+        self._forward = kinematics_tables(config)[1]
         self._error = MechanicalError(config, rng)
         self._jitter_um = config.simulation.mechanics.jitter_um
         self._rng = rng
 
     def tip_um(self, angle_deg: np.ndarray) -> np.ndarray:
-        nominal = self._kinematics.motor_deg_to_tip_um(angle_deg)
+        angles = np.asarray(angle_deg, dtype=float)
+        if angles.shape == (2,):
+            nominal = np.array(self._forward.tip_um(float(angles[0]), float(angles[1])))
+        else:
+            nominal = self._kinematics.motor_deg_to_tip_um(angles)
         jitter = self._rng.normal(0.0, self._jitter_um, 2) if self._jitter_um > 0 else 0.0
         return nominal + self._error.error_um(nominal) + jitter

@@ -17,6 +17,8 @@ Two ways to run it:
   SCHED_FIFO is what matters: next to the pipeline, lateness p50 1-2 us and p99 3-80 us, and 0.5-0.9 % of ticks
   missed, about as many as the host's own gaps; at normal priority p99 0.2-1 ms and 1.5-19 % missed, depending on
   what else the cores run. The shorter switch interval made no difference there that stood out of that spread.
+  The live engine runs this thread in a process of its own (engine.control_process), where no other thread of the
+  console competes for its interpreter lock.
 * step_virtual(until_s) on a VirtualClock: runs every tick due before until_s synchronously, deterministically and
   faster than real time, for tests and headless scans.
 """

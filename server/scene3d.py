@@ -33,7 +33,6 @@ viser's own "share" tunnel, which any connected browser could ask for, is switch
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 import math
 import threading
@@ -50,6 +49,7 @@ from engine.events import EventKind
 from engine.kinematics import Kinematics
 from engine.publish import Subscription, SubscriptionClosed
 from engine.trajectory import build_trajectory
+from server.settings import is_loopback
 
 if TYPE_CHECKING:
     from engine.engine import Engine
@@ -103,21 +103,11 @@ class BindRefused(ValueError):
     """The 3D view was asked to listen on a non-loopback address without authentication configured."""
 
 
-def is_loopback_host(host: str) -> bool:
-    """Whether host names this machine only: localhost or a loopback address (127.0.0.0/8, ::1)."""
-    if host.strip().lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
 def check_bind_host(host: str, auth_configured: bool) -> None:
     """Refuse a non-loopback host unless authentication is configured: the view would be open to the network."""
     if not host:
         raise BindRefused("the 3D view needs a host to bind to, got an empty string")
-    if not auth_configured and not is_loopback_host(host):
+    if not auth_configured and not is_loopback(host):
         raise BindRefused(f"refusing to bind the 3D view to {host!r}: without authentication configured only "
                           "loopback addresses (127.0.0.1, ::1, localhost) are allowed")
 

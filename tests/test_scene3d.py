@@ -25,7 +25,8 @@ from engine.probe_calibration import ProbeCalibration, save_probe_calibration
 from engine.publish import Subscription
 from engine.trajectory import build_trajectory
 from engine_sessions import spiral, with_fields
-from server.scene3d import TUBE_RINGS, TUBE_SIDES, BindRefused, TipScene, check_bind_host, is_loopback_host
+from server.scene3d import TUBE_RINGS, TUBE_SIDES, BindRefused, TipScene, check_bind_host
+from server.settings import is_loopback
 from sim_recordings import sim_config
 
 SCAN_DIAMETER_UM = 600.0
@@ -96,7 +97,7 @@ def test_non_loopback_hosts_are_refused_without_authentication(config: Instrumen
     with pytest.raises(BindRefused, match="0.0.0.0"):
         check_bind_host("0.0.0.0", auth_configured=False)
     check_bind_host("0.0.0.0", auth_configured=True)  # the deployment says it is authenticated
-    assert all(is_loopback_host(host) for host in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost"))
+    assert all(is_loopback(host) for host in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost"))
 
 
 def test_the_view_is_served_on_loopback(scene: TipScene) -> None:

@@ -77,7 +77,11 @@ def newest_telemetry(session: SimSession) -> Iterator[Subscription[dict]]:
 
 
 def _scene_shows(scene: TipScene, measured_um: tuple[float, float]) -> bool:
-    return np.allclose(scene.tip_um, measured_um, atol=1e-9)
+    """The scene's handles show the tip at measured_um: the label is moved last of the tube, tip and label, so once it
+    is there the others are too (the scene's thread updates them after taking the sample)."""
+    label_mm = np.asarray(scene.tip_label.position, dtype=float)
+    return bool(np.allclose(scene.tip_um, measured_um, atol=1e-9)
+                and np.allclose(label_mm[:2], np.asarray(measured_um) / 1000.0, atol=1e-6))
 
 
 def _step(session: SimSession, scene: TipScene, newest: Subscription[dict]) -> dict:

@@ -59,13 +59,15 @@ def _jpeg(image: np.ndarray, quality: int) -> bytes:
     return encoded.tobytes()
 
 
-def frame_message(frame: Frame, quality: int) -> bytes:
-    """The live probe frame as the camera delivered it (16-bit frames are shown by their top 8 bits)."""
+def frame_message(frame: Frame, quality: int, t_server_s: float) -> bytes:
+    """The live probe frame as the camera delivered it (16-bit frames are shown by their top 8 bits). t_server_s:
+    the engine's time when the server took the frame, so a client can tell its own lag from the instrument's."""
     pixels = frame.pixels
     if pixels.dtype != np.uint8:
         pixels = (pixels >> 8).astype(np.uint8) if pixels.dtype == np.uint16 else cv2.convertScaleAbs(pixels)
     rows, columns = pixels.shape[:2]
-    header = {"kind": "frame", "seq": frame.seq, "t_acq_s": frame.t_acq_s, "width": columns, "height": rows}
+    header = {"kind": "frame", "seq": frame.seq, "t_acq_s": frame.t_acq_s, "t_server_s": t_server_s, "width": columns,
+              "height": rows}
     return pack(header, _jpeg(pixels, quality))
 
 

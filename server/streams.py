@@ -253,7 +253,8 @@ class Hub:
                                self._frame_period_s)]
             if not clients:
                 continue
-            message = await loop.run_in_executor(self._encoder, frame_message, frame, self._settings.jpeg_quality)
+            message = await loop.run_in_executor(self._encoder, frame_message, frame, self._settings.jpeg_quality,
+                                                 self._engine.clock.now_s())
             for client in clients:
                 client.last_frame_t_s = frame.t_acq_s
                 if client in self._clients[Channel.images]:

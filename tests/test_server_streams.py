@@ -119,6 +119,8 @@ def test_live_frames_come_as_jpeg_no_closer_than_the_client_asked_for(token_serv
     gaps_s = np.diff([header["t_acq_s"] for header, _ in frames])
     assert len(frames) >= 5 and gaps_s.min() >= 0.2 - 1.0 / 120.0
     assert after_off == []
+    # Each frame says when the server took it (engine time), after its acquisition: the client's own lag.
+    assert all(0.0 <= header["t_server_s"] - header["t_acq_s"] < 5.0 for header, _ in frames)
     header, jpeg = frames[-1]
     image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert image.shape == (header["height"], header["width"]) == (640, 640)

@@ -29,10 +29,10 @@ export class DisplayTiming {
     this.offsetS = min;
   }
 
-  /** Delay (ms) behind the engine of content acquired at engine time tAcqS and shown at page time shownMs. */
-  delayMs(tAcqS, shownMs) {
-    if (this.offsetS === null || !Number.isFinite(tAcqS)) return null;
-    return shownMs - (tAcqS + this.offsetS) * 1000;
+  /** Delay (ms) from engine time tEngineS (a frame's acquisition, or when the server took it) to page time shownMs. */
+  delayMs(tEngineS, shownMs) {
+    if (this.offsetS === null || !Number.isFinite(tEngineS)) return null;
+    return shownMs - (tEngineS + this.offsetS) * 1000;
   }
 
   /** A repaint showed new tiles. Each tile carries t_acq_s (the newest frame it shows) and, when the server sends

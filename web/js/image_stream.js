@@ -4,17 +4,19 @@
    Decoding keeps up the same way: at most one decode in flight per tile (and one for the live frame); what arrives
    meanwhile waits, and a newer version replaces a waiting one, which is then never decoded. A slow tablet thus
    shows the newest picture a little less often instead of an ever older one. For the same reason the live frame rate
-   it asks for adapts: down when frames reach the screen late (a queue is building up in front of this page), back
-   up when they are prompt again. */
+   it asks for adapts: down when frames reach the screen late after the server sent them (a queue is building up in
+   front of this page), back up when they are prompt again. */
 
 import { decodeImageMessage, decodeJpeg } from "./image_messages.js";
 import { LiveSocket } from "./live_socket.js";
 
 const FRAME_HZ = 30;
 const MIN_FRAME_HZ = 5;
-/** Live frames shown later than this behind the camera mean this page cannot keep up: it asks for fewer. */
-const FRAME_LAG_HIGH_MS = 250;
-const FRAME_LAG_LOW_MS = 120;
+/** Live frames shown later than this after the server took them mean a queue in the network or in front of this
+    page: it asks for fewer. Measured from the server, not the camera: fewer frames would not make an instrument
+    that delivers its frames late any quicker, only the picture poorer. */
+const FRAME_LAG_HIGH_MS = 120;
+const FRAME_LAG_LOW_MS = 50;
 
 export class ImageStream {
   constructor({ api, store, mosaic, probe, onMosaicReset = () => {} }) {
@@ -56,7 +58,7 @@ export class ImageStream {
     this.socket.send({ type: "subscribe", frame_hz: frameHz });
   }
 
-  /** A live frame reached the screen delayMs after the camera took it (null when the clocks are not tied yet). */
+  /** A live frame reached the screen delayMs after the server took it (null when the clocks are not tied yet). */
   noteFrameDelay(delayMs) {
     if (delayMs !== null) this.frameDelaysMs.push(delayMs);
   }

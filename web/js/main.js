@@ -58,7 +58,7 @@ class ConsoleApp {
     this.probe = new ProbeView(byId("probe-canvas"), {
       onDrawn: (header, nowMs) => {
         this.timing.frameShown(header, nowMs);
-        this.images.noteFrameDelay(this.timing.delayMs(header.t_acq_s, nowMs));
+        this.images.noteFrameDelay(this.timing.delayMs(header.t_server_s, nowMs));
       },
     });
     this.images = new ImageStream({ api: this.api, store: this.store, mosaic: this.mosaic, probe: this.probe,

@@ -12,7 +12,7 @@ spiral and reads the marks back with page.evaluate. Figures:
 - live view fps: probe frames shown per second (the server sends at most frame_hz_max);
 - page frame rate: requestAnimationFrame callbacks per second (what the page could paint at).
 
-    python tests/bench/bench_display.py [--calibration-dir DIR] [--diameter-um 1500] [--view both]
+    python tests/bench/bench_display.py [--calibration-dir DIR] [--diameter-um 1500] [--view both|mosaic|probe]
 
 Without --calibration-dir a calibration is made first (about 20 s). Aims (issue 7): display at 30 fps or more,
 mosaic delay p95 below 150 ms.
@@ -117,7 +117,7 @@ def main() -> int:
     parser.add_argument("--calibration-dir", type=Path, help="a calibration made earlier (else one is made)")
     parser.add_argument("--diameter-um", type=float, default=1500.0)
     parser.add_argument("--speed-um-s", type=float, default=1000.0)
-    parser.add_argument("--view", default="both", choices=["mosaic", "both"], help="the console's view")
+    parser.add_argument("--view", default="both", choices=["mosaic", "both", "probe"], help="the console's view")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-display-") as tmp:
         base = Path(tmp)

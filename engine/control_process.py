@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import signal
 import time
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
@@ -97,11 +98,20 @@ class ControlProcess:
 
     def send_program(self, program: MotionProgram, servo_on: bool) -> None:
         """From the next tick on, the tip follows program (plus the servo's correction if servo_on)."""
-        self._connection.send(("program", program, servo_on))
+        self._send(("program", program, servo_on))
 
     def hold_here(self) -> None:
         """From the next tick on, the tip holds where it is commanded then."""
-        self._connection.send(("hold",))
+        self._send(("hold",))
+
+    def _send(self, message: tuple) -> None:
+        """A loop whose process has ended takes no more messages: that is a failure (the engine faults on it), never
+        an exception in the command or fault handling that sent it."""
+        try:
+            self._connection.send(message)
+        except (BrokenPipeError, OSError) as error:
+            if self.failure is None:
+                self.failure = f"its process ended ({error})"
 
     def publish_ramp(self, ramp: CorrectionRamp) -> None:
         """The servo's new correction ramp, for the next tick (engine.servo.VisualServo.on_ramp)."""
@@ -233,6 +243,10 @@ class _ChildLoop:
 
 def _child_main(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
                 fifo_priority: int | None, records_name: str, ramp_name: str, connection: Connection) -> None:
+    # Stopped by the engine (which first holds the motion) or by its own watchdog when the engine is gone, never by a
+    # Ctrl-C or a service stop aimed at the whole process group.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     records_memory = shared_memory.SharedMemory(name=records_name)
     ramp_memory = shared_memory.SharedMemory(name=ramp_name)
     try:

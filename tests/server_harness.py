@@ -151,12 +151,13 @@ class ServerHandle:
             time.sleep(0.05)
         return found[0]
 
-    def stop(self, timeout_s: float = 30.0) -> int | None:
-        """Ctrl-C: the server aborts a running scan, archives it and ends its session; killed if it hangs."""
+    def stop(self, timeout_s: float = 30.0, signal_number: int = signal.SIGINT) -> int | None:
+        """Ctrl-C (or signal_number: SIGTERM, a service stop): the server aborts a running scan, archives it and ends
+        its session; killed if it hangs."""
         process = self.process
         if process is None or process.poll() is not None:
             return None if process is None else process.returncode
-        process.send_signal(signal.SIGINT)
+        process.send_signal(signal_number)
         try:
             process.wait(timeout_s)
         except subprocess.TimeoutExpired:

@@ -137,6 +137,9 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
             process.drain()
             time.sleep(0.01)
         assert process.failure is not None and "stopped responding" in process.failure, process.failure
+        process.hold_here()  # to a loop that has ended: no exception, the failure stays the first cause
+        process.send_program(Hold(np.zeros(2)), servo_on=False)
+        assert "stopped responding" in process.failure
     finally:
         process.close()
 

@@ -6,6 +6,7 @@ running scan as aborted; one server per data directory. Against real `endoscan s
 from __future__ import annotations
 
 import json
+import signal
 import time
 
 import cv2
@@ -89,8 +90,9 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
                 assert time.monotonic() < deadline
                 time.sleep(0.2)
 
-        # A graceful stop (Ctrl-C) ends the running scan as aborted, with final results.
-        assert server.stop() == 0
+        # A service stop (SIGTERM, as systemd sends it; Ctrl-C is how every other test stops its server) is graceful:
+        # the running scan ends as aborted, with final results.
+        assert server.stop(signal_number=signal.SIGTERM) == 0
         folder = server.data_dir / "scans" / f"{next_id:06d}"
         summary = json.loads((folder / "summary.json").read_text())
         assert summary["status"] == "aborted" and summary["partial"] is False

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import socket
 from pathlib import Path
 
@@ -142,12 +143,26 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"endoscan console: http://{host}:{port}/ ({auth}; data in {args.data_dir})", flush=True)
         if runtime.viewer is not None:
             print(f"endoscan 3D view: {runtime.viewer.url}", flush=True)
+        # uvicorn shuts down on SIGINT or SIGTERM, then raises the signal again for the handler it found: Ctrl-C then
+        # arrives as KeyboardInterrupt, and a service stop (SIGTERM) as ConsoleTerminated instead of ending the
+        # process before the instrument is stopped below.
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
         try:
             server.run(sockets=[sock])
-        except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it has already handled by shutting down
+        except (KeyboardInterrupt, ConsoleTerminated):
             pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     finally:
         runtime.stop()
         sock.close()
         logging.getLogger(__name__).info("console server stopped")
     return 0
+
+
+class ConsoleTerminated(Exception):
+    """SIGTERM (a service stop): shut down as after Ctrl-C."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise ConsoleTerminated()

@@ -75,7 +75,6 @@ class ControlProcess:
         self.publish_ramp(ramp)
         self._drained = 0
         self._missed_seen = 0
-        self.records_lost = 0
         self.failure: str | None = None
         context = mp.get_context("spawn")
         self._connection, child_end = context.Pipe()
@@ -131,9 +130,7 @@ class ControlProcess:
             self.stats.record_missed(missed - self._missed_seen)
             self._missed_seen = missed
         if written - self._drained > RECORD_SLOTS:
-            lost = written - self._drained - RECORD_SLOTS
-            self.records_lost += lost
-            log.warning("the engine fell %d ticks behind the control loop's records", lost)
+            log.warning("the engine fell %d ticks behind the control loop's records", written - self._drained - RECORD_SLOTS)
             self._drained = written - RECORD_SLOTS
         order = np.arange(self._drained, written) % RECORD_SLOTS
         rows = self._records[order].copy()
@@ -155,10 +152,6 @@ class ControlProcess:
             self.failure = "its process ended"
         if self.failure is None and not self._process.is_alive():
             self.failure = f"its process ended (exit code {self._process.exitcode})"
-
-    @property
-    def ticks_recorded(self) -> int:
-        return self._drained
 
     def close(self) -> None:
         stop_worker(self._process, self._connection)

@@ -328,9 +328,9 @@ class Engine:
             now_s = self.clock.now_s()
             if len(rows):
                 last_record_s = now_s
-            with self._lock:
-                motion = self._motion
             for row in rows:
+                with self._lock:
+                    motion = self._motion  # per tick, as the inline tick reads it: a tick may change it
                 self._after_setpoint(int(row[0]), float(row[1]), motion, planned_of(row), commanded_of(row),
                                      excess_of(row))
             if not faulted and process.failure is not None:

@@ -1,9 +1,9 @@
 """The composition root's device wiring: each device the engine drives, built from config.devices.
 
-The engine sees only the interfaces of drivers.interfaces; which driver stands behind each one is data
-(engine.config.DevicesConfig). Devices of backend "sim" all come from one simulated instrument, built the first time
-one of them is asked for: in this process on a VirtualClock (deterministic, faster than real time), as separate
-hardware in its own process on a RealClock (live). Its motors are simulated Faulhaber controllers behind the real
+The engine sees only its ports (engine.ports); which driver stands behind each one is data
+(endoscan.configuration.DevicesConfig). Devices of backend "sim" all come from one simulated instrument, built the
+first time one of them is asked for: in this process on a VirtualClock (deterministic, faster than real time), as
+separate hardware in its own process on a RealClock (live). Its motors are simulated Faulhaber controllers behind the real
 CANopen master on a python-can virtual bus (drivers.sim.instrument), so "sim" and "canopen" run the same driver.
 Every other backend is the real driver.
 
@@ -22,16 +22,15 @@ from dataclasses import dataclass, field
 from drivers.cameras.config import make_camera
 from drivers.cameras.errors import CameraUnavailableError
 from drivers.canopen.faulhaber_master import CanopenFault, FaultHandler, FaulhaberMotors
-from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.daq.nidaq import DaqUnavailableError, NiAnalogOut, open_laser_lines
-from drivers.interfaces import AnalogOut, Camera, Laser, MotorAxes
 from drivers.laser.daq_trigger import DaqTriggerLaser
 from drivers.recorded_frames import RecordingError
 from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
 from drivers.sim.tissue import PhantomError
+from endoscan.configuration import Backend, EndoscanConfig
 from engine.clock import Clock, RealClock, VirtualClock
-from engine.config import Backend, InstrumentConfig
 from engine.engine import EngineDevices
+from engine.ports import AnalogOut, Camera, Laser, MotorAxes
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +61,7 @@ class DeviceBuilder:
     Opening one device at a time lets a diagnostic report each device on its own; open_devices() opens all four.
     """
 
-    def __init__(self, config: InstrumentConfig, clock: Clock, on_motor_fault: FaultHandler | None = None) -> None:
+    def __init__(self, config: EndoscanConfig, clock: Clock, on_motor_fault: FaultHandler | None = None) -> None:
         self.config = config
         self.clock = clock
         self._on_motor_fault = on_motor_fault
@@ -87,9 +86,10 @@ class DeviceBuilder:
         if self._sim is None:
             try:
                 if isinstance(self.clock, VirtualClock):
-                    self._sim = build_sim_instrument(self.config)
+                    self._sim = build_sim_instrument(self.config, self.config.simulation, self.config.can)
                 elif isinstance(self.clock, RealClock):
-                    self._sim = start_sim_hardware(self.config, self.clock)
+                    self._sim = start_sim_hardware(self.config, self.config.simulation, self.config.can,
+                                                   self.clock)
                 else:
                     raise TypeError(f"the simulated instrument runs on a VirtualClock or a RealClock, not "
                                     f"{type(self.clock).__name__}")
@@ -110,21 +110,15 @@ class DeviceBuilder:
         """The motor controllers, brought up over CANopen with their power stages off."""
         with self._opening("motors") as backend:
             if backend is Backend.SIM:
-                return self._sim_motors()
+                return self.sim().motors
             return self.faulhaber_motors()
 
     def motor_master(self) -> FaulhaberMotors:
         """The CANopen master behind the motors, for diagnostics: the simulated instrument's, or the real bus's."""
         with self._opening("motors") as backend:
             if backend is Backend.SIM:
-                return self._sim_motors().master
+                return self.sim().motors.master
             return self.faulhaber_motors()
-
-    def _sim_motors(self) -> SimCanopenMotors:
-        motors = self.sim().motors
-        if motors is None:
-            raise RuntimeError("the simulated instrument was built without its motor controllers")
-        return motors
 
     def faulhaber_motors(self) -> FaulhaberMotors:
         """The CANopen master on the configured interface, started (the controllers up, power stages off)."""
@@ -132,7 +126,7 @@ class DeviceBuilder:
             if not isinstance(self.clock, RealClock):
                 raise DeviceUnavailable("motors", Backend.CANOPEN, "real motor controllers run on the real clock, "
                                                                    f"not a {type(self.clock).__name__}")
-            motors = FaulhaberMotors(self.config, on_fault=self._on_motor_fault, clock=self.clock)
+            motors = FaulhaberMotors(self.config, self.config.can, on_fault=self._on_motor_fault, clock=self.clock)
             motors.start()
             self._stack.callback(motors.close)
             return motors
@@ -180,7 +174,7 @@ class InstrumentDevices(EngineDevices):
         self.builder.close()
 
 
-def open_devices(config: InstrumentConfig, clock: Clock,
+def open_devices(config: EndoscanConfig, clock: Clock,
                  on_motor_fault: FaultHandler | None = None) -> InstrumentDevices:
     """All four configured devices, opened; DeviceUnavailable (after closing what was opened) if one cannot be."""
     builder = DeviceBuilder(config, clock, on_motor_fault)

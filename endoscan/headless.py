@@ -20,9 +20,9 @@ from typing import Callable
 import numpy as np
 
 from drivers.sim.instrument import SimInstrument
+from endoscan.configuration import EndoscanConfig
 from endoscan.devices import DeviceUnavailable, InstrumentDevices, open_devices
 from engine.clock import Clock, RealClock, VirtualClock
-from engine.config import InstrumentConfig
 from engine.engine import Engine
 from engine.instrument_state import Decision, InstrumentState
 from engine.mosaic_export import write_ome_tiff, write_png
@@ -90,7 +90,7 @@ class SimSession:
             self.sim.close()
 
 
-def build_session(config: InstrumentConfig, realtime: bool = False,
+def build_session(config: EndoscanConfig, realtime: bool = False,
                   calibration_dir: Path | None = None) -> SimSession:
     """The instrument [devices] names (endoscan.devices: the simulated one by default, its motors behind the CANopen
     driver) and an engine on it, nothing commanded yet; live (realtime) the engine is started.
@@ -116,7 +116,7 @@ def build_session(config: InstrumentConfig, realtime: bool = False,
     return SimSession(engine, devices.sim, clock, realtime, devices)
 
 
-def open_session(config: InstrumentConfig, realtime: bool = False, calibration_dir: Path | None = None) -> SimSession:
+def open_session(config: EndoscanConfig, realtime: bool = False, calibration_dir: Path | None = None) -> SimSession:
     """Build the simulated instrument and an engine on it, calibrated and ready to scan.
 
     With calibration_dir, a phi calibration saved there by an earlier session is loaded at start-up and the phi

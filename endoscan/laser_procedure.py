@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from endoscan.configuration import EndoscanConfig
 from endoscan.headless import (SessionError, SimSession, open_session, run_scan, write_events,
                                write_scan_outputs, write_summary)
-from engine.config import InstrumentConfig
 from engine.instrument_state import InstrumentState
 from engine.trajectory import parse_plan
 
@@ -25,7 +25,7 @@ def aim_arm_fire(session: SimSession, target_um: tuple[float, float]) -> None:
     session.wait(session.ready, 1.0, "laser pulse")
 
 
-def ablate(config: InstrumentConfig, target_um: tuple[float, float], diameter_um: float, speed_um_s: float,
+def ablate(config: EndoscanConfig, target_um: tuple[float, float], diameter_um: float, speed_um_s: float,
            out_dir: Path, realtime: bool = False, calibration_dir: Path | None = None) -> dict:
     """Writes scan1_* and scan2_* outputs, events.jsonl and summary.json into out_dir; returns the summary."""
     plan = parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s})

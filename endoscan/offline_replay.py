@@ -19,10 +19,10 @@ import cv2
 from drivers.recorded_frames import RecordedFrames, RecordingError, read_image
 from engine.bundle_calibration import calibrate_bundle
 from engine.config import ProbeProfile
-from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaic_export import write_ome_tiff, write_png
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
+from engine.ports import Frame
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ import numpy as np
 import tifffile
 
 from drivers.sim.instrument import SimInstrument, build_sim_instrument
-from engine.config import InstrumentConfig
+from endoscan.configuration import EndoscanConfig
 from engine.kinematics import Kinematics
 from engine.trajectory import Trajectory
 
@@ -32,14 +32,14 @@ class RecordingSummary:
     out_dir: Path
 
 
-def record_open_loop(config: InstrumentConfig, trajectory: Trajectory, out_dir: Path) -> RecordingSummary:
+def record_open_loop(config: EndoscanConfig, trajectory: Trajectory, out_dir: Path) -> RecordingSummary:
     """Drive the simulated instrument along the trajectory open loop and write the recording to out_dir.
 
     Writes frames.tif (multi-page raw frames), background.tif (darkfield), truth.csv (seq, t_s, x_um, y_um: the probe
     on the tissue, drive frame, origin at the scan start) and meta.json.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    instrument = build_sim_instrument(config)
+    instrument = build_sim_instrument(config, config.simulation, config.can)
     try:
         instrument.motors.power_on()  # the motor controllers are brought up with their power stages off
         return _record(instrument, config, trajectory, out_dir)
@@ -47,18 +47,21 @@ def record_open_loop(config: InstrumentConfig, trajectory: Trajectory, out_dir: 
         instrument.close()
 
 
-def _record(instrument: SimInstrument, config: InstrumentConfig, trajectory: Trajectory,
+def _record(instrument: SimInstrument, config: EndoscanConfig, trajectory: Trajectory,
             out_dir: Path) -> RecordingSummary:
+    physics = instrument.physics
+    if physics is None:
+        raise RuntimeError("an open-loop recording needs the simulated instrument in this process")
     kinematics = Kinematics(config)
     daq_dt_s = 1.0 / config.rates.daq_hz
     start_v = kinematics.tip_um_to_volts(trajectory.xy_um[0])
-    instrument.analog_out.write_v(float(start_v[0]), float(start_v[1]), instrument.world.t_s)
+    instrument.analog_out.write_v(float(start_v[0]), float(start_v[1]), physics.world.t_s)
     instrument.operator.lift_probe()
-    background = _grab_one(instrument.camera, instrument.world.t_s)
+    background = _grab_one(instrument.camera, physics.world.t_s)
     instrument.operator.lower_probe()
-    instrument.world.settle(SETTLE_S)
-    instrument.camera.restart()
-    t0_s = instrument.world.t_s
+    physics.world.settle(SETTLE_S)
+    physics.camera.restart()
+    t0_s = physics.world.t_s
     origin_um = instrument.truth.probe_on_tissue_um
     planned_v = kinematics.tip_um_to_volts(trajectory.xy_um)
     n_ticks = len(trajectory.t_s)

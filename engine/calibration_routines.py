@@ -12,9 +12,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from engine.frame import Frame
 from engine.motion import MotionProgram
 from engine.mosaicker import FrameEstimate
+from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
 
 if TYPE_CHECKING:

@@ -1,8 +1,11 @@
-"""Typed, strict configuration of the instrument.
+"""Typed, strict configuration of the instrument: what the engine reads (tube, actuator, workspace, rates, probes,
+laser, the probe in use).
 
 The instrument is described as data (config/endoscan.toml). Every model forbids unknown keys and bounds every
 number, so a typo or an impossible value stops start-up with one line that names the file and the key instead of
-being silently ignored. Defaults reproduce the instrument of the paper (shared/REFERENCE.md).
+being silently ignored. Defaults reproduce the instrument of the paper (shared/REFERENCE.md). The devices' sections
+of the same file belong to their drivers (drivers/*/config.py); the composition root (endoscan.configuration)
+composes the whole file and loads it.
 
 Axis convention used everywhere in endoscan: the drive frame and every image share one orientation, x to the right
 (image column) and y downwards (image row), lengths in micrometres. Probe images are rotated by phi relative to the
@@ -12,14 +15,11 @@ drive axes (see engine.servo and engine.probe_calibration).
 from __future__ import annotations
 
 import math
-import tomllib
-from enum import Enum
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "endoscan.toml"
 
 
 class ConfigError(Exception):
@@ -146,169 +146,9 @@ class LaserConfig(Strict):
     thermal_spread_um: float = Field(50.0, ge=0, le=1000, description="radial thermal damage beyond the spot")
 
 
-class Backend(str, Enum):
-    SIM = "sim"
-    CANOPEN = "canopen"
-    NIDAQ = "nidaq"
-    REPLAY = "replay"
-    GENICAM = "genicam"
-    OPENCV = "opencv"
-    DAQ_TRIGGER = "daq_trigger"
-
-
-class DevicesConfig(Strict):
-    """Which driver backs each device; the simulated instrument is the embedded default."""
-
-    motors: Backend = Backend.SIM
-    daq: Backend = Backend.SIM
-    camera: Backend = Backend.SIM
-    laser: Backend = Backend.SIM
-
-    @model_validator(mode="after")
-    def _backends_fit_devices(self) -> "DevicesConfig":
-        for device, backend in self:
-            if backend not in DEVICE_BACKENDS[device]:
-                choices = ", ".join(choice.value for choice in DEVICE_BACKENDS[device])
-                raise ValueError(f"{device}: backend {backend.value!r} cannot drive it; one of: {choices}")
-        return self
-
-
-#: The backends that can drive each device of DevicesConfig.
-DEVICE_BACKENDS: dict[str, tuple[Backend, ...]] = {
-    "motors": (Backend.SIM, Backend.CANOPEN),
-    "daq": (Backend.SIM, Backend.NIDAQ),
-    "camera": (Backend.SIM, Backend.REPLAY, Backend.OPENCV, Backend.GENICAM),
-    "laser": (Backend.SIM, Backend.DAQ_TRIGGER),
-}
-
-
-class MechanicsSimConfig(Strict):
-    """The simulated servo axes and their imperfections."""
-
-    bandwidth_hz: float = Field(40.0, gt=0.1, le=1000, description="position-loop natural frequency")
-    damping: float = Field(0.9, gt=0, le=5)
-    max_speed_deg_s: float = Field(900.0, gt=0, description="output-shaft speed limit")
-    max_accel_deg_s2: float = Field(40_000.0, gt=0)
-    error_median_um: float = Field(10.7, ge=0, le=200, description="repeatable cam/lever error, median over the workspace")
-    error_max_um: float = Field(30.0, ge=0, le=500, description="the repeatable error never exceeds this")
-    jitter_um: float = Field(0.3, ge=0, le=50, description="non-repeatable error per control tick (RMS)")
-
-
-class TissueSimConfig(Strict):
-    """Probe-tissue interaction: elastic drag of the tissue by contact friction, and an optional moving stage."""
-
-    phantom: str = Field("cells", description="grid, fibres, cells or a path to an image")
-    image_um_per_px: float | None = Field(None, gt=0, description="scale of an image phantom")
-    drag_gain: float = Field(0.145, ge=0, lt=1, description="fraction of probe motion the tissue follows")
-    drag_time_constant_s: float = Field(0.3, gt=0, le=60)
-    deformation: bool = True
-    disturbance_speed_um_s: float = Field(0.0, ge=0, le=10_000)
-    disturbance_range_um: float = Field(0.0, ge=0, le=2000)
-
-
-class SimulationConfig(Strict):
-    seed: int = Field(1, ge=0)
-    mechanics: MechanicsSimConfig = MechanicsSimConfig()
-    tissue: TissueSimConfig = TissueSimConfig()
-    phi_deg: float = Field(12.0, ge=-180, le=180, description="probe rotation in the scanner (unknown to the engine)")
-    background_level: float = Field(0.12, ge=0, le=1, description="bundle autofluorescence, fraction of full scale")
-    read_noise: float = Field(0.01, ge=0, le=1, description="camera read noise, fraction of full scale")
-    dark_offset: float = Field(0.02, ge=0, le=0.5, description="camera black level, fraction of full scale")
-    signal_level: float = Field(
-        0.75, gt=0, le=2, description="signal of unit fluorescence on an average core, fraction of full scale")
-    photons_full_scale: float = Field(800.0, gt=1, description="photo-electrons at full scale (shot noise)")
-    exposure_s: float = Field(0.0015, gt=0, le=1, description="effective exposure of a line (motion blur)")
-    bit_depth: int = Field(8, ge=8, le=16)
-
-
-class CanConfig(Strict):
-    """The CANopen bus to the two Faulhaber motor controllers (initialisation, power, status; setpoints are analog).
-
-    node_ids[0] drives analog channel 1 (x), node_ids[1] channel 2 (y). The status readback rate is rates.can_status_hz.
-    """
-
-    interface: str = Field("virtual", min_length=1, description="python-can interface: virtual, socketcan, pcan, ...")
-    channel: str = Field("endoscan", min_length=1)
-    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
-    node_ids: tuple[Annotated[int, Field(ge=1, le=127)], Annotated[int, Field(ge=1, le=127)]] = (1, 2)
-    guard_time_ms: int = Field(50, ge=1, le=65_535, description="node-guarding period (object 0x100C)")
-    life_time_factor: int = Field(3, ge=1, le=255, description="missed guards before loss (object 0x100D)")
-    response_timeout_s: float = Field(0.5, gt=0, le=30, description="SDO, FAULHABER command and CiA 402 state change")
-    bootup_timeout_s: float = Field(3.0, gt=0, le=60, description="boot-up message after NMT reset communication")
-    stale_periods: int = Field(10, ge=2, le=10_000, description="missed status periods before the readback is stale")
-    log_file: Path | None = Field(None, description="CAN traffic log, .asc or .blf")
-
-    @model_validator(mode="after")
-    def _distinct_nodes(self) -> "CanConfig":
-        if self.node_ids[0] == self.node_ids[1]:
-            raise ValueError("node_ids must be two different node ids")
-        return self
-
-
-# NI-DAQmx physical-channel syntax, checked here so that a typo stops start-up with the key named instead of
-# surfacing as a driver error when the first device opens.
-_NI_DEVICE = r"[A-Za-z][A-Za-z0-9_-]*"
-_NI_AO_CHANNEL = rf"^{_NI_DEVICE}/ao[0-9]+$"
-_NI_DIGITAL_LINE = rf"^{_NI_DEVICE}/port[0-9]+/line[0-9]+$"
-
-
-class DaqConfig(Strict):
-    """The DAQ's channel wiring (defaults: the instrument's PCIe-6321 as Dev1)."""
-
-    motor1_ao: str = Field("Dev1/ao0", pattern=_NI_AO_CHANNEL,
-                           description="analog set value of motor controller 1")
-    motor2_ao: str = Field("Dev1/ao1", pattern=_NI_AO_CHANNEL,
-                           description="analog set value of motor controller 2")
-    laser_trigger_line: str = Field("Dev1/port0/line0", pattern=_NI_DIGITAL_LINE,
-                                    description="digital output to the laser's trigger input (high = emit)")
-    laser_enable_line: str = Field("Dev1/port0/line1", pattern=_NI_DIGITAL_LINE,
-                                   description="digital input from the laser's hardware enable (interlock)")
-    laser_enable_active_high: bool = Field(True, description="False when the enable input is wired active-low")
-    io_timeout_s: float = Field(0.01, gt=0, le=10,
-                                   description="longest an on-demand write or read may block before it is an error")
-
-    @model_validator(mode="after")
-    def _distinct_channels(self) -> DaqConfig:
-        if self.motor1_ao == self.motor2_ao:
-            raise ValueError(f"motor1_ao and motor2_ao are both {self.motor1_ao!r}: each motor needs its own channel")
-        if self.laser_trigger_line == self.laser_enable_line:
-            raise ValueError(f"laser_trigger_line and laser_enable_line are both {self.laser_trigger_line!r}: "
-                             "a line cannot be both the trigger output and the enable input")
-        return self
-
-
-class CameraKind(str, Enum):
-    SIM = "sim"
-    REPLAY = "replay"
-    OPENCV = "opencv"
-    GENICAM = "genicam"
-
-
-class CameraConfig(Strict):
-    """One camera. fps and um_per_px left unset take the source's own rate and the active probe's scale."""
-
-    kind: CameraKind = CameraKind.SIM
-    path: Path | None = Field(None, description="replay: the recording (TIFF stack, folder of images or video)")
-    device: int | str | None = Field(None, description="opencv: device index or device/file path")
-    cti_file: Path | None = Field(None, description="genicam: the vendor's GenTL producer (.cti)")
-    fps: float | None = Field(None, gt=0, le=10_000)
-    um_per_px: float | None = Field(None, gt=0, le=100)
-    realtime: bool = Field(True, description="replay: at the recording's rate (True) or as fast as possible")
-
-    @model_validator(mode="after")
-    def _source_matches_kind(self) -> "CameraConfig":
-        required = {CameraKind.REPLAY: "path", CameraKind.OPENCV: "device", CameraKind.GENICAM: "cti_file"}
-        needed = required.get(self.kind)
-        if needed is not None and getattr(self, needed) is None:
-            raise ValueError(f"{needed} is required for camera kind {self.kind.value!r}")
-        for field_name in required.values():
-            if field_name != needed and getattr(self, field_name) is not None:
-                raise ValueError(f"{field_name} does not apply to camera kind {self.kind.value!r}")
-        return self
-
-
 class InstrumentConfig(Strict):
-    """The whole instrument."""
+    """The whole instrument, as the engine sees it. A composed model of the whole configuration file (with the
+    devices' sections) is an InstrumentConfig too, so the engine takes either."""
 
     tube: TubeConfig = TubeConfig()
     actuator: ActuatorConfig = ActuatorConfig()
@@ -317,11 +157,6 @@ class InstrumentConfig(Strict):
     probe: str = Field("gastroflex_uhd", description="key of the probe in use")
     probes: dict[str, ProbeProfile] = Field(default_factory=lambda: dict(DEFAULT_PROBES))
     laser: LaserConfig = LaserConfig()
-    devices: DevicesConfig = DevicesConfig()
-    can: CanConfig = CanConfig()
-    daq: DaqConfig = DaqConfig()
-    camera: CameraConfig = CameraConfig()
-    simulation: SimulationConfig = SimulationConfig()
 
     @model_validator(mode="after")
     def _probe_known(self) -> "InstrumentConfig":
@@ -329,17 +164,14 @@ class InstrumentConfig(Strict):
             raise ValueError(f"probe {self.probe!r} is not one of probes: {sorted(self.probes)}")
         return self
 
-    @model_validator(mode="after")
-    def _camera_named_once(self) -> "InstrumentConfig":
-        # devices.camera picks the backend, camera.kind describes its source: two names for one camera must agree.
-        if self.devices.camera.value != self.camera.kind.value:
-            raise ValueError(f"devices.camera is {self.devices.camera.value!r} but camera.kind is "
-                             f"{self.camera.kind.value!r}: they name the same camera and must agree")
-        return self
-
     @property
     def active_probe(self) -> ProbeProfile:
         return self.probes[self.probe]
+
+    def instrument_data(self) -> dict[str, Any]:
+        """The instrument's own sections as JSON data, for a child process to parse back into an InstrumentConfig:
+        a composed configuration carries sections InstrumentConfig does not accept."""
+        return self.model_dump(mode="json", include=set(InstrumentConfig.model_fields))
 
 
 DEFAULT_PROBES: dict[str, ProbeProfile] = {
@@ -370,28 +202,15 @@ def validation_error_line(error: ValidationError, top_level: str = "(top level)"
     return f"{key}: {message}" + (f" (and {more} more)" if more else "")
 
 
-def parse_config(data: dict, source: Path | str = "<config>") -> InstrumentConfig:
-    """Validate a configuration mapping; errors become one-line ConfigError naming source and key."""
+StrictModel = TypeVar("StrictModel", bound=Strict)
+
+
+def parse_model(model: type[StrictModel], data: Mapping[str, Any], source: Path | str) -> StrictModel:
+    """Validate a configuration mapping as model; errors become one-line ConfigError naming source and key."""
     try:
-        return InstrumentConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as error:
         raise ConfigError(f"{source}: {validation_error_line(error)}") from None
-
-
-def load_config(path: Path | str | None = None) -> InstrumentConfig:
-    """Load and validate a TOML configuration file (the shipped default when path is None)."""
-    config_path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
-    try:
-        text = config_path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{config_path}: file not found") from None
-    except OSError as error:
-        raise ConfigError(f"{config_path}: cannot read: {error.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{config_path}: not valid TOML: {error}") from None
-    return parse_config(data, config_path)
 
 
 def second_moment_of_area_mm4(tube: TubeConfig) -> float:

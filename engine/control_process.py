@@ -35,12 +35,12 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import AnalogOutOpener
 from engine.child_process import stop_worker
 from engine.clock import RealClock
-from engine.config import InstrumentConfig, parse_config
+from engine.config import InstrumentConfig, parse_model
 from engine.control_timing import DeadlineLoop, LoopTimingStats
 from engine.motion import Hold, MotionProgram
+from engine.ports import AnalogOutOpener
 from engine.servo import CorrectionRamp
 from engine.setpoint import SetpointKernel
 
@@ -80,7 +80,7 @@ class ControlProcess:
         self._connection, child_end = context.Pipe()
         self._process = context.Process(
             target=_child_main, name="endoscan-control", daemon=True,
-            args=(config.model_dump(mode="json"), opener, clock.epoch_perf_s, spin_s, fifo_priority,
+            args=(config.instrument_data(), opener, clock.epoch_perf_s, spin_s, fifo_priority,
                   self._records_memory.name, self._ramp_memory.name, child_end))
         self.send_program(first, servo_on=False)
         self._process.start()
@@ -259,7 +259,7 @@ def _child_main(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float,
 
 def _run_child(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
                fifo_priority: int | None, connection: Connection, records: np.ndarray, ramp: np.ndarray) -> None:
-    config = parse_config(config_data, source="control loop")
+    config = parse_model(InstrumentConfig, config_data, source="control loop")
     kernel = SetpointKernel(config)
     analog_out = opener.open()
     try:

@@ -39,7 +39,6 @@ import cv2
 import numpy as np
 import tifffile
 
-from drivers.interfaces import AnalogOut, Camera, HandoverAnalogOut, Laser, MotorAxes
 from engine.bundle_calibration import BundleCalibration, calibrate_bundle
 from engine.calibration_routines import BackgroundRoutine, CalibrationRoutine, PhiRoutine
 from engine.clock import Clock, RealClock, VirtualClock
@@ -47,7 +46,7 @@ from engine.config import InstrumentConfig
 from engine.control_process import ControlProcess, commanded_of, excess_of, planned_of
 from engine.control_timing import DeadlineLoop, LoopTimingStats
 from engine.events import EventKind, EventLog
-from engine.frame import Frame
+from engine.ports import AnalogOut, Camera, Frame, HandoverAnalogOut, Laser, MotorAxes
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
 from engine.kinematics import Kinematics

@@ -180,7 +180,7 @@ class LaserInterlock:
 
     @property
     def hardware_enable_ok(self) -> bool:
-        """The laser's hardware interlock input (drivers.interfaces.Laser.interlock_ok); open until told otherwise."""
+        """The laser's hardware interlock input (engine.ports.Laser.interlock_ok); open until told otherwise."""
         return self._hardware_enable_ok
 
     @hardware_enable_ok.setter

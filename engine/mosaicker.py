@@ -29,9 +29,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
+from engine.ports import Frame
 from engine.registration import Registrar, RejectReason, locate_template
 
 log = logging.getLogger(__name__)

@@ -20,10 +20,10 @@ from multiprocessing.connection import Connection
 import numpy as np
 
 from engine.child_process import stop_worker
-from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
+from engine.ports import Frame
 
 _REPLY_TIMEOUT_S = 5.0
 

@@ -14,8 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from engine.frame import Frame
 from engine.mosaic import Mosaic
+from engine.ports import Frame
 
 
 def to_json(value: Any) -> str:

@@ -13,11 +13,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drivers.interfaces import AnalogOut, Camera
+from endoscan.configuration import EndoscanConfig, parse_config
 from endoscan.headless import SimSession
-from engine.config import InstrumentConfig, parse_config
-from engine.frame import Frame
 from engine.instrument_state import Decision, InstrumentState
+from engine.ports import AnalogOut, Camera, Frame
 from engine.scan_record import ScanRecord
 from engine.trajectory import ScanPlan, parse_plan
 from sim_recordings import image_to_drive
@@ -25,7 +24,7 @@ from sim_recordings import image_to_drive
 S = InstrumentState
 
 
-def with_fields(config: InstrumentConfig, section: str, **fields: Any) -> InstrumentConfig:
+def with_fields(config: EndoscanConfig, section: str, **fields: Any) -> EndoscanConfig:
     """A copy of config with some fields of one top-level section replaced, validated like a loaded file."""
     data = config.model_dump(mode="json")
     data[section].update(fields)

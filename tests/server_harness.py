@@ -43,8 +43,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from endoscan.configuration import DEFAULT_CONFIG_PATH, load_config
 from endoscan.headless import open_session
-from engine.config import DEFAULT_CONFIG_PATH, load_config
 from server.auth import TokenStore
 from server.settings import DataDir
 

@@ -19,12 +19,12 @@ import cv2
 import numpy as np
 import tifffile
 
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
 from endoscan.sim_recording import read_truth, record_open_loop
-from engine.config import InstrumentConfig, load_config, parse_config
 from engine.trajectory import build_trajectory, check_workspace, parse_plan
 
 
-def sim_config(phantom: str = "cells", seed: int = 3, deformation: bool = True, **tissue: float) -> InstrumentConfig:
+def sim_config(phantom: str = "cells", seed: int = 3, deformation: bool = True, **tissue: float) -> EndoscanConfig:
     data = load_config().model_dump(mode="json")
     data["simulation"]["seed"] = seed
     data["simulation"]["tissue"].update({"phantom": phantom, "deformation": deformation, **tissue})

@@ -20,7 +20,7 @@ from drivers.cameras.opencv_camera import OpenCvCamera
 from drivers.cameras.replay import ReplayCamera
 from drivers.recorded_frames import RecordingError
 from engine.clock import RealClock, VirtualClock
-from engine.frame import Frame
+from engine.ports import Frame
 
 FRAME_PX = 64
 UM_PER_PX = 0.4

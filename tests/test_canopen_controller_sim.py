@@ -19,7 +19,6 @@ from drivers.canopen.cia402 import (
     statusword_for,
 )
 from drivers.canopen.faulhaber_protocol import CommandStatus, DriveStatus, FaulhaberCommand, analog_limit_increments
-from drivers.canopen.faulhaber_sim import FaulhaberControllerSim, error_register_for
 from drivers.canopen.object_dictionary import (
     ERROR_REGISTER,
     GUARD_TIME,
@@ -30,8 +29,10 @@ from drivers.canopen.object_dictionary import (
     VELOCITY_ACTUAL,
     build_object_dictionary,
 )
-from drivers.canopen.servo_channel import ServoAxesDrive
+from drivers.sim.canopen.faulhaber_sim import FaulhaberControllerSim, error_register_for
+from drivers.sim.config import MechanicsSimConfig
 from drivers.sim.mechanics import ServoAxes
+from drivers.sim.servo_channel import ServoAxesDrive
 from engine.clock import VirtualClock
 from engine.config import ActuatorConfig, InstrumentConfig
 
@@ -47,7 +48,7 @@ class Bench:
     def __init__(self, now_s: Callable[[], float] | None = None, stepped: bool = False) -> None:
         channel = f"sim-test-{uuid.uuid4().hex}"
         config = InstrumentConfig()
-        self.axes = ServoAxes(config)
+        self.axes = ServoAxes(config.actuator, MechanicsSimConfig())
         self.drive = ServoAxesDrive(self.axes, config.actuator)
         self.controller = FaulhaberControllerSim(NODE_ID, self.drive.channel(0), channel=channel, now_s=now_s,
                                                  stepped=stepped)

@@ -12,32 +12,34 @@ import canopen
 import pytest
 
 from drivers.canopen.cia402 import DriveState
+from drivers.canopen.config import CanConfig
 from drivers.canopen.faulhaber_master import BringUpError, CanopenFault, FaulhaberMotors, ReadbackStaleError
 from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
 from drivers.canopen.object_dictionary import FAULHABER_VENDOR_ID
-from drivers.canopen.servo_channel import ServoAxesDrive
-from drivers.canopen.sim_bus import SimCanopenMotors
+from drivers.sim.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.mechanics import ServoAxes
-from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
+from drivers.sim.servo_channel import ServoAxesDrive
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
+from engine.config import ConfigError
 
 canopen.Network.NOTIFIER_SHUTDOWN_TIMEOUT = 0
 
 PHYSICS_DT_S = 0.0005
 
 
-def fast_config(**can: object) -> InstrumentConfig:
+def fast_config(**can: object) -> EndoscanConfig:
     return parse_config({"can": {"response_timeout_s": 0.3, "bootup_timeout_s": 1.0, **can}})
 
 
 class Rig:
     """Simulated axes, the two controllers and the master, with the faults the master reports (time, cause)."""
 
-    def __init__(self, config: InstrumentConfig, log_file: Path | None = None) -> None:
+    def __init__(self, config: EndoscanConfig, log_file: Path | None = None) -> None:
         self.config = config
-        self.axes = ServoAxes(config)
+        self.axes = ServoAxes(config.actuator, config.simulation.mechanics)
         self.faults: queue.Queue[tuple[float, str]] = queue.Queue()
         self.motors = SimCanopenMotors(
-            ServoAxesDrive(self.axes, config.actuator), config,
+            ServoAxesDrive(self.axes, config.actuator), config, config.can,
             on_fault=lambda cause: self.faults.put((time.monotonic(), cause)), log_file=log_file)
 
     @property
@@ -229,11 +231,13 @@ def test_can_traffic_is_logged_and_read_back_by_python_can(tmp_path: Path, suffi
 
 def test_log_file_suffix_must_be_asc_or_blf(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"traffic.txt: the file name must end in \.asc or \.blf, not '\.txt'"):
-        FaulhaberMotors(fast_config(), log_file=tmp_path / "traffic.txt")
+        config = fast_config()
+        FaulhaberMotors(config, config.can, log_file=tmp_path / "traffic.txt")
 
 
 def test_bring_up_without_controllers_fails_naming_the_node() -> None:
-    master = FaulhaberMotors(fast_config(channel="endoscan-empty-bus", bootup_timeout_s=0.2))
+    config = fast_config(channel="endoscan-empty-bus", bootup_timeout_s=0.2)
+    master = FaulhaberMotors(config, config.can)
     with pytest.raises(BringUpError, match="node 1 \\(x axis\\): no boot-up message within 0.2 s"):
         master.start()
     with pytest.raises(CanopenFault, match="not started"):
@@ -242,12 +246,13 @@ def test_bring_up_without_controllers_fails_naming_the_node() -> None:
 
 def test_an_unknown_can_interface_is_a_clear_fault() -> None:
     with pytest.raises(CanopenFault, match="cannot open CAN interface 'nosuchbus' channel 'endoscan'"):
-        FaulhaberMotors(fast_config(interface="nosuchbus")).start()
+        config = fast_config(interface="nosuchbus")
+        FaulhaberMotors(config, config.can).start()
 
 
 def test_can_configuration_is_strict_and_shipped_in_step() -> None:
     shipped = load_config()
-    assert shipped.can == InstrumentConfig().can
+    assert shipped.can == CanConfig()
     assert shipped.can.node_ids == (1, 2) and shipped.can.bitrate == 1_000_000
     with pytest.raises(ConfigError, match="can: Value error, node_ids must be two different"):
         parse_config({"can": {"node_ids": [3, 3]}})

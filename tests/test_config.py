@@ -9,14 +9,15 @@ from pathlib import Path
 
 import pytest
 
-from engine.config import DEFAULT_CONFIG_PATH, ConfigError, InstrumentConfig, load_config, second_moment_of_area_mm4
+from endoscan.configuration import DEFAULT_CONFIG_PATH, EndoscanConfig, load_config
+from engine.config import ConfigError, second_moment_of_area_mm4
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_shipped_file_is_the_paper_instrument_and_equals_the_model_defaults():
     config = load_config()
-    assert config == InstrumentConfig()
+    assert config == EndoscanConfig()
     assert config.actuator.deg_per_v == pytest.approx(2.34375)
     assert config.workspace.tip_um_per_v == 664.0
     assert (config.workspace.half_width_x_um, config.workspace.half_width_y_um) == (1850.0, 1850.0)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from drivers.sim.instrument import start_sim_hardware
+from endoscan.configuration import load_config
 from endoscan.headless import SimSession, build_session
 from engine.clock import RealClock
-from engine.config import load_config
 from engine.control_process import ControlProcess, commanded_of, planned_of
 from engine.instrument_state import InstrumentState
 from engine.kinematics_tables import kinematics_tables
@@ -26,7 +26,7 @@ ZERO_RAMP = CorrectionRamp(0.0, (0.0, 0.0), 0.0, (0.0, 0.0))
 def hardware():
     config = load_config()
     clock = RealClock()
-    sim = start_sim_hardware(config, clock, seed=3)
+    sim = start_sim_hardware(config, config.simulation, config.can, clock, seed=3)
     sim.motors.power_on()
     yield sim, clock, config
     sim.close()
@@ -125,7 +125,7 @@ def test_the_servo_ramp_is_applied_only_with_the_servo_on_and_the_workspace_cut_
 def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
     config = load_config()
     clock = RealClock()
-    sim = start_sim_hardware(config, clock, seed=4)
+    sim = start_sim_hardware(config, config.simulation, config.can, clock, seed=4)
     process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP,
                              spin_s=0.0002)
     try:

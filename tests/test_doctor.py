@@ -15,9 +15,10 @@ from drivers.daq.nidaq import PACKAGE_MISSING_MESSAGE
 from drivers.daq.setpoint_limits import output_limit_v
 from endoscan.cli import main
 from endoscan.commands.doctor import CAMERA_MEASURE_S, DEVICES
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
 from endoscan.devices import DeviceUnavailable, open_devices
 from engine.clock import VirtualClock
-from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
+from engine.config import ConfigError
 from engine.engine import EngineDevices
 
 
@@ -131,7 +132,7 @@ def test_a_can_interface_that_does_not_exist_is_named_in_one_line(tmp_path, caps
 
 
 def test_open_devices_on_a_virtual_clock_drives_the_in_process_simulated_instrument():
-    config = InstrumentConfig()
+    config = EndoscanConfig()
     devices = open_devices(config, VirtualClock())
     try:
         assert isinstance(devices, EngineDevices) and devices.sim is not None

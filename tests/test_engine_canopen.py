@@ -2,7 +2,7 @@
 a python-can virtual bus, stepped by the simulated world on a VirtualClock.
 
 Detection times are instrument time and exact up to one status period, because the controllers and the master are
-stepped at each status period of the world's time (drivers.canopen.sim_bus):
+stepped at each status period of the world's time (drivers.sim.canopen.sim_bus):
   - an EMCY reaches the engine at its next readback: within readback_every_ticks control periods (5 ms);
   - a controller that falls silent faults the engine once its readback is stale: within can.stale_periods + 1 status
     periods (55 ms); node guarding then reports it lost within guard time x life time factor + one status period
@@ -82,7 +82,7 @@ def _run_until_fault(session: SimSession, timeout_s: float) -> float:
 
 def test_the_drives_stay_off_and_refuse_motion_until_the_engine_powers_them_on() -> None:
     config = sim_config(phantom="cells", seed=5)
-    sim = build_sim_instrument(config)
+    sim = build_sim_instrument(config, config.simulation, config.can)
     try:
         # Brought up: NMT operational, drives Switch On Disabled, position readback running.
         for state in sim.motors.state():
@@ -117,7 +117,8 @@ def test_the_readback_is_the_encoder_at_each_status_period_of_instrument_time() 
     """Stepped by the world, the readback is deterministic: each status period reads the encoders of that instant."""
     runs = []
     for _ in range(2):
-        sim = build_sim_instrument(sim_config(phantom="cells", seed=5))
+        config = sim_config(phantom="cells", seed=5)
+        sim = build_sim_instrument(config, config.simulation, config.can)
         try:
             sim.motors.power_on()
             readings = []
@@ -137,7 +138,8 @@ def test_the_readback_is_the_encoder_at_each_status_period_of_instrument_time() 
 
 def test_the_traffic_of_one_instrument_second_is_logged_and_read_back(tmp_path: Path) -> None:
     log_path = tmp_path / "traffic.blf"
-    sim = build_sim_instrument(with_fields(sim_config(phantom="cells", seed=5), "can", log_file=str(log_path)))
+    config = with_fields(sim_config(phantom="cells", seed=5), "can", log_file=str(log_path))
+    sim = build_sim_instrument(config, config.simulation, config.can)
     try:
         sim.motors.power_on()
         for k in range(1, 1001):
@@ -160,7 +162,7 @@ def test_live_the_controllers_gate_the_simulated_hardware_process_through_its_sh
     """Live, the CAN pair stays in this process and drives the child's axes: still only in Operation Enabled."""
     config = sim_config(phantom="cells", seed=5)
     clock = RealClock()
-    sim = start_sim_hardware(config, clock, seed=5)
+    sim = start_sim_hardware(config, config.simulation, config.can, clock, seed=5)
     try:
         deg_per_v = config.actuator.deg_per_v
         sim.analog_out.write_v(1.0, -0.5, clock.now_s())

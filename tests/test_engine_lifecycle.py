@@ -65,7 +65,7 @@ def _refusals(session: SimSession, state: InstrumentState, commands) -> None:
 
 def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
     config = sim_config(phantom="cells", seed=3)
-    sim = build_sim_instrument(config)
+    sim = build_sim_instrument(config, config.simulation, config.can)
     engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock())
     session = SimSession(engine, sim, engine.clock, realtime=False)
     plan = spiral(SMALL_SCAN_UM)

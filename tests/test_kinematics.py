@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from engine.config import InstrumentConfig, load_config, second_moment_of_area_mm4
+from endoscan.configuration import load_config
+from engine.config import InstrumentConfig, second_moment_of_area_mm4
 from engine.kinematics import BEARING_RADIUS_UM, Kinematics, UnreachableError
 
 EDGE_V = 1850.0 / 664.0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.config import load_config, parse_config
+from endoscan.configuration import load_config, parse_config
 from engine.kinematics import Kinematics, UnreachableError
 from engine.kinematics_tables import kinematics_tables
 

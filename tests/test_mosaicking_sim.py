@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from drivers.sim.phantoms import GridPhantom
+from endoscan.configuration import load_config
 from endoscan.offline_replay import ReplaySummary, replay
 from endoscan.sim_recording import read_truth
-from engine.config import load_config
 from sim_recordings import (
     drift_against_truth,
     grid_widths,

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from endoscan.configuration import EndoscanConfig
 from endoscan.headless import SimSession, open_session, run_scan
 from endoscan.laser_procedure import aim_arm_fire
-from engine.config import InstrumentConfig
 from engine.kinematics import Kinematics
 from engine.probe_calibration import ProbeCalibration, save_probe_calibration
 from engine.publish import Subscription
@@ -45,12 +45,12 @@ def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = CATCH_
 
 
 @pytest.fixture(scope="module")
-def config() -> InstrumentConfig:
+def config() -> EndoscanConfig:
     return sim_config(phantom="cells", seed=3)
 
 
 @pytest.fixture(scope="module")
-def session(config: InstrumentConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimSession]:
+def session(config: EndoscanConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimSession]:
     directory: Path = tmp_path_factory.mktemp("calibration")
     save_probe_calibration(ProbeCalibration(probe=config.probe, created_utc=datetime.now(timezone.utc),
                                             phi_deg=config.simulation.phi_deg, scale=1.0), directory)
@@ -60,7 +60,7 @@ def session(config: InstrumentConfig, tmp_path_factory: pytest.TempPathFactory) 
 
 
 @pytest.fixture(scope="module")
-def scene(config: InstrumentConfig, session: SimSession) -> Iterator[TipScene]:
+def scene(config: EndoscanConfig, session: SimSession) -> Iterator[TipScene]:
     scene = TipScene(config, host="127.0.0.1", port=0)
     scene.start()
     scene.attach(session.engine)
@@ -94,7 +94,7 @@ def _step(session: SimSession, scene: TipScene, newest: Subscription[dict]) -> d
     return sample
 
 
-def test_non_loopback_hosts_are_refused_without_authentication(config: InstrumentConfig) -> None:
+def test_non_loopback_hosts_are_refused_without_authentication(config: EndoscanConfig) -> None:
     for host in ("0.0.0.0", "192.168.1.20", "::", "theatre-tablet.local", ""):
         with pytest.raises(BindRefused):
             TipScene(config, host=host, port=0)
@@ -111,7 +111,7 @@ def test_the_view_is_served_on_loopback(scene: TipScene) -> None:
         assert b"<html" in response.read(2000).lower()
 
 
-def test_linear_workspace_square_has_the_configured_size(config: InstrumentConfig) -> None:
+def test_linear_workspace_square_has_the_configured_size(config: EndoscanConfig) -> None:
     narrow = with_fields(config, "workspace", half_width_x_um=1700.0, half_width_y_um=1400.0)
     with TipScene(narrow, port=0) as scene:
         for handle, half_x_mm, half_y_mm in ((scene.linear_workspace, 1.7, 1.4), (scene.reachable_workspace, 2.0, 2.0)):
@@ -131,7 +131,7 @@ def test_linear_workspace_square_has_the_configured_size(config: InstrumentConfi
         assert expected_z_mm < -0.1
 
 
-def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSession, scene: TipScene,
+def test_handles_follow_a_live_scan(config: EndoscanConfig, session: SimSession, scene: TipScene,
                                     newest_telemetry: Subscription[dict]) -> None:
     for handle in (scene.tube, scene.tip, scene.tip_label, scene.linear_workspace, scene.reachable_workspace,
                    scene.plan, scene.trail, scene.target, scene.marks):
@@ -180,7 +180,7 @@ def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSessio
     assert scene.telemetry_dropped == 0
 
 
-def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConfig, session: SimSession,
+def test_laser_target_and_ablation_mark_follow_the_engine(config: EndoscanConfig, session: SimSession,
                                                           scene: TipScene,
                                                           newest_telemetry: Subscription[dict]) -> None:
     engine = session.engine
@@ -207,7 +207,7 @@ def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConf
     assert scene.marks.points[0, :2] == pytest.approx(expected_um / 1000.0, abs=1e-6)
 
 
-def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: InstrumentConfig) -> None:
+def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: EndoscanConfig) -> None:
     with TipScene(config, port=0) as scene:
         scene.set_plan(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0]]))
         assert scene.plan.points.shape == (2, 2, 3)
@@ -241,7 +241,7 @@ def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: Instrume
             scene.set_plan(np.zeros((4, 3)))
 
 
-def test_trail_is_kept_in_chunks_and_only_the_newest_grows(config: InstrumentConfig) -> None:
+def test_trail_is_kept_in_chunks_and_only_the_newest_grows(config: EndoscanConfig) -> None:
     with TipScene(config, port=0, trail_chunk_points=100, trail_max_chunks=3) as scene:
         path_um = np.stack([np.linspace(-900.0, 900.0, 250), np.linspace(300.0, -300.0, 250)], axis=1)
         scene.update_from({"state": "scanning", "scan_id": 7, "measured_um": tuple(p)} for p in path_um)
@@ -262,7 +262,7 @@ def test_trail_is_kept_in_chunks_and_only_the_newest_grows(config: InstrumentCon
         assert len(kept) == 401 - 99  # of 401 points, the first 99 left with chunk 0
 
 
-def test_browsers_cannot_open_a_public_share_tunnel(config: InstrumentConfig) -> None:
+def test_browsers_cannot_open_a_public_share_tunnel(config: EndoscanConfig) -> None:
     from viser import _messages as viser_messages
 
     with TipScene(config, port=0) as scene:

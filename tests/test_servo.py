@@ -20,9 +20,10 @@ import pytest
 import scipy.linalg
 from pydantic import ValidationError
 
+from drivers.sim.config import TissueSimConfig
 from drivers.sim.tissue_motion import StageMotion, TissueDrag
 from engine.clock import VirtualClock
-from engine.config import InstrumentConfig, TissueSimConfig
+from engine.config import InstrumentConfig
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
 from engine.trajectory import ScanPlan, Trajectory, build_trajectory
 

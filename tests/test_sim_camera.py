@@ -14,9 +14,11 @@ from scipy.optimize import curve_fit
 from scipy.special import ndtr
 
 from drivers.sim.camera_render import NOISE_BANK_SLOTS, BundleCameraRenderer, _NoiseBank
+from drivers.sim.config import SimulationConfig
 from drivers.sim.phantoms import ImagePhantom
 from drivers.sim.tissue import TissueMap, make_phantom
-from engine.config import ProbeProfile, SimulationConfig, load_config
+from endoscan.configuration import load_config
+from engine.config import ProbeProfile
 
 MAP_UM_PER_PX = 0.5
 

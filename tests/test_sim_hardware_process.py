@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from drivers.sim.instrument import start_sim_hardware
+from endoscan.configuration import load_config
 from engine.clock import RealClock
-from engine.config import load_config
 
 
 @pytest.fixture(scope="module")
 def hardware():
     config = load_config()
     clock = RealClock()
-    sim = start_sim_hardware(config, clock, seed=7)
+    sim = start_sim_hardware(config, config.simulation, config.can, clock, seed=7)
     sim.motors.power_on()  # the motor controllers come up with their power stages off
     yield sim, clock, config
     sim.close()

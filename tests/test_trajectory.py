@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from engine.config import InstrumentConfig, load_config
+from endoscan.configuration import load_config
+from engine.config import InstrumentConfig
 from engine.trajectory import (
     MAX_POINTS,
     Pattern,

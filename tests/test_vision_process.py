@@ -7,9 +7,9 @@ import pytest
 import tifffile
 
 from engine.bundle_calibration import calibrate_bundle
-from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.mosaicker import Mosaicker
+from engine.ports import Frame
 from engine.vision_process import ProcessMosaicker
 from sim_recordings import record_spiral
 

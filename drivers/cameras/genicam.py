@@ -15,7 +15,7 @@ import numpy as np
 
 from drivers.cameras.errors import CameraUnavailableError
 from engine.clock import Clock
-from engine.frame import Frame
+from engine.ports import Frame
 
 log = logging.getLogger(__name__)
 

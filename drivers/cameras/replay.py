@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.recorded_frames import RecordedFrames, RecordingError
-from engine.frame import Frame
+from engine.ports import Frame
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The CANopen master for the instrument's two Faulhaber MCBL 3002 S CF controllers.
 
-This is the driver run against the real controllers (and, unchanged, against drivers.canopen.faulhaber_sim). It
+This is the driver run against the real controllers (and, unchanged, against drivers.sim.canopen.faulhaber_sim). It
 does what CAN does on the instrument: bring the controllers up, switch the motors' power stages on and off, reset
 faults, home, and read position and statusword back at rates.can_status_hz. The position set-values are analog
 voltages from the DAQ, configured here (SOR 1, APCMOD, LL) but never sent over CAN.
@@ -37,7 +37,7 @@ Time. Every age (guarding, readback) is measured on the Clock the master is give
 i.e. in the instrument's time. Free-running (the default, for the real controllers): python-can's cyclic tasks send
 the guard requests and position queries (with SocketCAN the kernel's broadcast manager sends them, whatever this
 process is doing) and a supervisor thread checks guarding and staleness, on the wall clock. Stepped (stepped=True,
-for the simulated instrument, drivers.canopen.sim_bus): there are no such threads; whoever advances the
+for the simulated instrument, drivers.sim.canopen.sim_bus): there are no such threads; whoever advances the
 instrument's time calls step_to(t_s) at each status period, which sends what is due, waits for the answers and
 supervises at t_s. On a VirtualClock the instrument's time stands still during a step, so on the simulated bus an
 answer arrives in no instrument time at all, and a run is as deterministic as the world it is stepped by.
@@ -93,6 +93,7 @@ from drivers.canopen.object_dictionary import (
     ControllerIdentity,
     build_object_dictionary,
 )
+from drivers.canopen.config import CanConfig
 from engine.clock import RealClock
 from engine.config import InstrumentConfig
 
@@ -204,14 +205,14 @@ class _Controller:
 
 
 class FaulhaberMotors:
-    """The two controllers (node_ids[0] = x axis, analog channel 1; node_ids[1] = y) as drivers.interfaces.MotorAxes."""
+    """The two controllers (node_ids[0] = x axis, analog channel 1; node_ids[1] = y) as engine.ports.MotorAxes."""
 
-    def __init__(self, config: InstrumentConfig, on_fault: FaultHandler | None = None,
+    def __init__(self, config: InstrumentConfig, can: CanConfig, on_fault: FaultHandler | None = None,
                  log_file: Path | str | None = None, clock: TimeSource | None = None, stepped: bool = False) -> None:
         self.on_fault = on_fault
         self._now_s = (clock or RealClock()).now_s
         self._stepped = stepped
-        self._can = config.can
+        self._can = can
         self._actuator = config.actuator
         self._status_period_s = 1.0 / config.rates.can_status_hz
         self._stale_s = self._can.stale_periods * self._status_period_s

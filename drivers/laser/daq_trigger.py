@@ -26,8 +26,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from drivers.interfaces import DigitalIn, DigitalOut
 from engine.config import LaserConfig
+from engine.ports import DigitalIn, DigitalOut
 
 logger = logging.getLogger(__name__)
 

@@ -25,8 +25,9 @@ import numpy as np
 from scipy.special import ndtr
 
 from drivers.sim.bundle_optics import BundleOptics, build_bundle_optics
+from drivers.sim.config import SimulationConfig
 from drivers.sim.tissue import TissueMap
-from engine.config import ProbeProfile, SimulationConfig
+from engine.config import ProbeProfile
 
 _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 # Paths shorter than this (map px) are not smeared: the optical blur already spreads a point over several pixels.

@@ -1,7 +1,7 @@
-"""The simulated devices: the same interfaces as the hardware drivers (drivers.interfaces), backed by SimWorld.
+"""The simulated devices: the same interfaces as the hardware drivers (engine.ports), backed by SimWorld.
 
 The motors are not here: the simulated instrument reaches them through the CANopen driver and simulated Faulhaber
-controllers (drivers.canopen.sim_bus), as the real instrument does.
+controllers (drivers.sim.canopen.sim_bus), as the real instrument does.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import math
 
 from drivers.sim.camera_render import BundleCameraRenderer
 from drivers.sim.world import SimWorld
-from engine.frame import Frame
+from engine.ports import Frame
 
 
 class SimAnalogOut:
@@ -42,8 +42,8 @@ class SimCamera:
         self._renderer = renderer
         self._fps = fps
         self._um_per_px = um_per_px
-        self._exposure_s = world.config.simulation.exposure_s
-        self._phi_rad = math.radians(world.config.simulation.phi_deg)
+        self._exposure_s = world.simulation.exposure_s
+        self._phi_rad = math.radians(world.simulation.phi_deg)
         self._next_seq = 0
         self._t_origin_s = world.t_s
 

@@ -14,103 +14,75 @@ a ring of the probe's true tissue position [t, x, y] (the ground truth, for tool
 (uint8/uint16 pixels) with [write index, t_acq, camera seq] per slot (the camera's own frame counter, so the
 engine sees the frames the camera dropped); laser shots [t, drive x, y, tissue x, y]. Commands that are events
 rather than levels (lift or lower the probe, fire, stop, the motor controllers' power stages) go through a queue.
-The motor controllers themselves stay in the engine's process, on its CAN bus (drivers.canopen.process_channel).
+The motor controllers themselves stay in the engine's process, on its CAN bus (drivers.sim.process_channel).
+
+This module is the parent's side: the handle that starts and stops the child and the proxies the engine holds. What
+runs in the child is drivers.sim.hardware_main; the blocks' layout, shared by both, is drivers.sim.hardware_layout.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import multiprocessing as mp
-import os
-import queue
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 from multiprocessing import shared_memory
 
 import numpy as np
 
+from drivers.sim.config import SimulationConfig
+from drivers.sim.hardware_layout import (FRAME_SLOTS, MAX_SHOTS, SETPOINT_SLOTS, STATE_A1, STATE_A2, STATE_ALIVE,
+                                         STATE_FIELDS, STATE_LIFTED, STATE_PULSES, TRUTH_SLOTS, Layout,
+                                         shared_block)
+from drivers.sim.hardware_main import run_hardware
 from drivers.sim.world import LaserShot
 from engine.clock import RealClock
 from engine.config import InstrumentConfig
-from engine.frame import Frame
-
-log = logging.getLogger(__name__)
-
-FRAME_SLOTS = 8
-TRUTH_SLOTS = 4096
-MAX_SHOTS = 64
-SETPOINT_SLOTS = 256
-"""Set-values buffered for the child: a quarter second at 1 kHz, far more than a frame render holds its loop up."""
-PREFETCH_HALF_WIDTH_UM = 1300.0
-"""Tissue made before the hardware starts: a 1.1 mm scan anywhere near the centre, with drag and stage motion."""
-_STATE_T, _STATE_A1, _STATE_A2, _STATE_LIFTED, _STATE_PULSES, _STATE_ALIVE = range(6)
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """Names and shapes of the shared blocks, handed to the child."""
-
-    frame_shape: tuple[int, int]
-    frame_dtype: str
-    frames_name: str
-    meta_name: str
-    state_name: str
-    setpoint_name: str
-    truth_name: str
-    shots_name: str
-
-
-def _block(name: str | None, shape: tuple[int, ...], dtype: str, create: bool) -> tuple[shared_memory.SharedMemory, np.ndarray]:
-    size = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
-    array = np.ndarray(shape, dtype=dtype, buffer=memory.buf)
-    if create:
-        array[...] = 0
-    return memory, array
-
+from engine.ports import Frame
 
 class SimHardwareProcess:
     """Starts, feeds and stops the child process; the proxies below read and write its shared state."""
 
-    def __init__(self, config: InstrumentConfig, clock: RealClock, seed: int | None = None) -> None:
+    def __init__(self, config: InstrumentConfig, simulation: SimulationConfig, clock: RealClock,
+                 seed: int | None = None) -> None:
         probe = config.active_probe
-        dtype = "uint8" if config.simulation.bit_depth == 8 else "uint16"
+        dtype = "uint8" if simulation.bit_depth == 8 else "uint16"
         shape = (probe.camera_px, probe.camera_px)
         self._blocks: list[shared_memory.SharedMemory] = []
         frames_mem, self.frames = self._create(None, (FRAME_SLOTS, *shape), dtype)
         meta_mem, self.frame_meta = self._create(None, (FRAME_SLOTS + 1, 3), "float64")
-        state_mem, self.state = self._create(None, (6,), "float64")
+        state_mem, self.state = self._create(None, (STATE_FIELDS,), "float64")
         setpoint_mem, self.setpoint = self._create(None, (SETPOINT_SLOTS + 1, 3), "float64")
         truth_mem, self.truth = self._create(None, (TRUTH_SLOTS + 1, 3), "float64")
         shots_mem, self.shots = self._create(None, (MAX_SHOTS + 1, 5), "float64")
         self.frame_meta[:FRAME_SLOTS, 0] = -1
-        layout = _Layout(shape, dtype, frames_mem.name, meta_mem.name, state_mem.name, setpoint_mem.name,
+        layout = Layout(shape, dtype, frames_mem.name, meta_mem.name, state_mem.name, setpoint_mem.name,
                          truth_mem.name, shots_mem.name)
         self.layout = layout
         context = mp.get_context("spawn")
         self.commands: mp.Queue = context.Queue()
         self._process = context.Process(
-            target=_child_main, name="endoscan-sim-hardware", daemon=True,
-            args=(config.model_dump(mode="json"), seed, clock.epoch_perf_s, layout, self.commands),
+            target=run_hardware, name="endoscan-sim-hardware", daemon=True,
+            args=(config.instrument_data(), simulation.model_dump(mode="json"), seed, clock.epoch_perf_s, layout,
+                  self.commands),
         )
         self._process.start()
         deadline = time.monotonic() + 30.0
-        while self.state[_STATE_ALIVE] == 0.0:
+        while self.state[STATE_ALIVE] == 0.0:
             if not self._process.is_alive() or time.monotonic() > deadline:
                 self.close()
                 raise RuntimeError("the simulated instrument's process did not start")
             time.sleep(0.01)
 
     def _create(self, name: str | None, shape: tuple[int, ...], dtype: str) -> tuple[shared_memory.SharedMemory, np.ndarray]:
-        memory, array = _block(name, shape, dtype, create=True)
+        memory, array = shared_block(name, shape, dtype, create=True)
         self._blocks.append(memory)
         return memory, array
 
     @property
     def alive(self) -> bool:
-        return self._process.is_alive() and self.state[_STATE_ALIVE] == 1.0
+        return self._process.is_alive() and self.state[STATE_ALIVE] == 1.0
 
     def close(self) -> None:
         if self._process.is_alive():
@@ -183,9 +155,10 @@ class SetpointRingOut:
     """The set-value ring as seen from another process; it is then the ring's only writer."""
 
     def __init__(self, opener: SetpointRingOpener) -> None:
-        self._setpoint_memory, setpoint = _block(opener.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64", create=False)
-        self._state_memory, state = _block(opener.state_name, (6,), "float64", create=False)
-        self._ring = _SetpointRing(setpoint, opener.v_limit_v, lambda: state[_STATE_ALIVE] == 1.0)
+        self._setpoint_memory, setpoint = shared_block(opener.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64",
+                                                       create=False)
+        self._state_memory, state = shared_block(opener.state_name, (STATE_FIELDS,), "float64", create=False)
+        self._ring = _SetpointRing(setpoint, opener.v_limit_v, lambda: state[STATE_ALIVE] == 1.0)
 
     def write_v(self, v1_v: float, v2_v: float, t_s: float) -> None:
         self._ring.write_v(v1_v, v2_v, t_s)
@@ -202,7 +175,7 @@ class ProcessMotorAxes:
 
     def measured_deg(self) -> tuple[float, float]:
         state = self._hardware.state
-        return float(state[_STATE_A1]), float(state[_STATE_A2])
+        return float(state[STATE_A1]), float(state[STATE_A2])
 
 
 class ProcessCamera:
@@ -252,7 +225,7 @@ class ProcessLaser:
 
     @property
     def pulses_delivered(self) -> int:
-        return int(self._hardware.state[_STATE_PULSES])
+        return int(self._hardware.state[STATE_PULSES])
 
 
 class ProcessOperator:
@@ -261,7 +234,7 @@ class ProcessOperator:
 
     def _wait_lifted(self, lifted: bool) -> None:
         deadline = time.monotonic() + 2.0
-        while (self._hardware.state[_STATE_LIFTED] == 1.0) != lifted and time.monotonic() < deadline:
+        while (self._hardware.state[STATE_LIFTED] == 1.0) != lifted and time.monotonic() < deadline:
             time.sleep(0.002)
 
     def lift_probe(self) -> None:
@@ -315,117 +288,3 @@ class ProcessTruth:
         count = int(shots[MAX_SHOTS, 0])
         return [LaserShot(float(r[0]), (float(r[1]), float(r[2])), (float(r[3]), float(r[4])))
                 for r in shots[:min(count, MAX_SHOTS)]]
-
-
-def _child_main(config_data: dict, seed: int | None, epoch_perf_s: float, layout: _Layout, commands: mp.Queue) -> None:
-    """The simulated hardware's loop: physics at the DAQ rate, a frame at each exposure end, commands as they come."""
-    import gc
-
-    import cv2
-
-    from drivers.sim.instrument import build_sim_instrument
-    from engine.config import parse_config
-
-    config = parse_config(config_data, source="simulated hardware")
-    blocks = []
-
-    def attach(name: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
-        memory, array = _block(name, shape, dtype, create=False)
-        blocks.append(memory)
-        return array
-
-    frames = attach(layout.frames_name, (FRAME_SLOTS, *layout.frame_shape), layout.frame_dtype)
-    meta = attach(layout.meta_name, (FRAME_SLOTS + 1, 3), "float64")
-    state = attach(layout.state_name, (6,), "float64")
-    setpoint = attach(layout.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64")
-    truth = attach(layout.truth_name, (TRUTH_SLOTS + 1, 3), "float64")
-    shots = attach(layout.shots_name, (MAX_SHOTS + 1, 5), "float64")
-
-    def now_s() -> float:
-        return time.perf_counter() - epoch_perf_s
-
-    sim = build_sim_instrument(config, seed=seed, motor_controllers=False)
-    world = sim.world
-    world.tissue.prefetch(PREFETCH_HALF_WIDTH_UM)
-    # Beyond the prefetched tissue, tiles are made ahead of the probe in a thread rather than in a frame's time.
-    world.tissue.render_in_background()
-    # One OpenCV thread: on a machine whose cores the console's processes share, a second one adds more CPU time
-    # than it saves wall time. And the start-up's objects frozen out of the garbage collector, whose full passes
-    # over them took 20-30 ms of the loop's time.
-    cv2.setNumThreads(1)
-    gc.freeze()
-    world.step_to(now_s())
-    world.settle(0.0)
-    camera = sim.camera
-    camera.restart()
-    period_s = 1.0 / config.rates.daq_hz
-    next_s = now_s()
-    frames_written = 0
-    truth_count = 0
-    setpoints_read = 0
-    parent_pid = os.getppid()
-    state[_STATE_ALIVE] = 1.0
-    try:
-        while True:
-            if os.getppid() != parent_pid:  # a killed console must not leave its instrument running
-                log.warning("the console's process is gone: the simulated instrument stops")
-                break
-            try:
-                command = commands.get_nowait()
-            except queue.Empty:
-                command = None
-            if command is not None:
-                if command[0] == "stop":
-                    break
-                if command[0] == "lift":
-                    world.set_probe_lifted(True)
-                    state[_STATE_LIFTED] = 1.0
-                elif command[0] == "lower":
-                    world.set_probe_lifted(False)
-                    state[_STATE_LIFTED] = 0.0
-                elif command[0] == "stage":
-                    world.set_stage_running(bool(command[1]))
-                elif command[0] == "motors_powered":  # the motor controllers, in the engine's process
-                    world.axes.enabled = bool(command[1])
-                elif command[0] == "fire":
-                    sim.laser.fire(max(command[1], world.t_s))
-                    shot = world.laser_shots[-1]
-                    index = int(shots[MAX_SHOTS, 0])
-                    if index < MAX_SHOTS:
-                        shots[index] = (shot.t_s, *shot.spot_drive_um, *shot.spot_tissue_um)
-                    shots[MAX_SHOTS, 0] = index + 1
-                    state[_STATE_PULSES] = sim.laser.pulses_delivered
-            t = now_s()
-            setpoints_written = int(setpoint[SETPOINT_SLOTS, 0])
-            setpoints_read = max(setpoints_read, setpoints_written - SETPOINT_SLOTS)
-            while setpoints_read < setpoints_written:
-                t_out, v1, v2 = setpoint[setpoints_read % SETPOINT_SLOTS]
-                world.step_to(min(max(float(t_out), world.t_s), t))
-                world.axes.set_volts(float(v1), float(v2))
-                setpoints_read += 1
-            world.step_to(t)
-            angles = world.axes.measured_deg()
-            state[_STATE_A1], state[_STATE_A2] = angles
-            state[_STATE_T] = world.t_s
-            position = world.probe_on_tissue_um
-            truth[truth_count % TRUTH_SLOTS] = (world.t_s, position[0], position[1])
-            truth_count += 1
-            truth[TRUTH_SLOTS, 0] = truth_count
-            frame = camera.grab(t)
-            if frame is not None:
-                slot = frames_written % FRAME_SLOTS
-                meta[slot, 0] = -1
-                frames[slot] = frame.pixels
-                meta[slot] = (frames_written, frame.t_acq_s, frame.seq)
-                frames_written += 1
-                meta[FRAME_SLOTS, 0] = frames_written
-            next_s += period_s
-            delay = next_s - now_s()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_s = now_s()
-    finally:
-        state[_STATE_ALIVE] = 0.0
-        for memory in blocks:
-            memory.close()

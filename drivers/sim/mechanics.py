@@ -13,7 +13,8 @@ import math
 
 import numpy as np
 
-from engine.config import InstrumentConfig, MechanicsSimConfig
+from drivers.sim.config import MechanicsSimConfig
+from engine.config import ActuatorConfig, InstrumentConfig
 from engine.kinematics import Kinematics
 from engine.kinematics_tables import kinematics_tables
 
@@ -21,11 +22,11 @@ from engine.kinematics_tables import kinematics_tables
 class ServoAxes:
     """Two position-controlled axes driven by analog set-values; integrates with a fixed internal step."""
 
-    def __init__(self, config: InstrumentConfig) -> None:
-        self._mech: MechanicsSimConfig = config.simulation.mechanics
-        self._deg_per_v = config.actuator.deg_per_v
-        self._v_limit_v = config.actuator.v_limit_v
-        self._increments_per_deg = config.actuator.increments_per_rev * config.actuator.gear_ratio / 360.0
+    def __init__(self, actuator: ActuatorConfig, mechanics: MechanicsSimConfig) -> None:
+        self._mech = mechanics
+        self._deg_per_v = actuator.deg_per_v
+        self._v_limit_v = actuator.v_limit_v
+        self._increments_per_deg = actuator.increments_per_rev * actuator.gear_ratio / 360.0
         self._omega_rad_s = 2.0 * math.pi * self._mech.bandwidth_hz
         self.angle_deg = np.zeros(2)
         self.velocity_deg_s = np.zeros(2)
@@ -71,8 +72,7 @@ class MechanicalError:
 
     _WAVES = 6
 
-    def __init__(self, config: InstrumentConfig, rng: np.random.Generator) -> None:
-        mech = config.simulation.mechanics
+    def __init__(self, config: InstrumentConfig, mech: MechanicsSimConfig, rng: np.random.Generator) -> None:
         self._max_um = mech.error_max_um
         wavelengths_um = rng.uniform(1000.0, 4000.0, self._WAVES)
         directions = rng.uniform(0.0, 2.0 * math.pi, self._WAVES)
@@ -134,11 +134,12 @@ class TipMechanism:
     every step: the exact model's numpy calls made it about 30 % of a core at 1 kHz.
     """
 
-    def __init__(self, config: InstrumentConfig, kinematics: Kinematics, rng: np.random.Generator) -> None:
+    def __init__(self, config: InstrumentConfig, mechanics: MechanicsSimConfig, kinematics: Kinematics,
+                 rng: np.random.Generator) -> None:
         self._kinematics = kinematics
         self._forward = kinematics_tables(config)[1]
-        self._error = MechanicalError(config, rng)
-        self._jitter_um = config.simulation.mechanics.jitter_um
+        self._error = MechanicalError(config, mechanics, rng)
+        self._jitter_um = mechanics.jitter_um
         self._rng = rng
 
     def tip_um(self, angle_deg: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from engine.config import TissueSimConfig
+from drivers.sim.config import TissueSimConfig
 
 
 class TissueDrag:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.sim.config import SimulationConfig
 from drivers.sim.mechanics import ServoAxes, TipMechanism
 from drivers.sim.tissue import TissueMap
 from drivers.sim.tissue_motion import StageMotion, TissueDrag
@@ -36,15 +37,18 @@ class SimWorld:
 
     HISTORY_S = 0.25
 
-    def __init__(self, config: InstrumentConfig, tissue: TissueMap, seed: int, physics_hz: float | None = None) -> None:
+    def __init__(self, config: InstrumentConfig, simulation: SimulationConfig, tissue: TissueMap, seed: int,
+                 physics_hz: float | None = None) -> None:
         self.config = config
+        self.simulation = simulation
         self.tissue = tissue
         rng = np.random.default_rng(seed)
         self.kinematics = Kinematics(config)
-        self.axes = ServoAxes(config)
-        self._mechanism = TipMechanism(config, self.kinematics, np.random.default_rng(rng.integers(2**63)))
-        self._drag = TissueDrag(config.simulation.tissue)
-        self._stage = StageMotion(config.simulation.tissue, np.random.default_rng(rng.integers(2**63)))
+        self.axes = ServoAxes(config.actuator, simulation.mechanics)
+        self._mechanism = TipMechanism(config, simulation.mechanics, self.kinematics,
+                                       np.random.default_rng(rng.integers(2**63)))
+        self._drag = TissueDrag(simulation.tissue)
+        self._stage = StageMotion(simulation.tissue, np.random.default_rng(rng.integers(2**63)))
         self._dt_s = 1.0 / (physics_hz or config.rates.daq_hz)
         self.t_s = 0.0
         self.tip_um = self._mechanism.tip_um(self.axes.angle_deg)
@@ -164,7 +168,7 @@ class SimTruth:
 
     @property
     def phi_rad(self) -> float:
-        return math.radians(self._world.config.simulation.phi_deg)
+        return math.radians(self._world.simulation.phi_deg)
 
     @property
     def laser_shots(self) -> list[LaserShot]:

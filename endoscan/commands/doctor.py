@@ -28,9 +28,9 @@ from drivers.canopen.can_log import log_writer_for
 from drivers.canopen.faulhaber_master import CanopenFault, ControllerState, FaulhaberMotors
 from drivers.daq.setpoint_limits import output_limit_v
 from endoscan.cli import CommandError
+from endoscan.configuration import Backend, EndoscanConfig, load_config, parse_config
 from endoscan.devices import DeviceBuilder, DeviceUnavailable
 from engine.clock import RealClock
-from engine.config import Backend, InstrumentConfig, load_config, parse_config
 
 DEVICES = ("motors", "daq", "camera", "laser")
 CAMERA_MEASURE_S = 0.5
@@ -65,7 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_doctor)
 
 
-def _config(args: argparse.Namespace) -> InstrumentConfig:
+def _config(args: argparse.Namespace) -> EndoscanConfig:
     config = load_config(args.config)
     if args.can_log is None:
         return config

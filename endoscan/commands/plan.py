@@ -11,7 +11,7 @@ import json
 
 from endoscan.cli import CommandError
 from endoscan.commands.plan_options import add_plan_arguments, checked_trajectory, plan_from_args
-from engine.config import InstrumentConfig, load_config, parse_config
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
 from engine.trajectory import PlanFigures, plan_figures
 
 
@@ -25,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_plan)
 
 
-def _config(args: argparse.Namespace) -> InstrumentConfig:
+def _config(args: argparse.Namespace) -> EndoscanConfig:
     config = load_config(args.config)
     if args.probe is None:
         return config

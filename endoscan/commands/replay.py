@@ -8,9 +8,9 @@ from pathlib import Path
 
 from drivers.recorded_frames import RecordingError
 from endoscan.cli import CommandError
+from endoscan.configuration import load_config
 from endoscan.offline_replay import replay
 from engine.bundle_calibration import BundleCalibrationError
-from engine.config import load_config
 from engine.imaging import ImagingError
 
 

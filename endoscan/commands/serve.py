@@ -19,7 +19,7 @@ import socket
 from pathlib import Path
 
 from endoscan.cli import CommandError
-from engine.config import load_config
+from endoscan.configuration import load_config
 
 DEFAULT_DATA_DIR = Path("endoscan-data")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from engine.config import InstrumentConfig, load_config, parse_config
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,7 +18,7 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="random seed of the simulated world")
 
 
-def config_from_args(args: argparse.Namespace) -> InstrumentConfig:
+def config_from_args(args: argparse.Namespace) -> EndoscanConfig:
     """The configuration with the command line's simulation overrides applied and validated like a file."""
     base = load_config(args.config)
     data = base.model_dump(mode="json")

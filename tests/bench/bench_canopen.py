@@ -26,13 +26,13 @@ from collections.abc import Callable
 
 import canopen
 
-from drivers.canopen.servo_channel import ServoAxesDrive
-from drivers.canopen.sim_bus import SimCanopenMotors
+from drivers.sim.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.instrument import build_sim_instrument
 from drivers.sim.mechanics import ServoAxes
+from drivers.sim.servo_channel import ServoAxesDrive
+from endoscan.configuration import EndoscanConfig, load_config, parse_config
 from endoscan.headless import open_session, run_scan
 from engine.clock import VirtualClock
-from engine.config import InstrumentConfig, load_config, parse_config
 from engine.trajectory import parse_plan
 
 canopen.Network.NOTIFIER_SHUTDOWN_TIMEOUT = 0
@@ -43,15 +43,20 @@ def _summary(values_s: list[float]) -> str:
     return f"median {statistics.median(ms):.1f} ms, min {ms[0]:.1f}, max {ms[-1]:.1f} (n={len(ms)})"
 
 
-def bring_up(config: InstrumentConfig, repeats: int) -> None:
+def _drive(config: EndoscanConfig) -> ServoAxesDrive:
+    """Bare simulated axes for the controllers to drive: no world around them."""
+    return ServoAxesDrive(ServoAxes(config.actuator, config.simulation.mechanics), config.actuator)
+
+
+def bring_up(config: EndoscanConfig, repeats: int) -> None:
     free, stepped = [], []
     for _ in range(repeats):
-        motors = SimCanopenMotors(ServoAxesDrive(ServoAxes(config), config.actuator), config)
+        motors = SimCanopenMotors(_drive(config), config, config.can)
         started = time.perf_counter()
         motors.start()
         free.append(time.perf_counter() - started)
         motors.close()
-        stepped_motors = SimCanopenMotors(ServoAxesDrive(ServoAxes(config), config.actuator), config,
+        stepped_motors = SimCanopenMotors(_drive(config), config, config.can,
                                           clock=VirtualClock(), stepped=True)
         started = time.perf_counter()
         stepped_motors.start()
@@ -61,11 +66,11 @@ def bring_up(config: InstrumentConfig, repeats: int) -> None:
     print(f"bring-up of both controllers, stepped:      {_summary(stepped)}")
 
 
-def silent_free_running(config: InstrumentConfig, repeats: int) -> None:
+def silent_free_running(config: EndoscanConfig, repeats: int) -> None:
     stale, lost = [], []
     for _ in range(repeats):
         reports: queue.Queue[tuple[float, str]] = queue.Queue()
-        motors = SimCanopenMotors(ServoAxesDrive(ServoAxes(config), config.actuator), config,
+        motors = SimCanopenMotors(_drive(config), config, config.can,
                                   on_fault=lambda cause: reports.put((time.perf_counter(), cause)))
         motors.start()
         motors.power_on()
@@ -84,8 +89,8 @@ def silent_free_running(config: InstrumentConfig, repeats: int) -> None:
     print(f"                                        guarding lost  {_summary(lost)}")
 
 
-def silent_stepped(config: InstrumentConfig) -> None:
-    sim = build_sim_instrument(config)
+def silent_stepped(config: EndoscanConfig) -> None:
+    sim = build_sim_instrument(config, config.simulation, config.can)
     try:
         reports: list[tuple[float, str]] = []
         sim.motors.master.on_fault = lambda cause: reports.append((sim.world.t_s, cause))
@@ -126,7 +131,7 @@ class _TimedListener:
         self.total_s += time.perf_counter() - started
 
 
-def headless_scan(config: InstrumentConfig) -> None:
+def headless_scan(config: EndoscanConfig) -> None:
     plan = parse_plan({"pattern": "spiral", "diameter_um": 1100.0, "speed_um_s": 1000.0, "servo": True})
     session_started = time.perf_counter()
     session = open_session(config)

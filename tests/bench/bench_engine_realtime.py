@@ -16,8 +16,8 @@ import json
 
 import numpy as np
 
+from endoscan.configuration import load_config
 from endoscan.headless import open_session, run_scan, scan_metrics
-from engine.config import load_config
 from engine.trajectory import parse_plan
 
 

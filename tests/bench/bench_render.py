@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drivers.sim.camera_render import BundleCameraRenderer  # noqa: E402
 from drivers.sim.tissue import TissueMap, make_phantom  # noqa: E402
-from engine.config import load_config  # noqa: E402
+from endoscan.configuration import load_config  # noqa: E402
 
 SPIRAL_PITCH_UM = 150.0
 SCAN_SPEED_UM_S = 2000.0

@@ -1,14 +1,31 @@
-"""One small interface (Protocol) per kind of device.
+"""The engine's ports: what the engine needs from each kind of device, and the frame a camera delivers.
 
-The engine talks only to these; the simulator and the real drivers implement them, so the engine cannot tell them
-apart. Units are in the names: volts out, motor angles in degrees, times in seconds.
+The engine defines these and drives only them; the simulator (drivers.sim) and the hardware drivers (drivers.*)
+implement them, so the engine cannot tell them apart and imports nothing from drivers/. Units are in the names:
+volts out, motor angles in degrees, times in seconds.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-from engine.frame import Frame
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One camera frame with the metadata every consumer needs.
+
+    pixels: 2-D (rows, columns) uint8 or uint16 as the camera delivers it, row 0 at the top (image y down).
+    t_acq_s: acquisition time (middle of the exposure) on the instrument's clock.
+    um_per_px: size on the tissue of one camera pixel.
+    """
+
+    seq: int
+    t_acq_s: float
+    pixels: np.ndarray
+    um_per_px: float
 
 
 class AnalogOut(Protocol):

@@ -20,7 +20,8 @@ from __future__ import annotations
 import threading
 import time
 
-from drivers.sim.hardware_process import SETPOINT_SLOTS, ProcessMotorAxes, SimHardwareProcess
+from drivers.sim.hardware_layout import SETPOINT_SLOTS
+from drivers.sim.hardware_process import ProcessMotorAxes, SimHardwareProcess
 from engine.config import ActuatorConfig
 
 MOTORS_POWERED_COMMAND = "motors_powered"
@@ -76,7 +77,7 @@ class ProcessAxesDrive:
 
 
 class ProcessAxisChannel:
-    """One axis of a ProcessAxesDrive, in the controller's units (drivers.canopen.servo_channel.MotorChannel)."""
+    """One axis of a ProcessAxesDrive, in the controller's units (drivers.sim.canopen.motor_channel.MotorChannel)."""
 
     def __init__(self, drive: ProcessAxesDrive, axis: int) -> None:
         self._drive = drive

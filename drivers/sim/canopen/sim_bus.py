@@ -1,13 +1,13 @@
 """The simulated instrument's motor controllers, reached through CANopen exactly as the real ones are.
 
-SimCanopenMotors puts two FaulhaberControllerSim (config.can.node_ids) and the real master (FaulhaberMotors) on a
+SimCanopenMotors puts two FaulhaberControllerSim (can.node_ids) and the real master (FaulhaberMotors) on a
 python-can virtual channel unique to the instance, so that several instruments or tests in one process never hear
-each other. The interface is always `virtual` here, whatever config.can.interface names for the real instrument.
+each other. The interface is always `virtual` here, whatever can.interface names for the real instrument.
 
 Coupling with the simulated mechanics: the analog set-values still come from the simulated DAQ; the controllers read
 them, gate the motion on Operation Enabled and report the position through an AxesDrive (ServoAxesDrive for the
-in-process world, drivers.canopen.process_channel.ProcessAxesDrive for the simulated hardware process), so the axes
-do not move before power_on().
+in-process world, drivers.sim.process_channel.ProcessAxesDrive for the simulated hardware process), so the
+axes do not move before power_on().
 
 Time, the one real difficulty: CAN is wall-clock (canopen's notifier threads, python-can's cyclic tasks), while a
 simulated world on a VirtualClock runs faster or slower than the wall clock.
@@ -26,13 +26,14 @@ simulated world on a VirtualClock runs faster or slower than the wall clock.
     together and is not mistaken for a fault, while a controller that falls silent still is one.
 
 Use from drivers/sim/instrument.py:
-    motors = SimCanopenMotors(ServoAxesDrive(world.axes, config.actuator), config, clock=world_clock, stepped=True)
+    motors = SimCanopenMotors(ServoAxesDrive(world.axes, config.actuator), config, can, clock=world_clock,
+                              stepped=True)
     world.step_listeners.append(motors.on_time)
     motors.start()              # controllers power up; the master brings them up (power stages off)
     motors.power_on()           # the axes now follow the DAQ
     ... motors.measured_deg() ... motors.close()
-and live: SimCanopenMotors(ProcessAxesDrive(hardware, ...), config, clock=real_clock, stepped=True), then start()
-and start_stepping().
+and live: SimCanopenMotors(ProcessAxesDrive(hardware, ...), config, can, clock=real_clock, stepped=True), then
+start() and start_stepping().
 """
 
 from __future__ import annotations
@@ -42,9 +43,10 @@ import threading
 import uuid
 from pathlib import Path
 
+from drivers.canopen.config import CanConfig
 from drivers.canopen.faulhaber_master import ControllerState, FaultHandler, FaulhaberMotors, TimeSource
-from drivers.canopen.faulhaber_sim import FaulhaberControllerSim
-from drivers.canopen.servo_channel import AxesDrive
+from drivers.sim.canopen.faulhaber_sim import FaulhaberControllerSim
+from drivers.sim.canopen.motor_channel import AxesDrive
 from engine.config import InstrumentConfig
 
 logger = logging.getLogger(__name__)
@@ -53,15 +55,14 @@ _SCHEDULE_EPS_S = 1e-9
 
 
 class SimCanopenMotors:
-    """drivers.interfaces.MotorAxes of the simulated instrument, over a simulated CANopen bus."""
+    """engine.ports.MotorAxes of the simulated instrument, over a simulated CANopen bus."""
 
-    def __init__(self, drive: AxesDrive, config: InstrumentConfig, on_fault: FaultHandler | None = None,
-                 log_file: Path | str | None = None, clock: TimeSource | None = None,
-                 stepped: bool = False) -> None:
+    def __init__(self, drive: AxesDrive, config: InstrumentConfig, can: CanConfig,
+                 on_fault: FaultHandler | None = None, log_file: Path | str | None = None,
+                 clock: TimeSource | None = None, stepped: bool = False) -> None:
         # Prefixed, so that a configured name like "can0" still gives the logs their channel number.
-        channel = f"sim-{uuid.uuid4().hex[:12]}-{config.can.channel}"
-        can_config = config.can.model_copy(update={"interface": "virtual", "channel": channel})
-        self.config = config.model_copy(update={"can": can_config})
+        channel = f"sim-{uuid.uuid4().hex[:12]}-{can.channel}"
+        can_config = can.model_copy(update={"interface": "virtual", "channel": channel})
         self._stepped = stepped
         self._clock = clock
         self._period_s = 1.0 / config.rates.can_status_hz
@@ -73,7 +74,7 @@ class SimCanopenMotors:
                                    tick_hz=config.rates.can_status_hz,
                                    now_s=None if clock is None else clock.now_s, stepped=stepped)
             for axis, node_id in enumerate(can_config.node_ids))
-        self.master = FaulhaberMotors(self.config, on_fault=on_fault, log_file=log_file, clock=clock,
+        self.master = FaulhaberMotors(config, can_config, on_fault=on_fault, log_file=log_file, clock=clock,
                                       stepped=stepped)
 
     def start(self) -> None:
@@ -111,7 +112,7 @@ class SimCanopenMotors:
             except Exception:  # a failed period must not end the stepping: the supervision would stop with it
                 logger.exception("simulated CAN: a status period failed")
 
-    # ------------------------------------------------------------------------------------- drivers.interfaces.MotorAxes
+    # ------------------------------------------------------------------------------------- engine.ports.MotorAxes
 
     def power_on(self) -> None:
         self.master.power_on()

@@ -78,7 +78,7 @@ from drivers.canopen.object_dictionary import (
     ControllerIdentity,
     build_object_dictionary,
 )
-from drivers.canopen.servo_channel import MotorChannel
+from drivers.sim.canopen.motor_channel import MotorChannel
 
 logger = logging.getLogger(__name__)
 

@@ -1,8 +1,9 @@
-"""What a simulated controller sees of its motor: the analog input voltage, the encoder and the power stage.
+"""The simulated controllers' view of the axes of the in-process simulated world.
 
-MotorChannel is that view; FaulhaberControllerSim takes one per controller from an AxesDrive. ServoAxesDrive is the
-drive of the in-process simulated world; drivers.canopen.process_channel has the one for the simulated hardware in
-its own process.
+A simulated controller sees its motor through a MotorChannel (drivers.sim.canopen.motor_channel): the analog input
+voltage, the encoder and the power stage; FaulhaberControllerSim takes one per controller from an AxesDrive.
+ServoAxesDrive is the drive of the in-process simulated world; drivers.sim.process_channel has the one for the
+simulated hardware in its own process.
 
 The simulated world integrates both servo axes in one drivers.sim.mechanics.ServoAxes, fed by the DAQ's analog
 outputs. ServoAxesDrive splits it into the two controllers' views without changing it. ServoAxes has one `enabled`
@@ -20,39 +21,9 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 from drivers.sim.mechanics import ServoAxes
 from engine.config import ActuatorConfig
-
-
-class MotorChannel(Protocol):
-    """One motor as its controller sees it, in the controller's units."""
-
-    @property
-    def increments_per_v(self) -> float:
-        """The mechanics' analog scale, for checking the controller's LL range against it."""
-        ...
-
-    def analog_input_v(self) -> float:
-        """The voltage the DAQ holds on this controller's analog input."""
-        ...
-
-    def position_increments(self) -> int:
-        """Hall-sensor position of the motor, whole increments from the mechanical centre."""
-        ...
-
-    def velocity_rpm(self) -> float: ...
-
-    def set_powered(self, powered: bool) -> None:
-        """The power stage on (the motor follows its target) or off (the motor is not driven)."""
-        ...
-
-
-class AxesDrive(Protocol):
-    """Both motors of the mechanism, one MotorChannel per axis (0 = x, 1 = y)."""
-
-    def channel(self, axis: int) -> MotorChannel: ...
 
 
 @dataclass(frozen=True, slots=True)

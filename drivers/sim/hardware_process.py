@@ -41,6 +41,7 @@ from engine.clock import RealClock
 from engine.config import InstrumentConfig
 from engine.ports import Frame
 
+
 class SimHardwareProcess:
     """Starts, feeds and stops the child process; the proxies below read and write its shared state."""
 

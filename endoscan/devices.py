@@ -31,7 +31,7 @@ from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_si
 from drivers.sim.tissue import PhantomError
 from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import Backend, InstrumentConfig
-from engine.engine import EngineDevices
+from engine.engine_devices import EngineDevices
 
 log = logging.getLogger(__name__)
 

@@ -26,6 +26,7 @@ from engine.config import InstrumentConfig
 from engine.engine import Engine
 from engine.instrument_state import Decision, InstrumentState
 from engine.mosaic_export import write_ome_tiff, write_png
+from engine.process_setup import use_one_opencv_thread
 from engine.scan_record import ScanRecord, write_trajectory_csv
 from engine.trajectory import ScanPlan
 
@@ -105,6 +106,7 @@ def build_session(config: InstrumentConfig, realtime: bool = False,
     except DeviceUnavailable as error:
         raise SessionError(f"opening the instrument: {error}") from None
     try:
+        use_one_opencv_thread()
         engine = Engine(config, devices, clock, calibration_dir=calibration_dir)
     except BaseException:
         devices.close()

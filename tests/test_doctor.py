@@ -18,7 +18,7 @@ from endoscan.commands.doctor import CAMERA_MEASURE_S, DEVICES
 from endoscan.devices import DeviceUnavailable, open_devices
 from engine.clock import VirtualClock
 from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
-from engine.engine import EngineDevices
+from engine.engine_devices import EngineDevices
 
 
 @pytest.fixture(autouse=True)

@@ -26,9 +26,11 @@ from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
 from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
 from endoscan.headless import SimSession, open_session
 from engine.clock import RealClock, VirtualClock
-from engine.engine import Engine, EngineDevices
+from engine.engine import Engine
+from engine.engine_devices import EngineDevices
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
+from engine.process_setup import use_one_opencv_thread
 from engine.scan_record import ScanStatus
 from engine_sessions import RecordingAnalogOut, recover, run_until_running, spiral, with_fields
 from sim_recordings import sim_config
@@ -96,6 +98,7 @@ def test_the_drives_stay_off_and_refuse_motion_until_the_engine_powers_them_on()
         assert sim.motors.measured_deg() == (0.0, 0.0)
         assert DriveStatus.POWER_STAGE_ON not in DriveStatus(sim.motors.master.command(0, FaulhaberCommand.GST))
 
+        use_one_opencv_thread()
         engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser),
                         VirtualClock(sim.world.t_s))
         assert engine.connect(source="test").accepted

@@ -13,9 +13,11 @@ import pytest
 from drivers.sim.instrument import build_sim_instrument
 from endoscan.headless import SimSession, open_session
 from engine.clock import VirtualClock
-from engine.engine import Engine, EngineDevices
+from engine.engine import Engine
+from engine.engine_devices import EngineDevices
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
+from engine.process_setup import use_one_opencv_thread
 from engine.scan_record import ScanStatus
 from engine_sessions import (
     FailingCamera,
@@ -66,6 +68,7 @@ def _refusals(session: SimSession, state: InstrumentState, commands) -> None:
 def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
     config = sim_config(phantom="cells", seed=3)
     sim = build_sim_instrument(config)
+    use_one_opencv_thread()
     engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock())
     session = SimSession(engine, sim, engine.clock, realtime=False)
     plan = spiral(SMALL_SCAN_UM)

@@ -16,7 +16,7 @@ def test_an_exception_in_the_pipeline_faults_the_engine_and_holds_motion():
         decision, record = engine.start_scan(parse_plan({"pattern": "spiral", "diameter_um": 300.0}))
         assert decision.accepted
         engine.run_until(lambda: record.status.value == "running" and len(record.estimates) > 10, 5.0)
-        mosaicker = engine._mosaicker
+        mosaicker = engine._acquisition.mosaicker
 
         def broken_add(*args, **kwargs):
             raise MemoryError("no room for the frame")

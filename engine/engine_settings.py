@@ -1,0 +1,32 @@
+"""The engine's operational choices: how fast it approaches, how long it settles, how it runs its loops."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """Operational choices of the engine that are not properties of the instrument."""
+
+    approach_speed_um_s: float = 1000.0
+    settle_s: float = 0.25
+    background_frames: int = 16
+    target_tolerance_um: float = 3.0
+    target_iterations: int = 6
+    telemetry_hz: float = 60.0
+    readback_every_ticks: int = 5
+    switch_interval_s: float = 0.0001
+    spin_s: float = 0.0
+    control_process: bool = True
+    """Live, run the 1 kHz loop in a process of its own (engine.control_process) when the analog outputs can be
+    handed over; otherwise on a thread of the engine's process."""
+    control_process_spin_s: float = 0.0002
+    """The control process spins this long before each deadline (it has a core's scheduler to itself, not a lock)."""
+    control_stall_s: float = 0.05
+    """No tick record from the control process for this long: it has stopped, and the engine faults."""
+    samples_history: int = 400
+    calibration_scan_um: float = 800.0
+    calibration_max_residual_um: float = 15.0
+    calibration_scan_speed_um_s: float = 1000.0
+    calibration_repeats: int = 3

@@ -1,0 +1,90 @@
+"""The motion in force and where the tip is commanded: what the 1 kHz tick follows and what the commands change.
+
+Every job of the engine moves the tip through this one object (a scan's approach and its motion, a move to the laser
+target, homing, a calibration leg, a hold), so the program the tick plays and the program the control loop's process
+plays (engine.control_process, live) are always the same one.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from engine.clock import Clock
+from engine.control_process import ControlProcess
+from engine.motion import Hold, MotionProgram, MoveTo
+
+
+class MotionControl:
+    """Owns the current motion program, the last commanded tip position and its recent history, the newest encoder
+    readback, and the settle timer of the phase in progress.
+
+    Fields marked "under lock" are shared between the control tick, the acquisition and the commands, and are read
+    and written only with `lock` held (the engine's one RLock). The readback and the settle timer are the control
+    tick's own (commands only reset the settle timer, under lock, when they start a move).
+    """
+
+    def __init__(self, lock: threading.RLock, clock: Clock, approach_speed_um_s: float, settle_s: float,
+                 history_samples: int) -> None:
+        self.lock = lock
+        self._clock = clock
+        self._approach_speed_um_s = approach_speed_um_s
+        self._settle_s = settle_s
+        self.program: MotionProgram = Hold(np.zeros(2))
+        """Under lock: what the tick plays."""
+        self.last_commanded_um = np.zeros(2)
+        """Under lock: the tip position the newest tick commanded."""
+        self._commanded: deque[tuple[float, float, float]] = deque(maxlen=history_samples)
+        self.measured_um = np.zeros(2)
+        self.measured_t_s = 0.0
+        self._settle_deadline_s: float | None = None
+        self.control_process: ControlProcess | None = None
+        """Live with the loop in a process of its own (engine.runner.LiveRunner): every program change is sent to it."""
+
+    def set(self, program: MotionProgram, servo_on: bool) -> None:
+        """Make program the current motion (or tell the loop a paused or resumed scan changed); under lock. servo_on:
+        the servo's correction is added to it."""
+        self.program = program
+        if self.control_process is not None:
+            self.control_process.send_program(program, servo_on)
+
+    def hold_here(self) -> None:
+        """Hold where the tip is commanded at the next tick (e-stop, fault, abort, a scan's end); under lock."""
+        self.program = Hold(self.last_commanded_um.copy())
+        if self.control_process is not None:
+            self.control_process.hold_here()
+
+    def start_move(self, goal_um: np.ndarray, speed_um_s: float | None = None) -> None:
+        """A straight move from where the tip is commanded to goal_um (at the approach speed unless told)."""
+        with self.lock:
+            self._settle_deadline_s = None
+            self.set(MoveTo(self.last_commanded_um.copy(), np.asarray(goal_um, dtype=float), self._clock.now_s(),
+                            speed_um_s or self._approach_speed_um_s), servo_on=False)
+
+    def record_commanded(self, t_s: float, commanded_um: np.ndarray) -> None:
+        """The tick at t_s commanded commanded_um; under lock."""
+        self.last_commanded_um = commanded_um.copy()
+        self._commanded.append((t_s, float(commanded_um[0]), float(commanded_um[1])))
+
+    def commanded_at(self, t_s: float) -> np.ndarray | None:
+        """The commanded tip position at the first tick at or after t_s in the recent history (the newest if t_s is
+        later than all of it), or None before the first tick."""
+        with self.lock:
+            history = list(self._commanded)
+        if not history:
+            return None
+        times = np.array([h[0] for h in history])
+        index = int(np.clip(np.searchsorted(times, t_s), 0, len(history) - 1))
+        return np.array(history[index][1:])
+
+    def after_settle(self, t_s: float, then: Callable[[], None]) -> None:
+        """Called each tick once the phase's motion is done: then() once the tip has been still for settle_s."""
+        if self._settle_deadline_s is None:
+            self._settle_deadline_s = t_s + self._settle_s
+        elif t_s >= self._settle_deadline_s:
+            self._settle_deadline_s = None
+            then()
+

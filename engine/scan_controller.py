@@ -1,0 +1,178 @@
+"""A scan's life once the state machine has accepted it: approach its start point, settle, scan (pausable), end.
+
+The scan's record keeps everything it measured whatever ends it (completed, stopped, aborted, e-stop, fault); the
+engine keeps every record of the session in `records`, newest last.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Callable
+
+import numpy as np
+
+from engine.clock import Clock
+from engine.config import InstrumentConfig
+from engine.events import EventKind, EventLog
+from engine.frame import Frame
+from engine.instrument_state import InstrumentState, InstrumentStateMachine
+from engine.laser_interlock import LaserInterlock
+from engine.mosaic import Mosaic
+from engine.mosaicker import FrameEstimate
+from engine.motion import MotionProgram, ScanMotion
+from engine.motion_control import MotionControl
+from engine.scan_record import ScanRecord, ScanStatus
+from engine.servo import VisualServo
+from engine.trajectory import ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
+from engine.vectors import pair
+
+S = InstrumentState
+
+
+class ScanController:
+    """Owns the current scan (its record, its motion program, where its first accepted estimate was) and the
+    session's past scans. The current scan's fields are under the engine's lock (MotionControl.lock): the control
+    tick advances the scan's phases, the acquisition adds its estimates, the commands start, pause and end it."""
+
+    def __init__(self, config: InstrumentConfig, clock: Clock, motion: MotionControl, servo: VisualServo,
+                 interlock: LaserInterlock, events: EventLog, state: InstrumentStateMachine) -> None:
+        self._config = config
+        self._probe = config.active_probe
+        self._clock = clock
+        self._lock: threading.RLock = motion.lock
+        self._motion = motion
+        self._servo = servo
+        self._interlock = interlock
+        self._events = events
+        self._state = state
+        self.current: ScanRecord | None = None
+        self.scan_motion: ScanMotion | None = None
+        self._est_origin_um: np.ndarray | None = None
+        self.records: list[ScanRecord] = []
+
+    # --- plans ----------------------------------------------------------------------------------------------------
+
+    def trajectory_of(self, plan: ScanPlan) -> Trajectory:
+        """The plan's trajectory, or PlanError naming the field or the first point outside the workspace."""
+        trajectory = build_trajectory(plan, self._config)
+        check_workspace(trajectory, self._config.workspace)
+        return trajectory
+
+    def validate_plan(self, plan: ScanPlan) -> dict:
+        return plan_figures(self.trajectory_of(plan), self._probe).to_dict()
+
+    # --- lifecycle --------------------------------------------------------------------------------------------------
+
+    def start(self, plan: ScanPlan, trajectory: Trajectory, new_mosaic: Callable[[], Mosaic]) -> ScanRecord:
+        """An accepted scan: a fresh mosaic, the approach to its start point (the scan itself starts once settled)."""
+        with self._lock:
+            record = ScanRecord(plan=trajectory.plan, figures=plan_figures(trajectory, self._probe), mosaic=new_mosaic())
+            self.current = record
+            self.records.append(record)
+            self.scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
+            self._est_origin_um = None
+            self._motion.start_move(trajectory.xy_um[0].copy())
+            self._servo.set_enabled(plan.servo)
+            self._interlock.scanning = True
+        self._events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
+                            scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
+        return record
+
+    @property
+    def running(self) -> bool:
+        """The scan's own motion is playing (not approaching, paused or ended)."""
+        scan = self.current
+        return scan is not None and scan.status is ScanStatus.running
+
+    @property
+    def approaching(self) -> bool:
+        scan = self.current
+        return scan is not None and scan.status is ScanStatus.approaching
+
+    def servo_applies_to(self, motion: MotionProgram) -> bool:
+        """The servo's correction is added while the scan's own motion plays (not while approaching or holding)."""
+        return self.current is not None and not self.current.finished and motion is self.scan_motion
+
+    def advance(self, t_s: float, motion: MotionProgram) -> None:
+        """From the control tick in scanning or paused: the approach settled, or the scan's motion done."""
+        scan, scan_motion = self.current, self.scan_motion
+        if scan is None or scan_motion is None or scan.finished:
+            return
+        if scan.status is ScanStatus.approaching and motion.done(t_s):
+            self._motion.after_settle(t_s, lambda: self._begin_scanning(t_s))
+        elif scan.status is ScanStatus.running and scan_motion.done(t_s):
+            with self._lock:
+                self.end_locked(ScanStatus.completed)
+            self._state.complete(S.scanning)
+
+    def _begin_scanning(self, t_s: float) -> None:
+        with self._lock:
+            scan, old = self.current, self.scan_motion
+            if scan is None or old is None:
+                return
+            self._servo.reset()
+            self.scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
+            self._motion.set(self.scan_motion, self.servo_applies_to(self.scan_motion))
+            scan.status = ScanStatus.running
+            scan.t_started_s = t_s
+            scan.origin_drive_um = pair(self._motion.last_commanded_um)
+
+    def end_locked(self, status: ScanStatus) -> None:
+        """End the current scan with status, the tip held where it is; under the lock."""
+        scan = self.current
+        if scan is None:
+            return
+        scan.status = status
+        scan.t_ended_s = self._clock.now_s()
+        self._motion.hold_here()
+        self._interlock.scanning = False
+        self._events.append(EventKind.scan, f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
+                            status=status.value, frames=len(scan.estimates))
+
+    def end_unfinished_locked(self, status: ScanStatus) -> None:
+        """End the current scan with status if it has not ended yet (e-stop, fault, abort); under the lock."""
+        if self.current is not None and not self.current.finished:
+            self.end_locked(status)
+
+    def pause(self) -> None:
+        """An accepted pause: the scan's motion stops where it is, to resume from there."""
+        scan_motion = self.scan_motion
+        if scan_motion is None:
+            return
+        with self._lock:
+            scan_motion.pause(self._clock.now_s())
+            program = self._motion.program
+            self._motion.set(program, self.servo_applies_to(program))
+            if self.current is not None:
+                self.current.status = ScanStatus.paused
+
+    def resume(self) -> None:
+        if self.scan_motion is None:
+            return
+        with self._lock:
+            self.scan_motion.resume(self._clock.now_s())
+            program = self._motion.program
+            self._motion.set(program, self.servo_applies_to(program))
+            if self.current is not None:
+                self.current.status = ScanStatus.running
+
+    # --- from the acquisition ---------------------------------------------------------------------------------------
+
+    def record_estimate(self, scan: ScanRecord, frame: Frame, estimate: FrameEstimate, est_drive_um: np.ndarray,
+                        calibrated: bool) -> None:
+        """A running scan's frame: its estimate kept, and (servoed scans, once phi is calibrated) the servo fed with
+        the tracked position relative to the scan's first accepted frame against the planned one."""
+        scan.estimates.append(estimate)
+        scan_motion = self.scan_motion
+        if scan_motion is None:
+            return
+        if self._est_origin_um is None:
+            if not estimate.accepted:
+                return
+            self._est_origin_um = est_drive_um.copy()
+        scan_t_s = scan_motion.scan_time_s(frame.t_acq_s)
+        planned = scan_motion.planned_at_scan_time(scan_t_s) - scan_motion.trajectory.xy_um[0]
+        relative = est_drive_um - self._est_origin_um
+        if scan.plan.servo and calibrated and not scan_motion.paused:
+            self._servo.update(frame.t_acq_s, relative, planned, valid=estimate.accepted)

@@ -1,0 +1,140 @@
+"""Laser aiming and firing: a target picked on the mosaic, the fibre brought over it by the visual error, one pulse.
+
+The aim is closed on the mosaic, not on the drive: each move goes by the drive-frame displacement between where the
+mosaic says the probe is and where the fibre (offset from the probe's centre by the laser's known offset) must be,
+and after each move the tip settles and the position is measured again, until the residual is within tolerance.
+The laser interlock (engine.laser_interlock) decides whether arming and firing are allowed; this module keeps the
+bookkeeping of what was aimed at and when the pulse ends.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+import numpy as np
+
+from engine.acquisition import Acquisition
+from engine.clock import Clock
+from engine.engine_devices import EngineDevices
+from engine.config import LaserConfig
+from engine.events import EventKind, EventLog
+from engine.instrument_state import InstrumentState, InstrumentStateMachine
+from engine.laser_interlock import LaserInterlock
+from engine.motion_control import MotionControl
+from engine.vectors import pair
+
+S = InstrumentState
+
+
+class Targeting:
+    """Owns the target (mosaic frame, um; under the engine's lock), the count of aiming moves so far, and the end of
+    the pulse in progress. Reads the probe's position on the mosaic and the calibration from the acquisition."""
+
+    def __init__(self, laser_config: LaserConfig, clock: Clock, motion: MotionControl, interlock: LaserInterlock,
+                 events: EventLog, state: InstrumentStateMachine, devices: EngineDevices, acquisition: Acquisition,
+                 tolerance_um: float, max_iterations: int, fault: Callable[[str], None]) -> None:
+        self._laser_config = laser_config
+        self._clock = clock
+        self._lock: threading.RLock = motion.lock
+        self._motion = motion
+        self._interlock = interlock
+        self._events = events
+        self._state = state
+        self._devices = devices
+        self._acquisition = acquisition
+        self._tolerance_um = tolerance_um
+        self._max_iterations = max_iterations
+        self._fault = fault
+        self.target_image_um: np.ndarray | None = None
+        self._iteration = 0
+        self._fire_end_s: float | None = None
+
+    @property
+    def _offset_um(self) -> np.ndarray:
+        return np.array([self._laser_config.offset_x_um, self._laser_config.offset_y_um])
+
+    def set_target(self, x_um: float, y_um: float) -> None:
+        """An accepted target: aimed at afresh (the interlock forgets any earlier aim)."""
+        with self._lock:
+            self.target_image_um = np.array([x_um, y_um], dtype=float)
+        self._interlock.set_target(None)
+
+    def gate_move(self) -> str | None:
+        """Why move_to_target cannot start now, or None."""
+        if self.target_image_um is None:
+            return "set a target on the mosaic first"
+        acquisition = self._acquisition
+        if acquisition.mosaicker is None or acquisition.image_to_drive is None or acquisition.last_estimate is None:
+            return "the probe's position on the mosaic is not known"
+        return None
+
+    def begin_move(self) -> None:
+        """An accepted move_to_target: the first move by the visual error."""
+        self._iteration = 0
+        self._interlock.moving = True
+        error = self._visual_error_drive_um()
+        self._motion.start_move(self._motion.last_commanded_um + error)
+
+    def _visual_error_drive_um(self) -> np.ndarray:
+        """Drive-frame displacement that would put the probe at the aim point, from the newest estimate (the
+        move_to_target gate has made sure all three are known)."""
+        image_to_drive, estimate = self._acquisition.image_to_drive, self._acquisition.last_estimate
+        if image_to_drive is None or self.target_image_um is None or estimate is None:
+            raise RuntimeError("laser aiming needs a calibration, a target and a position estimate")
+        aim_image = self.target_image_um - image_to_drive.to_image(self._offset_um)
+        return image_to_drive.to_drive(aim_image - np.asarray(estimate.position_um))
+
+    def refine(self) -> None:
+        """From the control tick once a move has settled: aimed (the state leaves moving_to_target), another move,
+        or a fault when the target is not reached in the allowed number of moves."""
+        error = self._visual_error_drive_um()
+        if float(np.hypot(*error)) <= self._tolerance_um:
+            self._interlock.moving = False
+            self._interlock.set_target(self._motion.last_commanded_um + self._offset_um)
+            self._events.append(EventKind.laser, "laser aimed at the target",
+                                target_um=pair(self.target_image_um), residual_um=float(np.hypot(*error)),
+                                iterations=self._iteration + 1)
+            self._state.complete(S.moving_to_target)
+            return
+        self._iteration += 1
+        if self._iteration >= self._max_iterations:
+            self._interlock.moving = False
+            self._fault(f"laser target not reached after {self._iteration} moves "
+                        f"(residual {float(np.hypot(*error)):.1f} um)")
+            return
+        self._motion.start_move(self._motion.last_commanded_um + error)
+
+    def gate_arm(self) -> str | None:
+        self._interlock.hardware_enable_ok = bool(self._devices.laser.interlock_ok())
+        decision = self._interlock.arm(self._clock.now_s())
+        return None if decision.accepted else decision.reason
+
+    def gate_fire(self) -> str | None:
+        decision = self._interlock.fire(self._clock.now_s())
+        return None if decision.accepted else decision.reason
+
+    def fire(self) -> None:
+        """An accepted fire: one pulse now; the pulse's end is when the state leaves firing."""
+        now = self._clock.now_s()
+        try:
+            self._devices.laser.fire(now)
+        except Exception as error:  # any driver failure is a fault, never an exception out of the command
+            self._fault(f"laser: {error}")
+            return
+        laser = self._laser_config
+        self._fire_end_s = now + laser.pulse_ms / 1000.0
+        self._events.append(EventKind.laser, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
+                            target_um=None if self.target_image_um is None else pair(self.target_image_um),
+                            probe_drive_um=pair(self._motion.last_commanded_um))
+
+    def pulse_ended(self, t_s: float) -> bool:
+        """From the control tick in firing: True once, when the pulse is over."""
+        if self._fire_end_s is not None and t_s >= self._fire_end_s:
+            self._fire_end_s = None
+            return True
+        return False
+
+    def forget_pulse(self) -> None:
+        """E-stop or fault: no pulse is waited for."""
+        self._fire_end_s = None

@@ -36,8 +36,9 @@ C = Command
 
 
 class ControlTick:
-    """Holds no state of its own beyond the kinematics it computes with: it reads and advances the engine's parts,
-    taking the engine's lock (MotionControl.lock) for what it shares with the acquisition and the commands."""
+    """Owns only the newest encoder readback (its own: no other thread reads it) and the kinematics it computes
+    with; it reads and advances the engine's parts, taking the engine's lock (MotionControl.lock) for what it shares
+    with the acquisition and the commands."""
 
     def __init__(self, config: InstrumentConfig, devices: EngineDevices, motion: MotionControl, scans: ScanController,
                  targeting: Targeting, acquisition: Acquisition, servo: VisualServo, interlock: LaserInterlock,
@@ -59,6 +60,8 @@ class ControlTick:
         self._readback_every_ticks = readback_every_ticks
         self._telemetry_every_ticks = telemetry_every_ticks
         self._fault = fault
+        self._measured_um = np.zeros(2)
+        self._measured_t_s = 0.0
 
     def tick(self, tick: int, t_s: float) -> None:
         """One whole tick: the set-point out, then the rest of the tick's work."""
@@ -80,17 +83,16 @@ class ControlTick:
         phase changes, telemetry."""
         if excess[0] != 0.0 or excess[1] != 0.0:
             self._servo.notify_clamped(excess)
-        motion_control = self._motion
         try:
             if tick % self._readback_every_ticks == 0:
-                motion_control.measured_um = np.array(self._forward_table.tip_um(*self._devices.motors.measured_deg()))
-                motion_control.measured_t_s = t_s
-            measured = motion_control.measured_um
+                self._measured_um = np.array(self._forward_table.tip_um(*self._devices.motors.measured_deg()))
+                self._measured_t_s = t_s
+            measured = self._measured_um
         except Exception as error:
             self._fault(f"motion drivers: {error}")
             return
         with self._lock:
-            motion_control.record_commanded(t_s, commanded)
+            self._motion.record_commanded(t_s, commanded)
             scan = self._scans.current
             if scan is not None and scan.status is ScanStatus.running:
                 est = self._acquisition.last_estimate_drive_um
@@ -105,7 +107,7 @@ class ControlTick:
         # Fed every tick, not only when arming is asked for, so the interlock's arm_refusal() (which the operator's
         # display and the aiming procedure wait on) reflects the hardware enable input as it is now.
         self._interlock.hardware_enable_ok = enable_ok
-        self._interlock.update_position(measured, motion_control.measured_t_s)
+        self._interlock.update_position(measured, self._measured_t_s)
         self._interlock.tick(t_s)
         self._advance_programs(t_s, motion)
         if tick % self._telemetry_every_ticks == 0:

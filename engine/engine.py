@@ -1,15 +1,20 @@
 """The instrument's real-time engine: the command facade over the instrument state machine, and the parts that do
 the work, each in a module of its own.
 
-  engine.motion_control   the motion in force and where the tip is commanded (what every job moves the tip through)
-  engine.control_tick     the work of each 1 kHz tick: set-point, readback, scan samples, interlock, phases, telemetry
-  engine.acquisition      each camera frame through the pipeline and the mosaicker to the scan's record and the servo
-  engine.scan_controller  a scan's life: approach, settle, scan, pause and resume, end; the session's scans
-  engine.targeting        laser aiming by the visual error, arming and firing
+  engine.motion_control     the motion in force and where the tip is commanded (every job moves the tip through it)
+  engine.control_tick       each 1 kHz tick: set-point, readback, scan samples, laser interlock, phases, telemetry
+  engine.acquisition        each camera frame through the pipeline and the mosaicker to the scan and the servo
+  engine.scan_controller    a scan's life: approach, settle, scan, pause and resume, end; the session's scans
+  engine.targeting          laser aiming by the visual error, arming and firing
+  engine.motor_commands     the motor controllers' own commands (zero, power on and off, fault reset)
   engine.calibration_store  calibration files: the newest loaded at start-up, a new one saved
-  engine.runner           where the loops run, chosen once: inline on a VirtualClock, threads and the control loop's
-                          process live
-  engine.telemetry        the telemetry, status and state-update messages
+  engine.runner             where the loops run, chosen once: inline on a VirtualClock; threads and the control
+                            loop's own process live
+  engine.telemetry          the telemetry, status and state-update messages
+
+This module is over 400 lines because it is the whole command set in one place: one short method per command and
+read-out the console, the server and the calibration routines use (about 45), each checking with the state machine
+and handing the work to a part.
 
 Threads and time. The control loop runs at absolute 1 kHz deadlines (engine.control_timing.DeadlineLoop) and the
 acquisition takes each camera frame through imaging, registration, the mosaic and the servo. The loop sees the
@@ -20,7 +25,8 @@ allows; the logic is the same code either way.
 
 Shared state. One lock, an RLock the engine creates and MotionControl holds (`lock`), guards every field that the
 control tick, the acquisition and the commands share; each part's docstring says which of its fields those are. A
-field is written by the part that owns it; the other parts read it, or ask the owner to change it.
+field is written by the part that owns it (or, for the calibration routine and the installed pipeline, by the
+engine's commands through the acquisition); the other parts only read it.
 
 E-stop holds the tip where it was commanded at the next tick. It deliberately does not switch the motors off: the
 tube is preloaded against the cams, so an unpowered axis would let it spring back across the tissue. Anything a
@@ -57,8 +63,9 @@ from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
 from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
-from engine.motion_control import MotionControl
 from engine.mosaicker import FrameEstimate, MosaickerConfig
+from engine.motion_control import MotionControl
+from engine.motor_commands import MotorCommands
 from engine.probe_calibration import ProbeCalibration
 from engine.publish import Topic
 from engine.runner import runner_for
@@ -103,6 +110,7 @@ class Engine:
         self.frames = Topic[Frame]("frames")
         self.mosaic_updates = Topic[dict]("mosaic")
         self.state_updates = Topic[dict]("state")
+        self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
         self._motion = MotionControl(self._lock, clock, settings.approach_speed_um_s, settings.settle_s,
                                      settings.samples_history)
@@ -136,9 +144,9 @@ class Engine:
         state.set_gate(C.move_to_target, self._targeting.gate_move)
         state.set_gate(C.arm_laser, self._targeting.gate_arm)
         state.set_gate(C.fire_laser, self._targeting.gate_fire)
-        state.set_gate(C.connect, self._gate_connect)
-        state.set_gate(C.power_on, self._gate_power_on)
-        state.set_gate(C.reset, self._gate_reset)
+        state.set_gate(C.connect, self._motors.gate_connect)
+        state.set_gate(C.power_on, self._motors.gate_power_on)
+        state.set_gate(C.reset, self._motors.gate_reset)
         self.events.subscribe(lambda event: self.state_updates.publish(state_update(event, self.state)))
 
     def _leave_armed(self, transition: Transition) -> None:
@@ -224,7 +232,7 @@ class Engine:
         decision = self._decide(C.power_off, source)
         if decision.accepted:
             self._halt("power off", ScanStatus.aborted)
-            failure = self._motor_command("power off", self.devices.motors.power_off)
+            failure = self._motors.power_off()
             if failure is not None:
                 self._fault(failure)
         return decision
@@ -238,31 +246,6 @@ class Engine:
         if decision.accepted:
             self.interlock.reset()
         return decision
-
-    # ---- motor controllers: commanded from the command's thread, never from the control loop (CAN round trips)
-
-    def _gate_connect(self) -> str | None:
-        """The drives are off, so the preloaded tube rests at the mechanism's centre: that is the encoders' zero."""
-        return self._motor_command("zeroing the encoders", self.devices.motors.home)
-
-    def _gate_power_on(self) -> str | None:
-        failure = self._motor_command("power on", self.devices.motors.power_on)
-        if failure is not None:
-            self._motor_command("power off", self.devices.motors.power_off)  # a drive that did come on goes off
-        return failure
-
-    def _gate_reset(self) -> str | None:
-        return (self._motor_command("fault reset", self.devices.motors.reset_fault)
-                or self._motor_command("power off", self.devices.motors.power_off))
-
-    def _motor_command(self, what: str, command: Callable[[], None]) -> str | None:
-        """Run one motor-controller command; None, or the failure as a refusal or fault cause naming it."""
-        try:
-            command()
-        except Exception as error:  # any driver failure, named; never an exception out of a command
-            log.warning("motors: %s failed: %s", what, error)
-            return f"motors: {what} failed: {error}"
-        return None
 
     def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
         """For calibration routines: move the tip by offset_um from where it is commanded; returns the start."""

@@ -19,12 +19,12 @@ from engine.motion import Hold, MotionProgram, MoveTo
 
 
 class MotionControl:
-    """Owns the current motion program, the last commanded tip position and its recent history, the newest encoder
-    readback, and the settle timer of the phase in progress.
+    """Owns the current motion program, the last commanded tip position and its recent history, and the settle
+    timer of the phase in progress.
 
     Fields marked "under lock" are shared between the control tick, the acquisition and the commands, and are read
-    and written only with `lock` held (the engine's one RLock). The readback and the settle timer are the control
-    tick's own (commands only reset the settle timer, under lock, when they start a move).
+    and written only with `lock` held (the engine's one RLock). The settle timer is the control tick's (commands only
+    reset it, under lock, when they start a move).
     """
 
     def __init__(self, lock: threading.RLock, clock: Clock, approach_speed_um_s: float, settle_s: float,
@@ -38,8 +38,6 @@ class MotionControl:
         self.last_commanded_um = np.zeros(2)
         """Under lock: the tip position the newest tick commanded."""
         self._commanded: deque[tuple[float, float, float]] = deque(maxlen=history_samples)
-        self.measured_um = np.zeros(2)
-        self.measured_t_s = 0.0
         self._settle_deadline_s: float | None = None
         self.control_process: ControlProcess | None = None
         """Live with the loop in a process of its own (engine.runner.LiveRunner): every program change is sent to it."""
@@ -80,7 +78,7 @@ class MotionControl:
         index = int(np.clip(np.searchsorted(times, t_s), 0, len(history) - 1))
         return np.array(history[index][1:])
 
-    def after_settle(self, t_s: float, then: Callable[[], None]) -> None:
+    def after_settle(self, t_s: float, then: Callable[[], object]) -> None:
         """Called each tick once the phase's motion is done: then() once the tip has been still for settle_s."""
         if self._settle_deadline_s is None:
             self._settle_deadline_s = t_s + self._settle_s

@@ -16,7 +16,6 @@ Either way the tick's work is the same code (engine.control_tick) and so is the 
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
 from typing import Callable
@@ -37,8 +36,6 @@ from engine.mosaicker import Mosaicker, MosaickerConfig
 from engine.motion_control import MotionControl
 from engine.servo import VisualServo
 from engine.vision_process import ProcessMosaicker
-
-log = logging.getLogger(__name__)
 
 _JOIN_TIMEOUT_S = 2.0
 _IDLE_POLL_S = 0.0005
@@ -136,10 +133,11 @@ class LiveRunner(Runner):
         """The control loop (in its process with a supervisor thread, or on a thread) and the acquisition thread."""
         self._running.set()
         analog_out = self._devices.analog_out
-        if self._settings.control_process and isinstance(analog_out, HandoverAnalogOut) and self._process_clock is not None:
+        process_clock = self._process_clock
+        if self._settings.control_process and isinstance(analog_out, HandoverAnalogOut) and process_clock is not None:
             motion = self._motion
             with motion.lock:
-                self.control_process = ControlProcess(self._config, analog_out.hand_over(), self._process_clock,
+                self.control_process = ControlProcess(self._config, analog_out.hand_over(), process_clock,
                                                       motion.program, self._servo.ramp,
                                                       spin_s=self._settings.control_process_spin_s)
                 motion.control_process = self.control_process

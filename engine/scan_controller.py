@@ -67,7 +67,8 @@ class ScanController:
     def start(self, plan: ScanPlan, trajectory: Trajectory, new_mosaic: Callable[[], Mosaic]) -> ScanRecord:
         """An accepted scan: a fresh mosaic, the approach to its start point (the scan itself starts once settled)."""
         with self._lock:
-            record = ScanRecord(plan=trajectory.plan, figures=plan_figures(trajectory, self._probe), mosaic=new_mosaic())
+            figures = plan_figures(trajectory, self._probe)
+            record = ScanRecord(plan=trajectory.plan, figures=figures, mosaic=new_mosaic())
             self.current = record
             self.records.append(record)
             self.scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
@@ -78,12 +79,6 @@ class ScanController:
         self._events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
                             scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
         return record
-
-    @property
-    def running(self) -> bool:
-        """The scan's own motion is playing (not approaching, paused or ended)."""
-        scan = self.current
-        return scan is not None and scan.status is ScanStatus.running
 
     @property
     def approaching(self) -> bool:

@@ -16,8 +16,8 @@ import numpy as np
 
 from engine.acquisition import Acquisition
 from engine.clock import Clock
-from engine.engine_devices import EngineDevices
 from engine.config import LaserConfig
+from engine.engine_devices import EngineDevices
 from engine.events import EventKind, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
@@ -73,27 +73,28 @@ class Targeting:
         """An accepted move_to_target: the first move by the visual error."""
         self._iteration = 0
         self._interlock.moving = True
-        error = self._visual_error_drive_um()
+        _, error = self._aim()
         self._motion.start_move(self._motion.last_commanded_um + error)
 
-    def _visual_error_drive_um(self) -> np.ndarray:
-        """Drive-frame displacement that would put the probe at the aim point, from the newest estimate (the
-        move_to_target gate has made sure all three are known)."""
+    def _aim(self) -> tuple[np.ndarray, np.ndarray]:
+        """The target and the drive-frame displacement that would put the probe at the aim point, from the newest
+        estimate (the move_to_target gate has made sure that the calibration, the target and the estimate are known)."""
         image_to_drive, estimate = self._acquisition.image_to_drive, self._acquisition.last_estimate
-        if image_to_drive is None or self.target_image_um is None or estimate is None:
+        target = self.target_image_um
+        if image_to_drive is None or target is None or estimate is None:
             raise RuntimeError("laser aiming needs a calibration, a target and a position estimate")
-        aim_image = self.target_image_um - image_to_drive.to_image(self._offset_um)
-        return image_to_drive.to_drive(aim_image - np.asarray(estimate.position_um))
+        aim_image = target - image_to_drive.to_image(self._offset_um)
+        return target, image_to_drive.to_drive(aim_image - np.asarray(estimate.position_um))
 
     def refine(self) -> None:
         """From the control tick once a move has settled: aimed (the state leaves moving_to_target), another move,
         or a fault when the target is not reached in the allowed number of moves."""
-        error = self._visual_error_drive_um()
+        target, error = self._aim()
         if float(np.hypot(*error)) <= self._tolerance_um:
             self._interlock.moving = False
             self._interlock.set_target(self._motion.last_commanded_um + self._offset_um)
             self._events.append(EventKind.laser, "laser aimed at the target",
-                                target_um=pair(self.target_image_um), residual_um=float(np.hypot(*error)),
+                                target_um=pair(target), residual_um=float(np.hypot(*error)),
                                 iterations=self._iteration + 1)
             self._state.complete(S.moving_to_target)
             return

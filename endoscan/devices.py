@@ -29,7 +29,7 @@ from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_si
 from drivers.sim.tissue import PhantomError
 from endoscan.configuration import Backend, EndoscanConfig
 from engine.clock import Clock, RealClock, VirtualClock
-from engine.engine import EngineDevices
+from engine.engine_devices import EngineDevices
 from engine.ports import AnalogOut, Camera, Laser, MotorAxes
 
 log = logging.getLogger(__name__)

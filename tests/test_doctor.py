@@ -19,7 +19,7 @@ from endoscan.configuration import EndoscanConfig, load_config, parse_config
 from endoscan.devices import DeviceUnavailable, open_devices
 from engine.clock import VirtualClock
 from engine.config import ConfigError
-from engine.engine import EngineDevices
+from engine.engine_devices import EngineDevices
 
 
 @pytest.fixture(autouse=True)

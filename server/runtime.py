@@ -1,9 +1,10 @@
-"""Everything one running server holds: the live engine on the configured instrument (simulated by default),
-the database, the scan archiver, the streaming hub, tokens, the control lease, the plans made so far and the 3D view.
+"""Everything one running server holds: the instrument session (the live engine on the configured instrument, built
+by the factory the composition root hands over), the database, the scan archiver, the streaming hub, tokens, the
+control lease, the plans made so far and the 3D view.
 
 Start-up order matters for what a crash can lose: the database is opened first and what the previous server left
 running is marked interrupted (partial results kept), then scan ids continue after the last one recorded, then the
-engine starts and every one of its events goes to the database from the first.
+session is built (its engine started) and every one of its events goes to the database from the first.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from typing import IO, Any
 
 import numpy as np
 
-from endoscan.headless import SimSession, build_session
 from engine.config import InstrumentConfig
 from engine.engine import Engine
 from engine.events import Event, EventKind
@@ -28,6 +28,7 @@ from server.auth import Principal, TokenStore
 from server.lease import ControlLease
 from server.messages import to_json
 from server.results import ScanArchiver, mark_interrupted
+from server.session_port import ServedSession, SessionFactory
 from server.settings import ServerSettings
 from server.store import Store
 from server.streams import Channel, Hub
@@ -69,11 +70,15 @@ class PlanBook:
 
 
 class ServerRuntime:
-    """See the module docstring. start() and stop() run on the main thread, around uvicorn."""
+    """See the module docstring. start() and stop() run on the main thread, around uvicorn.
 
-    def __init__(self, settings: ServerSettings, config: InstrumentConfig) -> None:
+    open_session builds the session (its engine live) when start() has opened the database; config is the one the
+    session was built from (the devices and probe reported in the state, the plans' workspace)."""
+
+    def __init__(self, settings: ServerSettings, config: InstrumentConfig, open_session: SessionFactory) -> None:
         self.settings = settings
         self.config = config
+        self._open_session = open_session
         self.paths = settings.paths
         self.tokens = TokenStore(self.paths.tokens)
         self.lease = ControlLease()
@@ -81,7 +86,7 @@ class ServerRuntime:
         self.sim_state = {"probe_lifted": False, "stage_moving": False}
         self._lock_file: IO[str] | None = None
         self.store: Store | None = None
-        self.session: SimSession | None = None
+        self.session: ServedSession | None = None
         self.session_id = 0
         self.archiver: ScanArchiver | None = None
         self.hub: Hub | None = None
@@ -101,8 +106,7 @@ class ServerRuntime:
         number_scans_from(store.max_scan_id() + 1)
         self.session_id = store.begin_session(self.settings.host, self.settings.port, os.getpid())
         store.start()
-        calibration_dir = self.settings.effective_calibration_dir
-        session = build_session(self.config, realtime=True, calibration_dir=calibration_dir)
+        session = self._open_session()
         self.session = session
         engine = session.engine
         self._wall_offset_s = time.time() - engine.clock.now_s()
@@ -114,7 +118,7 @@ class ServerRuntime:
                 self._on_event(event)
         engine.events.append(EventKind.info, f"console server session {self.session_id} started",
                              session_id=self.session_id, data_dir=str(self.paths.root),
-                             calibration_dir=str(calibration_dir))
+                             calibration_dir=str(self.settings.effective_calibration_dir))
         for row in interrupted:
             engine.events.append(EventKind.info, f"scan {row['id']} was interrupted: the server of session "
                                                  f"{row['session_id']} stopped while it ran; partial results kept",

@@ -1,6 +1,6 @@
 """Helpers for the engine tests: simulated sessions, devices that fail on demand, and ground-truth frame mapping.
 
-The engine tests drive a real Engine on the simulated instrument (endoscan.headless) on a VirtualClock. The devices
+The engine tests drive a real Engine on the simulated instrument (endoscan.procedures) on a VirtualClock. The devices
 the engine holds are replaced, where a test needs it, by thin wrappers with the same interfaces: one records every
 analog output write, one raises when told to. The engine cannot tell them from the simulated devices.
 """
@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from drivers.interfaces import AnalogOut, Camera
-from endoscan.headless import SimSession
+from endoscan.session import InstrumentSession
 from engine.config import InstrumentConfig, parse_config
 from engine.frame import Frame
 from engine.instrument_state import Decision, InstrumentState
@@ -77,7 +77,7 @@ class FailingCamera:
         return self.inner.grab(t_s)
 
 
-def recover(session: SimSession) -> None:
+def recover(session: InstrumentSession) -> None:
     """Bring a session back to ready from wherever a previous test left it (fault, e-stop, a scan, armed)."""
     engine = session.engine
     current = engine.state.current
@@ -92,7 +92,7 @@ def recover(session: SimSession) -> None:
     session.wait(session.ready, 15.0, "recover to ready")
 
 
-def run_until_running(session: SimSession, plan: ScanPlan) -> ScanRecord:
+def run_until_running(session: InstrumentSession, plan: ScanPlan) -> ScanRecord:
     """Start a scan and let it get past its approach: the scan is running when this returns."""
     decision, record = session.engine.start_scan(plan, source="test")
     session.require(decision, "scan")
@@ -101,7 +101,7 @@ def run_until_running(session: SimSession, plan: ScanPlan) -> ScanRecord:
     return record
 
 
-def snapshot(session: SimSession) -> tuple[InstrumentState, InstrumentState, int | None, str | None, int]:
+def snapshot(session: InstrumentSession) -> tuple[InstrumentState, InstrumentState, int | None, str | None, int]:
     """What a refused command must leave unchanged: state, desired state, the current scan, its status, scans."""
     engine = session.engine
     scan = engine.current_scan

@@ -43,7 +43,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from endoscan.headless import open_session
+from endoscan.procedures import open_session
 from engine.config import DEFAULT_CONFIG_PATH, load_config
 from server.auth import TokenStore
 from server.settings import DataDir

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.instrument import start_sim_hardware
-from endoscan.headless import SimSession, build_session
+from endoscan.session import InstrumentSession, build_session
 from engine.clock import RealClock
 from engine.config import load_config
 from engine.control_process import ControlProcess, commanded_of, planned_of
@@ -145,13 +145,14 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
 
 
 @pytest.fixture()
-def live_session() -> Iterator[SimSession]:
+def live_session() -> Iterator[InstrumentSession]:
     session = build_session(load_config(), realtime=True)
     yield session
     session.close()
 
 
-def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(live_session: SimSession) -> None:
+def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
+        live_session: InstrumentSession) -> None:
     engine = live_session.engine
     assert "in its own process" in engine.loop_scheduler
     assert engine.connect(source="test").accepted and engine.power_on(source="test").accepted

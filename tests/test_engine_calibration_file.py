@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from endoscan.headless import open_session
+from endoscan.procedures import open_session
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
 from engine.probe_calibration import load_probe_calibration

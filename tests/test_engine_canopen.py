@@ -24,7 +24,8 @@ import pytest
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
 from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
-from endoscan.headless import SimSession, open_session
+from endoscan.procedures import open_session
+from endoscan.session import InstrumentSession
 from engine.clock import RealClock, VirtualClock
 from engine.engine import Engine, EngineDevices
 from engine.events import EventKind
@@ -48,7 +49,7 @@ def fault_cause(engine: Engine) -> str:
 
 
 @pytest.fixture(scope="module")
-def session() -> SimSession:
+def session() -> InstrumentSession:
     session = open_session(sim_config(phantom="cells", seed=5))
     session.engine.devices.analog_out = RecordingAnalogOut(session.engine.devices.analog_out)
     yield session
@@ -56,7 +57,7 @@ def session() -> SimSession:
 
 
 @pytest.fixture
-def ready(session: SimSession) -> SimSession:
+def ready(session: InstrumentSession) -> InstrumentSession:
     recover(session)
     return session
 
@@ -69,7 +70,7 @@ def _wait_wall(condition: Callable[[], bool], timeout_s: float = 1.0) -> None:
         time.sleep(0.001)
 
 
-def _run_until_fault(session: SimSession, timeout_s: float) -> float:
+def _run_until_fault(session: InstrumentSession, timeout_s: float) -> float:
     """Advance one control period at a time until the engine faults; the instrument time it did."""
     engine = session.engine
     assert engine.run_until(lambda: engine.state.current is S.fault, timeout_s, step_s=0.001), \
@@ -183,7 +184,7 @@ def test_live_the_controllers_gate_the_simulated_hardware_process_through_its_sh
 # ----------------------------------------------------------------------------------------- faults and reset
 
 
-def test_an_emcy_mid_scan_faults_the_engine_holding_the_motors_and_reset_clears_it(ready: SimSession) -> None:
+def test_an_emcy_mid_scan_faults_the_engine_holding_the_motors_and_reset_clears_it(ready: InstrumentSession) -> None:
     engine, sim = ready.engine, ready.sim
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
     engine.advance(0.5)
@@ -212,7 +213,7 @@ def test_an_emcy_mid_scan_faults_the_engine_holding_the_motors_and_reset_clears_
     assert drive_states(sim) == ["OPERATION ENABLED"] * 2
 
 
-def test_a_controller_fault_disarms_the_armed_laser(ready: SimSession) -> None:
+def test_a_controller_fault_disarms_the_armed_laser(ready: InstrumentSession) -> None:
     engine, sim = ready.engine, ready.sim
     x0, y0, x1, y1 = engine.scans[-1].mosaic.bounds_um()
     ready.require(engine.set_target((x0 + x1) / 2.0, (y0 + y1) / 2.0, source="test"), "set target")
@@ -229,7 +230,7 @@ def test_a_controller_fault_disarms_the_armed_laser(ready: SimSession) -> None:
     assert not engine.fire_laser(source="test").accepted
 
 
-def test_power_on_is_refused_naming_the_controller_that_cannot_enable(ready: SimSession) -> None:
+def test_power_on_is_refused_naming_the_controller_that_cannot_enable(ready: InstrumentSession) -> None:
     engine, sim = ready.engine, ready.sim
     ready.require(engine.power_off(source="test"), "power off")
     # A drive faults while the engine is idle and has not read the readback since.
@@ -244,7 +245,7 @@ def test_power_on_is_refused_naming_the_controller_that_cannot_enable(ready: Sim
     assert "node 1 (x axis): EMCY 0x4310 over-temperature" in fault_cause(engine)
 
 
-def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guarding(ready: SimSession) -> None:
+def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guarding(ready: InstrumentSession) -> None:
     engine, sim = ready.engine, ready.sim
     can_config = engine.config.can
     life_time_s = can_config.guard_time_ms * can_config.life_time_factor / 1000.0

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endoscan.headless import SimSession, open_session, run_scan
-from endoscan.laser_procedure import aim_arm_fire
+from endoscan.procedures import aim_arm_fire, open_session, run_scan
+from endoscan.session import InstrumentSession
 from engine.instrument_state import InstrumentState
 from engine.scan_record import ScanRecord
 from engine_sessions import (
@@ -33,7 +33,7 @@ TARGET_FROM_CENTRE_UM = np.array([80.0, -60.0])
 
 
 @pytest.fixture(scope="module")
-def session() -> SimSession:
+def session() -> InstrumentSession:
     config = with_fields(sim_config(phantom="cells", seed=3), "laser", arm_timeout_s=ARM_TIMEOUT_S)
     session = open_session(config)
     yield session
@@ -41,7 +41,7 @@ def session() -> SimSession:
 
 
 @pytest.fixture(scope="module")
-def ablation(session: SimSession):
+def ablation(session: InstrumentSession):
     """First scan, a target on its mosaic, aim-arm-fire, re-scan of the same area."""
     first, first_truth = run_scan(session, spiral(SCAN_DIAMETER_UM))
     x0, y0, x1, y1 = first.mosaic.bounds_um()
@@ -52,7 +52,7 @@ def ablation(session: SimSession):
     return first, first_truth, target, shot, second
 
 
-def _aim(session: SimSession, target_um: np.ndarray) -> None:
+def _aim(session: InstrumentSession, target_um: np.ndarray) -> None:
     engine = session.engine
     session.require(engine.set_target(float(target_um[0]), float(target_um[1]), source="test"), "set target")
     session.require(engine.move_to_target(source="test"), "move to target")
@@ -60,7 +60,7 @@ def _aim(session: SimSession, target_um: np.ndarray) -> None:
     session.wait(lambda: engine.interlock.arm_refusal() is None, 2.0, "settling at the aim point")
 
 
-def _arm_at_mosaic_centre(session: SimSession) -> None:
+def _arm_at_mosaic_centre(session: InstrumentSession) -> None:
     recover(session)
     mosaic = session.engine.scans[-1].mosaic
     x0, y0, x1, y1 = mosaic.bounds_um()
@@ -69,7 +69,7 @@ def _arm_at_mosaic_centre(session: SimSession) -> None:
     assert session.engine.state.current is S.laser_armed and session.engine.interlock.armed
 
 
-def test_ablation_spot_lies_on_the_target_in_the_tissue(session: SimSession, ablation) -> None:
+def test_ablation_spot_lies_on_the_target_in_the_tissue(session: InstrumentSession, ablation) -> None:
     first, first_truth, target, shot, _ = ablation
     assert session.sim.laser.pulses_delivered == 1
     # Ground truth: the mosaic frame maps onto the tissue through the first scan's first accepted frame, rotated
@@ -79,7 +79,7 @@ def test_ablation_spot_lies_on_the_target_in_the_tissue(session: SimSession, abl
     assert error_um < TARGET_TOLERANCE_UM, error_um
 
 
-def test_ablation_spot_in_the_rescan_mosaic_lies_on_the_target(session: SimSession, ablation) -> None:
+def test_ablation_spot_in_the_rescan_mosaic_lies_on_the_target(session: InstrumentSession, ablation) -> None:
     _, _, target, _, second = ablation
     # The re-scan's mosaic is in the same session frame as the first scan's, so the mark is found near the target.
     spot = darkest_blob_centre_um(second, target, radius_um=150.0, blob_um=session.engine.config.laser.spot_diameter_um)
@@ -87,7 +87,7 @@ def test_ablation_spot_in_the_rescan_mosaic_lies_on_the_target(session: SimSessi
     assert error_um < TARGET_TOLERANCE_UM, (spot, target, error_um)
 
 
-def test_arming_is_refused_while_scanning(session: SimSession, ablation) -> None:
+def test_arming_is_refused_while_scanning(session: InstrumentSession, ablation) -> None:
     recover(session)
     record: ScanRecord = run_until_running(session, spiral(400.0))
     decision = session.engine.arm_laser(source="test")
@@ -98,7 +98,7 @@ def test_arming_is_refused_while_scanning(session: SimSession, ablation) -> None
     session.require(session.engine.abort_scan(source="test"), "abort")
 
 
-def test_arming_expires_after_the_arm_timeout(session: SimSession, ablation) -> None:
+def test_arming_expires_after_the_arm_timeout(session: InstrumentSession, ablation) -> None:
     _arm_at_mosaic_centre(session)
     engine = session.engine
     armed_at_s = engine.clock.now_s()
@@ -114,7 +114,7 @@ def test_arming_expires_after_the_arm_timeout(session: SimSession, ablation) -> 
     assert session.sim.laser.pulses_delivered == 1
 
 
-def test_estop_disarms_the_laser(session: SimSession, ablation) -> None:
+def test_estop_disarms_the_laser(session: InstrumentSession, ablation) -> None:
     _arm_at_mosaic_centre(session)
     engine = session.engine
     session.require(engine.estop(source="test"), "estop")
@@ -125,7 +125,7 @@ def test_estop_disarms_the_laser(session: SimSession, ablation) -> None:
     recover(session)
 
 
-def test_a_motion_command_cancels_arming(session: SimSession, ablation) -> None:
+def test_a_motion_command_cancels_arming(session: InstrumentSession, ablation) -> None:
     _arm_at_mosaic_centre(session)
     engine = session.engine
     session.require(engine.home(source="test"), "home")

@@ -1,6 +1,6 @@
 """The engine's life cycle on the simulated instrument: refusals in every state, e-stop, driver faults, pause/resume.
 
-A bare engine (not yet connected) walks the first states; a calibrated session (endoscan.headless, VirtualClock,
+A bare engine (not yet connected) walks the first states; a calibrated session (endoscan.procedures, VirtualClock,
 fixed seed) the others. Its analog output and camera are wrapped (tests.engine_sessions) to record the voltages
 written and to fail on demand; the engine sees only the device interfaces.
 """
@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from drivers.sim.instrument import build_sim_instrument
-from endoscan.headless import SimSession, open_session
+from endoscan.procedures import open_session
+from endoscan.session import InstrumentSession
 from engine.clock import VirtualClock
 from engine.engine import Engine, EngineDevices
 from engine.events import EventKind
@@ -33,7 +34,7 @@ SMALL_SCAN_UM = 400.0
 
 
 @pytest.fixture(scope="module")
-def session() -> SimSession:
+def session() -> InstrumentSession:
     session = open_session(sim_config(phantom="cells", seed=3))
     devices = session.engine.devices
     devices.analog_out = RecordingAnalogOut(devices.analog_out)
@@ -43,14 +44,14 @@ def session() -> SimSession:
 
 
 @pytest.fixture
-def ready(session: SimSession) -> SimSession:
+def ready(session: InstrumentSession) -> InstrumentSession:
     session.engine.devices.analog_out.fail_with = None
     session.engine.devices.camera.fail_with = None
     recover(session)
     return session
 
 
-def _refusals(session: SimSession, state: InstrumentState, commands) -> None:
+def _refusals(session: InstrumentSession, state: InstrumentState, commands) -> None:
     """Each command must be refused naming the state, and leave state, desired state and scan as they were."""
     for name, command in commands:
         before = snapshot(session)
@@ -67,7 +68,7 @@ def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
     config = sim_config(phantom="cells", seed=3)
     sim = build_sim_instrument(config)
     engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock())
-    session = SimSession(engine, sim, engine.clock, realtime=False)
+    session = InstrumentSession(engine, engine.clock, realtime=False, sim=sim)
     plan = spiral(SMALL_SCAN_UM)
     common = [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
               ("resume", engine.resume), ("arm", engine.arm_laser), ("fire", engine.fire_laser),
@@ -87,7 +88,7 @@ def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
     assert not decision.accepted and record is None and "background" in decision.reason
 
 
-def test_commands_the_table_forbids_are_refused_while_calibrating(ready: SimSession) -> None:
+def test_commands_the_table_forbids_are_refused_while_calibrating(ready: InstrumentSession) -> None:
     engine = ready.engine
     ready.require(engine.calibrate_phi(source="test"), "calibrate")
     plan = spiral(SMALL_SCAN_UM)
@@ -97,7 +98,7 @@ def test_commands_the_table_forbids_are_refused_while_calibrating(ready: SimSess
     ready.wait(ready.ready, 30.0, "phi calibration")
 
 
-def test_commands_the_table_forbids_are_refused_while_scanning_and_paused(ready: SimSession) -> None:
+def test_commands_the_table_forbids_are_refused_while_scanning_and_paused(ready: InstrumentSession) -> None:
     engine = ready.engine
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
     plan = spiral(SMALL_SCAN_UM)
@@ -112,7 +113,7 @@ def test_commands_the_table_forbids_are_refused_while_scanning_and_paused(ready:
     assert record.status is ScanStatus.aborted
 
 
-def test_commands_the_table_forbids_are_refused_while_moving_and_armed(ready: SimSession) -> None:
+def test_commands_the_table_forbids_are_refused_while_moving_and_armed(ready: InstrumentSession) -> None:
     engine = ready.engine
     x0, y0, x1, y1 = engine.scans[-1].mosaic.bounds_um()
     ready.require(engine.set_target((x0 + x1) / 2.0, (y0 + y1) / 2.0), "set target")
@@ -131,7 +132,7 @@ def test_commands_the_table_forbids_are_refused_while_moving_and_armed(ready: Si
     ready.require(engine.disarm_laser(), "disarm")
 
 
-def test_a_plan_leaving_the_workspace_is_refused_naming_the_first_offending_point(ready: SimSession) -> None:
+def test_a_plan_leaving_the_workspace_is_refused_naming_the_first_offending_point(ready: InstrumentSession) -> None:
     engine = ready.engine
     half_width_x_um = engine.config.workspace.half_width_x_um
     before = snapshot(ready)
@@ -145,7 +146,7 @@ def test_a_plan_leaving_the_workspace_is_refused_naming_the_first_offending_poin
 # -------------------------------------------------------------------------------------------- e-stop, fault
 
 
-def test_estop_during_a_scan_holds_the_output_and_keeps_the_partial_mosaic(ready: SimSession) -> None:
+def test_estop_during_a_scan_holds_the_output_and_keeps_the_partial_mosaic(ready: InstrumentSession) -> None:
     engine = ready.engine
     analog_out = engine.devices.analog_out
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
@@ -171,7 +172,7 @@ def test_estop_during_a_scan_holds_the_output_and_keeps_the_partial_mosaic(ready
 
 
 @pytest.mark.parametrize("device", ["analog_out", "camera"])
-def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(ready: SimSession,
+def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(ready: InstrumentSession,
                                                                                 device: str) -> None:
     engine = ready.engine
     analog_out = engine.devices.analog_out
@@ -199,7 +200,7 @@ def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(r
 # ---------------------------------------------------------------------------------------------- pause, stop
 
 
-def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: SimSession) -> None:
+def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: InstrumentSession) -> None:
     engine = ready.engine
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
     engine.advance(0.6)
@@ -227,7 +228,7 @@ def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: Si
     assert record.t_ended_s - record.t_started_s == pytest.approx(duration_s + paused_for_s, abs=0.005)
 
 
-def test_stop_ends_the_scan_keeping_its_result(ready: SimSession) -> None:
+def test_stop_ends_the_scan_keeping_its_result(ready: InstrumentSession) -> None:
     engine = ready.engine
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
     engine.advance(0.6)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from endoscan.headless import open_session
+from endoscan.procedures import open_session
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
 from engine.trajectory import parse_plan

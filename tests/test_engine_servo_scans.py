@@ -1,6 +1,6 @@
 """Scans through the whole engine on the simulated instrument: what "the visual servo works" means.
 
-Each session is the operator's procedure (endoscan.headless: home, darkfield, phi calibration) on a VirtualClock
+Each session is the operator's procedure (endoscan.procedures: home, darkfield, phi calibration) on a VirtualClock
 with fixed seeds, then the paper's 1.1 mm spiral at 1000 um/s. The tissue is dragged by the probe (deformation on,
 the default): open loop the probe's true path over the tissue shrinks; the visual servo restores it.
 """
@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from drivers.sim.phantoms import GridPhantom
-from endoscan.headless import SimSession, open_session, run_scan, scan_metrics
+from endoscan.procedures import open_session, run_scan
+from endoscan.scan_outputs import scan_metrics
+from endoscan.session import InstrumentSession
 from engine.mosaic_export import write_ome_tiff
 from engine.scan_record import ScanRecord, ScanStatus
 from engine_sessions import covered_diameter_um, spiral
@@ -24,36 +26,36 @@ WIDTH_TOLERANCE = 0.05
 
 
 @pytest.fixture(scope="module")
-def grid_session() -> SimSession:
+def grid_session() -> InstrumentSession:
     session = open_session(sim_config(phantom="grid", seed=3))
     yield session
     session.close()
 
 
 @pytest.fixture(scope="module")
-def grid_scan(grid_session: SimSession) -> ScanRecord:
+def grid_scan(grid_session: InstrumentSession) -> ScanRecord:
     record, _ = run_scan(grid_session, spiral(PAPER_DIAMETER_UM, servo=True))
     return record
 
 
 @pytest.fixture(scope="module")
-def cells_session() -> SimSession:
+def cells_session() -> InstrumentSession:
     session = open_session(sim_config(phantom="cells", seed=3))
     yield session
     session.close()
 
 
 @pytest.fixture(scope="module")
-def open_loop_scan(cells_session: SimSession) -> tuple[ScanRecord, np.ndarray]:
+def open_loop_scan(cells_session: InstrumentSession) -> tuple[ScanRecord, np.ndarray]:
     return run_scan(cells_session, spiral(PAPER_DIAMETER_UM, servo=False))
 
 
 @pytest.fixture(scope="module")
-def servo_scan(cells_session: SimSession, open_loop_scan) -> tuple[ScanRecord, np.ndarray]:
+def servo_scan(cells_session: InstrumentSession, open_loop_scan) -> tuple[ScanRecord, np.ndarray]:
     return run_scan(cells_session, spiral(PAPER_DIAMETER_UM, servo=True))
 
 
-def test_servoed_grid_mosaic_measures_the_printed_widths(grid_session: SimSession, grid_scan: ScanRecord,
+def test_servoed_grid_mosaic_measures_the_printed_widths(grid_session: InstrumentSession, grid_scan: ScanRecord,
                                                          tmp_path: Path) -> None:
     assert grid_scan.status is ScanStatus.completed
     path = write_ome_tiff(tmp_path / "grid.ome.tif", grid_scan.mosaic)
@@ -87,7 +89,7 @@ def test_servoed_scan_on_deforming_tissue_covers_the_plan_within_three_percent(s
 
 
 @pytest.fixture(scope="module")
-def stage_session() -> SimSession:
+def stage_session() -> InstrumentSession:
     """The specimen on a stage moving at random within +-100 um at 1.25 mm/s (still during the phi calibration)."""
     session = open_session(sim_config(phantom="cells", seed=3, disturbance_speed_um_s=1250.0,
                                       disturbance_range_um=100.0))
@@ -95,7 +97,7 @@ def stage_session() -> SimSession:
     session.close()
 
 
-def test_servo_follows_the_plan_on_a_randomly_moving_stage(stage_session: SimSession) -> None:
+def test_servo_follows_the_plan_on_a_randomly_moving_stage(stage_session: InstrumentSession) -> None:
     fov_um = stage_session.engine.config.active_probe.fov_um
     open_record, open_truth = run_scan(stage_session, spiral(PAPER_DIAMETER_UM, servo=False))
     servo_record, servo_truth = run_scan(stage_session, spiral(PAPER_DIAMETER_UM, servo=True))

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from endoscan.headless import SimSession, open_session, run_scan
-from endoscan.laser_procedure import aim_arm_fire
+from endoscan.procedures import aim_arm_fire, open_session, run_scan
+from endoscan.session import InstrumentSession
 from engine.config import InstrumentConfig
 from engine.kinematics import Kinematics
 from engine.probe_calibration import ProbeCalibration, save_probe_calibration
@@ -50,7 +50,7 @@ def config() -> InstrumentConfig:
 
 
 @pytest.fixture(scope="module")
-def session(config: InstrumentConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimSession]:
+def session(config: InstrumentConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[InstrumentSession]:
     directory: Path = tmp_path_factory.mktemp("calibration")
     save_probe_calibration(ProbeCalibration(probe=config.probe, created_utc=datetime.now(timezone.utc),
                                             phi_deg=config.simulation.phi_deg, scale=1.0), directory)
@@ -60,7 +60,7 @@ def session(config: InstrumentConfig, tmp_path_factory: pytest.TempPathFactory) 
 
 
 @pytest.fixture(scope="module")
-def scene(config: InstrumentConfig, session: SimSession) -> Iterator[TipScene]:
+def scene(config: InstrumentConfig, session: InstrumentSession) -> Iterator[TipScene]:
     scene = TipScene(config, host="127.0.0.1", port=0)
     scene.start()
     scene.attach(session.engine)
@@ -69,7 +69,7 @@ def scene(config: InstrumentConfig, session: SimSession) -> Iterator[TipScene]:
 
 
 @pytest.fixture(scope="module")
-def newest_telemetry(session: SimSession) -> Iterator[Subscription[dict]]:
+def newest_telemetry(session: InstrumentSession) -> Iterator[Subscription[dict]]:
     """The test's own view of the telemetry, latest value only: what the scene must catch up with."""
     subscription = session.engine.telemetry.subscribe(1)
     yield subscription
@@ -84,7 +84,7 @@ def _scene_shows(scene: TipScene, measured_um: tuple[float, float]) -> bool:
                 and np.allclose(label_mm[:2], np.asarray(measured_um) / 1000.0, atol=1e-6))
 
 
-def _step(session: SimSession, scene: TipScene, newest: Subscription[dict]) -> dict:
+def _step(session: InstrumentSession, scene: TipScene, newest: Subscription[dict]) -> dict:
     """Advance the engine STEP_S of virtual time and wait until the scene shows its newest telemetry."""
     session.engine.advance(STEP_S)
     delivery = newest.get_nowait()
@@ -131,7 +131,7 @@ def test_linear_workspace_square_has_the_configured_size(config: InstrumentConfi
         assert expected_z_mm < -0.1
 
 
-def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSession, scene: TipScene,
+def test_handles_follow_a_live_scan(config: InstrumentConfig, session: InstrumentSession, scene: TipScene,
                                     newest_telemetry: Subscription[dict]) -> None:
     for handle in (scene.tube, scene.tip, scene.tip_label, scene.linear_workspace, scene.reachable_workspace,
                    scene.plan, scene.trail, scene.target, scene.marks):
@@ -180,7 +180,7 @@ def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSessio
     assert scene.telemetry_dropped == 0
 
 
-def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConfig, session: SimSession,
+def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConfig, session: InstrumentSession,
                                                           scene: TipScene,
                                                           newest_telemetry: Subscription[dict]) -> None:
     engine = session.engine

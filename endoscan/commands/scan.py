@@ -13,9 +13,9 @@ from drivers.sim.tissue import PhantomError
 from endoscan.cli import CommandError
 from endoscan.commands.plan_options import add_plan_arguments, plan_from_args
 from endoscan.commands.sim_options import add_sim_arguments, config_from_args
-from endoscan.headless import (SessionError, open_session, run_scan, write_events, write_scan_outputs,
-                               write_summary)
-from endoscan.laser_procedure import ablate
+from endoscan.procedures import ablate, open_session, run_scan
+from endoscan.scan_outputs import write_events, write_scan_outputs, write_summary
+from endoscan.session import SessionError
 from engine.probe_calibration import ProbeCalibrationError
 
 

@@ -1,10 +1,10 @@
 """`endoscan serve`: the console server on the live instrument; `endoscan token`: who may use it.
 
-serve starts the engine live (real clock) on the configured instrument (the simulated one by default, built by
-endoscan.headless.build_session) and the console's API and web UI under uvicorn, prints the address to open, and
-runs until Ctrl-C (or SIGTERM), when a running scan is aborted and archived and the session ends. It binds to
-127.0.0.1 by default and refuses any other address unless tokens are configured: without them every client is the
-surgeon "local", which only this machine may be.
+serve builds the instrument session live (real clock) on the configured instrument (the simulated one by default,
+endoscan.session.build_session), hands it to the console server, serves the console's API and web UI under uvicorn,
+prints the address to open, and runs until Ctrl-C (or SIGTERM), when a running scan is aborted and archived and the
+session ends. It binds to 127.0.0.1 by default and refuses any other address unless tokens are configured: without
+them every client is the surgeon "local", which only this machine may be.
 
 token add / list / remove manage the bearer tokens in the data directory's tokens.json (only hashes are stored;
 the token is printed once). A running server picks up changes at once.
@@ -13,6 +13,7 @@ the token is printed once). A running server picks up changes at once.
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import signal
 import socket
@@ -105,7 +106,7 @@ def _bind(host: str, port: int) -> socket.socket:
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from endoscan.headless import SessionError
+    from endoscan.session import SessionError, build_session
     from server.app import create_app
     from server.auth import TokenError, TokenStore
     from server.runtime import ServerRuntime, ServerStartError
@@ -127,7 +128,8 @@ def _serve(args: argparse.Namespace) -> int:
                               calibration_dir=args.calibration_dir,
                               viewer_port=None if args.no_viewer else args.viewer_port,
                               snapshot_interval_s=args.snapshot_interval_s)
-    runtime = ServerRuntime(settings, config)
+    runtime = ServerRuntime(settings, config, functools.partial(build_session, config, realtime=True,
+                                                                 calibration_dir=settings.effective_calibration_dir))
     try:
         try:
             runtime.start()

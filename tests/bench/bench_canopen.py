@@ -30,7 +30,7 @@ from drivers.canopen.servo_channel import ServoAxesDrive
 from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.instrument import build_sim_instrument
 from drivers.sim.mechanics import ServoAxes
-from endoscan.headless import open_session, run_scan
+from endoscan.procedures import open_session, run_scan
 from engine.clock import VirtualClock
 from engine.config import InstrumentConfig, load_config, parse_config
 from engine.trajectory import parse_plan

@@ -16,7 +16,8 @@ import json
 
 import numpy as np
 
-from endoscan.headless import open_session, run_scan, scan_metrics
+from endoscan.procedures import open_session, run_scan
+from endoscan.scan_outputs import scan_metrics
 from engine.config import load_config
 from engine.trajectory import parse_plan
 

@@ -44,7 +44,7 @@ import httpx
 import pytest
 
 from endoscan.configuration import DEFAULT_CONFIG_PATH, load_config
-from endoscan.headless import open_session
+from endoscan.procedures import open_session
 from server.auth import TokenStore
 from server.settings import DataDir
 

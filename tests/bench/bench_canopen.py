@@ -31,7 +31,7 @@ from drivers.sim.instrument import build_sim_instrument
 from drivers.sim.mechanics import ServoAxes
 from drivers.sim.servo_channel import ServoAxesDrive
 from endoscan.configuration import EndoscanConfig, load_config, parse_config
-from endoscan.headless import open_session, run_scan
+from endoscan.procedures import open_session, run_scan
 from engine.clock import VirtualClock
 from engine.trajectory import parse_plan
 

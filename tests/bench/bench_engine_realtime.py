@@ -17,7 +17,8 @@ import json
 import numpy as np
 
 from endoscan.configuration import load_config
-from endoscan.headless import open_session, run_scan, scan_metrics
+from endoscan.procedures import open_session, run_scan
+from endoscan.scan_outputs import scan_metrics
 from engine.trajectory import parse_plan
 
 

@@ -21,6 +21,7 @@ from drivers.cameras.replay import ReplayCamera
 from drivers.recorded_frames import RecordingError
 from engine.clock import RealClock, VirtualClock
 from engine.frame import Frame
+from waiting import wait_until
 
 FRAME_PX = 64
 UM_PER_PX = 0.4
@@ -181,7 +182,7 @@ def test_opencv_camera_delivers_newest_grey_frames_once_with_device_timestamps(c
         while not camera.finished and clock.now_s() < deadline_s:
             frame = camera.grab(clock.now_s())
             if frame is None:
-                time.sleep(0.001)
+                time.sleep(0.001)  # the next poll, as the acquisition loop paces it: every frame is collected
             else:
                 frames.append(frame)
                 grabbed_at_s.append(clock.now_s())
@@ -260,12 +261,8 @@ def test_make_camera_builds_the_configured_replay_and_opencv_cameras(tiff_record
     opencv = make_camera(CameraConfig(kind="opencv", device=str(video_path), um_per_px=0.5), RealClock(), 0.75)
     try:
         assert isinstance(opencv, OpenCvCamera) and opencv.fps == VIDEO_FPS
-        deadline_s = time.perf_counter() + 5.0
-        frame = None
-        while frame is None and time.perf_counter() < deadline_s:
-            frame = opencv.grab(0.0)
-            time.sleep(0.001)
-        assert frame is not None and frame.um_per_px == 0.5
+        frame = wait_until(lambda: opencv.grab(0.0), 5.0, "the video's first frame")
+        assert frame.um_per_px == 0.5
     finally:
         opencv.close()
     with pytest.raises(ValueError, match="simulated instrument"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -19,6 +19,7 @@ from drivers.canopen.servo_channel import ServoAxesDrive
 from drivers.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.mechanics import ServoAxes
 from engine.config import ConfigError, InstrumentConfig, load_config, parse_config
+from waiting import wait_until
 
 canopen.Network.NOTIFIER_SHUTDOWN_TIMEOUT = 0
 
@@ -58,14 +59,6 @@ class Rig:
             if text in cause:
                 return t_s, cause
         raise AssertionError(f"no fault mentioning {text!r} within {timeout_s} s")
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 1.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not reached in time")
-        time.sleep(0.002)
 
 
 @pytest.fixture
@@ -110,7 +103,7 @@ def test_analog_set_values_move_the_motors_only_in_operation_enabled(rig: Rig) -
     rig.axes.set_volts(2.0, -1.0)
     rig.run_physics(0.5)
     assert list(rig.axes.angle_deg) == [0.0, 0.0]
-    time.sleep(0.02)
+    time.sleep(0.02)  # four status periods for a readback that moved to arrive: it must not have
     assert rig.master.measured_deg() == (0.0, 0.0)
     assert [controller.target_increments for controller in rig.motors.controllers] == [10_000, -5_000]
 
@@ -118,7 +111,8 @@ def test_analog_set_values_move_the_motors_only_in_operation_enabled(rig: Rig) -
     rig.run_physics(0.5)
     expected = rig.axes.measured_deg()
     assert expected == pytest.approx((2.0 * deg_per_v, -1.0 * deg_per_v), abs=1e-3)
-    wait_for(lambda: rig.master.measured_deg() == pytest.approx(expected, abs=1e-9))
+    wait_until(lambda: rig.master.measured_deg() == pytest.approx(expected, abs=1e-9), 1.0,
+               "the readback reporting the axes' new angles")
 
 
 def test_injected_fault_is_reported_and_cleared_by_fault_reset(rig: Rig) -> None:
@@ -172,7 +166,7 @@ def test_a_silent_controller_is_detected_by_node_guarding_within_its_life_time(r
 def test_status_readback_runs_at_the_configured_rate(rig: Rig) -> None:
     before = [state.readback_count for state in rig.master.state()]
     started = time.monotonic()
-    time.sleep(1.0)
+    time.sleep(1.0)  # the measurement window
     elapsed_s = time.monotonic() - started
     after = [state.readback_count for state in rig.master.state()]
     for n0, n1 in zip(before, after):
@@ -186,9 +180,9 @@ def test_home_zeroes_the_readback_and_is_refused_while_enabled(rig: Rig) -> None
     with pytest.raises(CanopenFault, match="power off before homing"):
         rig.master.home()
     rig.master.power_off()
-    wait_for(lambda: rig.master.measured_deg()[0] > 2.0)
+    wait_until(lambda: rig.master.measured_deg()[0] > 2.0, 1.0, "the readback reporting the x axis moved")
     rig.master.home()
-    wait_for(lambda: rig.master.measured_deg() == (0.0, 0.0))
+    wait_until(lambda: rig.master.measured_deg() == (0.0, 0.0), 1.0, "the readback reporting the new zero")
 
 
 def test_faulhaber_commands_answer_and_refuse_bad_arguments(rig: Rig) -> None:
@@ -210,7 +204,11 @@ def test_can_traffic_is_logged_and_read_back_by_python_can(tmp_path: Path, suffi
     with bench.motors:
         bench.motors.start()
         bench.master.power_on()
-        time.sleep(0.05)
+        powered_on = [state.readback_count for state in bench.master.state()]
+        # Two position readbacks of each drive after the enable: the status traffic of a running bus is in the log.
+        wait_until(lambda: all(state.readback_count >= count + 2
+                               for state, count in zip(bench.master.state(), powered_on)), 1.0,
+                   "two readbacks from each drive after power on")
     frames = list(can.LogReader(log_path))
     seen = {(frame.arbitration_id, frame.is_remote_frame, frame.is_rx) for frame in frames}
     for node_id in (1, 2):

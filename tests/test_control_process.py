@@ -18,6 +18,7 @@ from engine.kinematics_tables import kinematics_tables
 from engine.motion import Hold, MoveTo
 from engine.servo import CorrectionRamp
 from engine.setpoint import SetpointKernel
+from waiting import wait_until
 
 ZERO_RAMP = CorrectionRamp(0.0, (0.0, 0.0), 0.0, (0.0, 0.0))
 
@@ -46,7 +47,7 @@ def _collect(process: ControlProcess, duration_s: float) -> np.ndarray:
     end = time.monotonic() + duration_s
     while time.monotonic() < end:
         rows.append(process.drain())
-        time.sleep(0.002)
+        time.sleep(0.002)  # drained every 2 ms, as the engine's supervisor drains it, for the whole duration
     rows.append(process.drain())
     return np.concatenate(rows)
 
@@ -132,11 +133,12 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
         _collect(process, 0.1)
         assert process.failure is None
         sim.close()
-        deadline = time.monotonic() + 3.0
-        while process.failure is None and time.monotonic() < deadline:
-            process.drain()
-            time.sleep(0.01)
-        assert process.failure is not None and "stopped responding" in process.failure, process.failure
+
+        def failure() -> str | None:
+            process.drain()  # drained meanwhile, as the engine's supervisor does
+            return process.failure
+
+        assert "stopped responding" in wait_until(failure, 3.0, "the loop reporting the failed output")
         process.hold_here()  # to a loop that has ended: no exception, the failure stays the first cause
         process.send_program(Hold(np.zeros(2)), servo_on=False)
         assert "stopped responding" in process.failure
@@ -157,7 +159,7 @@ def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
     assert engine.connect(source="test").accepted and engine.power_on(source="test").accepted
     live_session.wait(lambda: engine.state.current is InstrumentState.ready, 10.0, "homing")
     ticks_before = engine.loop_stats.ticks_run
-    time.sleep(0.3)
+    time.sleep(0.3)  # a window of wall time in which at least 200 of the 300 ticks must be handled
     assert engine.loop_stats.ticks_run - ticks_before >= 200, "the engine handles every tick the process records"
     assert engine.status()["loop"]["lateness_p50_us"] is not None
     engine._control_process._process.kill()  # the loop's process dies: the instrument must stop, with the cause

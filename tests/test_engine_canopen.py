@@ -14,7 +14,6 @@ that test comes last.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -32,6 +31,7 @@ from engine.instrument_state import InstrumentState
 from engine.scan_record import ScanStatus
 from engine_sessions import RecordingAnalogOut, recover, run_until_running, spiral, with_fields
 from sim_recordings import sim_config
+from waiting import wait_until
 
 S = InstrumentState
 SMALL_SCAN_UM = 400.0
@@ -59,14 +59,6 @@ def session() -> SimSession:
 def ready(session: SimSession) -> SimSession:
     recover(session)
     return session
-
-
-def _wait_wall(condition: Callable[[], bool], timeout_s: float = 1.0) -> None:
-    """Wait in wall time (the instrument's time standing still) for frames to cross the virtual bus."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.001)
 
 
 def _run_until_fault(session: SimSession, timeout_s: float) -> float:
@@ -164,16 +156,17 @@ def test_live_the_controllers_gate_the_simulated_hardware_process_through_its_sh
     try:
         deg_per_v = config.actuator.deg_per_v
         sim.analog_out.write_v(1.0, -0.5, clock.now_s())
-        time.sleep(0.3)
+        time.sleep(0.3)  # time for unpowered axes to move, had they been driven: they must not
         assert sim.motors.measured_deg() == (0.0, 0.0)
         assert [controller.target_increments for controller in sim.motors.controllers] == [5_000, -2_500]
         sim.motors.power_on()
-        _wait_wall(lambda: sim.motors.measured_deg() == pytest.approx((deg_per_v, -0.5 * deg_per_v), abs=0.01))
+        wait_until(lambda: sim.motors.measured_deg() == pytest.approx((deg_per_v, -0.5 * deg_per_v), abs=0.01),
+                   1.0, "the powered axes reaching their set-values")
         sim.motors.power_off()
         time.sleep(0.1)  # the child applies the power-off at its next loop; the readback follows a period later
         held = sim.motors.measured_deg()
         sim.analog_out.write_v(0.0, 0.0, clock.now_s())
-        time.sleep(0.3)
+        time.sleep(0.3)  # time for the axes to move to 0 V, had they still been driven: they must not
         assert sim.motors.measured_deg() == held
         assert all(state.faults == () and state.readback_count > 20 for state in sim.motors.state())
     finally:
@@ -234,7 +227,8 @@ def test_power_on_is_refused_naming_the_controller_that_cannot_enable(ready: Sim
     ready.require(engine.power_off(source="test"), "power off")
     # A drive faults while the engine is idle and has not read the readback since.
     sim.motors.controllers[0].inject_fault(0x4310)
-    _wait_wall(lambda: drive_states(sim)[0] == DriveState.FAULT.value)  # its statusword crossing the bus
+    # In wall time, the instrument's time standing still: the statusword crossing the virtual bus.
+    wait_until(lambda: drive_states(sim)[0] == DriveState.FAULT.value, 1.0, "the x controller reporting its fault")
     decision = engine.power_on(source="test")
     assert not decision.accepted
     assert "power_on refused in idle: motors: power on failed: node 1 (x axis): drive is in FAULT" in decision.reason

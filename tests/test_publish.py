@@ -169,7 +169,7 @@ def test_a_cancelled_get_leaves_the_subscription_usable_and_close_wakes_a_waiter
         delivery = await asyncio.wait_for(subscription.get(), timeout=5)
 
         waiting = asyncio.ensure_future(subscription.get())
-        await asyncio.sleep(0)
+        await asyncio.sleep(0)  # one turn of the event loop, not a wait: the get() task runs up to its waiter
         threading.Thread(target=subscription.close).start()
         try:
             await asyncio.wait_for(waiting, timeout=5)
@@ -189,7 +189,7 @@ def test_one_waiting_consumer_per_subscription() -> None:
     async def scenario() -> None:
         subscription = topic.subscribe(maxlen=4)
         first = asyncio.ensure_future(subscription.get())
-        await asyncio.sleep(0)
+        await asyncio.sleep(0)  # one turn of the event loop: the first get() is parked on its waiter
         with pytest.raises(RuntimeError, match="already has a waiting consumer"):
             await subscription.get()
         topic.publish(7)

@@ -8,9 +8,8 @@ virtual clock in steps and waits for the scene to catch up, so what is checked i
 
 from __future__ import annotations
 
-import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -28,20 +27,12 @@ from engine_sessions import spiral, with_fields
 from server.scene3d import TUBE_RINGS, TUBE_SIDES, BindRefused, TipScene, check_bind_host
 from server.settings import is_loopback
 from sim_recordings import sim_config
+from waiting import wait_until
 
 SCAN_DIAMETER_UM = 600.0
 SCAN_SPEED_UM_S = 2000.0
 STEP_S = 0.1
 CATCH_UP_TIMEOUT_S = 3.0
-
-
-def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = CATCH_UP_TIMEOUT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"{what}: not within {timeout_s} s")
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +81,8 @@ def _step(session: SimSession, scene: TipScene, newest: Subscription[dict]) -> d
     delivery = newest.get_nowait()
     assert delivery is not None, "the engine published no telemetry"
     sample = delivery.item
-    wait_for(lambda: _scene_shows(scene, sample["measured_um"]), f"scene catching up with t = {sample['t_s']:.2f} s")
+    wait_until(lambda: _scene_shows(scene, sample["measured_um"]), CATCH_UP_TIMEOUT_S,
+               f"scene catching up with t = {sample['t_s']:.2f} s")
     return sample
 
 
@@ -194,7 +186,7 @@ def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConf
     _step(session, scene, newest_telemetry)
 
     target_um = engine.interlock.snapshot()["target_um"]
-    wait_for(lambda: len(scene.marks_um) == 1, "ablation mark from the event log")
+    wait_until(lambda: len(scene.marks_um) == 1, CATCH_UP_TIMEOUT_S, "ablation mark from the event log")
     assert scene.target.visible
     assert np.asarray(scene.target.position)[:2] == pytest.approx(np.asarray(target_um) / 1000.0, abs=1e-6)
     # The pulse hit where the fibre pointed: the probe's commanded position plus the laser's offset, i.e. the target.

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 
 import cv2
 import numpy as np
@@ -15,6 +14,7 @@ import numpy as np
 from endoscan.cli import main
 from server_harness import (ENGINE_FAILURES, bring_to_ready, command, running_server, scan_completed,
                             server_calibration_dir)
+from waiting import wait_until
 
 __all__ = ["server_calibration_dir"]
 
@@ -48,12 +48,16 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             planned = client.post("/api/plans", json=LONG_SPIRAL).json()
             killed_id = command(client, "/api/scans", {"plan_id": planned["plan_id"]})["scan_id"]
             folder = server.data_dir / "scans" / f"{killed_id:06d}"
-            deadline = time.monotonic() + 20.0
-            while not (folder / "mosaic.png").is_file() or client.get(
-                    f"/api/scans/{killed_id}").json()["frames"] < 100:
-                assert time.monotonic() < deadline, client.get(f"/api/scans/{killed_id}").json()
-                time.sleep(0.2)
-            time.sleep(1.0)  # at least one more snapshot with what came since
+
+            def snapshot_frames() -> int:
+                """The frames in the scan's newest snapshot on disk (its summary is written last, whole)."""
+                summary = folder / "summary.json"
+                return json.loads(summary.read_text())["frames"] if summary.is_file() else 0
+
+            first = wait_until(lambda: (frames := snapshot_frames()) >= 100 and frames, 20.0,
+                               "a snapshot of the running scan with 100 frames", poll_s=0.05)
+            # One snapshot more: the one before it is then recorded in the database too.
+            wait_until(lambda: snapshot_frames() > first, 5.0, "the next snapshot", poll_s=0.05)
         server.kill()
         partial_png = (folder / "mosaic.png").read_bytes()
         assert json.loads((folder / "summary.json").read_text())["partial"] is True
@@ -85,10 +89,8 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             planned = client.post("/api/plans", json=LONG_SPIRAL).json()
             next_id = command(client, "/api/scans", {"plan_id": planned["plan_id"]})["scan_id"]
             assert next_id == killed_id + 1
-            deadline = time.monotonic() + 20.0
-            while client.get(f"/api/scans/{next_id}").json()["frames"] < 50:
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
+            wait_until(lambda: client.get(f"/api/scans/{next_id}").json()["frames"] >= 50, 20.0,
+                       f"scan {next_id} recording 50 frames", poll_s=0.2)
 
         # A service stop (SIGTERM, as systemd sends it; Ctrl-C is how every other test stops its server) is graceful:
         # the running scan ends as aborted, with final results.

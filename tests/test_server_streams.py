@@ -188,7 +188,7 @@ def test_a_slow_client_loses_old_images_and_is_told(token_server):
         notices = []
         deadline = time.monotonic() + 15.0
         while not notices and time.monotonic() < deadline:
-            time.sleep(0.3)
+            time.sleep(0.3)  # the slow client: it reads a message now and then while the frames queue up
             message = websocket.recv(timeout=5.0)
             if isinstance(message, str) and json.loads(message)["type"] == "dropped":
                 notices.append(json.loads(message))
@@ -226,7 +226,7 @@ def test_a_stalled_client_does_not_change_the_control_loop_timing(token_server):
     with token_server.client("eve") as eve:
         with connect(token_server.ws_url("telemetry", "bot")) as watcher:
             start = _lateness_window(eve)
-            time.sleep(window_s)
+            time.sleep(window_s)  # a whole statistics window without the stalled clients, for comparison
             before = _lateness_window(eve, start)
             stalled = [_stalled_websocket(token_server.port, f"/ws/{channel}?token={token}")
                        for channel in ("images", "telemetry", "state")]

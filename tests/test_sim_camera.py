@@ -4,7 +4,6 @@ each measured from rendered frames."""
 from __future__ import annotations
 
 import math
-import time
 
 import cv2
 import numpy as np
@@ -17,6 +16,7 @@ from drivers.sim.camera_render import NOISE_BANK_SLOTS, BundleCameraRenderer, _N
 from drivers.sim.phantoms import ImagePhantom
 from drivers.sim.tissue import TissueMap, make_phantom
 from engine.config import ProbeProfile, SimulationConfig, load_config
+from waiting import wait_until
 
 MAP_UM_PER_PX = 0.5
 
@@ -373,9 +373,6 @@ def test_frames_do_not_depend_on_tiles_being_made_in_the_background(probe, sim):
     first, second = BundleCameraRenderer(probe, sim, seed=4), BundleCameraRenderer(probe, sim, seed=4)
     for start, end in path_um:
         assert np.array_equal(first.render(background, start, end, 0.3), second.render(on_demand, start, end, 0.3))
-    deadline = time.monotonic() + 20.0
-    while background.tiles_wanted:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    wait_until(lambda: background.tiles_wanted == 0, 20.0, "the background thread making the tiles asked for")
     # Made ahead: the tiles within RENDER_AHEAD_S of travel (at 2 mm/s, 300 um) beyond what the frames needed.
     assert background.cached_tiles > on_demand.cached_tiles

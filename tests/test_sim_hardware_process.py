@@ -10,6 +10,7 @@ import pytest
 from drivers.sim.instrument import start_sim_hardware
 from engine.clock import RealClock
 from engine.config import load_config
+from waiting import wait_until
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def _frames_for(sim, clock, duration_s: float) -> list:
         frame = sim.camera.grab(clock.now_s())
         if frame is not None:
             frames.append(frame)
-        time.sleep(0.001)
+        time.sleep(0.001)  # a camera poll paced as the engine's acquisition loop paces it, for the whole duration
     return frames
 
 
@@ -48,30 +49,35 @@ def test_frames_arrive_at_the_probe_rate_on_the_engines_clock(hardware):
 
 def test_setpoints_move_the_axes_and_the_encoders_report_it(hardware):
     sim, clock, config = hardware
-    sim.analog_out.write_v(1.0, -0.5, clock.now_s())
-    time.sleep(0.4)
-    a1, a2 = sim.motors.measured_deg()
     deg_per_v = config.actuator.deg_per_v
-    assert a1 == pytest.approx(1.0 * deg_per_v, abs=0.01) and a2 == pytest.approx(-0.5 * deg_per_v, abs=0.01)
+    sim.analog_out.write_v(1.0, -0.5, clock.now_s())
+    wait_until(lambda: sim.motors.measured_deg() == pytest.approx((1.0 * deg_per_v, -0.5 * deg_per_v), abs=0.01),
+               2.0, "the encoders reporting the axes at 1 V and -0.5 V")
     sim.analog_out.write_v(0.0, 0.0, clock.now_s())
-    time.sleep(0.4)
-    assert np.allclose(sim.motors.measured_deg(), (0.0, 0.0), atol=0.01)
+    wait_until(lambda: np.allclose(sim.motors.measured_deg(), (0.0, 0.0), atol=0.01), 2.0,
+               "the encoders reporting the axes back at 0 V")
     with pytest.raises(ValueError, match="non-finite"):
         sim.analog_out.write_v(float("nan"), 0.0, clock.now_s())
 
 
 def test_lifting_the_probe_shows_the_darkfield_and_the_laser_marks_once_per_pulse(hardware):
-    sim, clock, _ = hardware
+    sim, clock, config = hardware
     on_tissue = np.mean([f.pixels.mean() for f in _frames_for(sim, clock, 0.1)])
-    sim.operator.lift_probe()
-    time.sleep(0.05)
+    sim.operator.lift_probe()  # returns once the child has lifted it
+    # A frame whose mid-exposure is a frame period after the lift was exposed with the probe lifted; the frames
+    # before it are dropped.
+    exposed_lifted_from_s = clock.now_s() + 1.0 / config.active_probe.fps
+
+    def frame_exposed_lifted():
+        frame = sim.camera.grab(clock.now_s())
+        return frame is not None and frame.t_acq_s >= exposed_lifted_from_s
+
+    wait_until(frame_exposed_lifted, 2.0, "a frame exposed with the probe lifted")
     lifted = np.mean([f.pixels.mean() for f in _frames_for(sim, clock, 0.1)])
     sim.operator.lower_probe()
     assert lifted < 0.8 * on_tissue
     sim.laser.fire(clock.now_s())
-    deadline = time.monotonic() + 2.0
-    while sim.laser.pulses_delivered < 1 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: sim.laser.pulses_delivered >= 1, 2.0, "the pulse delivered by the child")
     assert sim.laser.pulses_delivered == 1
     shots = sim.truth.laser_shots
     assert len(shots) == 1
@@ -84,6 +90,8 @@ def test_the_ground_truth_follows_the_tip_over_the_dragged_tissue(hardware):
     before_s = clock.now_s()
     start = sim.truth.probe_on_tissue_at(before_s)
     sim.analog_out.write_v(0.5, 0.0, before_s)
+    # Two time constants of the tissue's drag (0.3 s): a relaxation, not an event to wait for; the tolerance below
+    # allows for the rest of it.
     time.sleep(0.6)
     moved = sim.truth.probe_on_tissue_at(clock.now_s()) - start
     # 0.5 V is 332 um of tip motion; the tissue follows 14.5 % of it (drag), the mechanism errs by up to 30 um.

@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 
 from drivers.sim.phantoms import FibrePhantom, GridPhantom, ImagePhantom
 from drivers.sim.tissue import TissueMap, make_phantom
+from waiting import wait_until
 
 
 def half_height_runs(profile: np.ndarray, um_per_px: float) -> tuple[list[float], list[float]]:
@@ -221,10 +222,7 @@ def test_cells_have_cell_sized_nuclei():
 
 
 def wait_for_background_tiles(tissue: TissueMap, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while tissue.tiles_wanted:
-        assert time.monotonic() < deadline, "the background thread did not make the tiles asked for"
-        time.sleep(0.01)
+    wait_until(lambda: tissue.tiles_wanted == 0, timeout_s, "the background thread making the tiles asked for")
 
 
 def test_tiles_made_in_the_background_equal_those_made_on_demand():
@@ -243,7 +241,7 @@ def test_tiles_made_in_the_background_equal_those_made_on_demand():
 def test_render_ahead_does_nothing_unless_asked_to_render_in_background():
     tissue = make_phantom("fibres", seed=8)
     tissue.render_ahead(0.0, 0.0, 500.0)
-    time.sleep(0.05)
+    time.sleep(0.05)  # the time a background thread would need to start on the tiles: none must be made
     assert tissue.cached_tiles == 0 and tissue.tiles_wanted == 0
 
 

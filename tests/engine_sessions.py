@@ -2,7 +2,8 @@
 
 The engine tests drive a real Engine on the simulated instrument (endoscan.headless) on a VirtualClock. The devices
 the engine holds are replaced, where a test needs it, by thin wrappers with the same interfaces: one records every
-analog output write, one raises when told to. The engine cannot tell them from the simulated devices.
+analog output write, one raises (fake_devices.DeviceFailure) when told to. The engine cannot tell them from the
+simulated devices. Tests where the simulated instrument is not the point use fake_devices alone.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from engine.frame import Frame
 from engine.instrument_state import Decision, InstrumentState
 from engine.scan_record import ScanRecord
 from engine.trajectory import ScanPlan, parse_plan
+from fake_devices import DeviceFailure
 from sim_recordings import image_to_drive
 
 S = InstrumentState
@@ -35,10 +37,6 @@ def with_fields(config: InstrumentConfig, section: str, **fields: Any) -> Instru
 def spiral(diameter_um: float, servo: bool = True, speed_um_s: float = 1000.0, **fields: float) -> ScanPlan:
     return parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s, "servo": servo,
                        **fields})
-
-
-class DeviceFailure(RuntimeError):
-    """What a FailingAnalogOut / FailingCamera raises once told to fail."""
 
 
 @dataclass

@@ -1,8 +1,9 @@
 """The engine's life cycle on the simulated instrument: refusals in every state, e-stop, driver faults, pause/resume.
 
-A bare engine (not yet connected) walks the first states; a calibrated session (endoscan.headless, VirtualClock,
-fixed seed) the others. Its analog output and camera are wrapped (tests.engine_sessions) to record the voltages
-written and to fail on demand; the engine sees only the device interfaces.
+A bare engine on fake devices (tests.fake_devices, not yet connected) walks the first states; a calibrated session
+(endoscan.headless, VirtualClock, fixed seed) the others. The session's analog output and camera are wrapped
+(tests.engine_sessions) to record the voltages written and to fail on demand; the engine sees only the device
+interfaces.
 """
 
 from __future__ import annotations
@@ -10,10 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim.instrument import build_sim_instrument
 from endoscan.headless import SimSession, open_session
-from engine.clock import VirtualClock
-from engine.engine import Engine, EngineDevices
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
 from engine.scan_record import ScanStatus
@@ -26,6 +24,7 @@ from engine_sessions import (
     snapshot,
     spiral,
 )
+from fake_devices import fake_engine
 from sim_recordings import sim_config
 
 S = InstrumentState
@@ -64,10 +63,8 @@ def _refusals(session: SimSession, state: InstrumentState, commands) -> None:
 
 
 def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
-    config = sim_config(phantom="cells", seed=3)
-    sim = build_sim_instrument(config)
-    engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock())
-    session = SimSession(engine, sim, engine.clock, realtime=False)
+    engine = fake_engine(sim_config(phantom="cells", seed=3)).engine  # the devices only have to answer
+    session = SimSession(engine, None, engine.clock, realtime=False)
     plan = spiral(SMALL_SCAN_UM)
     common = [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
               ("resume", engine.resume), ("arm", engine.arm_laser), ("fire", engine.fire_laser),

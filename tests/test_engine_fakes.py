@@ -1,0 +1,265 @@
+"""The engine on fake devices (tests.fake_devices): bring-up gates, driver faults, the laser interlock and e-stop.
+
+What is tested here is the engine's own logic, with devices that do exactly what they are told: the motors' encoders
+report the set-values at once, the camera shows a still image, the laser notes its pulses. Each test reads the
+numbers off the devices' records (every analog write with its time, every pulse with its time, every motor command).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine.events import EventKind
+from engine.instrument_state import InstrumentState
+from engine.trajectory import parse_plan
+from fake_devices import FakeRig, bundle_images, fake_engine
+
+S = InstrumentState
+PERIOD_S = 0.001  # the shipped configuration's 1 kHz control loop
+
+
+@pytest.fixture
+def rig() -> FakeRig:
+    return fake_engine()
+
+
+@pytest.fixture
+def ready(rig: FakeRig) -> FakeRig:
+    rig.bring_to_ready()
+    return rig
+
+
+@pytest.fixture
+def aimed(ready: FakeRig) -> FakeRig:
+    """Tracking a still image, the laser aimed where the fibre points already, settled: arming is allowed."""
+    engine = ready.engine
+    ready.calibrate()
+    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    x_um, y_um = _target_under_the_fibre(ready)
+    ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
+    ready.require(engine.move_to_target(source="test"), "move to target")
+    ready.run_until(lambda: engine.state.current is S.ready, 2.0, "aiming")
+    ready.run_until(lambda: engine.interlock.arm_refusal() is None, 1.0, "settling on the aim point")
+    return ready
+
+
+def _target_under_the_fibre(rig: FakeRig) -> tuple[float, float]:
+    """The mosaic point the laser fibre is over now (phi 0, scale 1: the fibre's offset is the same in both frames)."""
+    laser = rig.engine.config.laser
+    x_um, y_um = rig.engine.estimate.position_um
+    return x_um + laser.offset_x_um, y_um + laser.offset_y_um
+
+
+def _fault_cause(rig: FakeRig) -> str | None:
+    return rig.engine.state.state_snapshot().get("fault_cause")
+
+
+# ------------------------------------------------------------------------------------------ bring-up and gates
+
+
+def test_connect_zeroes_the_encoders_and_power_on_homes_to_ready_after_the_settle_time(rig: FakeRig) -> None:
+    engine = rig.engine
+    rig.require(engine.connect(source="test"), "connect")
+    assert rig.motors.calls == ["home"] and not rig.motors.powered
+    rig.require(engine.power_on(source="test"), "power on")
+    assert rig.motors.calls == ["home", "power_on"] and rig.motors.powered
+    took_s = rig.run_until(lambda: engine.state.current is S.ready, 1.0, "homing")
+    # Already at the centre: the move to it is one tick long, then the settle time (0.25 s) passes.
+    assert took_s == pytest.approx(engine.settings.settle_s, abs=3 * PERIOD_S)
+    writes = np.array(rig.analog_out.writes)
+    assert len(writes) >= 250 and np.allclose(writes[:, 0], PERIOD_S * np.arange(len(writes)))  # one per tick
+    assert np.abs(writes[:, 1:]).max() < 1e-9  # the centre of the workspace is 0 V on both axes
+
+
+def test_power_on_the_drives_refuse_is_refused_naming_them_and_switches_the_other_one_off(rig: FakeRig) -> None:
+    engine = rig.engine
+    rig.require(engine.connect(source="test"), "connect")
+    rig.motors.refuse["power_on"] = "node 1 (x axis): drive is in FAULT"
+    decision = engine.power_on(source="test")
+    assert not decision.accepted
+    assert decision.reason.endswith("motors: power on failed: node 1 (x axis): drive is in FAULT"), decision.reason
+    assert engine.state.current is S.idle
+    assert rig.motors.calls == ["home", "power_on", "power_off"]
+    del rig.motors.refuse["power_on"]
+    rig.require(engine.power_on(source="test"), "power on again")
+    rig.run_until(lambda: engine.state.current is S.ready, 1.0, "homing")
+
+
+def test_connect_is_refused_when_the_encoders_cannot_be_zeroed(rig: FakeRig) -> None:
+    rig.motors.refuse["home"] = "node 2 (y axis): no SDO answer within 0.3 s"
+    decision = rig.engine.connect(source="test")
+    assert not decision.accepted
+    assert "motors: zeroing the encoders failed: node 2 (y axis): no SDO answer within 0.3 s" in decision.reason
+    assert rig.engine.state.current is S.disconnected
+
+
+def test_a_reported_motor_fault_faults_once_and_reset_needs_the_drives_to_reset(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.motors.report_fault("node 2 (y axis): EMCY 0x8611 following error")
+    took_s = ready.run_until(lambda: engine.state.current is S.fault, 0.1, "the fault")
+    assert took_s <= engine.settings.readback_every_ticks * PERIOD_S + 1e-9  # read back every 5 ticks
+    assert _fault_cause(ready) == "motion drivers: node 2 (y axis): EMCY 0x8611 following error"
+    ready.motors.refuse["reset_fault"] = "node 2 (y axis): fault reset not confirmed"
+    decision = engine.reset(source="test")
+    assert not decision.accepted and "motors: fault reset failed: node 2 (y axis)" in decision.reason
+    assert engine.state.current is S.fault
+    del ready.motors.refuse["reset_fault"]
+    ready.require(engine.reset(source="test"), "reset")
+    assert engine.state.current is S.idle
+    assert ready.motors.calls[-3:] == ["reset_fault", "reset_fault", "power_off"]
+    # The fault was reported once: the readback is good again, and the instrument comes back.
+    ready.require(engine.power_on(source="test"), "power on")
+    ready.run_until(lambda: engine.state.current is S.ready, 1.0, "homing")
+    engine.advance(0.1)
+    assert engine.state.current is S.ready
+
+
+def test_a_power_off_the_drives_do_not_confirm_faults_the_engine(ready: FakeRig) -> None:
+    ready.motors.refuse["power_off"] = "node 1 (x axis): still in Operation Enabled"
+    ready.require(ready.engine.power_off(source="test"), "power off")
+    assert ready.engine.state.current is S.fault
+    assert _fault_cause(ready) == "motors: power off failed: node 1 (x axis): still in Operation Enabled"
+
+
+def test_a_scan_is_refused_until_the_background_and_phi_are_known(ready: FakeRig) -> None:
+    engine = ready.engine
+    plan = parse_plan({"pattern": "spiral", "diameter_um": 400.0, "speed_um_s": 1000.0})
+    decision, record = engine.start_scan(plan, source="test")
+    assert not decision.accepted and record is None
+    assert decision.reason.endswith("capture the darkfield background first")
+    darkfield, _ = bundle_images(ready.camera.shape_px)
+    engine.install_pipeline(darkfield)
+    decision, record = engine.start_scan(plan, source="test")
+    assert not decision.accepted and record is None and decision.reason.endswith("calibrate phi first")
+    assert engine.state.current is S.ready and engine.scans == []
+
+
+# ------------------------------------------------------------------------------------------------ driver faults
+
+
+def _break_camera(rig: FakeRig) -> None:
+    rig.camera.fail_with = "camera unplugged"
+
+
+def _break_analog_out(rig: FakeRig) -> None:
+    rig.analog_out.fail_with = "DAQ not responding"
+
+
+def _stale_readback(rig: FakeRig) -> None:
+    rig.motors.stale_with = "node 2 (y axis): no position readback for 25 ms"
+
+
+def _break_enable_input(rig: FakeRig) -> None:
+    rig.laser.enable_fails_with = "enable input unreadable"
+
+
+@pytest.mark.parametrize(("breaks", "cause", "within_ticks"), [
+    (_break_camera, "camera: camera unplugged", 1),
+    (_break_analog_out, "motion drivers: DAQ not responding", 1),
+    (_stale_readback, "motion drivers: node 2 (y axis): no position readback for 25 ms", 5),
+    (_break_enable_input, "laser: enable input unreadable", 1),
+], ids=["camera", "analog_out", "motor_readback", "laser_enable_input"])
+def test_a_driver_that_raises_faults_the_engine_at_its_next_use_and_the_output_holds(
+        ready: FakeRig, breaks, cause: str, within_ticks: int) -> None:
+    engine = ready.engine
+    engine.advance(0.1)
+    t_broken_s = ready.clock.now_s()
+    breaks(ready)
+    engine.advance(0.05)
+    assert engine.state.current is S.fault
+    assert _fault_cause(ready) == cause
+    faults = engine.events.events(kinds=[EventKind.fault], t_from_s=t_broken_s)
+    assert faults and cause in faults[0].message
+    assert faults[0].t_s - t_broken_s <= within_ticks * PERIOD_S + 1e-9
+    assert engine.interlock.latched_by == f"fault: {cause}"
+    held = ready.analog_out.writes_after(faults[0].t_s)
+    if breaks is _break_analog_out:
+        assert len(held) == 0  # the failing output takes no writes: the axes keep their last value
+    else:
+        assert len(held) >= 45 and np.all(held[:, 1:] == held[0, 1:])
+
+
+# ---------------------------------------------------------------------------------------------- laser interlock
+
+
+def test_arming_is_refused_with_the_enable_input_open_then_without_a_target(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.laser.enable_ok = False
+    engine.advance(PERIOD_S)  # the engine reads the enable input every tick
+    decision = engine.arm_laser(source="test")
+    assert not decision.accepted and decision.reason.endswith("hardware enable input is open"), decision.reason
+    ready.laser.enable_ok = True
+    engine.advance(PERIOD_S)
+    decision = engine.arm_laser(source="test")
+    assert not decision.accepted and decision.reason.endswith("no target set"), decision.reason
+    assert engine.state.current is S.ready and ready.laser.fired_at_s == []
+
+
+def test_one_pulse_per_arming_at_the_engines_time_and_the_state_reads_firing_for_the_pulse(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    t_fire_s = aimed.clock.now_s()
+    aimed.require(engine.fire_laser(source="test"), "fire")
+    assert aimed.laser.fired_at_s == [t_fire_s]
+    assert engine.state.current is S.firing and not engine.interlock.armed
+    pulse_s = engine.config.laser.pulse_ms / 1000.0
+    took_s = aimed.run_until(lambda: engine.state.current is S.ready, 1.0, "the pulse's end")
+    # Ready at the first tick at or after the pulse's end, seen one step later.
+    assert pulse_s <= took_s <= pulse_s + 2 * PERIOD_S + 1e-9
+    decision = engine.fire_laser(source="test")
+    assert not decision.accepted and "ready" in decision.reason
+    assert aimed.laser.fired_at_s == [t_fire_s] and engine.interlock.pulses_permitted == 1
+
+
+def test_the_enable_input_opening_disarms_within_a_tick_and_leaves_laser_armed(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    engine.advance(0.1)
+    assert engine.state.current is S.laser_armed
+    t_opened_s = aimed.clock.now_s()
+    aimed.laser.enable_ok = False
+    engine.advance(2 * PERIOD_S)
+    assert engine.state.current is S.ready and not engine.interlock.armed
+    disarmed = [event for event in engine.events.events(kinds=[EventKind.laser], t_from_s=t_opened_s)
+                if event.message == "laser disarmed: hardware enable input opened"]
+    assert len(disarmed) == 1 and disarmed[0].t_s - t_opened_s <= PERIOD_S + 1e-9
+    assert aimed.laser.fired_at_s == []
+
+
+def test_a_laser_that_fails_to_fire_faults_the_engine(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.laser.fail_with = "laser controller not answering"
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    engine.fire_laser(source="test")
+    assert engine.state.current is S.fault
+    assert _fault_cause(aimed) == "laser: laser controller not answering"
+    assert aimed.laser.fired_at_s == [] and engine.interlock.latched_by.startswith("fault")
+
+
+# ------------------------------------------------------------------------------------------------------ e-stop
+
+
+def test_estop_mid_move_holds_the_point_commanded_at_the_next_tick_with_the_motors_on(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    x_um, y_um = _target_under_the_fibre(aimed)
+    aimed.require(engine.set_target(x_um + 300.0, y_um, source="test"), "set target")
+    start_um = engine.commanded_um
+    t_start_s = aimed.clock.now_s()
+    aimed.require(engine.move_to_target(source="test"), "move to target")
+    # A 300 um minimum-jerk move at a mean of at most 1000 um/s takes 0.5625 s; half-way in time is half-way there.
+    duration_s = 1.875 * 300.0 / engine.settings.approach_speed_um_s
+    engine.advance_to(t_start_s + duration_s / 2.0)
+    assert engine.state.current is S.moving_to_target
+    calls_before = list(aimed.motors.calls)
+    aimed.require(engine.estop(source="test"), "estop")
+    t_estop_s = aimed.clock.now_s()
+    commanded_at_estop_um = engine.commanded_um
+    assert commanded_at_estop_um - start_um == pytest.approx([150.0, 0.0], abs=2.0)  # 1.9 um a tick at peak speed
+    engine.advance(0.5)
+    assert np.array_equal(engine.commanded_um, commanded_at_estop_um)
+    after = aimed.analog_out.writes_after(t_estop_s)
+    assert len(after) == 500 and np.all(after[:, 1:] == after[0, 1:])
+    assert engine.state.current is S.estop and engine.interlock.latched_by == "estop"
+    # The preloaded tube would spring back unpowered: the drives stay on.
+    assert aimed.motors.calls == calls_before and aimed.motors.powered

@@ -1,8 +1,9 @@
 """The engine's life cycle on the simulated instrument: refusals in every state, e-stop, driver faults, pause/resume.
 
-A bare engine (not yet connected) walks the first states; a calibrated session (endoscan.procedures, VirtualClock,
-fixed seed) the others. Its analog output and camera are wrapped (tests.engine_sessions) to record the voltages
-written and to fail on demand; the engine sees only the device interfaces.
+A bare engine on fake devices (tests.fake_devices, not yet connected) walks the first states; a calibrated session
+(endoscan.procedures, VirtualClock, fixed seed) the others. The session's analog output and camera are wrapped
+(tests.engine_sessions) to record the voltages written and to fail on demand; the engine sees only the device
+interfaces.
 """
 
 from __future__ import annotations
@@ -10,12 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim.instrument import build_sim_instrument
 from endoscan.procedures import open_session
 from endoscan.session import InstrumentSession
-from engine.clock import VirtualClock
-from engine.engine import Engine
-from engine.engine_devices import EngineDevices
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
 from engine.process_setup import use_one_opencv_thread
@@ -29,6 +26,7 @@ from engine_sessions import (
     snapshot,
     spiral,
 )
+from fake_devices import fake_engine
 from sim_recordings import sim_config
 
 S = InstrumentState
@@ -67,11 +65,8 @@ def _refusals(session: InstrumentSession, state: InstrumentState, commands) -> N
 
 
 def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
-    config = sim_config(phantom="cells", seed=3)
-    sim = build_sim_instrument(config, config.simulation, config.can)
-    use_one_opencv_thread()
-    engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock())
-    session = InstrumentSession(engine, engine.clock, realtime=False, sim=sim)
+    engine = fake_engine(sim_config(phantom="cells", seed=3)).engine  # the devices only have to answer
+    session = InstrumentSession(engine, engine.clock, realtime=False)
     plan = spiral(SMALL_SCAN_UM)
     common = [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
               ("resume", engine.resume), ("arm", engine.arm_laser), ("fire", engine.fire_laser),

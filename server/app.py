@@ -1,19 +1,26 @@
-"""The FastAPI application of one running server (its OpenAPI schema at /docs and /openapi.json)."""
+"""The FastAPI application of one running server (its OpenAPI schema at /docs and /openapi.json).
+
+The schema documents every REST response and error (server.api_responses) and, in its components, the WebSocket
+messages (server.ws_messages, listed under x-websocket-messages): the web console's types are generated from it."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic.json_schema import models_json_schema
 
 from server import routes_control, routes_laser, routes_logs, routes_scans, ws
 from server.guard import ApiError, CommandGuard, command_name
 from server.runtime import ServerRuntime
+from server.ws_messages import STREAM_MESSAGES
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
@@ -59,4 +66,25 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
     app.add_api_route("/", console, methods=["GET"], include_in_schema=False)
     app.add_api_route("/observer", console, methods=["GET"], include_in_schema=False)
     app.mount("/static", StaticFiles(directory=WEB_DIR, check_dir=False), name="static")
+    app.openapi = openapi_with_streams(app)
     return app
+
+
+def openapi_with_streams(app: FastAPI) -> Callable[[], dict]:
+    """FastAPI's schema of the app, with the WebSocket messages' models added to its components (OpenAPI has no
+    words for WebSocket messages; their names are listed under x-websocket-messages)."""
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                                 routes=app.routes)
+            _, definitions = models_json_schema([(model, "serialization") for model in STREAM_MESSAGES],
+                                                ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, definition in definitions.get("$defs", {}).items():
+                components.setdefault(name, definition)
+            schema["x-websocket-messages"] = [model.__name__ for model in STREAM_MESSAGES]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    return openapi

@@ -8,6 +8,7 @@ from enum import Enum
 from fastapi import APIRouter, Depends, Request
 
 from server.api_models import LaserTarget
+from server.api_responses import COMMAND_ERRORS, CommandAccepted
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, source_of
 
@@ -21,10 +22,10 @@ class LaserAction(str, Enum):
 
 def build_router(guard: CommandGuard) -> APIRouter:
     runtime = guard.runtime
-    router = APIRouter(prefix="/api/laser", tags=["laser"])
+    router = APIRouter(prefix="/api/laser", tags=["laser"], responses=COMMAND_ERRORS)
     authenticated = Depends(guard.principal)
 
-    @router.post("/target")
+    @router.post("/target", response_model=CommandAccepted)
     def set_target(request: Request, body: LaserTarget, principal: Principal = authenticated) -> dict:
         """Aim at a point of the latest scan's mosaic (mosaic frame, um)."""
         def act():
@@ -36,7 +37,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
             return runtime.engine.set_target(body.x_um, body.y_um, source=source_of(principal))
         return guard.run(request, principal, body.model_dump(), act)
 
-    @router.post("/{action}")
+    @router.post("/{action}", response_model=CommandAccepted)
     def laser(request: Request, action: LaserAction, principal: Principal = authenticated) -> dict:
         """move (bring the fibre over the target), arm, fire (one super pulse), disarm."""
         engine = runtime.engine

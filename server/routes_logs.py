@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Query
 
+from server.api_responses import INVALID_PARAMETERS, UNAUTHENTICATED, AuditRow, StoredEvent
 from server.auth import Principal
 from server.guard import CommandGuard
 
@@ -12,10 +13,10 @@ _MAX_ROWS = 10_000
 
 def build_router(guard: CommandGuard) -> APIRouter:
     runtime = guard.runtime
-    router = APIRouter(prefix="/api", tags=["logs"])
+    router = APIRouter(prefix="/api", tags=["logs"], responses={**UNAUTHENTICATED, **INVALID_PARAMETERS})
     authenticated = Depends(guard.principal)
 
-    @router.get("/events")
+    @router.get("/events", response_model=list[StoredEvent])
     def events(principal: Principal = authenticated,
                since_seq: int | None = Query(None, description="only events after this seq (of the session)"),
                scan_id: int | None = Query(None, description="the events during this scan (any session)"),
@@ -30,7 +31,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
         return runtime.store.events(session_id=session_id, since_seq=since_seq, scan_id=scan_id, since_s=since_s,
                                     until_s=until_s, limit=limit)
 
-    @router.get("/audit")
+    @router.get("/audit", response_model=list[AuditRow])
     def audit(principal: Principal = authenticated,
               since_s: float | None = Query(None, description="Unix time, inclusive"),
               until_s: float | None = Query(None, description="Unix time, inclusive"),

@@ -14,6 +14,8 @@ from engine.scan_record import ScanRecord
 from engine.trajectory import (Pattern, PlanError, WorkspaceViolation, build_trajectory, check_workspace,
                                parse_plan, plan_figures)
 from server.api_models import PlanRequest, StartScanById
+from server.api_responses import (COMMAND_ERRORS, INVALID_PARAMETERS, NOT_FOUND, UNAUTHENTICATED, CommandAccepted,
+                                  PlanDocument, ScanDetail, ScanDocument, ScanStarted, StoredScanSummary)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, refused_unless_accepted, source_of
 from server.results import RESULT_FILES
@@ -22,6 +24,7 @@ from server.runtime import ServerRuntime, StoredPlan
 OUTLINE_POINTS = 400
 _MEDIA_TYPES = {"mosaic.png": "image/png", "mosaic.ome.tif": "image/tiff", "trajectory.csv": "text/csv",
                 "events.jsonl": "application/x-ndjson", "summary.json": "application/json"}
+_FILE_SCHEMA = {"type": "string", "format": "binary"}
 _PLAN_FIELD = re.compile(r"^([a-z_]+): ")
 # The size field that grows a pattern along each drive axis: what to shrink when a plan leaves the workspace.
 _SIZE_FIELDS = {Pattern.SPIRAL: ("diameter_um", "diameter_um"), Pattern.RASTER: ("width_um", "height_um"),
@@ -98,7 +101,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
     router = APIRouter(prefix="/api", tags=["scans"])
     authenticated = Depends(guard.principal)
 
-    @router.post("/plans")
+    @router.post("/plans", response_model=PlanDocument, responses=COMMAND_ERRORS)
     def create_plan(request: Request, body: PlanRequest, principal: Principal = authenticated) -> dict:
         """Validate and dry-run a plan: its estimate (duration, area, overlaps) and outline; nothing moves.
         An invalid plan is 422 invalid_plan naming the field and the limit (leaving the workspace included).
@@ -106,7 +109,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
         return guard.run(request, principal, body.model_dump(mode="json"),
                          lambda: plan_document(validate_plan(runtime, body)), needs_control=False)
 
-    @router.post("/scans")
+    @router.post("/scans", response_model=ScanStarted, responses={**COMMAND_ERRORS, **NOT_FOUND})
     def start_scan(request: Request, body: StartScanById | PlanRequest, principal: Principal = authenticated) -> dict:
         """Start a scan from a plan_id, or from a plan given in full; 409 with the engine's reason when the
         instrument's state does not allow it."""
@@ -127,7 +130,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
 
         return guard.run(request, principal, body.model_dump(mode="json"), act)
 
-    @router.post("/scans/current/{action}")
+    @router.post("/scans/current/{action}", response_model=CommandAccepted, responses=COMMAND_ERRORS)
     def scan_action(request: Request, action: ScanAction, principal: Principal = authenticated) -> dict:
         """pause, resume, stop (ends it, kept as stopped) or abort (ends it at once, kept as aborted)."""
         engine = runtime.engine
@@ -135,7 +138,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
                   ScanAction.stop: engine.stop_scan, ScanAction.abort: engine.abort_scan}[action]
         return guard.run(request, principal, None, lambda: method(source=source_of(principal)))
 
-    @router.get("/scans")
+    @router.get("/scans", response_model=list[ScanDocument], response_model_exclude_unset=True,
+                responses={**UNAUTHENTICATED, **INVALID_PARAMETERS})
     def list_scans(principal: Principal = authenticated, limit: int = 200) -> list[dict]:
         """Every scan, newest first, of this session and the earlier ones (ids are kept across restarts)."""
         return [scan_document(runtime, row, runtime.archiver.live_record(row["scan_id"]))
@@ -147,7 +151,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
             raise ApiError(404, "unknown_scan", f"no scan {scan_id}")
         return row
 
-    @router.get("/scans/{scan_id}")
+    @router.get("/scans/{scan_id}", response_model=ScanDetail, response_model_exclude_unset=True,
+                responses={**UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS})
     def get_scan(scan_id: int, principal: Principal = authenticated) -> dict:
         row = row_of(scan_id)
         document = scan_document(runtime, row, runtime.archiver.live_record(scan_id))
@@ -170,8 +175,14 @@ def build_router(guard: CommandGuard) -> APIRouter:
         def download(scan_id: int, principal: Principal = authenticated) -> Response:
             return result_file(scan_id, name)
         download.__doc__ = f"The scan's {name} (while it runs: as it is now)."
+        media_type = _MEDIA_TYPES[name]
+        # summary.json is the scan's StoredScanSummary (in the schema's components through ScanDetail).
+        schema = {"$ref": f"#/components/schemas/{StoredScanSummary.__name__}"} if name == "summary.json" \
+            else _FILE_SCHEMA
+        ok = {"description": f"the file ({media_type})", "content": {media_type: {"schema": schema}}}
         router.add_api_route(f"/scans/{{scan_id}}/{name}", download, methods=["GET"], response_class=Response,
-                             name=f"download_{name.replace('.', '_')}")
+                             name=f"download_{name.replace('.', '_')}",
+                             responses={200: ok, **UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS})
 
     for result_name in RESULT_FILES:
         add_result_route(result_name)

@@ -5,7 +5,8 @@ A connection without a valid token is accepted and closed at once with code 4401
 can show why (a refused handshake reaches its script only as code 1006). Client -> server messages are JSON
 text: {"type": "subscribe", "frame_hz": 15, "tiles": true, "telemetry_hz": 30} sets the client's own decimation
 (any subset of the fields; answered {"type": "subscribed", ...}), {"type": "ping"} is answered {"type": "pong"}.
-Anything else gets {"type": "error", "reason": ...} and the stream goes on.
+Anything else gets {"type": "error", "reason": ...} and the stream goes on. server.ws_messages has every
+message's model.
 """
 
 from __future__ import annotations
@@ -15,25 +16,17 @@ import json
 import logging
 
 from fastapi import APIRouter, WebSocket
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from engine.config import validation_error_line
 from server.guard import CommandGuard
 from server.messages import to_json
 from server.streams import Channel, Outbox, StreamClient, new_client
+from server.ws_messages import SubscribeMessage
 
 log = logging.getLogger(__name__)
 
 UNAUTHENTICATED_CLOSE_CODE = 4401
-
-
-class SubscribeMessage(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    type: str
-    frame_hz: float | None = Field(None, ge=0, le=120, description="live frames per second (0: none)")
-    tiles: bool | None = Field(None, description="mosaic tiles on /ws/images")
-    telemetry_hz: float | None = Field(None, gt=0, le=1000, description="telemetry samples per second")
 
 
 def _reply(client: StreamClient, text: str) -> str:

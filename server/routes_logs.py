@@ -16,7 +16,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
     router = APIRouter(prefix="/api", tags=["logs"], responses={**UNAUTHENTICATED, **INVALID_PARAMETERS})
     authenticated = Depends(guard.principal)
 
-    @router.get("/events", response_model=list[StoredEvent])
+    @router.get("/events", response_model=list[StoredEvent], response_model_exclude_unset=True)
     def events(principal: Principal = authenticated,
                since_seq: int | None = Query(None, description="only events after this seq (of the session)"),
                scan_id: int | None = Query(None, description="the events during this scan (any session)"),

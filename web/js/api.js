@@ -1,3 +1,4 @@
+// @ts-check
 /* REST client for the endoscan server. Every refusal comes back as an ApiError carrying the server's own reason, so
    the console can show the surgeon exactly why a command was not carried out. */
 
@@ -51,6 +52,7 @@ export class Api {
   }
 
   headers(json) {
+    /** @type {Record<string, string>} */
     const headers = {};
     if (json) headers["Content-Type"] = "application/json";
     if (this.token) headers.Authorization = `Bearer ${this.token}`;

@@ -1,3 +1,4 @@
+// @ts-check
 /* Calibration as guided steps: the darkfield background (probe lifted off the tissue, then put back) and phi (the
    rotation between mosaic and drive axes, from short linear scans on still tissue). Each shows its last result. */
 
@@ -5,6 +6,10 @@ import { el, fill } from "./dom.js";
 import * as fmt from "./format.js";
 
 export class CalibrationPanel {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
@@ -20,6 +25,7 @@ export class CalibrationPanel {
     return devices && devices.sim ? devices.sim : null;
   }
 
+  /** @param {import("./store.js").AnyEvent[]} events */
   noteEvents(events) {
     for (const event of events.slice(-30)) {
       if (event.kind !== "calibration") continue;
@@ -45,7 +51,8 @@ export class CalibrationPanel {
 
   render() {
     const { store } = this.app;
-    const calibration = (store.instrument && store.instrument.calibration) || {};
+    const calibration = /** @type {Partial<import("./api_types").CalibrationStatus>} */ (
+      (store.instrument && store.instrument.calibration) || {});
     const current = store.current;
     const valid = store.validCommands();
     const holds = store.holdsLease;
@@ -98,6 +105,7 @@ export class CalibrationPanel {
         el("span", {}, "Calibration running — the instrument reports the result when done."))) : null);
   }
 
+  /** @param {import("./store.js").AnyEvent | null | undefined} event @param {string} fallback */
   resultLine(event, fallback) {
     if (!event) return el("div", { className: "cal-result" }, fallback);
     const failed = /fail|refused/i.test(event.message);

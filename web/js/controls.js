@@ -1,3 +1,4 @@
+// @ts-check
 /* Touch controls built from code: steppers, switches, segmented choices and the hold-to-confirm button. */
 
 import { el } from "./dom.js";

@@ -1,3 +1,4 @@
+// @ts-check
 /* How far the picture on screen lags the instrument. The engine stamps frames and tiles with its own clock (t_acq_s,
    seconds since the engine started); telemetry carries the same clock (t_s) and is sent as it is produced, so the
    smallest (arrival - t_s) over recent telemetry is the engine-to-page clock offset plus the smallest transport

@@ -1,3 +1,4 @@
+// @ts-check
 /* Tiny DOM helpers: the console builds its panels from code, so the markup and its behaviour stay together. */
 
 /**
@@ -26,6 +27,13 @@ export function byId(id) {
   const node = document.getElementById(id);
   if (!node) throw new Error(`the page has no element #${id}`);
   return node;
+}
+
+/** The element children of #id (buttons of a bar, tabs), as HTMLElements.
+    @param {string} id
+    @returns {HTMLElement[]} */
+export function childElements(id) {
+  return /** @type {HTMLElement[]} */ ([...byId(id).children]);
 }
 
 /** Replace a node's children. */

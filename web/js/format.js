@@ -1,3 +1,4 @@
+// @ts-check
 /* Number and time formatting with units, so every readout names what it measures. */
 
 const DASH = "—";

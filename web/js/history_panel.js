@@ -1,3 +1,4 @@
+// @ts-check
 /* Past scans: the list from the server, each with its figures, a mosaic viewer (pan / pinch zoom, scale bar) and
    downloads (PNG, OME-TIFF, trajectory CSV, events). */
 
@@ -6,10 +7,16 @@ import * as fmt from "./format.js";
 import { MosaicView } from "./mosaic_view.js";
 
 export class HistoryPanel {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   * @param {HTMLElement} modal
+   */
   constructor(root, app, modal) {
     this.root = root;
     this.app = app;
     this.modal = modal;
+    /** @type {import("./api_types").ScanDocument[]} */
     this.scans = [];
     this.error = null;
     this.loadedMs = 0;
@@ -24,8 +31,7 @@ export class HistoryPanel {
   async refresh() {
     this.loadedMs = performance.now();
     try {
-      const scans = await this.app.api.get("/api/scans");
-      this.scans = Array.isArray(scans) ? scans : scans.scans || [];
+      this.scans = /** @type {import("./api_types").ScanDocument[]} */ (await this.app.api.get("/api/scans"));
       this.error = null;
     } catch (error) {
       this.error = error;
@@ -44,9 +50,10 @@ export class HistoryPanel {
     fill(this.list, ...items.map((scan) => this.item(scan)));
   }
 
+  /** @param {import("./api_types").ScanDocument} scan */
   item(scan) {
-    const f = scan.figures || {};
-    const plan = scan.plan || {};
+    const f = scan.figures;
+    const plan = scan.plan;
     const id = scan.scan_id;
     // Only what the server says exists for this scan (a scan that never scanned has no mosaic or trajectory).
     const results = scan.results || {};
@@ -75,6 +82,7 @@ export class HistoryPanel {
   }
 
   /** The scan's mosaic full-screen (below the top bar: the e-stop stays visible). */
+  /** @param {import("./api_types").ScanDocument} scan */
   async open(scan) {
     const id = scan.scan_id;
     const canvas = el("canvas", { className: "pane-canvas", id: "history-canvas" });
@@ -93,19 +101,13 @@ export class HistoryPanel {
     this.modal.hidden = false;
     const view = new MosaicView(canvas, { emptyText: "No mosaic for this scan" });
     try {
-      const [detail, blob] = await Promise.all([
-        this.app.api.get(`/api/scans/${id}`).catch(() => ({})),
-        fetch(this.app.api.url(`/api/scans/${id}/mosaic.png`), { cache: "no-store" }).then((r) => {
-          if (!r.ok) throw new Error(`HTTP ${r.status}`);
-          return r.blob();
-        }),
-      ]);
-      const bitmap = await createImageBitmap(blob);
-      // The scan's own pixel size when the server reports it, else that of this session's live mosaics (fixed by
-      // the probe's optics); without either no scale bar is drawn.
-      const mosaic = detail.mosaic || {};
-      const umPerPx = mosaic.um_per_px || this.app.mosaic.umPerPx;
-      view.setImage(bitmap, mosaic.origin_um || [0, 0], umPerPx);
+      const response = await fetch(this.app.api.url(`/api/scans/${id}/mosaic.png`), { cache: "no-store" });
+      if (!response.ok) throw new Error(`HTTP ${response.status}`);
+      const bitmap = await createImageBitmap(await response.blob());
+      // The pixel size of this session's live mosaics (fixed by the probe's optics): the scan document does not
+      // carry its mosaic's; before a live mosaic has been seen no scale bar is drawn.
+      const umPerPx = this.app.mosaic.umPerPx;
+      view.setImage(bitmap, [0, 0], umPerPx);
       status.textContent = umPerPx ? `${bitmap.width} × ${bitmap.height} px · ${umPerPx.toFixed(2)} µm/px`
         : `${bitmap.width} × ${bitmap.height} px (pixel size not known: no scale bar)`;
     } catch (error) {

@@ -1,9 +1,15 @@
+// @ts-check
 /* Decoding of the /ws/images binary messages: a 4-byte big-endian header length N, N bytes of UTF-8 JSON header, then
    the image bytes (JPEG). */
 
 const decoder = new TextDecoder("utf-8");
 
-/** Returns {header, image} where image is a Uint8Array view of the image bytes (possibly empty). */
+/** @typedef {import("./api_types").FrameHeader | import("./api_types").TileHeader
+    | import("./api_types").MosaicResetHeader} ImageHeader */
+
+/** Returns {header, image} where image is a Uint8Array view of the image bytes (possibly empty).
+    @param {ArrayBuffer} buffer
+    @returns {{header: ImageHeader, image: Uint8Array}} */
 export function decodeImageMessage(buffer) {
   if (!(buffer instanceof ArrayBuffer) || buffer.byteLength < 4) {
     throw new Error(`image message too short (${buffer && buffer.byteLength} bytes)`);

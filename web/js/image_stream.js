@@ -1,3 +1,4 @@
+// @ts-check
 /* /ws/images: live probe frames and mosaic tiles as binary messages, decoded off the main thread and handed to the
    two views. The console asks for the frame rate it can show; the server drops (and says so) when it falls behind.
 
@@ -18,7 +19,14 @@ const MIN_FRAME_HZ = 5;
 const FRAME_LAG_HIGH_MS = 120;
 const FRAME_LAG_LOW_MS = 50;
 
+/** @typedef {import("./api_types").DroppedMessage | import("./api_types").SubscribedMessage
+    | import("./api_types").ErrorMessage} ImageChannelText What /ws/images sends as text (images are binary). */
+
 export class ImageStream {
+  /**
+   * @param {{api: import("./api.js").Api, store: import("./store.js").Store, mosaic: import("./mosaic_view.js").MosaicView,
+   *   probe: import("./probe_view.js").ProbeView, onMosaicReset?: (scanId: number | null) => void}} options
+   */
   constructor({ api, store, mosaic, probe, onMosaicReset = () => {} }) {
     this.store = store;
     this.mosaic = mosaic;
@@ -76,8 +84,10 @@ export class ImageStream {
     }
   }
 
+  /** @param {string | ArrayBuffer} data */
   handle(data) {
     if (typeof data === "string") {
+      /** @type {ImageChannelText} */
       let message;
       try {
         message = JSON.parse(data);
@@ -85,7 +95,6 @@ export class ImageStream {
         return;
       }
       if (message.type === "dropped") this.droppedCount += Number(message.count) || 0;
-      else if (message.kind === "mosaic_reset" || message.type === "mosaic_reset") this.reset(message.scan_id);
       else if (message.type === "error") console.warn("image stream:", message.reason);
       return;
     }

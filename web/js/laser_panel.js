@@ -1,3 +1,4 @@
+// @ts-check
 /* The laser procedure as five steps: tap a target on the mosaic, move the fibre over it, arm (held for 1.5 s, a
    deliberate act), fire, and re-scan to see the mark. Each step's button exists only when the engine would accept
    it; otherwise the step says what is missing (the interlock's own reason for arming). The panel is not shown at all
@@ -11,6 +12,10 @@ import * as fmt from "./format.js";
 const AIM_STATES = new Set(["ready", "scanning", "paused"]);
 
 export class LaserPanel {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
@@ -125,7 +130,7 @@ export class LaserPanel {
   /** Called at telemetry rate: the countdown and the interlock readings. */
   tick() {
     const { store } = this.app;
-    const laser = store.laser || {};
+    const laser = /** @type {Partial<import("./api_types").LaserStatus>} */ (store.laser || {});
     const armed = store.current === "laser_armed" || store.current === "firing";
     const wasHidden = this.armedCard.hidden;
     this.armedCard.hidden = !(armed && store.mayFire);
@@ -136,7 +141,7 @@ export class LaserPanel {
 
   render() {
     const { store } = this.app;
-    const laser = store.laser || {};
+    const laser = /** @type {Partial<import("./api_types").LaserStatus>} */ (store.laser || {});
     const current = store.current;
     const valid = store.validCommands();
     const holds = store.holdsLease;

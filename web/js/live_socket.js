@@ -1,3 +1,4 @@
+// @ts-check
 /* A WebSocket that reconnects by itself (with backoff) and reports whether it is connected, so the console can say
    "reconnecting" and stop presenting old readings as live. */
 
@@ -11,6 +12,11 @@ export class LiveSocket {
    * url: a function returning the URL (re-evaluated at each attempt). onMessage(data) gets strings or
    * ArrayBuffers; onOpen(socket) runs after every (re)connection (subscriptions are re-sent there);
    * onStatus(connected, attempts) on every change; onRefused(reason) when the server refuses the token (no retry).
+   * @param {string} name
+   * @param {() => string} url
+   * @param {{onMessage?: (data: string | ArrayBuffer) => void, onOpen?: (socket: LiveSocket) => void,
+   *   onStatus?: (connected: boolean, attempts: number) => void, onRefused?: (reason: string) => void,
+   *   binary?: boolean}} [options]
    */
   constructor(name, url, { onMessage, onOpen = () => {}, onStatus = () => {}, onRefused = () => {}, binary = false } = {}) {
     this.name = name;
@@ -39,6 +45,7 @@ export class LiveSocket {
     if (this.socket) this.socket.close();
   }
 
+  /** @param {import("./api_types").SubscribeMessage | import("./api_types").PingMessage} message */
   send(message) {
     if (this.socket && this.socket.readyState === WebSocket.OPEN) this.socket.send(JSON.stringify(message));
   }

@@ -1,3 +1,4 @@
+// @ts-check
 /* The surgeon console: wires the server's REST API and its three WebSockets (state, telemetry, images) to the
    panels, keeps the top bar (state, control, link, e-stop) current, and never presents a reading older than a
    second as live. /observer (or ?observer=1) is the same page with every control left out. */
@@ -5,7 +6,7 @@
 import { Api } from "./api.js";
 import { CalibrationPanel } from "./calibration_panel.js";
 import { DisplayTiming } from "./display_timing.js";
-import { byId, setText } from "./dom.js";
+import { byId, childElements, setText } from "./dom.js";
 import * as fmt from "./format.js";
 import { HistoryPanel } from "./history_panel.js";
 import { ImageStream } from "./image_stream.js";
@@ -19,6 +20,19 @@ import { StatusPanel } from "./status_panel.js";
 import { STALE_AFTER_MS, Store } from "./store.js";
 import { Transport } from "./transport.js";
 import { Viewer3d } from "./viewer3d.js";
+
+/** @typedef {import("./api_types").StateDocument} StateDocument */
+/** @typedef {import("./api_types").SessionDocument} SessionDocument */
+/** @typedef {import("./api_types").Lease} Lease */
+/** @typedef {import("./api_types").StoredEvent} StoredEvent */
+/** @typedef {import("./api_types").StreamedEvent} StreamedEvent */
+/** @typedef {import("./api_types").TelemetryMessage} TelemetryMessage */
+/** @typedef {import("./api_types").HelloMessage | import("./api_types").StateMessage | import("./api_types").LeaseMessage
+    | import("./api_types").EventMessage | import("./api_types").DroppedMessage | import("./api_types").ErrorMessage}
+    StateChannelMessage What /ws/state sends. */
+/** @typedef {TelemetryMessage | import("./api_types").DroppedMessage | import("./api_types").SubscribedMessage
+    | import("./api_types").PongMessage | import("./api_types").ErrorMessage} TelemetryChannelMessage What
+    /ws/telemetry sends. */
 
 const TICK_MS = 150;
 const TELEMETRY_HZ = 30;
@@ -37,7 +51,7 @@ function isObserverPage() {
   return path.endsWith("/observer") || new URLSearchParams(window.location.search).get("observer") === "1";
 }
 
-class ConsoleApp {
+export class ConsoleApp {
   constructor() {
     this.api = new Api();
     this.store = new Store({ observerPage: isObserverPage() });
@@ -51,11 +65,11 @@ class ConsoleApp {
     this.lastTickMs = null;
     this.lastAdaptMs = 0;
 
-    this.mosaic = new MosaicView(byId("mosaic-canvas"), {
+    this.mosaic = new MosaicView(/** @type {HTMLCanvasElement} */ (byId("mosaic-canvas")), {
       onTap: (x, y) => this.laser && this.laser.placeTarget(x, y),
       onDrawn: (shown, nowMs) => this.timing.mosaicShown(shown, nowMs),
     });
-    this.probe = new ProbeView(byId("probe-canvas"), {
+    this.probe = new ProbeView(/** @type {HTMLCanvasElement} */ (byId("probe-canvas")), {
       onDrawn: (header, nowMs) => {
         this.timing.frameShown(header, nowMs);
         this.images.noteFrameDelay(this.timing.delayMs(header.t_server_s, nowMs));
@@ -73,13 +87,13 @@ class ConsoleApp {
 
     this.authProblem = null;
     this.stateSocket = new LiveSocket("state", () => this.api.socketUrl("/ws/state"), {
-      onMessage: (text) => this.onStateMessage(text),
+      onMessage: (text) => this.onStateMessage(/** @type {string} */ (text)),
       onOpen: () => this.onStateOpen(),
       onStatus: (connected) => this.store.setLink("state", connected),
       onRefused: (reason) => { this.authProblem = reason; },
     });
     this.telemetrySocket = new LiveSocket("telemetry", () => this.api.socketUrl("/ws/telemetry"), {
-      onMessage: (text) => this.onTelemetryMessage(text),
+      onMessage: (text) => this.onTelemetryMessage(/** @type {string} */ (text)),
       onOpen: (socket) => socket.send({ type: "subscribe", telemetry_hz: TELEMETRY_HZ }),
       onStatus: (connected) => this.store.setLink("telemetry", connected),
     });
@@ -101,7 +115,7 @@ class ConsoleApp {
     this.stateSocket.start();
     this.telemetrySocket.start();
     this.images.start();
-    this.api.get("/api/session").then((s) => this.store.setSession(s)).catch((error) => {
+    this.api.get("/api/session").then((/** @type {SessionDocument} */ s) => this.store.setSession(s)).catch((error) => {
       if (error.status === 401) this.authProblem = error.reason;
     });
     this.refreshState();
@@ -128,23 +142,25 @@ class ConsoleApp {
   }
 
   async takeLease() {
-    const lease = await this.command("Take control", "/api/lease/take");
-    if (lease) this.store.setLease(lease.lease || lease);
+    const lease = /** @type {Lease | null} */ (await this.command("Take control", "/api/lease/take"));
+    if (lease) this.store.setLease(lease);
   }
 
   async releaseLease() {
-    const lease = await this.command("Release control", "/api/lease/release");
-    if (lease) this.store.setLease(lease.lease || lease);
+    const lease = /** @type {Lease | null} */ (await this.command("Release control", "/api/lease/release"));
+    if (lease) this.store.setLease(lease);
   }
 
   /** Fetch the whole state document now (after a command), at most one request in flight. */
   refreshState() {
     if (this.stateRefresh) return this.stateRefresh;
-    this.stateRefresh = this.api.get("/api/state").then((doc) => this.acceptStateDocument(doc)).catch(() => {})
+    this.stateRefresh = this.api.get("/api/state").then((/** @type {StateDocument} */ doc) => this.acceptStateDocument(doc))
+      .catch(() => {})
       .finally(() => { this.stateRefresh = null; });
     return this.stateRefresh;
   }
 
+  /** @param {StateDocument} doc */
   acceptStateDocument(doc) {
     if (!doc) return;
     if (doc.session_id !== undefined && doc.session_id !== this.sessionId) {
@@ -179,14 +195,17 @@ class ConsoleApp {
   async fetchEvents() {
     const since = this.store.lastEventSeq;
     try {
+      /** @type {StoredEvent[]} */
       const events = await this.api.get(since >= 0 ? `/api/events?since_seq=${since}` : "/api/events");
-      this.store.addEvents(Array.isArray(events) ? events : events.events || []);
+      this.store.addEvents(events);
     } catch {
       // The state socket delivers new events anyway; the gap is filled at the next reconnection.
     }
   }
 
+  /** @param {string} text */
   onStateMessage(text) {
+    /** @type {StateChannelMessage} */
     let message;
     try {
       message = JSON.parse(text);
@@ -209,13 +228,16 @@ class ConsoleApp {
     }
   }
 
+  /** @param {StreamedEvent} event */
   onEvent(event) {
     if (event.kind === "scan" && /completed|stopped|aborted|faulted|interrupted/.test(event.message || "")) {
       this.history.refresh();
     }
   }
 
+  /** @param {string} text */
   onTelemetryMessage(text) {
+    /** @type {TelemetryChannelMessage} */
     let message;
     try {
       message = JSON.parse(text);
@@ -232,9 +254,10 @@ class ConsoleApp {
     if (message.state && message.state !== this.store.current) this.refreshState();
   }
 
-  /** The tip on the mosaic: the estimate, from the rotated drive frame back to the mosaic frame (phi). */
+  /** The tip on the mosaic: the estimate, from the rotated drive frame back to the mosaic frame (phi).
+      @param {TelemetryMessage} t */
   updateTip(t) {
-    const estimate = t.estimated_mosaic_um || mosaicFrame(t.estimated_um, this.store.instrument);
+    const estimate = mosaicFrame(t.estimated_um, this.store.instrument);
     if (!estimate || !TIP_STATES.has(t.state) || (t.scan_id !== null && t.scan_id !== undefined && t.scan_id !== this.mosaic.scanId)) {
       this.mosaic.setTip(null, false);
       return;
@@ -266,10 +289,10 @@ class ConsoleApp {
     estop.addEventListener("pointerdown", (event) => { event.preventDefault(); send(); });
     estop.addEventListener("click", (event) => { if (event.detail === 0) send(); });
 
-    for (const button of byId("view-switch").children) {
+    for (const button of childElements("view-switch")) {
       button.addEventListener("click", () => this.setView(button.dataset.view));
     }
-    for (const button of byId("tabs").children) {
+    for (const button of childElements("tabs")) {
       button.addEventListener("click", () => this.setTab(button.dataset.tab));
     }
     byId("zoom-in").addEventListener("click", () => this.mosaic.zoomBy(1.5));
@@ -283,7 +306,7 @@ class ConsoleApp {
 
   setView(view) {
     byId("stage").dataset.view = view;
-    for (const button of byId("view-switch").children) button.classList.toggle("on", button.dataset.view === view);
+    for (const button of childElements("view-switch")) button.classList.toggle("on", button.dataset.view === view);
     if (view === "3d") this.viewer3d.show();
     else this.viewer3d.hide();
     this.images.setFramesWanted(view === "probe" || view === "both");
@@ -293,7 +316,7 @@ class ConsoleApp {
 
   setTab(tab) {
     this.activeTab = tab;
-    for (const button of byId("tabs").children) button.classList.toggle("on", button.dataset.tab === tab);
+    for (const button of childElements("tabs")) button.classList.toggle("on", button.dataset.tab === tab);
     for (const panel of document.querySelectorAll(".tab-panel")) panel.classList.toggle("on", panel.id === `tab-${tab}`);
     if (tab === "history") this.history.refresh();
     this.renderAim();
@@ -306,7 +329,7 @@ class ConsoleApp {
     document.body.classList.toggle("read-only", !store.mayControl);
     byId("mode-tag").hidden = store.mayControl;
     byId("mode-tag").textContent = store.observerPage ? "OBSERVER · VIEW ONLY" : "VIEW ONLY";
-    for (const button of byId("tabs").children) {
+    for (const button of childElements("tabs")) {
       const needs = button.dataset.needs;
       const hidden = (needs === "fire" && !store.mayFire) || (needs === "control" && !store.mayControl);
       button.hidden = hidden;
@@ -336,6 +359,7 @@ class ConsoleApp {
     if (!fresh) desiredText = current ? "last known · not live" : "waiting for the instrument";
     setText(byId("state-desired"), desiredText);
 
+    /** @type {Partial<Lease>} */
     const lease = store.lease || {};
     const leaseBox = byId("lease-box");
     leaseBox.classList.toggle("mine", store.holdsLease && store.mayControl);
@@ -477,17 +501,20 @@ class ConsoleApp {
   }
 }
 
-/** mosaic = R(-phi) drive / L: the inverse of the calibration's image-to-drive similarity (engine.servo.ImageToDrive). */
+/** mosaic = R(-phi) drive / L: the inverse of the calibration's image-to-drive similarity (engine.servo.ImageToDrive).
+    The state document carries phi but not the scale L (drive um per mosaic um), which is taken as 1.
+    @param {[number, number] | null} estimatedUm the tip estimate, drive frame
+    @param {Partial<StateDocument> | null} instrument
+    @returns {[number, number] | null} */
 function mosaicFrame(estimatedUm, instrument) {
   if (!Array.isArray(estimatedUm) || !fmt.isNum(estimatedUm[0])) return null;
   const calibration = instrument && instrument.calibration;
   const phiDeg = calibration && fmt.isNum(calibration.phi_deg) && calibration.phi ? calibration.phi_deg : 0;
-  const scale = calibration && fmt.isNum(calibration.scale) && calibration.scale > 0 ? calibration.scale : 1;
   const phi = (phiDeg * Math.PI) / 180;
   const c = Math.cos(phi);
   const s = Math.sin(phi);
   const [x, y] = estimatedUm;
-  return [(c * x - s * y) / scale, (s * x + c * y) / scale];
+  return [c * x - s * y, s * x + c * y];
 }
 
 const app = new ConsoleApp();

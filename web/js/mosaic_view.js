@@ -1,3 +1,4 @@
+// @ts-check
 /* The mosaic on a canvas: tiles placed in the mosaic frame (um, x right, y down), pan with one finger, pinch or wheel
    to zoom, a scale bar in um, the tip's field of view and path, and the laser target drawn over it. The tiles and
    the overlay are on two stacked canvases, so the tip moving at telemetry rate redraws only the overlay.
@@ -17,6 +18,11 @@ export class MosaicView {
   /**
    * onTap(x_um, y_um): a tap (not a drag) at a mosaic position. onDrawn(shownTiles, nowMs): after each repaint, with
    * the tiles that became visible in it ({t_acq_s, t_acq_first_s, received_ms}).
+   */
+  /**
+   * @param {HTMLCanvasElement} canvas
+   * @param {{onTap?: (xUm: number, yUm: number) => void, onDrawn?: (shown: any[], nowMs: number) => void,
+   *   emptyText?: string}} [options]
    */
   constructor(canvas, { onTap = () => {}, onDrawn = () => {}, emptyText = "No mosaic yet — plan and start a scan" } = {}) {
     this.umPerPx = null;
@@ -256,7 +262,9 @@ export class MosaicView {
   }
 
   draw() {
-    const resized = fitCanvas(this.canvas) | fitCanvas(this.overlay);
+    const canvasResized = fitCanvas(this.canvas);
+    const overlayResized = fitCanvas(this.overlay);
+    const resized = canvasResized || overlayResized;
     const ratio = window.devicePixelRatio || 1;
     if (this.autoFit) {
       const before = this.view;

@@ -1,3 +1,4 @@
+// @ts-check
 /* Toasts for command outcomes: a refusal stays until dismissed (it explains why nothing happened), information fades. */
 
 import { el } from "./dom.js";

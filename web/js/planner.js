@@ -1,3 +1,4 @@
+// @ts-check
 /* The scan planner: pattern, size, speed, servo and centre (tapped on the workspace map). Every change is checked by
    the server (POST /api/plans) before anything can move, and its figures (duration, area, overlap) or its refusal
    reason are shown; Start uses the checked plan's id, so what runs is exactly what was shown. */
@@ -16,11 +17,17 @@ const PATTERNS = [
 ];
 
 export class Planner {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
     this.plan = { pattern: "spiral", diameter_um: 1000, width_um: 800, height_um: 800, length_um: 1000,
       angle_deg: 0, speed_um_s: 1000, servo: true, centre_um: [0, 0] };
+    /** @type {(import("./api_types").PlanDocument & {version: number, body: object}) | null} the plan as the server
+        checked it, for the plan version it was made from */
     this.checked = null;
     this.error = null;
     this.checking = false;
@@ -130,7 +137,7 @@ export class Planner {
     const version = this.version;
     const body = this.body();
     try {
-      const result = await this.app.api.post("/api/plans", body);
+      const result = /** @type {import("./api_types").PlanDocument} */ (await this.app.api.post("/api/plans", body));
       if (version !== this.version) return;
       this.checked = { ...result, version, body };
       this.error = null;
@@ -206,7 +213,8 @@ export class Planner {
   async start() {
     if (!this.ready) return null;
     const checked = this.checked;
-    const result = await this.app.command("Start scan", "/api/scans", { plan_id: checked.plan_id });
+    const result = /** @type {import("./api_types").ScanStarted | null} */ (
+      await this.app.command("Start scan", "/api/scans", { plan_id: checked.plan_id }));
     if (result) this.lastStarted = { body: checked.body, plan_id: checked.plan_id, scan_id: result.scan_id };
     return result;
   }
@@ -229,17 +237,18 @@ export class Planner {
     this.showCurrentScan(instrument.scan);
   }
 
+  /** @param {import("./api_types").ScanSummary | null | undefined} scan */
   showCurrentScan(scan) {
     if (!scan) {
       this.current.hidden = true;
       return;
     }
     this.current.hidden = false;
-    const plan = scan.plan || {};
+    const plan = scan.plan;
     const size = plan.pattern === "spiral" ? `⌀ ${fmt.micrometres(plan.diameter_um)}`
       : plan.pattern === "raster" ? `${fmt.fixed(plan.width_um)} × ${fmt.micrometres(plan.height_um)}`
         : plan.pattern === "linear" ? fmt.micrometres(plan.length_um) : "";
-    const figures = scan.figures || {};
+    const figures = scan.figures;
     fill(this.current,
       el("div", { className: "card-head" }, el("h2", {}, `Scan ${scan.scan_id ?? ""}`),
         el("span", { className: "scan-status", dataset: { status: scan.status } }, scan.status)),

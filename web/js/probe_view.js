@@ -1,9 +1,14 @@
+// @ts-check
 /* The live probe frame: the newest decoded frame drawn to fit, repainted once per display frame at most. */
 
 import { fitCanvas, onNextFrame } from "./dom.js";
 
 export class ProbeView {
   /** onDrawn(frameHeader, nowMs) after each repaint that showed a new frame. */
+  /**
+   * @param {HTMLCanvasElement} canvas
+   * @param {{onDrawn?: (header: import("./api_types").FrameHeader, nowMs: number) => void}} [options]
+   */
   constructor(canvas, { onDrawn = () => {} } = {}) {
     this.canvas = canvas;
     this.ctx = canvas.getContext("2d", { alpha: false });

@@ -1,9 +1,11 @@
+// @ts-check
 /* Status: the instrument state (current and desired), who holds control, each device, the control loop's timing,
    the servo and imaging readings, and the event log. Readings older than a second are greyed and say so. */
 
 import { el, fill, setText } from "./dom.js";
 import * as fmt from "./format.js";
 
+/** @type {{label: string, path: string, command: import("./api_types").Command}[]} */
 const LIFECYCLE = [
   { label: "Connect", path: "/api/instrument/connect", command: "connect" },
   { label: "Power on & home", path: "/api/instrument/power_on", command: "power_on" },
@@ -21,6 +23,10 @@ const EVENT_FILTERS = [
 ];
 
 export class StatusPanel {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
@@ -81,8 +87,8 @@ export class StatusPanel {
   render() {
     const { store } = this.app;
     const instrument = store.instrument || {};
-    const state = instrument.state || {};
-    const t = store.telemetry || {};
+    const state = /** @type {Partial<import("./api_types").MachineState>} */ (instrument.state || {});
+    const t = /** @type {Partial<import("./api_types").TelemetryMessage>} */ (store.telemetry || {});
     const fresh = store.telemetryFresh();
     const age = store.telemetryAgeS();
     for (const note of this.staleNotes) {
@@ -101,8 +107,8 @@ export class StatusPanel {
     this.renderLifecycle();
     this.renderLease();
     this.renderDevices(instrument.devices, t);
-    const timing = instrument.timing || instrument.loop || {};
-    const loop = t.loop || {};
+    const timing = /** @type {Partial<import("./api_types").Timing>} */ (instrument.timing || {});
+    const loop = /** @type {Partial<import("./api_types").LoopCounters>} */ (t.loop || {});
     this.kv(this.timingKv, "timing", [
       ["Lateness p50", fmt.microseconds(timing.lateness_p50_us)],
       ["Lateness p99", fmt.microseconds(timing.lateness_p99_us)],
@@ -137,9 +143,9 @@ export class StatusPanel {
 
   renderLease() {
     const { store } = this.app;
-    const lease = store.lease || {};
-    const session = store.session || {};
-    const user = session.user || {};
+    const lease = /** @type {Partial<import("./api_types").Lease>} */ (store.lease || {});
+    const session = /** @type {Partial<import("./api_types").SessionDocument>} */ (store.session || {});
+    const user = /** @type {Partial<import("./api_types").User>} */ (session.user || {});
     this.kv(this.leaseKv, "lease", [
       ["Held by", lease.holder ? `${lease.holder}${lease.role ? ` (${lease.role})` : ""}` : "nobody"],
       ["You are", user.name ? `${user.name} (${user.role})` : fmt.dash],

@@ -1,18 +1,29 @@
+// @ts-check
 /* What the console knows about the instrument, with when it learnt it. Panels read from here and subscribe to the
    topics they draw; nothing is shown as live unless it arrived within STALE_AFTER_MS. */
 
 export const STALE_AFTER_MS = 1000;
 
+/** @typedef {import("./api_types").StateDocument} StateDocument */
+/** @typedef {import("./api_types").MachineState} MachineState */
+/** @typedef {import("./api_types").StoredEvent | import("./api_types").StreamedEvent} AnyEvent An event from
+    GET /api/events or from /ws/state. */
+
 export class Store {
   constructor({ observerPage }) {
     this.observerPage = observerPage;
     this.listeners = new Map();
+    /** @type {import("./api_types").SessionDocument | null} */
     this.session = null;
+    /** @type {import("./api_types").Lease | null} */
     this.lease = null;
+    /** @type {Partial<StateDocument> | null} what is known of the state document */
     this.instrument = null;
+    /** @type {import("./api_types").TelemetryMessage | null} */
     this.telemetry = null;
     this.telemetryMs = 0;
     this.links = { state: false, telemetry: false, images: false };
+    /** @type {AnyEvent[]} */
     this.events = [];
     this.lastEventSeq = -1;
   }
@@ -33,6 +44,7 @@ export class Store {
     }
   }
 
+  /** @param {import("./api_types").SessionDocument} session */
   setSession(session) {
     this.session = session;
     if (session && session.lease) this.lease = session.lease;
@@ -40,12 +52,14 @@ export class Store {
     this.emit("lease", this.lease);
   }
 
+  /** @param {import("./api_types").Lease} lease */
   setLease(lease) {
     this.lease = lease;
     this.emit("lease", lease);
   }
 
-  /** Accepts either a whole GET /api/state body or only its "state" part (current, desired, ...). */
+  /** Accepts either a whole GET /api/state body or only its "state" part (current, desired, ...).
+      @param {StateDocument | MachineState} payload */
   setInstrument(payload) {
     if (!payload || typeof payload !== "object") return;
     if ("current" in payload) {
@@ -56,6 +70,7 @@ export class Store {
     this.emit("instrument", this.instrument);
   }
 
+  /** @param {import("./api_types").TelemetryMessage} message */
   setTelemetry(message) {
     this.telemetry = message;
     this.telemetryMs = performance.now();
@@ -67,6 +82,7 @@ export class Store {
     this.emit("links", this.links);
   }
 
+  /** @param {AnyEvent[]} events */
   addEvents(events) {
     let added = false;
     for (const event of events) {
@@ -128,6 +144,7 @@ export class Store {
     return this.links.state && this.instrument !== null && this.telemetryFresh(nowMs);
   }
 
+  /** @returns {import("./api_types").LaserStatus | null} */
   get laser() {
     if (this.telemetry && this.telemetry.laser) return this.telemetry.laser;
     return this.instrument ? this.instrument.laser : null;

@@ -1,3 +1,4 @@
+// @ts-check
 /* The bar under the images: what the instrument is doing now and the one or few commands that make sense in this
    state (connect, power on, start, pause, resume, stop, abort, reset). A button is enabled only when the engine
    lists its command as valid and this console holds the control lease; the engine still has the last word. */
@@ -34,6 +35,10 @@ const BY_STATE = {
 };
 
 export class Transport {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
@@ -73,7 +78,7 @@ export class Transport {
       if (!store.mayControl) return "Holding still.";
       if (planner.error) return `Plan refused: ${planner.error.reason}`;
       if (!planner.ready) return "Checking the plan…";
-      const e = planner.checked.estimate || {};
+      const e = planner.checked.estimate;
       return `${planner.plan.pattern} plan checked · ${fmt.seconds(e.duration_s)} · ${fmt.isNum(e.area_mm2) ? e.area_mm2.toFixed(2) : "—"} mm²`;
     }
     if (current === "moving_to_target") {

@@ -1,9 +1,14 @@
+// @ts-check
 /* The viser 3D view of the tip trajectory (display only), embedded while its tab is shown (a hidden WebGL view
    would keep drawing), with a link to open it on its own. */
 
 import { el, fill } from "./dom.js";
 
 export class Viewer3d {
+  /**
+   * @param {HTMLElement} root
+   * @param {import("./main.js").ConsoleApp} app
+   */
   constructor(root, app) {
     this.root = root;
     this.app = app;
@@ -20,7 +25,7 @@ export class Viewer3d {
     if (this.loaded) return;
     this.loaded = true;
     try {
-      const { url } = await this.app.api.get("/api/viewer");
+      const { url } = /** @type {import("./api_types").ViewerAddress} */ (await this.app.api.get("/api/viewer"));
       fill(this.root,
         el("div", { className: "viewer3d-bar" },
           el("span", { className: "dim" }, "3D view of the tip trajectory (display only)"),

@@ -1,3 +1,4 @@
+// @ts-check
 /* The map of the linear workspace (drive frame, um, x right, y down) on which the surgeon taps the scan's centre. It
    shows the workspace limits, the planned path swept by the probe's field of view, and where the tip is now. */
 
@@ -9,6 +10,10 @@ const SNAP_UM = 10;
 
 export class WorkspaceMap {
   /** onPick([x_um, y_um]) while the finger moves and once more when it lifts (final = true). */
+  /**
+   * @param {HTMLCanvasElement} canvas
+   * @param {{onPick?: (centreUm: [number, number], final: boolean) => void}} [options]
+   */
   constructor(canvas, { onPick = () => {} } = {}) {
     this.canvas = canvas;
     this.ctx = canvas.getContext("2d");

@@ -366,12 +366,15 @@ def _error(description: str, model: type[BaseModel] = ErrorResponse) -> dict[str
 UNAUTHENTICATED = {401: _error("no valid bearer token (unauthenticated)")}
 NOT_FOUND = {404: _error("no such plan, scan, result file or 3D view")}
 INVALID_PARAMETERS = {422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)}
+INVALID_BODY = {422: _error("the body is invalid", InvalidRequest)}
+INTERNAL_ERROR = {500: _error("the command failed inside the server (internal_error)")}
+LEASE_HELD = {409: _error("the control lease is held by someone else (lease_held)")}
 COMMAND_ERRORS: dict[int | str, dict[str, Any]] = {
     **UNAUTHENTICATED,
     403: _error("the role may not do this (forbidden_role, forbidden_fire), or the lease is not held (no_lease)"),
     409: _error("refused: by the engine in its current state (refused, with the state), the lease held by "
                 "someone else (lease_held), or not possible here (not_simulated, not_latest_scan)"),
-    422: _error("the body is invalid", InvalidRequest),
-    500: _error("the command failed inside the server (internal_error)"),
+    **INVALID_BODY,
+    **INTERNAL_ERROR,
 }
-"""The refusals every command can meet (FastAPI's responses=)."""
+"""The refusals an instrument command can meet (FastAPI's responses=)."""

@@ -10,8 +10,8 @@ from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel
 
 from server.api_models import LeaseRequest, SimProbe, SimStage
-from server.api_responses import (COMMAND_ERRORS, NOT_FOUND, UNAUTHENTICATED, CommandAccepted, Lease, SessionDocument,
-                                  SimState, StateDocument, ViewerAddress)
+from server.api_responses import (COMMAND_ERRORS, INTERNAL_ERROR, LEASE_HELD, NOT_FOUND, UNAUTHENTICATED,
+                                  CommandAccepted, Lease, SessionDocument, SimState, StateDocument, ViewerAddress)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, source_of
 from server.lease import LeaseRefused
@@ -59,7 +59,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
         return lease_action(request, principal, {"force": force},
                             lambda: runtime.lease.take(principal, force=force))
 
-    @router.post("/lease/release", tags=["session"], response_model=Lease, responses=COMMAND_ERRORS)
+    @router.post("/lease/release", tags=["session"], response_model=Lease,
+                 responses={**UNAUTHENTICATED, **LEASE_HELD, **INTERNAL_ERROR})
     def release_lease(request: Request, principal: Principal = authenticated) -> dict:
         return lease_action(request, principal, None, lambda: runtime.lease.release(principal))
 
@@ -76,7 +77,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
         method = getattr(engine, action.value)
         return guard.run(request, principal, None, lambda: method(source=source_of(principal)))
 
-    @router.post("/estop", tags=["instrument"], response_model=CommandAccepted, responses=COMMAND_ERRORS)
+    @router.post("/estop", tags=["instrument"], response_model=CommandAccepted,
+                 responses={**UNAUTHENTICATED, **INTERNAL_ERROR})
     def estop(request: Request, principal: Principal = authenticated) -> dict:
         """Emergency stop: holds the tip and latches the laser off. Any authenticated user, no lease needed."""
         return guard.run(request, principal, None, lambda: runtime.engine.estop(source=source_of(principal)),

@@ -14,8 +14,9 @@ from engine.scan_record import ScanRecord
 from engine.trajectory import (Pattern, PlanError, WorkspaceViolation, build_trajectory, check_workspace,
                                parse_plan, plan_figures)
 from server.api_models import PlanRequest, StartScanById
-from server.api_responses import (COMMAND_ERRORS, INVALID_PARAMETERS, NOT_FOUND, UNAUTHENTICATED, CommandAccepted,
-                                  PlanDocument, ScanDetail, ScanDocument, ScanStarted, StoredScanSummary)
+from server.api_responses import (COMMAND_ERRORS, INTERNAL_ERROR, INVALID_BODY, INVALID_PARAMETERS, NOT_FOUND,
+                                  UNAUTHENTICATED, CommandAccepted, PlanDocument, ScanDetail, ScanDocument,
+                                  ScanStarted, StoredScanSummary)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, refused_unless_accepted, source_of
 from server.results import RESULT_FILES
@@ -101,7 +102,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
     router = APIRouter(prefix="/api", tags=["scans"])
     authenticated = Depends(guard.principal)
 
-    @router.post("/plans", response_model=PlanDocument, responses=COMMAND_ERRORS)
+    @router.post("/plans", response_model=PlanDocument,
+                 responses={**UNAUTHENTICATED, **INVALID_BODY, **INTERNAL_ERROR})
     def create_plan(request: Request, body: PlanRequest, principal: Principal = authenticated) -> dict:
         """Validate and dry-run a plan: its estimate (duration, area, overlaps) and outline; nothing moves.
         An invalid plan is 422 invalid_plan naming the field and the limit (leaving the workspace included).

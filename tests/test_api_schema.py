@@ -100,11 +100,22 @@ def test_every_route_documents_its_refusals_with_their_body(schema):
     for path, operations in schema["paths"].items():
         for method, operation in operations.items():
             responses = operation["responses"]
-            statuses = COMMAND_REFUSALS if method == "post" else ("401",)
-            for status in statuses:
-                assert status in responses, f"{method} {path}: {status} undocumented"
-                error = responses[status]["content"]["application/json"]["schema"]
+            assert "401" in responses, f"{method} {path}: 401 undocumented"
+            if method == "post":
+                assert "500" in responses, f"{method} {path}: 500 undocumented"
+            for status, response in responses.items():
+                if status == "200":
+                    continue
+                error = response["content"]["application/json"]["schema"]
                 assert has_properties(error, components), f"{method} {path} {status}: a bare schema"
+
+
+def test_instrument_commands_document_the_common_refusals(schema):
+    for path in ("/api/instrument/{action}", "/api/scans", "/api/scans/current/{action}", "/api/laser/{action}",
+                 "/api/laser/target", "/api/calibration/{routine}", "/api/sim/probe", "/api/lease/take"):
+        responses = schema["paths"][path]["post"]["responses"]
+        assert set(COMMAND_REFUSALS) <= set(responses), f"{path}: {sorted(responses)}"
+        assert responses["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/InvalidRequest")
 
 
 def test_no_schema_leaves_a_field_undescribed(schema):

@@ -5,6 +5,10 @@ decision, scan and calibration milestone is appended here, so an operator, a sup
 happened, in which order, and why was that refused?" from one place. Events carry a gap-free sequence number, so
 a consumer that saw seq n and then n + 2 knows it missed one.
 
+Every event carries an EventCode saying what happened ("laser.pulse", "scan.completed"), one code per distinct
+occurrence, and its EventKind (the family a log view filters on) follows from the code. The message is the sentence
+for people and may be reworded at any time: a program that reacts to an event compares its code, never its message.
+
 Ordering: append() takes the log's lock, stamps the next seq and the clock time, stores the event and calls the
 listeners before releasing the lock, so t_s never decreases along seq (for a monotonic clock) and every listener
 sees every event exactly once, in seq order, whichever thread appended it.
@@ -53,20 +57,97 @@ class EventKind(str, Enum):
     info = "info"
 
 
+class EventCode(str, Enum):
+    """What happened, as a stable dotted name; each code belongs to one EventKind (its kind attribute).
+
+    Grouped by who appends them: the state machine (engine.instrument_state), the laser interlock
+    (engine.laser_interlock), the engine's scans, aiming and calibration, and the console server's session.
+    """
+
+    kind: EventKind
+
+    def __new__(cls, value: str, kind: EventKind) -> EventCode:
+        member = str.__new__(cls, value)
+        member._value_ = value
+        member.kind = kind
+        return member
+
+    # the state machine
+    command_accepted = "command.accepted", EventKind.command
+    command_refused = "command.refused", EventKind.refusal
+    state_changed = "state.changed", EventKind.state
+    completion_ignored = "state.completion_ignored", EventKind.info
+    fault_entered = "fault.entered", EventKind.fault
+    """The instrument entered fault; details["cause"] says why."""
+    fault_reported = "fault.reported", EventKind.fault
+    """Another cause reported while already in fault or estop (each cause once)."""
+    action_failed = "fault.action_failed", EventKind.fault
+    """A state's entry or exit action failed after the failure that already decided the transition."""
+    # the laser interlock
+    laser_arm_refused = "laser.arm_refused", EventKind.laser
+    laser_armed = "laser.armed", EventKind.laser
+    laser_arm_expired = "laser.arm_expired", EventKind.laser
+    laser_disarmed = "laser.disarmed", EventKind.laser
+    laser_fire_refused = "laser.fire_refused", EventKind.laser
+    laser_fire_permitted = "laser.fire_permitted", EventKind.laser
+    laser_interlock_latched = "laser.interlock_latched", EventKind.laser
+    laser_interlock_reset = "laser.interlock_reset", EventKind.laser
+    # the engine: aiming and firing
+    laser_aimed = "laser.aimed", EventKind.laser
+    laser_pulse = "laser.pulse", EventKind.laser
+    """A pulse was delivered; details["probe_drive_um"] is where the probe was (drive frame)."""
+    # the engine: scans (an ended scan's code is scan.<its ScanStatus>, see scan_end_code)
+    scan_started = "scan.started", EventKind.scan
+    scan_completed = "scan.completed", EventKind.scan
+    scan_stopped = "scan.stopped", EventKind.scan
+    scan_aborted = "scan.aborted", EventKind.scan
+    scan_faulted = "scan.faulted", EventKind.scan
+    # the engine: calibration
+    calibration_loaded = "calibration.loaded", EventKind.calibration
+    calibration_saved = "calibration.saved", EventKind.calibration
+    background_captured = "calibration.background_captured", EventKind.calibration
+    background_failed = "calibration.background_failed", EventKind.calibration
+    phi_calibrated = "calibration.phi_calibrated", EventKind.calibration
+    phi_failed = "calibration.phi_failed", EventKind.calibration
+    """The mosaic did not track the calibration scans."""
+    phi_rejected = "calibration.phi_rejected", EventKind.calibration
+    """The calibration scans disagree by more than the tolerance: no phi is kept."""
+    # the console server
+    session_started = "session.started", EventKind.info
+    scan_interrupted = "scan.interrupted", EventKind.info
+    """A scan of an earlier server session that stopped while it ran (logged by the next session at start-up)."""
+
+
+SCAN_END_CODES = frozenset({EventCode.scan_completed, EventCode.scan_stopped, EventCode.scan_aborted,
+                            EventCode.scan_faulted})
+
+
+def scan_end_code(status: str) -> EventCode:
+    """The code of a scan that ended with this ScanStatus value ("completed", "aborted", ...)."""
+    code = EventCode(f"scan.{status}")
+    if code not in SCAN_END_CODES:
+        raise ValueError(f"{status!r} is not the status of an ended scan")
+    return code
+
+
 @dataclass(frozen=True)
 class Event:
     """One entry of the log. details is a read-only view of JSON values (a private copy of what was appended)."""
 
     seq: int
     t_s: float
-    kind: EventKind
+    code: EventCode
     message: str
     details: Mapping[str, Any]
 
+    @property
+    def kind(self) -> EventKind:
+        return self.code.kind
+
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-able form, as written to JSON Lines and sent to clients."""
-        return {"seq": self.seq, "t_s": self.t_s, "kind": self.kind.value, "message": self.message,
-                "details": dict(self.details)}
+        return {"seq": self.seq, "t_s": self.t_s, "kind": self.kind.value, "code": self.code.value,
+                "message": self.message, "details": dict(self.details)}
 
 
 EventListener = Callable[[Event], None]
@@ -127,10 +208,10 @@ class EventLog:
     def __len__(self) -> int:
         return len(self._events)
 
-    def append(self, kind: EventKind, message: str, **details: Any) -> Event:
+    def append(self, code: EventCode, message: str, **details: Any) -> Event:
         """Record one event and hand it to every listener; returns the stored Event."""
-        if not isinstance(kind, EventKind):
-            raise ValueError(f"kind must be an EventKind, got {kind!r}")
+        if not isinstance(code, EventCode):
+            raise ValueError(f"code must be an EventCode, got {code!r}")
         if "\n" in message or "\r" in message:
             raise ValueError(f"an event message is one line, got {message!r}")
         clean = MappingProxyType(jsonable_details(details))
@@ -139,7 +220,7 @@ class EventLog:
                 # Same thread, inside a listener: a nested append would reach the remaining listeners before the
                 # event they are still waiting for, breaking the seq order every listener relies on.
                 raise RuntimeError("an event listener must not append to the event log it listens to")
-            event = Event(self._next_seq, self._clock.now_s(), kind, message, clean)
+            event = Event(self._next_seq, self._clock.now_s(), code, message, clean)
             self._next_seq += 1
             if len(self._events) == self._events.maxlen:
                 self._dropped_count += 1
@@ -172,13 +253,14 @@ class EventLog:
 
     def events(self, since_seq: int | None = None, kinds: Iterable[EventKind] | None = None,
                t_from_s: float | None = None, t_to_s: float | None = None,
-               scan_id: str | None = None) -> list[Event]:
+               scan_id: str | int | None = None, codes: Iterable[EventCode] | None = None) -> list[Event]:
         """Retained events in seq order that match every given filter.
 
         since_seq: only events after it (seq > since_seq), the usual "what is new since I last looked". t_from_s and
-        t_to_s bound t_s inclusively. scan_id matches details["scan_id"].
+        t_to_s bound t_s inclusively. scan_id matches details["scan_id"]. kinds and codes: any of these.
         """
         wanted_kinds = frozenset(kinds) if kinds is not None else None
+        wanted_codes = frozenset(codes) if codes is not None else None
         with self._lock:
             if since_seq is None:
                 candidates = list(self._events)
@@ -192,6 +274,7 @@ class EventLog:
                 candidates = newer[::-1]
         return [event for event in candidates
                 if (wanted_kinds is None or event.kind in wanted_kinds)
+                and (wanted_codes is None or event.code in wanted_codes)
                 and (t_from_s is None or event.t_s >= t_from_s)
                 and (t_to_s is None or event.t_s <= t_to_s)
                 and (scan_id is None or event.details.get("scan_id") == scan_id)]

@@ -84,7 +84,7 @@ from types import MappingProxyType
 from typing import Any
 
 from engine.clock import Clock
-from engine.events import EventKind, EventLog, jsonable_details
+from engine.events import EventCode, EventLog, jsonable_details
 
 logger = logging.getLogger(__name__)
 
@@ -335,7 +335,7 @@ class InstrumentStateMachine:
                                                      f"{gate_refusal}", clean)
             target = row[command]
             entered = before.current if target is STAY else target
-            self._events.append(EventKind.command, f"{command.value} accepted in {before.current.value}",
+            self._events.append(EventCode.command_accepted, f"{command.value} accepted in {before.current.value}",
                                 command=command.value, source=source, from_state=before.current.value,
                                 to_state=entered.value, **clean)
             if target is not STAY:
@@ -359,7 +359,7 @@ class InstrumentStateMachine:
             before = self._snapshot
             if before.current is not expected_state:
                 reason = f"completion of {expected_state.value} ignored in {before.current.value}"
-                self._events.append(EventKind.info, reason, expected_state=expected_state.value,
+                self._events.append(EventCode.completion_ignored, reason, expected_state=expected_state.value,
                                     current=before.current.value)
                 return Decision(False, reason, before.current, before.current, before.desired)
             self._change(COMPLETES_TO[expected_state], trigger="complete", source="engine")
@@ -376,7 +376,8 @@ class InstrumentStateMachine:
             if before.current in _FAILURE_STATES:
                 if cause not in self._fault_causes_logged:
                     self._fault_causes_logged.add(cause)
-                    self._events.append(EventKind.fault, f"fault reported in {before.current.value}: {cause}",
+                    self._events.append(EventCode.fault_reported,
+                                        f"fault reported in {before.current.value}: {cause}",
                                         cause=cause, source=source, state=before.current.value)
                 reason = ("estop takes precedence over a fault" if before.current is S.estop
                           else f"already in fault: {before.fault_cause}")
@@ -414,7 +415,7 @@ class InstrumentStateMachine:
 
     def _refuse(self, command: Command, source: str, reason: str, details: dict[str, Any]) -> Decision:
         state = self._snapshot
-        self._events.append(EventKind.refusal, reason, command=command.value, source=source,
+        self._events.append(EventCode.command_refused, reason, command=command.value, source=source,
                             from_state=state.current.value, to_state=state.current.value, **details)
         return Decision(False, reason, state.current, state.current, state.desired)
 
@@ -447,7 +448,7 @@ class InstrumentStateMachine:
 
     def _log_unrouted_failures(self, failures: list[str], state: InstrumentState) -> None:
         for failure in failures:
-            self._events.append(EventKind.fault, failure, cause=failure, state=state.value)
+            self._events.append(EventCode.action_failed, failure, cause=failure, state=state.value)
 
     def _change(self, target: InstrumentState, *, trigger: str, source: str, cause: str | None = None) -> None:
         """exit -> state change -> enter, diverting to fault when an action fails (lock held)."""
@@ -464,13 +465,13 @@ class InstrumentStateMachine:
                 self._log_unrouted_failures(failures, old)
                 self._fault_causes_logged = {cause} if target is S.fault and cause else set()
                 if target is S.fault:
-                    self._events.append(EventKind.fault, f"fault in {old.value}: {cause}", cause=cause,
+                    self._events.append(EventCode.fault_entered, f"fault in {old.value}: {cause}", cause=cause,
                                         source=source, state=old.value)
                 self._snapshot = _Snapshot(target, COMPLETES_TO.get(target, target), self._clock.now_s(),
                                            cause if target is S.fault else None)
-                self._events.append(EventKind.state, f"{old.value} -> {target.value}", from_state=old.value,
-                                    to_state=target.value, desired=self._snapshot.desired.value, trigger=trigger,
-                                    source=source)
+                self._events.append(EventCode.state_changed, f"{old.value} -> {target.value}",
+                                    from_state=old.value, to_state=target.value,
+                                    desired=self._snapshot.desired.value, trigger=trigger, source=source)
                 terminal = target in _FAILURE_STATES
                 failures = self._run_actions(self._entry_actions[target], "entry", target, transition,
                                              stop_at_failure=not terminal)

@@ -36,7 +36,7 @@ from typing import Any
 
 from engine.clock import Clock
 from engine.config import LaserConfig
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventLog
 
 # Slack for comparing times built from sums of control-tick periods (0.001 added 200 times is not exactly 0.2).
 _TIME_SLACK_S = 1e-9
@@ -48,6 +48,41 @@ Point = tuple[float, float]
 class InterlockDecision:
     accepted: bool
     reason: str | None
+
+
+@dataclass(frozen=True)
+class InterlockStatus:
+    """Everything the UI shows about the laser at one time; arm_refusal is None when arm() would succeed.
+
+    Points are (x, y) in the drive frame; remaining_arm_s is 0 when not armed; position_age_s is None before the
+    first tip position and distance_um before a target and a position are both known.
+    """
+
+    armed: bool
+    remaining_arm_s: float
+    arm_timeout_s: float
+    arm_refusal: str | None
+    target_um: Point | None
+    aim_um: Point | None
+    measured_tip_um: Point | None
+    distance_um: float | None
+    settle_tolerance_um: float
+    settled_for_s: float
+    settle_time_s: float
+    position_age_s: float | None
+    hardware_enable_ok: bool
+    scanning: bool
+    moving: bool
+    latched_by: str | None
+    pulses_permitted: int
+
+    def as_dict(self) -> dict[str, object]:
+        """The JSON form the console reads (points as [x, y] lists)."""
+        wire: dict[str, object] = dict(self.__dict__)
+        for key in ("target_um", "aim_um", "measured_tip_um"):
+            point = getattr(self, key)
+            wire[key] = None if point is None else list(point)
+        return wire
 
 
 def _point(value: Sequence[float], name: str) -> Point:
@@ -215,11 +250,11 @@ class LaserInterlock:
             self._check_armed_locked(now)
             reason = self._arm_refusal_locked(now)
             if reason is not None:
-                self._log(f"laser arm refused: {reason}", reason=reason)
+                self._log(EventCode.laser_arm_refused, f"laser arm refused: {reason}", reason=reason)
                 return InterlockDecision(False, reason)
             self._armed_at_s = now
             expires_at_s = now + self._config.arm_timeout_s
-            self._log(f"laser armed for {self._config.arm_timeout_s:.1f} s, target "
+            self._log(EventCode.laser_armed, f"laser armed for {self._config.arm_timeout_s:.1f} s, target "
                       f"{_format_point(self._target_um)}", target_um=list(self._target_um),
                       aim_um=list(self._aim_um), expires_at_s=expires_at_s)
             return InterlockDecision(True, None)
@@ -232,12 +267,13 @@ class LaserInterlock:
             reason = ("not armed: arm first (one pulse per arming)" if self._armed_at_s is None
                       else self._conditions_refusal_locked(now))
             if reason is not None:
-                self._log(f"laser fire refused: {reason}", reason=reason)
+                self._log(EventCode.laser_fire_refused, f"laser fire refused: {reason}", reason=reason)
                 self._disarm_locked(reason)
                 return InterlockDecision(False, reason)
             self._armed_at_s = None
             self._pulses_permitted += 1
-            self._log(f"laser fire permitted: one {self._config.pulse_ms:.0f} ms pulse at "
+            self._log(EventCode.laser_fire_permitted,
+                      f"laser fire permitted: one {self._config.pulse_ms:.0f} ms pulse at "
                       f"{self._config.power_w:.1f} W, target {_format_point(self._target_um)}",
                       target_um=list(self._target_um), aim_um=list(self._aim_um),
                       measured_tip_um=list(self._measured_um), distance_um=self._distance_um,
@@ -261,7 +297,8 @@ class LaserInterlock:
         """Clear the latch (the state machine's reset); arming still needs every condition afresh."""
         with self._lock:
             if self._latched_by is not None:
-                self._log(f"laser interlock reset (was latched by {self._latched_by})", latched_by=self._latched_by)
+                self._log(EventCode.laser_interlock_reset, f"laser interlock reset (was latched by {self._latched_by})",
+                          latched_by=self._latched_by)
                 self._latched_by = None
 
     def tick(self, now_s: float | None = None) -> None:
@@ -292,48 +329,38 @@ class LaserInterlock:
             self._check_armed_locked(now)
             return self._remaining_locked(now)
 
-    def snapshot(self, now_s: float | None = None) -> dict[str, Any]:
-        """Everything the UI shows about the laser, JSON-able; arm_refusal is None when arm() would succeed."""
+    def snapshot(self, now_s: float | None = None) -> InterlockStatus:
+        """Everything the UI shows about the laser now (expiry and staleness evaluated first)."""
         with self._lock:
             now = self._now(now_s)
             self._check_armed_locked(now)
-            return {
-                "armed": self._armed_at_s is not None,
-                "remaining_arm_s": self._remaining_locked(now),
-                "arm_timeout_s": self._config.arm_timeout_s,
-                "arm_refusal": self._arm_refusal_locked(now),
-                "target_um": None if self._target_um is None else list(self._target_um),
-                "aim_um": None if self._aim_um is None else list(self._aim_um),
-                "measured_tip_um": None if self._measured_um is None else list(self._measured_um),
-                "distance_um": self._distance_um,
-                "settle_tolerance_um": self._settle_tolerance_um,
-                "settled_for_s": self._settled_for_s(),
-                "settle_time_s": self._settle_time_s,
-                "position_age_s": self._position_age_s(now),
-                "hardware_enable_ok": self._hardware_enable_ok,
-                "scanning": self._scanning,
-                "moving": self._moving,
-                "latched_by": self._latched_by,
-                "pulses_permitted": self._pulses_permitted,
-            }
+            return InterlockStatus(
+                armed=self._armed_at_s is not None, remaining_arm_s=self._remaining_locked(now),
+                arm_timeout_s=self._config.arm_timeout_s, arm_refusal=self._arm_refusal_locked(now),
+                target_um=self._target_um, aim_um=self._aim_um, measured_tip_um=self._measured_um,
+                distance_um=self._distance_um, settle_tolerance_um=self._settle_tolerance_um,
+                settled_for_s=self._settled_for_s(), settle_time_s=self._settle_time_s,
+                position_age_s=self._position_age_s(now), hardware_enable_ok=self._hardware_enable_ok,
+                scanning=self._scanning, moving=self._moving, latched_by=self._latched_by,
+                pulses_permitted=self._pulses_permitted)
 
     # -- internals (lock held) ------------------------------------------------------------------------------------
 
-    def _log(self, message: str, **details: Any) -> None:
-        self._events.append(EventKind.laser, message, **details)
+    def _log(self, code: EventCode, message: str, **details: Any) -> None:
+        self._events.append(code, message, **details)
 
     def _latch(self, cause: str) -> None:
         with self._lock:
             self._disarm_locked(cause)
             if self._latched_by is None:
                 self._latched_by = cause
-                self._log(f"laser interlock latched by {cause}", latched_by=cause)
+                self._log(EventCode.laser_interlock_latched, f"laser interlock latched by {cause}", latched_by=cause)
 
     def _disarm_locked(self, reason: str) -> bool:
         if self._armed_at_s is None:
             return False
         self._armed_at_s = None
-        self._log(f"laser disarmed: {reason}", reason=reason)
+        self._log(EventCode.laser_disarmed, f"laser disarmed: {reason}", reason=reason)
         return True
 
     def _remaining_locked(self, now: float) -> float:
@@ -355,7 +382,7 @@ class LaserInterlock:
         expires_at_s = self._armed_at_s + self._config.arm_timeout_s
         if now >= expires_at_s - _TIME_SLACK_S:
             self._armed_at_s = None
-            self._log(f"laser arming expired after {self._config.arm_timeout_s:.1f} s",
+            self._log(EventCode.laser_arm_expired, f"laser arming expired after {self._config.arm_timeout_s:.1f} s",
                       expired_at_s=expires_at_s)
             return
         age_s = self._position_age_s(now)

@@ -8,7 +8,7 @@ import pytest
 
 import engine.instrument_state as instrument_state
 from engine.clock import VirtualClock
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventKind, EventLog
 from engine.instrument_state import (
     COMPLETES_TO,
     STAY,
@@ -106,13 +106,14 @@ def test_every_command_in_every_state_follows_the_table(machine: InstrumentState
         assert decision.reason.startswith(f"{command.value} refused in {state.value}: ")
         assert (decision.from_state, decision.to_state) == (state, state)
         assert machine.state_snapshot() == before
-        assert [(event.kind, event.details["source"]) for event in new_events] == [(EventKind.refusal, "tablet")]
+        assert [(event.code, event.kind, event.details["source"]) for event in new_events] == [
+            (EventCode.command_refused, EventKind.refusal, "tablet")]
         assert new_events[0].message == decision.reason
         return
 
     target = TRANSITIONS[state][command]
     assert decision.accepted and decision.reason is None
-    assert new_events[0].kind is EventKind.command
+    assert new_events[0].code is EventCode.command_accepted and new_events[0].kind is EventKind.command
     assert new_events[0].details["command"] == command.value and new_events[0].details["source"] == "tablet"
     if target is STAY:
         assert machine.state_snapshot() == before
@@ -121,7 +122,7 @@ def test_every_command_in_every_state_follows_the_table(machine: InstrumentState
         assert (machine.current, machine.desired) == (target, COMPLETES_TO.get(target, target))
         assert decision.to_state is target and decision.desired_state is machine.desired
         assert machine.state_snapshot()["since_s"] == clock.now_s()
-        assert [event.kind for event in new_events] == [EventKind.command, EventKind.state]
+        assert [event.code for event in new_events] == [EventCode.command_accepted, EventCode.state_changed]
         assert (new_events[1].details["from_state"], new_events[1].details["to_state"]) == (state.value,
                                                                                              target.value)
 
@@ -323,6 +324,7 @@ def test_failing_estop_actions_are_logged_and_estop_holds(machine: InstrumentSta
     assert [event.message for event in log.events(kinds=[EventKind.fault])] == [
         "exit action of scanning failed: OSError('controller 2 unreachable')",
         "entry action of estop failed: OSError('controller 2 unreachable')"]
+    assert [event.code for event in log.events(kinds=[EventKind.fault])] == [EventCode.action_failed] * 2
 
 
 def test_actions_cannot_issue_commands(machine: InstrumentStateMachine, clock: VirtualClock) -> None:

@@ -8,7 +8,7 @@ import pytest
 
 from engine.clock import VirtualClock
 from engine.config import LaserConfig
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventKind, EventLog
 from engine.instrument_state import Command, InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import InterlockDecision, LaserInterlock
 
@@ -51,6 +51,10 @@ def laser_messages(log: EventLog) -> list[str]:
     return [event.message for event in log.events(kinds=[EventKind.laser])]
 
 
+def laser_codes(log: EventLog) -> list[EventCode]:
+    return [event.code for event in log.events(kinds=[EventKind.laser])]
+
+
 def test_probe_aim_point_compensates_the_fibre_offset(clock: VirtualClock, log: EventLog) -> None:
     interlock = LaserInterlock(clock, LaserConfig(offset_x_um=1000.0, offset_y_um=-150.0), log)
     assert interlock.probe_position_for_target((400.0, -250.0)) == (-600.0, -100.0)
@@ -88,6 +92,7 @@ def test_arm_is_refused_until_settled_for_the_settle_time(interlock: LaserInterl
         "laser arm refused: probe tip is 6.0 um from the aim point (-600.0, -250.0) um (tolerance 5.0 um)",
         "laser arm refused: probe tip not settled: 0.095 s of the 0.200 s needed",
         "laser armed for 20.0 s, target (400.0, -250.0) um"]
+    assert laser_codes(log) == [EventCode.laser_arm_refused] * 3 + [EventCode.laser_armed]
 
 
 def test_arm_is_refused_while_scanning_moving_without_target_or_with_the_interlock_open(
@@ -134,11 +139,11 @@ def test_arming_expires_at_the_arm_timeout(interlock: LaserInterlock, clock: Vir
     hold(interlock, clock, AIM_UM, 19.9)
     assert interlock.armed
     assert interlock.remaining_arm_s() == pytest.approx(0.1, abs=1e-6)
-    assert interlock.snapshot()["remaining_arm_s"] == pytest.approx(0.1, abs=1e-6)
+    assert interlock.snapshot().remaining_arm_s == pytest.approx(0.1, abs=1e-6)
     hold(interlock, clock, AIM_UM, 0.1)
     interlock.tick()
     assert not interlock.armed and interlock.remaining_arm_s() == 0.0
-    expiries = [event for event in log.events(kinds=[EventKind.laser]) if "expired" in event.message]
+    expiries = log.events(codes=[EventCode.laser_arm_expired])
     assert [event.message for event in expiries] == ["laser arming expired after 20.0 s"]
     assert expiries[0].details["expired_at_s"] == pytest.approx(armed_at_s + 20.0)
     assert interlock.fire().reason == "not armed: arm first (one pulse per arming)"
@@ -189,7 +194,7 @@ def test_armed_laser_disarms_when_conditions_break(interlock: LaserInterlock, cl
     interlock.set_target((TARGET_UM[0] + 50.0, TARGET_UM[1]))
     assert not interlock.armed
 
-    assert [message for message in laser_messages(log) if "disarmed" in message] == [
+    assert [event.message for event in log.events(codes=[EventCode.laser_disarmed])] == [
         "laser disarmed: probe tip left the aim point (7.5 um from it, tolerance 5.0 um)",
         "laser disarmed: hardware enable input opened",
         "laser disarmed: target changed"]
@@ -205,7 +210,7 @@ def test_fire_permits_exactly_one_pulse_per_arming(interlock: LaserInterlock, cl
     assert not second.accepted and second.reason == "not armed: arm first (one pulse per arming)"
     assert interlock.pulses_permitted == 1 and not interlock.armed
 
-    fired = [event for event in log.events(kinds=[EventKind.laser]) if "permitted" in event.message]
+    fired = log.events(codes=[EventCode.laser_fire_permitted])
     assert len(fired) == 1
     assert fired[0].message == "laser fire permitted: one 40 ms pulse at 3.0 W, target (400.0, -250.0) um"
     assert fired[0].details["target_um"] == [400.0, -250.0]
@@ -236,23 +241,27 @@ def test_estop_and_fault_disarm_at_once_and_latch_until_reset(interlock: LaserIn
         "laser disarmed: fault: motor controller silent",
         "laser interlock latched by fault: motor controller silent",
         "laser arm refused: interlock latched by fault: motor controller silent: reset first"]
+    assert laser_codes(log)[-4:] == [EventCode.laser_armed, EventCode.laser_disarmed,
+                                     EventCode.laser_interlock_latched, EventCode.laser_arm_refused]
     assert all(event.kind is EventKind.laser for event in log.events())
 
 
 def test_snapshot_is_what_the_ui_shows(interlock: LaserInterlock, clock: VirtualClock) -> None:
     settled(interlock, clock)
     before = interlock.snapshot()
-    assert before["armed"] is False and before["arm_refusal"] is None
-    assert before["aim_um"] == [-600.0, -250.0] and before["target_um"] == [400.0, -250.0]
-    assert before["settled_for_s"] == pytest.approx(0.245)
+    assert before.armed is False and before.arm_refusal is None
+    assert before.aim_um == (-600.0, -250.0) and before.target_um == (400.0, -250.0)
+    assert before.settled_for_s == pytest.approx(0.245)
+    wire = before.as_dict()  # what the console reads: every field, points as [x, y]
+    assert set(wire) == set(before.__dataclass_fields__) and wire["aim_um"] == [-600.0, -250.0]
     assert interlock.arm().accepted
     clock.advance(0.08)
     after = interlock.snapshot()
-    assert after["armed"] is True
-    assert after["remaining_arm_s"] == pytest.approx(19.92)
-    assert after["arm_refusal"] == "already armed (19.9 s left)"
-    assert after["position_age_s"] == pytest.approx(0.08)
-    assert after["distance_um"] == pytest.approx(math.hypot(3.0, 2.0))
+    assert after.armed is True
+    assert after.remaining_arm_s == pytest.approx(19.92)
+    assert after.arm_refusal == "already armed (19.9 s left)"
+    assert after.position_age_s == pytest.approx(0.08)
+    assert after.distance_um == pytest.approx(math.hypot(3.0, 2.0))
 
 
 def test_constructor_rejects_impossible_settings(clock: VirtualClock, log: EventLog) -> None:

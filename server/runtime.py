@@ -21,7 +21,7 @@ import numpy as np
 from endoscan.headless import SimSession, build_session
 from engine.config import InstrumentConfig
 from engine.engine import Engine
-from engine.events import Event, EventKind
+from engine.events import SCAN_END_CODES, Event, EventCode, EventKind
 from engine.scan_record import number_scans_from
 from engine.trajectory import ScanPlan
 from server.auth import Principal, TokenStore
@@ -112,12 +112,13 @@ class ServerRuntime:
         for event in engine.events.events():
             if event.seq <= built:
                 self._on_event(event)
-        engine.events.append(EventKind.info, f"console server session {self.session_id} started",
+        engine.events.append(EventCode.session_started, f"console server session {self.session_id} started",
                              session_id=self.session_id, data_dir=str(self.paths.root),
                              calibration_dir=str(calibration_dir))
         for row in interrupted:
-            engine.events.append(EventKind.info, f"scan {row['id']} was interrupted: the server of session "
-                                                 f"{row['session_id']} stopped while it ran; partial results kept",
+            engine.events.append(EventCode.scan_interrupted, f"scan {row['id']} was interrupted: the server of "
+                                                             f"session {row['session_id']} stopped while it ran; "
+                                                             f"partial results kept",
                                  scan_id=row["id"])
         self.archiver = ScanArchiver(engine, store, self.paths, self.session_id, self.wall_time_of,
                                      self.settings.snapshot_interval_s)
@@ -189,7 +190,7 @@ class ServerRuntime:
         details = event.details
         scan_id = details.get("scan_id") if isinstance(details.get("scan_id"), int) else self._current_scan_id
         if event.kind is EventKind.scan and scan_id is not None:
-            self._current_scan_id = None if "status" in details else scan_id
+            self._current_scan_id = None if event.code in SCAN_END_CODES else scan_id
             if self.archiver is not None:
                 self.archiver.wake()
         self.store.add_event(self.session_id, event.as_dict(), self.wall_time_of(event.t_s), scan_id)
@@ -204,7 +205,7 @@ class ServerRuntime:
     def state_document(self) -> dict:
         """GET /api/state, and the state messages of /ws/state."""
         engine = self.engine
-        status = engine.status()
+        status = engine.status().as_dict()
         devices = self.config.devices
         delays_ms = np.asarray(engine.acquisition_delays_s, dtype=float) * 1e3
         telemetry = self.hub.latest_telemetry if self.hub is not None else None
@@ -220,7 +221,7 @@ class ServerRuntime:
             "calibration": status["calibrated"],
             "timing": {**status["loop"], "scheduler": engine.loop_scheduler,
                        "frames_seen": engine.frames_seen,
-                       "frame_rate_hz": None if telemetry is None else telemetry["frame_rate_hz"],
+                       "frame_rate_hz": None if telemetry is None else telemetry.frame_rate_hz,
                        "frame_to_correction_p50_ms": float(np.percentile(delays_ms, 50)) if delays_ms.size else None,
                        "frame_to_correction_p95_ms": float(np.percentile(delays_ms, 95)) if delays_ms.size else None},
             "laser": status["laser"],

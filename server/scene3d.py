@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -45,9 +45,10 @@ from viser import _messages as viser_messages
 from numpy.typing import ArrayLike
 
 from engine.config import InstrumentConfig
-from engine.events import EventKind
+from engine.events import EventCode
 from engine.kinematics import Kinematics
 from engine.publish import Subscription, SubscriptionClosed
+from engine.telemetry import Telemetry
 from engine.trajectory import build_trajectory
 from server.settings import is_loopback
 
@@ -82,9 +83,6 @@ WORKSPACE_EDGE_POINTS = 40
 # Lines are sized in screen pixels: the paths are a few um apart on a 58 mm instrument, so world-sized lines would
 # be sub-pixel at one zoom and blobs at another. The trail is the widest, so it shows where it runs on the plan.
 TARGET_CIRCLE_POINTS = 48
-
-LASER_PULSE_MESSAGE = "laser pulse delivered"
-"""The engine's event for a delivered pulse; its details carry probe_drive_um, where the probe was (drive frame)."""
 
 RECORDED_STATES = frozenset({"scanning"})
 """Instrument states in which measured tip positions are added to the trail (approach and scan)."""
@@ -154,7 +152,7 @@ class TipScene:
     """The viser scene of one instrument; see the module docstring for the frame and the update policy.
 
     Use: scene = TipScene(config); scene.start(); scene.attach(engine) ... scene.stop(). Without attach, feed it
-    with update_from(telemetry dicts), set_plan, set_target and add_ablation_mark. An attached scene follows the
+    with update_from(telemetry samples), set_plan, set_target and add_ablation_mark. An attached scene follows the
     engine: its plan, target and marks come from the current scan, the laser interlock and the event log.
     """
 
@@ -207,7 +205,7 @@ class TipScene:
         self._trail_chunk_count = 0
 
         self._engine: Engine | None = None
-        self._telemetry: Subscription[dict] | None = None
+        self._telemetry: Subscription[Telemetry] | None = None
         self._last_event_seq: int | None = None
         self._telemetry_dropped = 0
         self._thread: threading.Thread | None = None
@@ -503,8 +501,8 @@ class TipScene:
                 self._trail_handles = [self._add_trail_handle(self._server.scene, self._trail_chunk_count,
                                                               self._live_points())]
 
-    def update_from(self, telemetry_batch: Iterable[Mapping[str, Any]]) -> None:
-        """Apply a batch of engine telemetry dicts (oldest first): trail, tip and tube, state, laser target.
+    def update_from(self, telemetry_batch: Iterable[Telemetry]) -> None:
+        """Apply a batch of engine telemetry samples (oldest first): trail, tip and tube, state, laser target.
 
         The tip and tube are set once, at the batch's newest position; every sample's measured position joins the
         trail while the instrument scans. A sample of a new scan_id clears the trail (and, attached, loads that
@@ -514,21 +512,19 @@ class TipScene:
             newest: tuple[float, float] | None = None
             new_points: list[tuple[float, float]] = []
             for sample in telemetry_batch:
-                scan_id = sample.get("scan_id")
+                scan_id = sample.scan_id
                 if scan_id is not None and scan_id != self._scan_id:
                     new_points = []  # the previous scan's, which the trail is about to forget
                     self._scan_id = scan_id
                     self.clear_trail()
                     self._load_plan(scan_id)
-                self._state = sample.get("state", self._state)
-                measured = _finite_pair(sample.get("measured_um"))
+                self._state = sample.state
+                measured = _finite_pair(sample.measured_um)
                 if measured is not None:
                     newest = measured
                     if self._state in RECORDED_STATES:
                         new_points.append(measured)
-                laser = sample.get("laser")
-                if isinstance(laser, Mapping) and "target_um" in laser:
-                    self.set_target(laser["target_um"])
+                self.set_target(sample.laser.target_um)
             self._flush_trail(new_points)
             if newest is not None:
                 self._tip_um = np.array(newest)
@@ -590,7 +586,7 @@ class TipScene:
         spots = []
         for event in engine.events.events(since_seq=self._last_event_seq):
             self._last_event_seq = event.seq
-            if event.kind is EventKind.laser and event.message == LASER_PULSE_MESSAGE:
+            if event.code is EventCode.laser_pulse:  # its details carry probe_drive_um, where the probe was
                 probe = _finite_pair(event.details.get("probe_drive_um"))
                 if probe is not None:
                     spots.append((probe[0] + laser.offset_x_um, probe[1] + laser.offset_y_um))

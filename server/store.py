@@ -24,7 +24,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
     id INTEGER PRIMARY KEY, started_at REAL NOT NULL, ended_at REAL, end_reason TEXT,
@@ -35,7 +35,8 @@ CREATE TABLE IF NOT EXISTS scans (
     started_at REAL, ended_at REAL, snapshot_at REAL, results_dir TEXT NOT NULL, final INTEGER NOT NULL DEFAULT 0);
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL, seq INTEGER NOT NULL, t_s REAL NOT NULL,
-    wall_time REAL NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL, details_json TEXT NOT NULL, scan_id INTEGER);
+    wall_time REAL NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL, details_json TEXT NOT NULL, scan_id INTEGER,
+    code TEXT NOT NULL DEFAULT '');
 CREATE INDEX IF NOT EXISTS events_by_session ON events(session_id, seq);
 CREATE INDEX IF NOT EXISTS events_by_scan ON events(scan_id);
 CREATE INDEX IF NOT EXISTS events_by_time ON events(wall_time);
@@ -46,6 +47,8 @@ CREATE TABLE IF NOT EXISTS audit (
 CREATE INDEX IF NOT EXISTS audit_by_time ON audit(time);
 CREATE INDEX IF NOT EXISTS audit_by_scan ON audit(scan_id);
 """
+_MIGRATIONS = {1: "ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT ''"}
+"""From schema version n to n + 1. Events recorded before version 2 have no code (an empty string)."""
 RUNNING_STATUSES = ("approaching", "running", "paused")
 _COMMIT_EVERY = 500
 _STOP = object()
@@ -85,8 +88,10 @@ class Store:
         connection.execute("PRAGMA journal_mode=WAL")
         connection.execute("PRAGMA synchronous=NORMAL")
         version = connection.execute("PRAGMA user_version").fetchone()[0]
-        if version not in (0, SCHEMA_VERSION):
+        if not 0 <= version <= SCHEMA_VERSION:
             raise sqlite3.DatabaseError(f"schema version {version}, this server knows {SCHEMA_VERSION}")
+        for step in range(version, SCHEMA_VERSION) if version else ():  # version 0: a new file, made below
+            connection.execute(_MIGRATIONS[step])
         connection.executescript(_SCHEMA)
         connection.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         connection.commit()
@@ -190,10 +195,10 @@ class Store:
         self.execute("UPDATE sessions SET ended_at=?, end_reason=? WHERE id=?", (time.time(), reason, session_id))
 
     def add_event(self, session_id: int, event: dict, wall_time: float, scan_id: int | None) -> None:
-        self.execute("INSERT INTO events (session_id, seq, t_s, wall_time, kind, message, details_json, scan_id) "
-                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                     (session_id, event["seq"], event["t_s"], wall_time, event["kind"], event["message"],
-                      json.dumps(event["details"]), scan_id))
+        self.execute("INSERT INTO events (session_id, seq, t_s, wall_time, kind, code, message, details_json, "
+                     "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                     (session_id, event["seq"], event["t_s"], wall_time, event["kind"], event["code"],
+                      event["message"], json.dumps(event["details"]), scan_id))
 
     def add_audit(self, session_id: int, user: str | None, role: str | None, command: str, body: Any,
                   outcome: str, reason: str | None, status: int, scan_id: int | None) -> None:
@@ -242,7 +247,7 @@ class Store:
                                    ("wall_time", "<=", until_s))
         rows = self._read(f"SELECT * FROM events {clauses} ORDER BY session_id, seq LIMIT ?", (*params, limit))
         return [{"session_id": row["session_id"], "seq": row["seq"], "t_s": row["t_s"],
-                 "wall_time": row["wall_time"], "kind": row["kind"], "message": row["message"],
+                 "wall_time": row["wall_time"], "kind": row["kind"], "code": row["code"], "message": row["message"],
                  "details": json.loads(row["details_json"]), "scan_id": row["scan_id"]} for row in rows]
 
     def audit(self, since_s: float | None = None, until_s: float | None = None, scan_id: int | None = None,

@@ -28,6 +28,7 @@ from typing import Any
 from engine.engine import Engine
 from engine.mosaic import Mosaic
 from engine.publish import Delivery, Subscription
+from engine.telemetry import MosaicUpdate, StateUpdate, Telemetry
 from server.auth import Principal
 from server.messages import frame_message, mosaic_reset_message, tile_messages, to_json
 from server.settings import ServerSettings
@@ -164,7 +165,7 @@ class Hub:
         self._viewer_id: int | None = None
         self._reset: bytes | None = None
         self._tile_cache: dict[tuple[int, int], bytes] = {}
-        self.latest_telemetry: dict | None = None
+        self.latest_telemetry: Telemetry | None = None
 
     # ---------------------------------------------------------------------------------------------- lifecycle
 
@@ -215,7 +216,7 @@ class Hub:
 
     # -------------------------------------------------------------------------------------------------- pumps
 
-    async def _pump_telemetry(self, subscription: Subscription[dict]) -> None:
+    async def _pump_telemetry(self, subscription: Subscription[Telemetry]) -> None:
         while True:
             delivery = await subscription.get()
             item = delivery.item
@@ -224,12 +225,12 @@ class Hub:
                 self.broadcast(Channel.telemetry, to_json({"type": "dropped", "count": delivery.dropped_before,
                                                            "messages": delivery.dropped_before}))
             clients = [client for client in self._clients[Channel.telemetry]
-                       if _due(client.last_telemetry_t_s, item["t_s"], client.telemetry_hz, self._telemetry_period_s)]
+                       if _due(client.last_telemetry_t_s, item.t_s, client.telemetry_hz, self._telemetry_period_s)]
             if not clients:
                 continue
-            text = to_json({"type": "telemetry", **item})
+            text = to_json({"type": "telemetry", **item.as_dict()})
             for client in clients:
-                client.last_telemetry_t_s = item["t_s"]
+                client.last_telemetry_t_s = item.t_s
                 client.outbox.put(text)
 
     async def _pump_frames(self) -> None:
@@ -275,7 +276,7 @@ class Hub:
             finally:
                 subscription.close()
 
-    async def _tiles_while_wanted(self, subscription: Subscription[dict]) -> None:
+    async def _tiles_while_wanted(self, subscription: Subscription[MosaicUpdate]) -> None:
         loop = asyncio.get_running_loop()
         min_interval_s = 1.0 / self._settings.tile_hz_max
         t_acq_s: float | None = None
@@ -290,10 +291,10 @@ class Hub:
             mosaic, scan_id, viewer = self._mosaic, self._mosaic_scan_id, self._viewer_id
             if mosaic is None or scan_id is None or viewer is None:
                 continue
-            mine = [d.item for d in deliveries if d.item.get("scan_id") == scan_id]
+            mine = [d.item for d in deliveries if d.item.scan_id == scan_id]
             if mine:
-                t_first_s = mine[0]["t_acq_s"] if t_first_s is None else t_first_s
-                t_acq_s = mine[-1]["t_acq_s"]
+                t_first_s = mine[0].t_acq_s if t_first_s is None else t_first_s
+                t_acq_s = mine[-1].t_acq_s
             keys = sorted(mosaic.take_dirty(viewer))
             if not keys:
                 continue
@@ -322,14 +323,14 @@ class Hub:
         for client in self._clients[Channel.images]:
             client.outbox.reset_tiles(self._reset)
 
-    async def _pump_state(self, subscription: Subscription[dict]) -> None:
+    async def _pump_state(self, subscription: Subscription[StateUpdate]) -> None:
         while True:
             deliveries = await _next_batch(subscription, _STATE_PERIOD_S)
             lost = sum(delivery.dropped_before for delivery in deliveries)
             if lost:
                 self.broadcast(Channel.state, to_json({"type": "dropped", "count": lost, "messages": lost}))
             for delivery in deliveries:
-                event = dict(delivery.item["event"])
+                event = delivery.item.event.as_dict()
                 event["wall_time"] = self._wall_time_of(event["t_s"])
                 self.broadcast(Channel.state, to_json({"type": "event", "event": event}))
             if self._clients[Channel.state]:

@@ -139,13 +139,13 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     page.wait_for_selector("#cal-phi .cal-result.ok, #cal-phi .cal-result.failed", timeout=10_000)
     # The page shows the engine's own outcome, success or refusal (a specimen moving under a loaded machine's
     # scheduling can make the fit disagree), marked as such.
-    outcome = [e["message"] for e in rest.get("/api/events").json()
-               if e["kind"] == "calibration" and e["message"].startswith("phi")][-1]
-    expect(page.locator("#cal-phi .cal-result")).to_contain_text(outcome)
-    succeeded = outcome.startswith("phi calibrated")
+    outcome = [e for e in rest.get("/api/events").json()
+               if e["code"] in ("calibration.phi_calibrated", "calibration.phi_failed", "calibration.phi_rejected")][-1]
+    expect(page.locator("#cal-phi .cal-result")).to_contain_text(outcome["message"])
+    succeeded = outcome["code"] == "calibration.phi_calibrated"
     expect(page.locator("#cal-phi .cal-result.ok" if succeeded else "#cal-phi .cal-result.failed")).to_have_count(1)
     if succeeded:
-        assert re.search(r"phi calibrated: -?\d+\.\d+ deg", outcome), outcome
+        assert re.search(r"phi calibrated: -?\d+\.\d+ deg", outcome["message"]), outcome
     screenshot(page, "03_calibration_done")
 
 
@@ -356,17 +356,17 @@ def arm_and_fire(page: Page, rest: httpx.Client, attempts: int = 4) -> None:
             print(f"arming {attempt + 1} ended before FIRE could be tapped: {last_laser_event(rest)}")
             continue
         wait_state(page, "ready", 5.0)
-        if "laser pulse delivered" in laser_events(rest):
+        if any(event["code"] == "laser.pulse" for event in laser_events(rest)):
             return
     raise AssertionError(f"no pulse after {attempts} armings")
 
 
-def laser_events(rest: httpx.Client) -> list[str]:
-    return [e["message"] for e in rest.get("/api/events").json() if e["kind"] == "laser"]
+def laser_events(rest: httpx.Client) -> list[dict]:
+    return [e for e in rest.get("/api/events").json() if e["kind"] == "laser"]
 
 
 def last_laser_event(rest: httpx.Client) -> str:
-    return laser_events(rest)[-1]
+    return laser_events(rest)[-1]["message"]
 
 
 def test_observer_page_shows_the_scan_with_no_usable_controls(browser: Browser, server: ServerHandle,

@@ -159,7 +159,7 @@ def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
     ticks_before = engine.loop_stats.ticks_run
     time.sleep(0.3)
     assert engine.loop_stats.ticks_run - ticks_before >= 200, "the engine handles every tick the process records"
-    assert engine.status()["loop"]["lateness_p50_us"] is not None
+    assert engine.status().loop["lateness_p50_us"] is not None
     engine._control_process._process.kill()  # the loop's process dies: the instrument must stop, with the cause
     live_session.wait(lambda: engine.state.current is InstrumentState.fault, 2.0, "the fault")
     cause = engine.state.state_snapshot()["fault_cause"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from endoscan.headless import open_session
-from engine.events import EventKind
+from engine.events import EventCode, EventKind
 from engine.instrument_state import InstrumentState
 from engine.probe_calibration import load_probe_calibration
 from sim_recordings import sim_config
@@ -48,7 +48,7 @@ def test_the_next_engine_loads_it_at_start_up_and_skips_the_phi_scans(saved: tup
     try:
         engine = session.engine
         assert engine.calibration is not None and engine.calibration.phi_deg == pytest.approx(phi_deg)
-        loaded = [e for e in engine.events.events(kinds=[EventKind.calibration]) if "loaded" in e.message]
+        loaded = engine.events.events(codes=[EventCode.calibration_loaded])
         assert len(loaded) == 1 and loaded[0].details["phi_deg"] == pytest.approx(phi_deg)
         phi_runs = [e for e in engine.events.events(kinds=[EventKind.command])
                     if e.details.get("routine") == "phi"]

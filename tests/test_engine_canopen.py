@@ -259,8 +259,8 @@ def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guar
     assert "node 2 (y axis): no position readback" in fault_cause(engine)
     engine.advance(0.3)
     lost = [event for event in engine.events.events(kinds=[EventKind.fault], t_from_s=t_silent_s)
-            if "no node-guarding answer" in event.message]
-    assert lost and "node 2 (y axis)" in lost[0].message and "controller lost" in lost[0].message
+            if "no node-guarding answer" in event.details["cause"]]
+    assert lost and "node 2 (y axis)" in lost[0].details["cause"] and "controller lost" in lost[0].details["cause"]
     assert life_time_s - can_config.guard_time_ms / 1000.0 < lost[0].t_s - t_silent_s <= life_time_s + 0.01
     assert record.status is ScanStatus.faulted
     assert list(sim.world.axes.angle_deg) == list(angles)

@@ -12,6 +12,7 @@ import pytest
 
 from endoscan.headless import SimSession, open_session, run_scan
 from endoscan.laser_procedure import aim_arm_fire
+from engine.events import EventCode
 from engine.instrument_state import InstrumentState
 from engine.scan_record import ScanRecord
 from engine_sessions import (
@@ -107,7 +108,7 @@ def test_arming_expires_after_the_arm_timeout(session: SimSession, ablation) -> 
     engine.advance(0.1)
     assert not engine.interlock.armed
     assert engine.state.current is S.ready
-    expiry = [e for e in engine.events.events() if "expired" in e.message and e.t_s >= armed_at_s]
+    expiry = engine.events.events(codes=[EventCode.laser_arm_expired], t_from_s=armed_at_s)
     assert expiry, "no expiry event"
     assert expiry[0].t_s - armed_at_s == pytest.approx(ARM_TIMEOUT_S, abs=0.002)
     assert_refused_naming_state(engine.fire_laser(source="test"), S.ready)
@@ -131,6 +132,7 @@ def test_a_motion_command_cancels_arming(session: SimSession, ablation) -> None:
     session.require(engine.home(source="test"), "home")
     assert engine.state.current is S.homing
     assert not engine.interlock.armed
-    assert any("left laser_armed" in e.message for e in engine.events.events()[-10:])
+    assert any(e.code is EventCode.laser_disarmed and "left laser_armed" in e.details["reason"]
+               for e in engine.events.events()[-10:])
     session.wait(session.ready, 10.0, "homing")
     assert not engine.interlock.armed

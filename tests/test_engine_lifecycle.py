@@ -184,7 +184,7 @@ def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(r
     cause = engine.state.state_snapshot().get("fault_cause")
     assert f"{device} unplugged" in cause
     faults = engine.events.events(kinds=[EventKind.fault], t_from_s=t_fail_s)
-    assert any(f"{device} unplugged" in event.message for event in faults), faults
+    assert any(f"{device} unplugged" in event.details["cause"] for event in faults), faults
     assert record.status is ScanStatus.faulted
     assert record.mosaic.coverage_mm2 > 0.05 and len(record.estimates) > 30
     assert not engine.interlock.armed and engine.interlock.latched_by.startswith("fault")

@@ -24,7 +24,7 @@ def test_an_exception_in_the_pipeline_faults_the_engine_and_holds_motion():
         mosaicker.add = broken_add
         engine.advance(0.1)
         assert engine.state.current is InstrumentState.fault
-        causes = [e.message for e in engine.events.events(kinds=[EventKind.fault])]
+        causes = [e.details["cause"] for e in engine.events.events(kinds=[EventKind.fault])]
         assert any("image pipeline: no room for the frame" in cause for cause in causes)
         held = engine.commanded_um
         engine.advance(0.2)

@@ -8,6 +8,7 @@ virtual clock in steps and waits for the scene to catch up, so what is checked i
 
 from __future__ import annotations
 
+import math
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
@@ -20,9 +21,12 @@ import pytest
 from endoscan.headless import SimSession, open_session, run_scan
 from endoscan.laser_procedure import aim_arm_fire
 from engine.config import InstrumentConfig
+from engine.events import EventCode
 from engine.kinematics import Kinematics
+from engine.laser_interlock import InterlockStatus
 from engine.probe_calibration import ProbeCalibration, save_probe_calibration
 from engine.publish import Subscription
+from engine.telemetry import LoopCounters, Telemetry
 from engine.trajectory import build_trajectory
 from engine_sessions import spiral, with_fields
 from server.scene3d import TUBE_RINGS, TUBE_SIDES, BindRefused, TipScene, check_bind_host
@@ -33,6 +37,19 @@ SCAN_DIAMETER_UM = 600.0
 SCAN_SPEED_UM_S = 2000.0
 STEP_S = 0.1
 CATCH_UP_TIMEOUT_S = 3.0
+
+
+def telemetry(state: str, scan_id: int | None, measured_um: tuple[float, float]) -> Telemetry:
+    """A telemetry sample of a still instrument with no laser target: what a standalone scene is fed."""
+    laser = InterlockStatus(armed=False, remaining_arm_s=0.0, arm_timeout_s=20.0, arm_refusal="no target",
+                            target_um=None, aim_um=None, measured_tip_um=measured_um, distance_um=None,
+                            settle_tolerance_um=5.0, settled_for_s=0.0, settle_time_s=0.25, position_age_s=0.0,
+                            hardware_enable_ok=True, scanning=state == "scanning", moving=False, latched_by=None,
+                            pulses_permitted=0)
+    return Telemetry(t_s=0.0, state=state, desired=state, planned_um=measured_um, commanded_um=measured_um,
+                     measured_um=measured_um, estimated_um=None, servo_error_um=(0.0, 0.0),
+                     servo_correction_um=(0.0, 0.0), registration_quality=None, registration_accepted=None,
+                     frame_rate_hz=0.0, loop=LoopCounters(ticks_run=0, ticks_missed=0), scan_id=scan_id, laser=laser)
 
 
 def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = CATCH_UP_TIMEOUT_S) -> None:
@@ -69,7 +86,7 @@ def scene(config: InstrumentConfig, session: SimSession) -> Iterator[TipScene]:
 
 
 @pytest.fixture(scope="module")
-def newest_telemetry(session: SimSession) -> Iterator[Subscription[dict]]:
+def newest_telemetry(session: SimSession) -> Iterator[Subscription[Telemetry]]:
     """The test's own view of the telemetry, latest value only: what the scene must catch up with."""
     subscription = session.engine.telemetry.subscribe(1)
     yield subscription
@@ -84,13 +101,13 @@ def _scene_shows(scene: TipScene, measured_um: tuple[float, float]) -> bool:
                 and np.allclose(label_mm[:2], np.asarray(measured_um) / 1000.0, atol=1e-6))
 
 
-def _step(session: SimSession, scene: TipScene, newest: Subscription[dict]) -> dict:
+def _step(session: SimSession, scene: TipScene, newest: Subscription[Telemetry]) -> Telemetry:
     """Advance the engine STEP_S of virtual time and wait until the scene shows its newest telemetry."""
     session.engine.advance(STEP_S)
     delivery = newest.get_nowait()
     assert delivery is not None, "the engine published no telemetry"
     sample = delivery.item
-    wait_for(lambda: _scene_shows(scene, sample["measured_um"]), f"scene catching up with t = {sample['t_s']:.2f} s")
+    wait_for(lambda: _scene_shows(scene, sample.measured_um), f"scene catching up with t = {sample.t_s:.2f} s")
     return sample
 
 
@@ -132,7 +149,7 @@ def test_linear_workspace_square_has_the_configured_size(config: InstrumentConfi
 
 
 def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSession, scene: TipScene,
-                                    newest_telemetry: Subscription[dict]) -> None:
+                                    newest_telemetry: Subscription[Telemetry]) -> None:
     for handle in (scene.tube, scene.tip, scene.tip_label, scene.linear_workspace, scene.reachable_workspace,
                    scene.plan, scene.trail, scene.target, scene.marks):
         assert handle is not None
@@ -149,7 +166,7 @@ def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSessio
     while not record.finished:
         sample = _step(session, scene, newest_telemetry)
         tip_mm = np.array(scene.tip.position)  # a copy: viser updates the array in place
-        assert tip_mm[:2] == pytest.approx(np.asarray(sample["measured_um"]) / 1000.0, abs=1e-6)
+        assert tip_mm[:2] == pytest.approx(np.asarray(sample.measured_um) / 1000.0, abs=1e-6)
         # The tube is bent onto the tip: its last ring is centred on the tip, its first stays at the clamp.
         rings = scene.tube.vertices[: TUBE_RINGS * TUBE_SIDES].reshape(TUBE_RINGS, TUBE_SIDES, 3).mean(axis=1)
         assert rings[-1] == pytest.approx(tip_mm, abs=1e-5)
@@ -182,7 +199,7 @@ def test_handles_follow_a_live_scan(config: InstrumentConfig, session: SimSessio
 
 def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConfig, session: SimSession,
                                                           scene: TipScene,
-                                                          newest_telemetry: Subscription[dict]) -> None:
+                                                          newest_telemetry: Subscription[Telemetry]) -> None:
     engine = session.engine
     if engine.scans and engine.scans[-1].finished:
         record = engine.scans[-1]
@@ -193,12 +210,12 @@ def test_laser_target_and_ablation_mark_follow_the_engine(config: InstrumentConf
     aim_arm_fire(session, ((x0 + x1) / 2.0 + 50.0, (y0 + y1) / 2.0))
     _step(session, scene, newest_telemetry)
 
-    target_um = engine.interlock.snapshot()["target_um"]
+    target_um = engine.interlock.snapshot().target_um
     wait_for(lambda: len(scene.marks_um) == 1, "ablation mark from the event log")
     assert scene.target.visible
     assert np.asarray(scene.target.position)[:2] == pytest.approx(np.asarray(target_um) / 1000.0, abs=1e-6)
     # The pulse hit where the fibre pointed: the probe's commanded position plus the laser's offset, i.e. the target.
-    pulse = next(e for e in engine.events.events() if e.message == "laser pulse delivered")
+    pulse = engine.events.events(codes=[EventCode.laser_pulse])[0]
     probe_um = np.asarray(pulse.details["probe_drive_um"])
     expected_um = probe_um + [config.laser.offset_x_um, config.laser.offset_y_um]
     assert scene.marks_um[0] == pytest.approx(tuple(expected_um), abs=1e-9)
@@ -212,18 +229,17 @@ def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: Instrume
         scene.set_plan(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0]]))
         assert scene.plan.points.shape == (2, 2, 3)
         scene.update_from([
-            {"state": "ready", "scan_id": None, "measured_um": (10.0, 20.0)},
-            {"state": "scanning", "scan_id": 901, "measured_um": (30.0, 40.0)},
-            {"state": "scanning", "scan_id": 901, "measured_um": (50.0, 60.0)},
-            {"state": "scanning", "scan_id": 901, "measured_um": None},
+            telemetry("ready", None, (10.0, 20.0)),
+            telemetry("scanning", 901, (30.0, 40.0)),
+            telemetry("scanning", 901, (50.0, 60.0)),
+            telemetry("scanning", 901, (math.nan, math.nan)),
         ])
         assert scene.tip_um == (50.0, 60.0)
         assert scene.plan.points.shape == (2, 2, 3)  # not attached: the plan is the caller's, a new scan keeps it
         assert scene.trail_points_mm()[:, :2] == pytest.approx(np.array([[0.03, 0.04], [0.05, 0.06]]))
         assert scene.trail.points.shape == (1, 2, 3)
         # A new scan starts its own trail; telemetry outside a scan moves the tip but adds nothing.
-        scene.update_from([{"state": "scanning", "scan_id": 902, "measured_um": (-500.0, 300.0)},
-                           {"state": "ready", "scan_id": 902, "measured_um": (-600.0, 300.0)}])
+        scene.update_from([telemetry("scanning", 902, (-500.0, 300.0)), telemetry("ready", 902, (-600.0, 300.0))])
         assert scene.trail_points_mm()[:, :2] == pytest.approx(np.array([[-0.5, 0.3]]))
         assert np.asarray(scene.tip.position)[:2] == pytest.approx([-0.6, 0.3])
         assert "x -600 um" in scene.tip_label.text and "axial deviation" in scene.tip_label.text
@@ -244,18 +260,18 @@ def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: Instrume
 def test_trail_is_kept_in_chunks_and_only_the_newest_grows(config: InstrumentConfig) -> None:
     with TipScene(config, port=0, trail_chunk_points=100, trail_max_chunks=3) as scene:
         path_um = np.stack([np.linspace(-900.0, 900.0, 250), np.linspace(300.0, -300.0, 250)], axis=1)
-        scene.update_from({"state": "scanning", "scan_id": 7, "measured_um": tuple(p)} for p in path_um)
+        scene.update_from(telemetry("scanning", 7, (float(x), float(y))) for x, y in path_um)
         handles = scene.trail_handles
         # 250 points: two frozen chunks of 100 and a live one; each chunk starts where the previous one ended.
         assert [len(h.points) for h in handles] == [99, 99, 51]
         assert np.allclose(handles[0].points[-1, 1], handles[1].points[0, 0])
         assert scene.trail_points_mm()[:, :2] == pytest.approx(path_um / 1000.0, abs=1e-6)
         frozen = handles[0].points.copy()
-        scene.update_from([{"state": "scanning", "scan_id": 7, "measured_um": (950.0, -320.0)}])
+        scene.update_from([telemetry("scanning", 7, (950.0, -320.0))])
         assert len(scene.trail.points) == 52 and np.array_equal(handles[0].points, frozen)
         # Past trail_max_chunks the oldest chunk leaves the scene.
         more_um = np.stack([np.linspace(950.0, 1500.0, 150), np.full(150, -320.0)], axis=1)
-        scene.update_from({"state": "scanning", "scan_id": 7, "measured_um": tuple(p)} for p in more_um)
+        scene.update_from(telemetry("scanning", 7, (float(x), float(y))) for x, y in more_um)
         assert len(scene.trail_handles) == 4 and scene.trail_handles[0] is not handles[0]
         kept = scene.trail_points_mm()
         assert kept[-1, :2] == pytest.approx([1.5, -0.32])

@@ -56,8 +56,8 @@ def test_a_harness_plans_starts_and_completes_a_scan_and_downloads_its_results(a
     assert len(rows) > 500 and {"planned_x_um", "measured_x_um", "estimated_x_um"} <= set(rows[0])
 
     events = [json.loads(line) for line in alice.get(f"/api/scans/{scan_id}/events.jsonl").text.splitlines()]
-    assert events[0]["message"].startswith(f"scan {scan_id} started")
-    assert events[-1]["message"] == f"scan {scan_id} completed"
+    assert events[0]["code"] == "scan.started" and events[0]["details"]["scan_id"] == scan_id
+    assert events[-1]["code"] == "scan.completed" and events[-1]["details"]["scan_id"] == scan_id
     assert alice.get(f"/api/events?scan_id={scan_id}").json() == events
 
     listed = {entry["scan_id"]: entry for entry in alice.get("/api/scans").json()}
@@ -78,15 +78,15 @@ def test_the_calibration_routines_run_through_the_api_and_report_their_outcome(a
             command(alice, f"/api/calibration/{routine}")
             wait_for(alice, lambda s: s["state"]["current"] != "calibrating", 60.0, routine)
             events = alice.get(f"/api/events?since_s={since}").json()
-            reports = [event["message"] for event in events if event["kind"] == "calibration"]
+            reports = [event["code"] for event in events if event["kind"] == "calibration"]
             if reports:
                 outcomes[routine] = reports[0]
                 break
             ENGINE_FAILURES.append(f"{routine} calibration: {[event['message'] for event in events][-3:]}")
             bring_to_ready(alice)
         command(alice, "/api/sim/probe", {"lifted": False})
-    assert outcomes["background"] == "darkfield background captured"
-    assert outcomes["phi"].startswith(("phi calibrated", "phi calibration refused"))
+    assert outcomes["background"] == "calibration.background_captured"
+    assert outcomes["phi"] in ("calibration.phi_calibrated", "calibration.phi_rejected")
     calibration = state(alice)["calibration"]
     assert calibration["background"] and calibration["phi"]  # a refused fit keeps the loaded calibration
     audit = alice.get(f"/api/audit?user=alice&since_s={since}").json()

@@ -132,8 +132,8 @@ def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted
     session = store.begin_session("127.0.0.1", 8000, 1)
     store.start()
     store.add_scan(7, session, "running", {"pattern": "spiral"}, {"duration_s": 1.0}, time.time(), str(tmp_path))
-    store.add_event(session, {"seq": 1, "t_s": 0.5, "kind": "scan", "message": "scan 7 started",
-                              "details": {"scan_id": 7}}, time.time(), 7)
+    store.add_event(session, {"seq": 1, "t_s": 0.5, "kind": "scan", "code": "scan.started",
+                              "message": "scan 7 started", "details": {"scan_id": 7}}, time.time(), 7)
     store.add_audit(session, "alice", "surgeon", "scans", {"plan_id": "p1"}, "accepted", None, 200, 7)
     store.flush()
     # Another connection sees every write, committed, while the writer is still open: as after a SIGKILL.
@@ -152,6 +152,28 @@ def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted
     assert scan["status"] == "interrupted" and scan["summary"]["status"] == "interrupted"
     assert restarted.session(session)["end_reason"] == "killed"
     assert restarted.max_scan_id() == 7
-    assert [event["message"] for event in restarted.events(scan_id=7)] == ["scan 7 started"]
+    assert [(event["code"], event["message"]) for event in restarted.events(scan_id=7)] == [
+        ("scan.started", "scan 7 started")]
     assert restarted.events(session_id=session, since_seq=1) == []
     restarted.stop()
+
+
+def test_a_database_of_schema_1_gains_event_codes_and_keeps_its_events(tmp_path):
+    path = tmp_path / "endoscan.sqlite3"
+    old = sqlite3.connect(path)
+    old.executescript("""
+        CREATE TABLE events (id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL, seq INTEGER NOT NULL,
+            t_s REAL NOT NULL, wall_time REAL NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
+            details_json TEXT NOT NULL, scan_id INTEGER);
+        INSERT INTO events (session_id, seq, t_s, wall_time, kind, message, details_json, scan_id)
+            VALUES (1, 1, 0.5, 1.0, 'scan', 'scan 3 started', '{"scan_id": 3}', 3);
+        PRAGMA user_version=1;""")
+    old.close()
+    store = Store(path)
+    store.add_event(1, {"seq": 2, "t_s": 0.6, "kind": "scan", "code": "scan.completed", "message": "scan 3 completed",
+                        "details": {"scan_id": 3}}, 2.0, 3)
+    store.start()
+    assert [(event["code"], event["message"]) for event in store.events(scan_id=3)] == [
+        ("", "scan 3 started"), ("scan.completed", "scan 3 completed")]
+    store.stop()
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone() == (2,)

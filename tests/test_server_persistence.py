@@ -77,8 +77,8 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             summary = client.get(f"/api/scans/{killed_id}/summary.json").json()
             assert summary["status"] == "interrupted" and summary["partial"] is True
             events = client.get(f"/api/events?scan_id={killed_id}").json()
-            assert events[0]["message"].startswith(f"scan {killed_id} started")
-            assert any(event["message"].startswith(f"scan {killed_id} was interrupted") for event in events)
+            assert events[0]["code"] == "scan.started" and events[0]["details"]["scan_id"] == killed_id
+            assert any(event["code"] == "scan.interrupted" and event["scan_id"] == killed_id for event in events)
 
             # Scan ids go on from the last one recorded: an id names one scan for good.
             bring_to_ready(client)

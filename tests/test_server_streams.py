@@ -58,9 +58,10 @@ def test_state_channel_says_hello_then_streams_lease_changes_events_and_state(to
     assert {"type": "lease", "lease": {"holder": "alice", "role": "surgeon",
                                       "since_s": messages[kinds.index("lease")]["lease"]["since_s"]}} in messages
     events = [message["event"] for message in messages if message["type"] == "event"]
-    assert any(event["message"] == "home accepted in ready" and event["details"]["source"] == "alice (surgeon)"
-               for event in events)
-    assert any(event["message"] == "ready -> homing" for event in events)
+    assert any(event["code"] == "command.accepted" and event["details"]["command"] == "home"
+               and event["details"]["source"] == "alice (surgeon)" for event in events)
+    assert any(event["code"] == "state.changed" and (event["details"]["from_state"], event["details"]["to_state"])
+               == ("ready", "homing") for event in events)
     states = [message["state"] for message in messages if message["type"] == "state"]
     assert states and states[-1]["timing"]["ticks_run"] > 0
 

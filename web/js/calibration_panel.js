@@ -4,6 +4,13 @@
 import { el, fill } from "./dom.js";
 import * as fmt from "./format.js";
 
+/* The engine's event codes of a routine's end: which result each one is, and which ones are failures. */
+const RESULT_OF_CODE = {
+  "calibration.background_captured": "background", "calibration.background_failed": "background",
+  "calibration.phi_calibrated": "phi", "calibration.phi_failed": "phi", "calibration.phi_rejected": "phi",
+};
+const FAILURE_CODES = new Set(["calibration.background_failed", "calibration.phi_failed", "calibration.phi_rejected"]);
+
 export class CalibrationPanel {
   constructor(root, app) {
     this.root = root;
@@ -22,10 +29,8 @@ export class CalibrationPanel {
 
   noteEvents(events) {
     for (const event of events.slice(-30)) {
-      if (event.kind !== "calibration") continue;
-      const message = event.message || "";
-      if (message.startsWith("darkfield") || message.startsWith("background")) this.results.background = event;
-      if (message.startsWith("phi")) this.results.phi = event;
+      const result = RESULT_OF_CODE[event.code];
+      if (result) this.results[result] = event;
     }
     this.render();
   }
@@ -100,7 +105,7 @@ export class CalibrationPanel {
 
   resultLine(event, fallback) {
     if (!event) return el("div", { className: "cal-result" }, fallback);
-    const failed = /fail|refused/i.test(event.message);
+    const failed = FAILURE_CODES.has(event.code);
     const d = event.details || {};
     const extras = [];
     if (fmt.isNum(d.frames)) extras.push(`${d.frames} frames`);

@@ -26,6 +26,7 @@ const HISTORY_REFRESH_MS = 3000;
 const FRAME_ADAPT_MS = 1000;
 const SILENT_TELEMETRY_MS = 3000;
 const SILENT_STATE_MS = 4000;
+const SCAN_END_CODES = new Set(["scan.completed", "scan.stopped", "scan.aborted", "scan.faulted"]);
 const TIP_STATES = new Set(["scanning", "paused", "moving_to_target", "laser_armed", "firing", "ready", "calibrating"]);
 const TONES = {
   ready: "ok", scanning: "busy", homing: "busy", calibrating: "busy", moving_to_target: "busy", paused: "warn",
@@ -210,7 +211,7 @@ class ConsoleApp {
   }
 
   onEvent(event) {
-    if (event.kind === "scan" && /completed|stopped|aborted|faulted|interrupted/.test(event.message || "")) {
+    if (SCAN_END_CODES.has(event.code)) {
       this.history.refresh();
     }
   }

@@ -1,0 +1,117 @@
+"""What the engine publishes and reports, as typed records: telemetry samples, state updates, mosaic updates, status.
+
+The engine's topics (Engine.telemetry, Engine.state_updates, Engine.mosaic_updates) carry these records, so a
+consumer in the same process (the server's stream pumps, the 3D view, a test) reads named, typed fields instead of
+string keys. Each record that goes over the wire has an as_dict() giving the exact JSON document the console has
+always received, so the wire format stays one decision of this module.
+
+Vectors are (x, y) in the drive frame, in um; times are on the engine's clock, in s. The records are frozen
+dataclasses (slots, no validation): one telemetry sample is built on the control thread at 60 Hz, where a
+validating model would cost more than the sample is worth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from engine.events import Event
+from engine.laser_interlock import InterlockStatus
+
+Pair = tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class LoopCounters:
+    """The 1 kHz loop's counters at the sample (the percentiles are in EngineStatus.loop, computed off the loop)."""
+
+    ticks_run: int
+    ticks_missed: int
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """One telemetry sample, published every telemetry_hz from the control tick.
+
+    planned_um: where the plan wants the tip; commanded_um: what was sent to the drives (plan plus servo correction);
+    measured_um: the encoders' tip; estimated_um: the mosaic's estimate in the drive frame (None before the first
+    registered frame). registration_*: of the newest frame (None before one). scan_id: the current scan, if any.
+    """
+
+    t_s: float
+    state: str
+    desired: str
+    planned_um: Pair
+    commanded_um: Pair
+    measured_um: Pair
+    estimated_um: Pair | None
+    servo_error_um: Pair
+    servo_correction_um: Pair
+    registration_quality: float | None
+    registration_accepted: bool | None
+    frame_rate_hz: float
+    loop: LoopCounters
+    scan_id: int | None
+    laser: InterlockStatus
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON document of a telemetry message (without its "type"), keys as the console reads them."""
+        return {
+            "t_s": self.t_s, "state": self.state, "desired": self.desired,
+            "planned_um": self.planned_um, "commanded_um": self.commanded_um, "measured_um": self.measured_um,
+            "estimated_um": self.estimated_um,
+            "servo_error_um": self.servo_error_um, "servo_correction_um": self.servo_correction_um,
+            "registration_quality": self.registration_quality,
+            "registration_accepted": self.registration_accepted,
+            "frame_rate_hz": self.frame_rate_hz,
+            "loop": asdict(self.loop),
+            "scan_id": self.scan_id,
+            "laser": self.laser.as_dict(),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class MosaicUpdate:
+    """A frame of scan scan_id was accepted into its mosaic: its tiles have changed."""
+
+    scan_id: int
+    seq: int
+    t_acq_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class StateUpdate:
+    """One event of the log and the state machine's snapshot just after it (InstrumentStateMachine.state_snapshot,
+    a JSON document whose keys that class documents)."""
+
+    event: Event
+    state: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationStatus:
+    """Which calibrations the engine holds: the darkfield background (with the bundle) and phi."""
+
+    background: bool
+    phi: bool
+    phi_deg: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class EngineStatus:
+    """Engine.status(): the state, calibration, loop timing, laser and current scan, read on the caller's thread.
+
+    state, loop and scan are the JSON documents of InstrumentStateMachine.state_snapshot(),
+    LoopTimingStats.snapshot() and ScanRecord.summary(), whose keys those methods document.
+    """
+
+    state: dict[str, Any]
+    calibrated: CalibrationStatus
+    loop: dict[str, float | int | None]
+    laser: InterlockStatus
+    scan: dict[str, Any] | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON document the server sends (its keys are the field names)."""
+        return {"state": self.state, "calibrated": asdict(self.calibrated), "loop": self.loop,
+                "laser": self.laser.as_dict(), "scan": self.scan}

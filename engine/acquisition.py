@@ -28,6 +28,7 @@ from engine.publish import Topic
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanStatus
 from engine.servo import ImageToDrive
+from engine.telemetry import MosaicUpdate
 from engine.vision_process import ProcessMosaicker
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ class Acquisition:
     the acquisition thread live, on the caller's thread right after each control tick on a VirtualClock."""
 
     def __init__(self, clock: Clock, devices: EngineDevices, motion: MotionControl, scans: ScanController,
-                 state: InstrumentStateMachine, frames: Topic[Frame], mosaic_updates: Topic[dict],
+                 state: InstrumentStateMachine, frames: Topic[Frame], mosaic_updates: Topic[MosaicUpdate],
                  max_bridge_frames: int, fault: Callable[[str], None]) -> None:
         self._clock = clock
         self._devices = devices
@@ -144,6 +145,6 @@ class Acquisition:
             self.pipeline_delays_s.append(now_s - self._frame_received_s)
         mosaicker.finish_insert()  # after the servo: the correction does not wait for the mosaic
         if inserting and scan is not None and estimate.accepted:
-            self._mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
+            self._mosaic_updates.publish(MosaicUpdate(scan_id=scan.scan_id, seq=frame.seq, t_acq_s=frame.t_acq_s))
         if estimate.tracking_lost and self._state.current in (S.scanning, S.moving_to_target, S.laser_armed):
             self._fault(f"registration lost for more than {self._max_bridge_frames} frames")

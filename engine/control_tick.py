@@ -29,7 +29,8 @@ from engine.scan_record import ScanStatus
 from engine.servo import VisualServo
 from engine.setpoint import SetpointKernel
 from engine.targeting import Targeting
-from engine.telemetry import telemetry_message
+from engine.readouts import telemetry_sample
+from engine.telemetry import Telemetry
 
 S = InstrumentState
 C = Command
@@ -42,7 +43,7 @@ class ControlTick:
 
     def __init__(self, config: InstrumentConfig, devices: EngineDevices, motion: MotionControl, scans: ScanController,
                  targeting: Targeting, acquisition: Acquisition, servo: VisualServo, interlock: LaserInterlock,
-                 state: InstrumentStateMachine, telemetry: Topic[dict], loop_stats: Callable[[], LoopTimingStats],
+                 state: InstrumentStateMachine, telemetry: Topic[Telemetry], loop_stats: Callable[[], LoopTimingStats],
                  readback_every_ticks: int, telemetry_every_ticks: int, fault: Callable[[str], None]) -> None:
         self._forward_table = kinematics_tables(config)[1]
         self._setpoint_kernel = SetpointKernel(config)
@@ -111,7 +112,7 @@ class ControlTick:
         self._interlock.tick(t_s)
         self._advance_programs(t_s, motion)
         if tick % self._telemetry_every_ticks == 0:
-            self._telemetry.publish(telemetry_message(t_s, self._state, planned, commanded, measured, self._acquisition,
+            self._telemetry.publish(telemetry_sample(t_s, self._state, planned, commanded, measured, self._acquisition,
                                                       self._servo, self._loop_stats(), self._scans.current,
                                                       self._interlock))
 

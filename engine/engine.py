@@ -57,7 +57,7 @@ from engine.control_tick import ControlTick
 from engine.control_timing import LoopTimingStats
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventLog
 from engine.ports import AnalogOut, Camera, Frame, HandoverAnalogOut, Laser, MotorAxes
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
@@ -73,7 +73,8 @@ from engine.scan_controller import ScanController
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
 from engine.targeting import Targeting
-from engine.telemetry import state_update, status_message
+from engine.readouts import engine_status, state_update
+from engine.telemetry import EngineStatus, MosaicUpdate, StateUpdate, Telemetry
 from engine.trajectory import PlanError, ScanPlan
 
 log = logging.getLogger(__name__)
@@ -106,10 +107,10 @@ class Engine:
         self._mosaicker_config = mosaicker_config or MosaickerConfig()
         self.calibration: ProbeCalibration | None = None
         self.background: np.ndarray | None = None
-        self.telemetry = Topic[dict]("telemetry")
+        self.telemetry = Topic[Telemetry]("telemetry")
         self.frames = Topic[Frame]("frames")
-        self.mosaic_updates = Topic[dict]("mosaic")
-        self.state_updates = Topic[dict]("state")
+        self.mosaic_updates = Topic[MosaicUpdate]("mosaic")
+        self.state_updates = Topic[StateUpdate]("state")
         self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
         self._motion = MotionControl(self._lock, clock, settings.approach_speed_um_s, settings.settle_s,
@@ -200,7 +201,7 @@ class Engine:
     def _refuse(self, command: Command, source: str, reason: str) -> Decision:
         """A refusal decided before the state machine (an invalid argument): logged like any refusal."""
         current = self.state.current
-        self.events.append(EventKind.refusal, f"{command.value} refused in {current.value}: {reason}",
+        self.events.append(EventCode.command_refused, f"{command.value} refused in {current.value}: {reason}",
                            command=command.value, source=source, reason=reason)
         return Decision(False, reason, current, current, self.state.desired)
 
@@ -278,11 +279,11 @@ class Engine:
             routine.begin(self.clock.now_s())
         return decision
 
-    def finish_routine(self, ok: bool, message: str, **details: Any) -> None:
+    def finish_routine(self, ok: bool, code: EventCode, message: str, **details: Any) -> None:
         """A calibration routine's end: logged, saved when it succeeded, and the state leaves calibrating."""
         with self._lock:
             self._acquisition.routine = None
-        self.events.append(EventKind.calibration, message, **details)
+        self.events.append(code, message, **details)
         if ok:
             self._save_calibration()
             self.state.complete(S.calibrating)
@@ -314,8 +315,8 @@ class Engine:
         if background is not None:
             self.install_pipeline(background)
             details["background_file"] = calibration.background_file
-        self.events.append(EventKind.calibration, f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC "
-                                                  f"loaded", **details)
+        self.events.append(EventCode.calibration_loaded,
+                           f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC loaded", **details)
 
     def _save_calibration(self) -> None:
         """Persist phi, the bundle and the background (when both are known) so the next start-up loads them."""
@@ -323,7 +324,7 @@ class Engine:
         if store is None or self.calibration is None:
             return
         self.calibration, path = store.save(self.calibration, self.background, self.bundle_calibration)
-        self.events.append(EventKind.calibration, f"calibration saved to {path.name}", file=str(path))
+        self.events.append(EventCode.calibration_saved, f"calibration saved to {path.name}", file=str(path))
 
     # ---- scans
 
@@ -457,6 +458,6 @@ class Engine:
         """Per servoed frame: from the camera delivering it to the correction (the console's own share)."""
         return self._acquisition.pipeline_delays_s
 
-    def status(self) -> dict:
-        return status_message(self.state, self._acquisition, self.calibration, self.loop_stats, self.interlock,
+    def status(self) -> EngineStatus:
+        return engine_status(self.state, self._acquisition, self.calibration, self.loop_stats, self.interlock,
                               self.clock.now_s(), self._scans.current)

@@ -14,7 +14,7 @@ import numpy as np
 
 from engine.clock import Clock
 from engine.config import InstrumentConfig
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventLog, scan_end_code
 from engine.ports import Frame
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
@@ -76,7 +76,7 @@ class ScanController:
             self._motion.start_move(trajectory.xy_um[0].copy())
             self._servo.set_enabled(plan.servo)
             self._interlock.scanning = True
-        self._events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
+        self._events.append(EventCode.scan_started, f"scan {record.scan_id} started ({plan.pattern.value})",
                             scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
         return record
 
@@ -122,7 +122,7 @@ class ScanController:
         scan.t_ended_s = self._clock.now_s()
         self._motion.hold_here()
         self._interlock.scanning = False
-        self._events.append(EventKind.scan, f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
+        self._events.append(scan_end_code(status.value), f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
                             status=status.value, frames=len(scan.estimates))
 
     def end_unfinished_locked(self, status: ScanStatus) -> None:

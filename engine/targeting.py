@@ -18,7 +18,7 @@ from engine.acquisition import Acquisition
 from engine.clock import Clock
 from engine.config import LaserConfig
 from engine.engine_devices import EngineDevices
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
 from engine.motion_control import MotionControl
@@ -93,7 +93,7 @@ class Targeting:
         if float(np.hypot(*error)) <= self._tolerance_um:
             self._interlock.moving = False
             self._interlock.set_target(self._motion.last_commanded_um + self._offset_um)
-            self._events.append(EventKind.laser, "laser aimed at the target",
+            self._events.append(EventCode.laser_aimed, "laser aimed at the target",
                                 target_um=pair(target), residual_um=float(np.hypot(*error)),
                                 iterations=self._iteration + 1)
             self._state.complete(S.moving_to_target)
@@ -125,7 +125,7 @@ class Targeting:
             return
         laser = self._laser_config
         self._fire_end_s = now + laser.pulse_ms / 1000.0
-        self._events.append(EventKind.laser, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
+        self._events.append(EventCode.laser_pulse, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
                             target_um=None if self.target_image_um is None else pair(self.target_image_um),
                             probe_drive_um=pair(self._motion.last_commanded_um))
 

@@ -1,60 +1,117 @@
-"""The engine's read-outs as the messages its consumers receive: telemetry per published tick, the status on demand,
-and a state update per event. One module, so that every field the console and the server read is named here."""
+"""What the engine publishes and reports, as typed records: telemetry samples, state updates, mosaic updates, status.
+
+The engine's topics (Engine.telemetry, Engine.state_updates, Engine.mosaic_updates) carry these records, so a
+consumer in the same process (the server's stream pumps, the 3D view, a test) reads named, typed fields instead of
+string keys. Each record that goes over the wire has an as_dict() giving the exact JSON document the console has
+always received, so the wire format stays one decision of this module.
+
+Vectors are (x, y) in the drive frame, in um; times are on the engine's clock, in s. The records are frozen
+dataclasses (slots, no validation): one telemetry sample is built on the control thread at 60 Hz, where a
+validating model would cost more than the sample is worth.
+"""
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
-
-from engine.acquisition import Acquisition
-from engine.control_timing import LoopTimingStats
 from engine.events import Event
-from engine.instrument_state import InstrumentStateMachine
-from engine.laser_interlock import LaserInterlock
-from engine.probe_calibration import ProbeCalibration
-from engine.scan_record import ScanRecord
-from engine.servo import VisualServo
-from engine.vectors import pair
+from engine.laser_interlock import InterlockStatus
+
+Pair = tuple[float, float]
 
 
-def telemetry_message(t_s: float, state: InstrumentStateMachine, planned: np.ndarray, commanded: np.ndarray,
-                      measured: np.ndarray, acquisition: Acquisition, servo: VisualServo, loop_stats: LoopTimingStats,
-                      scan: ScanRecord | None, interlock: LaserInterlock) -> dict[str, Any]:
-    """One tick's telemetry (built in the control loop: counters only, nothing that sorts or scans a window)."""
-    estimate = acquisition.last_estimate
-    est_drive = acquisition.last_estimate_drive_um
-    status = servo.status
-    return {
-        "t_s": t_s, "state": state.current.value, "desired": state.desired.value,
-        "planned_um": pair(planned), "commanded_um": pair(commanded), "measured_um": pair(measured),
-        "estimated_um": None if est_drive is None else pair(est_drive),
-        "servo_error_um": status.error_um, "servo_correction_um": status.correction_um,
-        "registration_quality": None if estimate is None else estimate.quality,
-        "registration_accepted": None if estimate is None else estimate.accepted,
-        # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
-        # status(), never in the control loop.
-        "frame_rate_hz": acquisition.frame_rate_hz,
-        "loop": {"ticks_run": loop_stats.ticks_run, "ticks_missed": loop_stats.ticks_missed},
-        "scan_id": None if scan is None else scan.scan_id,
-        "laser": interlock.snapshot(t_s),
-    }
+@dataclass(frozen=True, slots=True)
+class LoopCounters:
+    """The 1 kHz loop's counters at the sample (the percentiles are in EngineStatus.loop, computed off the loop)."""
+
+    ticks_run: int
+    ticks_missed: int
 
 
-def status_message(state: InstrumentStateMachine, acquisition: Acquisition, calibration: ProbeCalibration | None,
-                   loop_stats: LoopTimingStats, interlock: LaserInterlock, now_s: float,
-                   scan: ScanRecord | None) -> dict[str, Any]:
-    """The engine's status now, with the control loop's timing percentiles (on the reader's thread)."""
-    return {
-        "state": state.state_snapshot(),
-        "calibrated": {"background": acquisition.pipeline is not None, "phi": acquisition.image_to_drive is not None,
-                       "phi_deg": None if calibration is None else calibration.phi_deg},
-        "loop": loop_stats.snapshot(),
-        "laser": interlock.snapshot(now_s),
-        "scan": None if scan is None else scan.summary(),
-    }
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """One telemetry sample, published every telemetry_hz from the control tick.
+
+    planned_um: where the plan wants the tip; commanded_um: what was sent to the drives (plan plus servo correction);
+    measured_um: the encoders' tip; estimated_um: the mosaic's estimate in the drive frame (None before the first
+    registered frame). registration_*: of the newest frame (None before one). scan_id: the current scan, if any.
+    """
+
+    t_s: float
+    state: str
+    desired: str
+    planned_um: Pair
+    commanded_um: Pair
+    measured_um: Pair
+    estimated_um: Pair | None
+    servo_error_um: Pair
+    servo_correction_um: Pair
+    registration_quality: float | None
+    registration_accepted: bool | None
+    frame_rate_hz: float
+    loop: LoopCounters
+    scan_id: int | None
+    laser: InterlockStatus
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON document of a telemetry message (without its "type"), keys as the console reads them."""
+        return {
+            "t_s": self.t_s, "state": self.state, "desired": self.desired,
+            "planned_um": self.planned_um, "commanded_um": self.commanded_um, "measured_um": self.measured_um,
+            "estimated_um": self.estimated_um,
+            "servo_error_um": self.servo_error_um, "servo_correction_um": self.servo_correction_um,
+            "registration_quality": self.registration_quality,
+            "registration_accepted": self.registration_accepted,
+            "frame_rate_hz": self.frame_rate_hz,
+            "loop": asdict(self.loop),
+            "scan_id": self.scan_id,
+            "laser": self.laser.as_dict(),
+        }
 
 
-def state_update(event: Event, state: InstrumentStateMachine) -> dict[str, Any]:
-    """What the state topic carries for each event: the event and the state right after it."""
-    return {"event": event.as_dict(), "state": state.state_snapshot()}
+@dataclass(frozen=True, slots=True)
+class MosaicUpdate:
+    """A frame of scan scan_id was accepted into its mosaic: its tiles have changed."""
+
+    scan_id: int
+    seq: int
+    t_acq_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class StateUpdate:
+    """One event of the log and the state machine's snapshot just after it (InstrumentStateMachine.state_snapshot,
+    a JSON document whose keys that class documents)."""
+
+    event: Event
+    state: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationStatus:
+    """Which calibrations the engine holds: the darkfield background (with the bundle) and phi."""
+
+    background: bool
+    phi: bool
+    phi_deg: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class EngineStatus:
+    """Engine.status(): the state, calibration, loop timing, laser and current scan, read on the caller's thread.
+
+    state, loop and scan are the JSON documents of InstrumentStateMachine.state_snapshot(),
+    LoopTimingStats.snapshot() and ScanRecord.summary(), whose keys those methods document.
+    """
+
+    state: dict[str, Any]
+    calibrated: CalibrationStatus
+    loop: dict[str, float | int | None]
+    laser: InterlockStatus
+    scan: dict[str, Any] | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON document the server sends (its keys are the field names)."""
+        return {"state": self.state, "calibrated": asdict(self.calibrated), "loop": self.loop,
+                "laser": self.laser.as_dict(), "scan": self.scan}

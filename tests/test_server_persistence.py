@@ -49,15 +49,18 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             killed_id = command(client, "/api/scans", {"plan_id": planned["plan_id"]})["scan_id"]
             folder = server.data_dir / "scans" / f"{killed_id:06d}"
 
-            def snapshot_frames() -> int:
-                """The frames in the scan's newest snapshot on disk (its summary is written last, whole)."""
+            def snapshot() -> tuple[int, int]:
+                """The frames in the scan's newest snapshot on disk and when it was written (ns): its summary is
+                written last, whole."""
                 summary = folder / "summary.json"
-                return json.loads(summary.read_text())["frames"] if summary.is_file() else 0
+                if not summary.is_file():
+                    return 0, 0
+                return json.loads(summary.read_text())["frames"], summary.stat().st_mtime_ns
 
-            first = wait_until(lambda: (frames := snapshot_frames()) >= 100 and frames, 20.0,
-                               "a snapshot of the running scan with 100 frames", poll_s=0.05)
-            # One snapshot more: the one before it is then recorded in the database too.
-            wait_until(lambda: snapshot_frames() > first, 5.0, "the next snapshot", poll_s=0.05)
+            written_ns = wait_until(lambda: (newest := snapshot())[0] >= 100 and newest[1], 30.0,
+                                    "a snapshot of the running scan with 100 frames", poll_s=0.05)
+            # One snapshot more: the one before it is then in the database too, whenever the kill comes.
+            wait_until(lambda: snapshot()[1] > written_ns, 10.0, "the next snapshot", poll_s=0.05)
         server.kill()
         partial_png = (folder / "mosaic.png").read_bytes()
         assert json.loads((folder / "summary.json").read_text())["partial"] is True

@@ -46,7 +46,7 @@ from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import InstrumentConfig
 from engine.control_process import ControlProcess, commanded_of, excess_of, planned_of
 from engine.control_timing import DeadlineLoop, LoopTimingStats
-from engine.events import EventKind, EventLog
+from engine.events import EventCode, EventLog, scan_end_code
 from engine.frame import Frame
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
@@ -61,6 +61,8 @@ from engine.publish import Topic
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
 from engine.setpoint import SetpointKernel
+from engine.telemetry import (CalibrationStatus, EngineStatus, LoopCounters, MosaicUpdate, StateUpdate,
+                              Telemetry)
 from engine.trajectory import PlanError, ScanPlan, build_trajectory, check_workspace, plan_figures
 
 log = logging.getLogger(__name__)
@@ -161,10 +163,10 @@ class Engine:
         self.loop = DeadlineLoop(self._period_s, clock, self._virtual_tick if virtual else self._control_tick,
                                  spin_s=self.settings.spin_s, switch_interval_s=self.settings.switch_interval_s,
                                  on_failure=lambda error: self._fault(f"control loop: {error}"))
-        self.telemetry = Topic[dict]("telemetry")
+        self.telemetry = Topic[Telemetry]("telemetry")
         self.frames = Topic[Frame]("frames")
-        self.mosaic_updates = Topic[dict]("mosaic")
-        self.state_updates = Topic[dict]("state")
+        self.mosaic_updates = Topic[MosaicUpdate]("mosaic")
+        self.state_updates = Topic[StateUpdate]("state")
         self._acquisition_thread: threading.Thread | None = None
         self._control_process: ControlProcess | None = None
         self._supervisor_thread: threading.Thread | None = None
@@ -195,7 +197,7 @@ class Engine:
         state.set_gate(C.power_on, self._gate_power_on)
         state.set_gate(C.reset, self._gate_reset)
         self.events.subscribe(lambda event: self.state_updates.publish(
-            {"event": event.as_dict(), "state": self.state.state_snapshot()}))
+            StateUpdate(event=event, state=self.state.state_snapshot())))
 
     def _leave_armed(self, transition: Transition) -> None:
         if transition.to_state is not S.firing:
@@ -404,7 +406,7 @@ class Engine:
             self._phase_deadline_s = None
             then()
 
-    def _telemetry(self, t_s: float, planned: np.ndarray, commanded: np.ndarray, measured: np.ndarray) -> dict:
+    def _telemetry(self, t_s: float, planned: np.ndarray, commanded: np.ndarray, measured: np.ndarray) -> Telemetry:
         estimate = self._last_estimate
         est_drive = self._last_estimate_drive_um
         status = self.servo.status
@@ -412,20 +414,20 @@ class Engine:
         if len(self._frame_times) >= 2:
             span = self._frame_times[-1] - self._frame_times[0]
             frame_rate = (len(self._frame_times) - 1) / span if span > 0 else 0.0
-        return {
-            "t_s": t_s, "state": self.state.current.value, "desired": self.state.desired.value,
-            "planned_um": _pair(planned), "commanded_um": _pair(commanded), "measured_um": _pair(measured),
-            "estimated_um": None if est_drive is None else _pair(est_drive),
-            "servo_error_um": status.error_um, "servo_correction_um": status.correction_um,
-            "registration_quality": None if estimate is None else estimate.quality,
-            "registration_accepted": None if estimate is None else estimate.accepted,
+        return Telemetry(
+            t_s=t_s, state=self.state.current.value, desired=self.state.desired.value,
+            planned_um=_pair(planned), commanded_um=_pair(commanded), measured_um=_pair(measured),
+            estimated_um=None if est_drive is None else _pair(est_drive),
+            servo_error_um=status.error_um, servo_correction_um=status.correction_um,
+            registration_quality=None if estimate is None else estimate.quality,
+            registration_accepted=None if estimate is None else estimate.accepted,
             # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
             # status(), never in the control loop.
-            "frame_rate_hz": frame_rate,
-            "loop": {"ticks_run": self.loop_stats.ticks_run, "ticks_missed": self.loop_stats.ticks_missed},
-            "scan_id": None if self._scan is None else self._scan.scan_id,
-            "laser": self.interlock.snapshot(t_s),
-        }
+            frame_rate_hz=frame_rate,
+            loop=LoopCounters(ticks_run=self.loop_stats.ticks_run, ticks_missed=self.loop_stats.ticks_missed),
+            scan_id=None if self._scan is None else self._scan.scan_id,
+            laser=self.interlock.snapshot(t_s),
+        )
 
     # ------------------------------------------------------------------------------------------------ acquisition
 
@@ -462,7 +464,7 @@ class Engine:
             self.pipeline_delays_s.append(now_s - self._frame_received_s)
         mosaicker.finish_insert()  # after the servo: the correction does not wait for the mosaic
         if inserting and scan is not None and estimate.accepted:
-            self.mosaic_updates.publish({"scan_id": scan.scan_id, "seq": frame.seq, "t_acq_s": frame.t_acq_s})
+            self.mosaic_updates.publish(MosaicUpdate(scan_id=scan.scan_id, seq=frame.seq, t_acq_s=frame.t_acq_s))
         if estimate.tracking_lost and self.state.current in (S.scanning, S.moving_to_target, S.laser_armed):
             self._fault(f"registration lost for more than {self._mosaicker_config.max_bridge_frames} frames")
 
@@ -498,7 +500,7 @@ class Engine:
     def _refuse(self, command: Command, source: str, reason: str) -> Decision:
         """A refusal decided before the state machine (an invalid argument): logged like any refusal."""
         current = self.state.current
-        self.events.append(EventKind.refusal, f"{command.value} refused in {current.value}: {reason}",
+        self.events.append(EventCode.command_refused, f"{command.value} refused in {current.value}: {reason}",
                            command=command.value, source=source, reason=reason)
         return Decision(False, reason, current, current, self.state.desired)
 
@@ -622,11 +624,11 @@ class Engine:
             routine.begin(self.clock.now_s())
         return decision
 
-    def finish_routine(self, ok: bool, message: str, **details: Any) -> None:
+    def finish_routine(self, ok: bool, code: EventCode, message: str, **details: Any) -> None:
         """A calibration routine's end: logged, saved when it succeeded, and the state leaves calibrating."""
         with self._lock:
             self._routine = None
-        self.events.append(EventKind.calibration, message, **details)
+        self.events.append(code, message, **details)
         if ok:
             self._save_calibration()
             self.state.complete(S.calibrating)
@@ -661,8 +663,8 @@ class Engine:
             background_path = directory / calibration.background_file
             self.install_pipeline(tifffile.imread(background_path))
             details["background_file"] = calibration.background_file
-        self.events.append(EventKind.calibration, f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC "
-                                                  f"loaded", **details)
+        self.events.append(EventCode.calibration_loaded, f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC "
+                                                         f"loaded", **details)
 
     def _save_calibration(self) -> None:
         """Persist phi, the bundle and the background (when both are known) so the next start-up loads them."""
@@ -679,7 +681,7 @@ class Engine:
                               bundle=None if self._pipeline is None else self._pipeline.calibration)
         path = save_probe_calibration(calibration, directory)
         self.calibration = calibration
-        self.events.append(EventKind.calibration, f"calibration saved to {path.name}", file=str(path))
+        self.events.append(EventCode.calibration_saved, f"calibration saved to {path.name}", file=str(path))
 
     # ---- scans
 
@@ -719,7 +721,7 @@ class Engine:
                                     self.settings.approach_speed_um_s))
             self.servo.set_enabled(plan.servo)
             self.interlock.scanning = True
-        self.events.append(EventKind.scan, f"scan {record.scan_id} started ({plan.pattern.value})",
+        self.events.append(EventCode.scan_started, f"scan {record.scan_id} started ({plan.pattern.value})",
                            scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
         return decision, record
 
@@ -754,7 +756,7 @@ class Engine:
         scan.t_ended_s = self.clock.now_s()
         self._hold_here()
         self.interlock.scanning = False
-        self.events.append(EventKind.scan, f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
+        self.events.append(scan_end_code(status.value), f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
                            status=status.value, frames=len(scan.estimates))
 
     def pause(self, source: str = "local") -> Decision:
@@ -854,7 +856,7 @@ class Engine:
             laser = self.config.laser
             self.interlock.moving = False
             self.interlock.set_target(self._last_cmd_um + np.array([laser.offset_x_um, laser.offset_y_um]))
-            self.events.append(EventKind.laser, "laser aimed at the target",
+            self.events.append(EventCode.laser_aimed, "laser aimed at the target",
                                target_um=_pair(self._target_image_um), residual_um=float(np.hypot(*error)),
                                iterations=self._target_iteration + 1)
             self.state.complete(S.moving_to_target)
@@ -895,7 +897,8 @@ class Engine:
             return decision
         laser = self.config.laser
         self._fire_end_s = now + laser.pulse_ms / 1000.0
-        self.events.append(EventKind.laser, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
+        self.events.append(EventCode.laser_pulse, "laser pulse delivered", power_w=laser.power_w,
+                           pulse_ms=laser.pulse_ms,
                            target_um=None if self._target_image_um is None else _pair(self._target_image_um),
                            probe_drive_um=_pair(self._last_cmd_um))
         return decision
@@ -924,15 +927,15 @@ class Engine:
     def frames_seen(self) -> int:
         return self._frames_seen
 
-    def status(self) -> dict:
-        return {
-            "state": self.state.state_snapshot(),
-            "calibrated": {"background": self._pipeline is not None, "phi": self._image_to_drive is not None,
-                           "phi_deg": None if self.calibration is None else self.calibration.phi_deg},
-            "loop": self.loop_stats.snapshot(),
-            "laser": self.interlock.snapshot(self.clock.now_s()),
-            "scan": None if self._scan is None else self._scan.summary(),
-        }
+    def status(self) -> EngineStatus:
+        return EngineStatus(
+            state=self.state.state_snapshot(),
+            calibrated=CalibrationStatus(background=self._pipeline is not None, phi=self._image_to_drive is not None,
+                                         phi_deg=None if self.calibration is None else self.calibration.phi_deg),
+            loop=self.loop_stats.snapshot(),
+            laser=self.interlock.snapshot(self.clock.now_s()),
+            scan=None if self._scan is None else self._scan.summary(),
+        )
 
 
 def _pair(vector: Any) -> tuple[float, float]:

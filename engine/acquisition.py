@@ -11,19 +11,19 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 from engine.calibration_routines import CalibrationRoutine
 from engine.clock import Clock
 from engine.engine_devices import EngineDevices
-from engine.ports import Frame
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker
 from engine.motion_control import MotionControl
+from engine.ports import Frame
 from engine.publish import Topic
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanStatus

@@ -7,14 +7,14 @@ install_pipeline, install_calibration), so it cannot bypass the state machine.
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from engine.events import EventCode
-from engine.motion import MotionProgram
 from engine.mosaicker import FrameEstimate
+from engine.motion import MotionProgram
 from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
 
@@ -28,7 +28,7 @@ class CalibrationRoutine:
     name = "routine"
     wants_frames = False
 
-    def __init__(self, engine: "Engine") -> None:
+    def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
     def begin(self, t_s: float) -> None:
@@ -51,7 +51,7 @@ class BackgroundRoutine(CalibrationRoutine):
     name = "background"
     wants_frames = True
 
-    def __init__(self, engine: "Engine") -> None:
+    def __init__(self, engine: Engine) -> None:
         super().__init__(engine)
         self._sum: np.ndarray | None = None
         self._count = 0
@@ -83,7 +83,7 @@ class PhiRoutine(CalibrationRoutine):
 
     name = "phi"
 
-    def __init__(self, engine: "Engine") -> None:
+    def __init__(self, engine: Engine) -> None:
         super().__init__(engine)
         self._legs_done = 0
         self._outward = True
@@ -142,7 +142,7 @@ class PhiRoutine(CalibrationRoutine):
             return
         # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
         # optics with the drag of the tissue by the probe, which is exactly what the servo has to correct.
-        engine.install_calibration(ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(timezone.utc),
+        engine.install_calibration(ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(UTC),
                                                     phi_deg=fit.phi_deg, scale=1.0, fit=fit))
         engine.finish_routine(True, EventCode.phi_calibrated, f"phi calibrated: {fit.phi_deg:.2f} deg",
                               phi_deg=fit.phi_deg,

@@ -8,7 +8,7 @@ phi scans. The engine only installs what is loaded here; this module does the fi
 from __future__ import annotations
 
 from dataclasses import replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ class CalibrationStore:
         calibration as saved and its file."""
         directory = self.directory
         directory.mkdir(parents=True, exist_ok=True)
-        created = datetime.now(timezone.utc)
+        created = datetime.now(UTC)
         background_file = None
         if background is not None:
             background_file = f"{self.probe}_{created:%Y%m%dT%H%M%SZ}_background.tif"

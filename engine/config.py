@@ -45,7 +45,7 @@ class TubeConfig(Strict):
     cam_distance_mm: float = Field(30.0, gt=1, le=200, description="distance a from the clamp to the cam point")
 
     @model_validator(mode="after")
-    def _geometry_consistent(self) -> "TubeConfig":
+    def _geometry_consistent(self) -> TubeConfig:
         if self.inner_diameter_mm >= self.outer_diameter_mm:
             raise ValueError("inner_diameter_mm must be smaller than outer_diameter_mm")
         if self.cam_distance_mm >= self.length_mm:
@@ -84,7 +84,7 @@ class WorkspaceConfig(Strict):
     edge_blend_um: float = Field(100.0, gt=0, le=2000, description="half width of the soft lift-off / stop transition")
 
     @model_validator(mode="after")
-    def _linear_inside_reachable(self) -> "WorkspaceConfig":
+    def _linear_inside_reachable(self) -> WorkspaceConfig:
         clear_um = self.reachable_half_width_um - self.edge_blend_um
         if clear_um < max(self.half_width_x_um, self.half_width_y_um):
             raise ValueError("reachable_half_width_um - edge_blend_um must be at least the linear half widths")
@@ -127,7 +127,7 @@ class ProbeProfile(Strict):
         return self.tissue_core_spacing_um / self.um_per_camera_px
 
     @model_validator(mode="after")
-    def _bundle_fits(self) -> "ProbeProfile":
+    def _bundle_fits(self) -> ProbeProfile:
         if self.bundle_diameter_px > self.camera_px:
             raise ValueError("bundle_diameter_px must not exceed camera_px")
         return self
@@ -159,7 +159,7 @@ class InstrumentConfig(Strict):
     laser: LaserConfig = LaserConfig()
 
     @model_validator(mode="after")
-    def _probe_known(self) -> "InstrumentConfig":
+    def _probe_known(self) -> InstrumentConfig:
         if self.probe not in self.probes:
             raise ValueError(f"probe {self.probe!r} is not one of probes: {sorted(self.probes)}")
         return self

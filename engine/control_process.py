@@ -130,7 +130,8 @@ class ControlProcess:
             self.stats.record_missed(missed - self._missed_seen)
             self._missed_seen = missed
         if written - self._drained > RECORD_SLOTS:
-            log.warning("the engine fell %d ticks behind the control loop's records", written - self._drained - RECORD_SLOTS)
+            log.warning("the engine fell %d ticks behind the control loop's records",
+                        written - self._drained - RECORD_SLOTS)
             self._drained = written - RECORD_SLOTS
         order = np.arange(self._drained, written) % RECORD_SLOTS
         rows = self._records[order].copy()

@@ -10,7 +10,7 @@ and telemetry. Anything a driver raises becomes a fault.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -24,12 +24,12 @@ from engine.laser_interlock import LaserInterlock
 from engine.motion import MotionProgram
 from engine.motion_control import MotionControl
 from engine.publish import Topic
+from engine.readouts import telemetry_sample
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanStatus
 from engine.servo import VisualServo
 from engine.setpoint import SetpointKernel
 from engine.targeting import Targeting
-from engine.readouts import telemetry_sample
 from engine.telemetry import Telemetry
 
 S = InstrumentState

@@ -42,8 +42,9 @@ import logging
 import math
 import threading
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -58,7 +59,6 @@ from engine.control_timing import LoopTimingStats
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode, EventLog
-from engine.ports import AnalogOut, Camera, Frame, HandoverAnalogOut, Laser, MotorAxes
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
 from engine.kinematics import Kinematics
@@ -66,14 +66,15 @@ from engine.laser_interlock import LaserInterlock
 from engine.mosaicker import FrameEstimate, MosaickerConfig
 from engine.motion_control import MotionControl
 from engine.motor_commands import MotorCommands
+from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration
 from engine.publish import Topic
+from engine.readouts import engine_status, state_update
 from engine.runner import runner_for
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
 from engine.targeting import Targeting
-from engine.readouts import engine_status, state_update
 from engine.telemetry import EngineStatus, MosaicUpdate, StateUpdate, Telemetry
 from engine.trajectory import PlanError, ScanPlan
 

@@ -79,7 +79,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
-from functools import lru_cache
+from functools import cache
 from types import MappingProxyType
 from typing import Any
 
@@ -251,7 +251,7 @@ def _valid_commands(state: InstrumentState) -> list[Command]:
     return [command for command in Command if command in TRANSITIONS[state]]
 
 
-@lru_cache(maxsize=None)
+@cache
 def refusal_reason(command: Command, state: InstrumentState) -> str:
     """Why the table refuses command in state, and what would be needed first; derived from the table itself."""
     valid_in = [candidate for candidate in InstrumentState if command in TRANSITIONS[candidate]]

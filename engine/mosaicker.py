@@ -54,7 +54,8 @@ class MosaickerConfig(BaseModel):
     insert_mode: InsertMode = InsertMode.dead_leaf
     tile_px: int = Field(256, ge=16, le=4096)
     dark_fraction: float = Field(0.01, ge=0, lt=1, description="mean signal below this fraction of full scale: dark")
-    saturation_fraction: float = Field(0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated")
+    saturation_fraction: float = Field(0.9, gt=0, le=1,
+                                       description="signal above this fraction of full scale: saturated")
     max_surprise_um_s: float = Field(
         3600.0, gt=0, le=100_000,
         description="largest departure from the prediction (tissue motion) accepted, per second since the last "

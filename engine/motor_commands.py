@@ -5,7 +5,7 @@ A failure never raises out of a command: it comes back as the refusal or fault c
 from __future__ import annotations
 
 import logging
-from typing import Callable
+from collections.abc import Callable
 
 from engine.engine_devices import EngineDevices
 

@@ -21,7 +21,7 @@ import logging
 import math
 import re
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
@@ -158,7 +158,7 @@ class ProbeCalibration:
             raise ProbeCalibrationError(f"probe must be a name of letters, digits, '_', '.' or '-', got {self.probe!r}")
         if self.created_utc.tzinfo is None:
             raise ProbeCalibrationError("created_utc must carry a time zone (UTC)")
-        object.__setattr__(self, "created_utc", self.created_utc.astimezone(timezone.utc))
+        object.__setattr__(self, "created_utc", self.created_utc.astimezone(UTC))
         if not (math.isfinite(self.phi_deg) and -180.0 <= self.phi_deg <= 180.0):
             raise ProbeCalibrationError(f"phi_deg must be within -180..180, got {self.phi_deg!r}")
         if not (math.isfinite(self.scale) and 0.0 < self.scale <= _MAX_SCALE):
@@ -166,8 +166,8 @@ class ProbeCalibration:
 
     @classmethod
     def from_fit(cls, probe: str, fit: ProbeCalibrationFit, created_utc: datetime | None = None,
-                 background_file: str | None = None, bundle: BundleCalibration | None = None) -> "ProbeCalibration":
-        return cls(probe=probe, created_utc=created_utc or datetime.now(timezone.utc), phi_deg=fit.phi_deg,
+                 background_file: str | None = None, bundle: BundleCalibration | None = None) -> ProbeCalibration:
+        return cls(probe=probe, created_utc=created_utc or datetime.now(UTC), phi_deg=fit.phi_deg,
                    scale=fit.scale, background_file=background_file, bundle=bundle, fit=fit)
 
     def image_to_drive(self) -> ImageToDrive:

@@ -18,8 +18,9 @@ by the integrated shifts and one bad shift corrupts every position after it:
 * Rejection with a reason: a current frame that is featureless, or dark or saturated (when the Registrar is given
   levels in the working frame's units), is not correlated at all; a correlation whose peak is weak, has a rival
   nearly as high, is elongated (a single straight edge or line: the shift along it is not determined), lies on the
-  edge of the searched area, or disagrees with the prediction is reported as measured but not accepted. Composing registrations over a sequence (bridging rejected frames, registering against
-  the last accepted frame) belongs to the mosaicker.
+  edge of the searched area, or disagrees with the prediction is reported as measured but not accepted. Composing
+  registrations over a sequence (bridging rejected frames, registering against the last accepted frame) belongs to
+  the mosaicker.
 
 Sign convention: RegistrationResult.shift_px is the displacement of the probe between the two frames, in image axes
 (x = column, to the right; y = row, downwards), which is minus the displacement of the image content. A probe moving

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from engine.ports import HandoverAnalogOut
 from engine.acquisition import Acquisition
 from engine.clock import Clock, RealClock, VirtualClock
 from engine.config import InstrumentConfig
@@ -34,6 +33,7 @@ from engine.engine_settings import EngineSettings
 from engine.imaging import ImagingPipeline
 from engine.mosaicker import Mosaicker, MosaickerConfig
 from engine.motion_control import MotionControl
+from engine.ports import HandoverAnalogOut
 from engine.servo import VisualServo
 from engine.vision_process import ProcessMosaicker
 

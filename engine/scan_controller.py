@@ -8,20 +8,20 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 from engine.clock import Clock
 from engine.config import InstrumentConfig
 from engine.events import EventCode, EventLog, scan_end_code
-from engine.ports import Frame
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram, ScanMotion
 from engine.motion_control import MotionControl
+from engine.ports import Frame
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import VisualServo
 from engine.trajectory import ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures

@@ -10,7 +10,7 @@ bookkeeping of what was aimed at and when the pulse ends.
 from __future__ import annotations
 
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -125,7 +125,8 @@ class Targeting:
             return
         laser = self._laser_config
         self._fire_end_s = now + laser.pulse_ms / 1000.0
-        self._events.append(EventCode.laser_pulse, "laser pulse delivered", power_w=laser.power_w, pulse_ms=laser.pulse_ms,
+        self._events.append(EventCode.laser_pulse, "laser pulse delivered",
+                            power_w=laser.power_w, pulse_ms=laser.pulse_ms,
                             target_um=None if self.target_image_um is None else pair(self.target_image_um),
                             probe_drive_um=pair(self._motion.last_commanded_um))
 

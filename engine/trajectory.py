@@ -29,9 +29,10 @@ band shared by neighbouring turns. It also reproduces the paper's scan times: a 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Mapping, Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np

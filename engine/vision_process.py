@@ -6,16 +6,16 @@ interface but runs it in a worker process: the acquisition thread copies the raw
 short message and waits on a pipe (holding no lock) for the estimate, which the worker sends as soon as it has
 registered the frame; then (at finish_insert(), once the servo has the estimate) for an inserted frame's processed
 working image, which it inserts into the engine's own copy of the mosaic (what scans keep and export). The worker
-keeps its own mosaic too, for relocalising after a gap. On a VirtualClock the engine uses the in-process Mosaicker, so runs stay
-deterministic.
+keeps its own mosaic too, for relocalising after a gap. On a VirtualClock the engine uses the in-process Mosaicker, so
+runs stay deterministic.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
-from typing import Any
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
+from typing import Any
 
 import numpy as np
 

@@ -23,7 +23,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Final, Literal
 
 import cv2
 import numpy as np
@@ -32,8 +32,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from engine.config import validation_error_line
 from engine.json_files import read_json_document
 
-CALIBRATION_FORMAT = "endoscan.bundle_calibration"
-CALIBRATION_FORMAT_VERSION = 1
+CALIBRATION_FORMAT: Final = "endoscan.bundle_calibration"
+CALIBRATION_FORMAT_VERSION: Final = 1
 
 # Plausible core spacings (centre to centre, camera px). Below 2.31 px the lattice frequency exceeds the camera's
 # Nyquist limit and the cores cannot be resolved at all; above 40 px the "bundle" would hold only a few hundred cores

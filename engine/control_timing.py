@@ -144,7 +144,10 @@ class DeadlineLoop:
         self.scheduler = "not started"
 
     def deadline_s(self, k: int) -> float:
-        """Deadline of tick k: computed from t0, never accumulated, so it cannot drift."""
+        """Deadline of tick k: computed from t0, never accumulated, so it cannot drift. t0 is fixed when the loop
+        first runs."""
+        if self._t0_s is None:
+            raise RuntimeError("the loop has not run yet: its deadlines are not fixed")
         return self._t0_s + k * self.period_s
 
     @property

@@ -122,12 +122,15 @@ SCAN_END_CODES = frozenset({EventCode.scan_completed, EventCode.scan_stopped, Ev
                             EventCode.scan_faulted})
 
 
+_SCAN_END_CODE_BY_STATUS = {code.value.removeprefix("scan."): code for code in SCAN_END_CODES}
+
+
 def scan_end_code(status: str) -> EventCode:
     """The code of a scan that ended with this ScanStatus value ("completed", "aborted", ...)."""
-    code = EventCode(f"scan.{status}")
-    if code not in SCAN_END_CODES:
-        raise ValueError(f"{status!r} is not the status of an ended scan")
-    return code
+    try:
+        return _SCAN_END_CODE_BY_STATUS[status]
+    except KeyError:
+        raise ValueError(f"{status!r} is not the status of an ended scan") from None
 
 
 @dataclass(frozen=True)

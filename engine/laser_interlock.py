@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +42,7 @@ from engine.events import EventCode, EventLog
 _TIME_SLACK_S = 1e-9
 
 Point = tuple[float, float]
+"""(x, y) in um; inputs take any two numbers (a tuple, a list, a numpy vector)."""
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,7 @@ class InterlockStatus:
         return wire
 
 
-def _point(value: Sequence[float], name: str) -> Point:
+def _point(value: Iterable[float], name: str) -> Point:
     try:
         x, y = (float(component) for component in value)
     except (TypeError, ValueError):
@@ -138,7 +139,7 @@ class LaserInterlock:
 
     # -- geometry -------------------------------------------------------------------------------------------------
 
-    def probe_position_for_target(self, target_um: Sequence[float]) -> Point:
+    def probe_position_for_target(self, target_um: Iterable[float]) -> Point:
         """Where the probe centre must be for the laser spot to land on target_um (drive frame, um)."""
         x, y = _point(target_um, "target_um")
         return x - self._config.offset_x_um, y - self._config.offset_y_um
@@ -154,7 +155,7 @@ class LaserInterlock:
         """The probe position for the current target, or None without one."""
         return self._aim_um
 
-    def set_target(self, target_um: Sequence[float] | None) -> None:
+    def set_target(self, target_um: Iterable[float] | None) -> None:
         """Set (or clear, with None) the laser target; a different target disarms and restarts the settle time."""
         target = None if target_um is None else _point(target_um, "target_um")
         with self._lock:
@@ -166,7 +167,7 @@ class LaserInterlock:
             self._distance_um = None
             self._within_since_s = None
 
-    def update_position(self, measured_tip_um: Sequence[float], t_s: float) -> None:
+    def update_position(self, measured_tip_um: Iterable[float], t_s: float) -> None:
         """A probe-tip reading measured at t_s (drive frame, um): tracks the settle time and guards an armed laser."""
         x, y = _point(measured_tip_um, "measured_tip_um")
         t_s = _finite_time(t_s, "t_s")
@@ -252,11 +253,12 @@ class LaserInterlock:
             if reason is not None:
                 self._log(EventCode.laser_arm_refused, f"laser arm refused: {reason}", reason=reason)
                 return InterlockDecision(False, reason)
+            target_um, aim_um, _ = self._aimed_points_locked()
             self._armed_at_s = now
             expires_at_s = now + self._config.arm_timeout_s
             self._log(EventCode.laser_armed, f"laser armed for {self._config.arm_timeout_s:.1f} s, target "
-                      f"{_format_point(self._target_um)}", target_um=list(self._target_um),
-                      aim_um=list(self._aim_um), expires_at_s=expires_at_s)
+                      f"{_format_point(target_um)}", target_um=list(target_um),
+                      aim_um=list(aim_um), expires_at_s=expires_at_s)
             return InterlockDecision(True, None)
 
     def fire(self, now_s: float | None = None) -> InterlockDecision:
@@ -270,13 +272,14 @@ class LaserInterlock:
                 self._log(EventCode.laser_fire_refused, f"laser fire refused: {reason}", reason=reason)
                 self._disarm_locked(reason)
                 return InterlockDecision(False, reason)
+            target_um, aim_um, measured_um = self._aimed_points_locked()
             self._armed_at_s = None
             self._pulses_permitted += 1
             self._log(EventCode.laser_fire_permitted,
                       f"laser fire permitted: one {self._config.pulse_ms:.0f} ms pulse at "
-                      f"{self._config.power_w:.1f} W, target {_format_point(self._target_um)}",
-                      target_um=list(self._target_um), aim_um=list(self._aim_um),
-                      measured_tip_um=list(self._measured_um), distance_um=self._distance_um,
+                      f"{self._config.power_w:.1f} W, target {_format_point(target_um)}",
+                      target_um=list(target_um), aim_um=list(aim_um),
+                      measured_tip_um=list(measured_um), distance_um=self._distance_um,
                       pulse_ms=self._config.pulse_ms, power_w=self._config.power_w)
             return InterlockDecision(True, None)
 
@@ -389,6 +392,12 @@ class LaserInterlock:
         if age_s is not None and age_s > self._position_timeout_s:
             self._disarm_locked(f"tip position reading is stale ({age_s:.3f} s old, "
                                 f"limit {self._position_timeout_s:.3f} s)")
+
+    def _aimed_points_locked(self) -> tuple[Point, Point, Point]:
+        """The target, its aim point and the measured tip: all known whenever the conditions for arming hold."""
+        if self._target_um is None or self._aim_um is None or self._measured_um is None:
+            raise RuntimeError("the laser conditions held without a target and a tip reading")
+        return self._target_um, self._aim_um, self._measured_um
 
     def _arm_refusal_locked(self, now: float) -> str | None:
         if self._armed_at_s is not None:

@@ -55,6 +55,10 @@ _DISPLAY_SIGMAS = 3.0
 _DISPLAY_GROWTH_MARGIN = 0.1
 
 
+_Tile = np.ndarray | tuple[np.ndarray, np.ndarray]
+"""dead_leaf: one float32 array, NaN where there is no data. blend: the (sum, weight) float32 arrays."""
+
+
 class InsertMode(str, Enum):
     dead_leaf = "dead_leaf"
     blend = "blend"
@@ -109,24 +113,23 @@ class Mosaic:
             raise ValueError(f"feather_px must be > 0, got {feather_px!r}")
         if not (isinstance(max_tiles, int) and max_tiles >= 1):
             raise ValueError(f"max_tiles must be an int >= 1, got {max_tiles!r}")
-        self.um_per_px = float(um_per_px)
-        self.tile_px = tile_px
-        self.mode = mode
-        self.subpixel = subpixel
-        self.feather_px = float(feather_px)
-        self.max_tiles = max_tiles
-        self._lock = threading.Lock()
-        # dead_leaf: one float32 array per tile, NaN where there is no data. blend: (sum, weight) float32 arrays.
-        self._tiles: dict[tuple[int, int], np.ndarray | tuple[np.ndarray, np.ndarray]] = {}
+        self.um_per_px: float = float(um_per_px)
+        self.tile_px: int = tile_px
+        self.mode: InsertMode = mode
+        self.subpixel: bool = subpixel
+        self.feather_px: float = float(feather_px)
+        self.max_tiles: int = max_tiles
+        self._lock: threading.Lock = threading.Lock()
+        self._tiles: dict[tuple[int, int], _Tile] = {}  # one kind of _Tile, as the mode says
         self._path: list[PathPoint] = []
         self._viewers: dict[int, set[tuple[int, int]]] = {}
-        self._next_viewer_id = 1
+        self._next_viewer_id: int = 1
         self._geometry: _FrameGeometry | None = None
         self._bounds_px: list[int] | None = None  # [gx_min, gy_min, gx_max, gy_max] of pixels with data
         self._covered_px: dict[tuple[int, int], int] = {}
         self._coverage_stale: set[tuple[int, int]] = set()
         self._display_range: tuple[float, float] | None = None
-        self._display_range_fixed = False
+        self._display_range_fixed: bool = False
 
     # -------------------------------------------------------------------------------------------------- insertion
 
@@ -148,8 +151,8 @@ class Mosaic:
             rows, cols = image.shape
             left = x_um / self.um_per_px - (cols - 1) / 2.0
             top = y_um / self.um_per_px - (rows - 1) / 2.0
-            # dead_leaf writes the image; blend adds the weighted image and the weight.
-            if self.mode is InsertMode.dead_leaf:
+            # dead_leaf writes the image; blend (the mode with a weight) adds the weighted image and the weight.
+            if geometry.weight is None:
                 layers: tuple[np.ndarray, ...] = (image,)
             else:
                 layers = (cv2.multiply(image, geometry.weight), geometry.weight)
@@ -246,7 +249,7 @@ class Mosaic:
         inside: np.ndarray,
     ) -> None:
         tile = self._tiles[key]
-        if self.mode is InsertMode.dead_leaf:
+        if isinstance(tile, np.ndarray):
             cv2.copyTo(layers[0][frame_slices], inside[frame_slices], tile[tile_slices])
         else:
             # Only inside: at the rim a resampled weight can be ~0 or negative while the weighted image is not.
@@ -354,7 +357,7 @@ class Mosaic:
     def _tile_values(self, key: tuple[int, int], slices: tuple[slice, slice]) -> np.ndarray:
         """Part of a tile's intensities as a new float32 array, NaN where there is no data."""
         tile = self._tiles[key]
-        if self.mode is InsertMode.dead_leaf:
+        if isinstance(tile, np.ndarray):
             return tile[slices].copy()
         total, weight = tile[0][slices], tile[1][slices]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -365,7 +368,9 @@ class Mosaic:
         with self._lock:
             if self._bounds_px is None:
                 return None
-            return tuple(v * self.um_per_px for v in self._bounds_px)  # type: ignore[return-value]
+            gx_min, gy_min, gx_max, gy_max = self._bounds_px
+            scale = self.um_per_px
+            return gx_min * scale, gy_min * scale, gx_max * scale, gy_max * scale
 
     def render(
         self, region_um: tuple[float, float, float, float] | None = None, *, as_uint8: bool = False
@@ -412,7 +417,7 @@ class Mosaic:
         with self._lock:
             for key in self._coverage_stale:
                 tile = self._tiles[key]
-                if self.mode is InsertMode.dead_leaf:
+                if isinstance(tile, np.ndarray):
                     self._covered_px[key] = tile.size - int(np.count_nonzero(np.isnan(tile)))
                 else:
                     self._covered_px[key] = cv2.countNonZero(tile[1])
@@ -422,9 +427,14 @@ class Mosaic:
     def memory_bytes(self) -> int:
         """Bytes held by the tile arrays (the mosaic's only storage that grows)."""
         with self._lock:
-            if self.mode is InsertMode.dead_leaf:
-                return sum(tile.nbytes for tile in self._tiles.values())
-            return sum(total.nbytes + weight.nbytes for total, weight in self._tiles.values())
+            return sum(_tile_nbytes(tile) for tile in self._tiles.values())
+
+
+def _tile_nbytes(tile: _Tile) -> int:
+    if isinstance(tile, np.ndarray):
+        return tile.nbytes
+    total, weight = tile
+    return total.nbytes + weight.nbytes
 
 
 def _shift_kernel(fraction: float) -> np.ndarray:

@@ -183,6 +183,7 @@ class Mosaicker:
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)
+        registrar = self._registrar
         self.frames += 1
         commanded = commanded_shift_um is not None
         if commanded:
@@ -191,11 +192,11 @@ class Mosaicker:
         predicted_um = (self._measured_um + self._commanded_since_um
                         + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s))
         if self._keyframe is None or self.tracking_lost:
-            return self._anchor(frame, image, mask, predicted_um, insert)
+            return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
         predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
-        result = self._registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
-                                          check_prediction=commanded)
+        result = registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
+                                    check_prediction=commanded)
         reference, reference_um = self._keyframe, self._key_position_um
         if result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
@@ -204,7 +205,7 @@ class Mosaicker:
             # one the tissue can make.
             if self._last_image is not None:
                 reference, reference_um = self._last_image, self._measured_um
-            result = self._registrar.register(reference, image, mask, None)
+            result = registrar.register(reference, image, mask, None)
             if result.accepted and commanded:
                 surprise_um = float(np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px
                                                - predicted_um)))
@@ -218,7 +219,7 @@ class Mosaicker:
                 # Across a gap (the pipeline stalled, the camera dropped frames) the probe went further than any
                 # reference frame can overlap, onto tissue the mosaic does not hold yet: nothing can be registered,
                 # so the known commanded motion places the frame, and the track goes on from it.
-                return self._anchor(frame, image, mask, predicted_um, insert)
+                return self._anchor(registrar, frame, image, mask, predicted_um, insert)
         if not result.accepted:
             return self._reject(frame, predicted_um, result.reason, result.quality)
 
@@ -293,10 +294,10 @@ class Mosaicker:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
-    def _anchor(self, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
+    def _anchor(self, registrar: Registrar, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
                 insert: bool) -> FrameEstimate:
         """Start (or restart after a lost track) from this frame if it is usable, at the bridged position."""
-        reason = self._registrar.check_frame(image, mask)
+        reason = registrar.check_frame(image, mask)
         if reason is not None:
             return self._reject(frame, bridged_um, reason, None)
         if self._keyframe is not None:

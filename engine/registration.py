@@ -58,6 +58,8 @@ _QUADRATIC_FIT = np.linalg.pinv(
 )
 # Correlation values below this fraction of the peak are clamped before the logarithm of the Gaussian fit.
 _LOG_FLOOR_FRACTION = 1e-3
+# The 3 x 3 neighbourhood in which a correlation score must be the highest to be a local maximum.
+_PEAK_NEIGHBOURHOOD = np.ones((3, 3), np.uint8)
 
 
 class RejectReason(str, Enum):
@@ -354,7 +356,9 @@ class Registrar:
         saturated_fraction = 0.0
         if self.saturation_level is not None:
             level = self.saturation_level
-            at_level = cv2.compare(region, level if isinstance(level, float) else level[window], cv2.CMP_GE)
+            # OpenCV compares with a scalar as well as with an array; its stubs declare only the array.
+            at_level = cv2.compare(region, level if isinstance(level, float) else level[window],  # type: ignore[arg-type]
+                                   cv2.CMP_GE)
             inside = cv2.countNonZero(inside_u8)
             saturated_fraction = cv2.countNonZero(at_level & inside_u8) / inside if inside else 0.0
         return FrameStatistics(mean_level, contrast, saturated_fraction)
@@ -372,7 +376,7 @@ class Registrar:
         """Highest local maximum outside the exclusion radius around (px, py), relative to the main peak."""
         if quality <= 0:
             return 1.0
-        local_max = scores >= cv2.dilate(scores, None)
+        local_max = scores >= cv2.dilate(scores, _PEAK_NEIGHBOURHOOD)
         ys, xs = np.nonzero(local_max)
         far = (xs - px) ** 2 + (ys - py) ** 2 > self.exclusion_radius_px**2
         if not far.any():

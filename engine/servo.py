@@ -416,7 +416,7 @@ class VisualServo:
         a median, so one aberrant measurement (a frame off and back) does not move the lead.
         """
         self._disturbances.append((t_meas_s, disturbance_um))
-        if len(self._disturbances) < self._disturbances.maxlen:
+        if len(self._disturbances) < _VELOCITY_POINTS:
             return np.zeros(2)
         times = np.array([t for t, _ in self._disturbances])
         positions = np.array([d for _, d in self._disturbances])

@@ -105,9 +105,9 @@ class ScanPlan(BaseModel):
     @classmethod
     def _field_fits_pattern(cls, value: float | None, info: ValidationInfo) -> float | None:
         pattern = info.data.get("pattern")
-        if pattern is None:
-            return value
         name = info.field_name
+        if pattern is None or name is None:
+            return value
         if value is None and name in _REQUIRED_FIELDS and pattern in _FIELD_PATTERNS[name]:
             raise PydanticCustomError("plan_field_required", "required for a {pattern} plan",
                                       {"pattern": pattern.value})
@@ -253,12 +253,20 @@ def default_pitch_um(probe: ProbeProfile) -> float:
     return DEFAULT_PITCH_FOV_FRACTION * probe.fov_um
 
 
+def _given(value: float | None, name: str) -> float:
+    """A field that the plan's validation requires for its pattern, or that build_trajectory has resolved."""
+    if value is None:
+        raise PlanError(f"{name}: required")
+    return value
+
+
 def _path_for(plan: ScanPlan) -> _Path:
     if plan.pattern is Pattern.LINEAR:
-        return _LinePath(plan.length_um, plan.angle_deg or 0.0)
+        return _LinePath(_given(plan.length_um, "length_um"), plan.angle_deg or 0.0)
     if plan.pattern is Pattern.RASTER:
-        return _RasterPath(plan.width_um, plan.height_um, plan.pitch_um)
-    return _SpiralPath(plan.diameter_um / 2.0, plan.pitch_um)
+        return _RasterPath(_given(plan.width_um, "width_um"), _given(plan.height_um, "height_um"),
+                           _given(plan.pitch_um, "pitch_um"))
+    return _SpiralPath(_given(plan.diameter_um, "diameter_um") / 2.0, _given(plan.pitch_um, "pitch_um"))
 
 
 def build_trajectory(plan: ScanPlan, config: InstrumentConfig) -> Trajectory:
@@ -270,17 +278,18 @@ def build_trajectory(plan: ScanPlan, config: InstrumentConfig) -> Trajectory:
         updates["pitch_um"] = default_pitch_um(config.active_probe)
     resolved = plan.model_copy(update=updates)
     path = _path_for(resolved)
-    step_um = resolved.speed_um_s / resolved.point_rate_hz
+    point_rate_hz = _given(resolved.point_rate_hz, "point_rate_hz")
+    step_um = resolved.speed_um_s / point_rate_hz
     steps = int(math.floor(path.length_um / step_um + 1e-9))
     if steps + 2 > MAX_POINTS:
         raise PlanError(f"speed_um_s: {resolved.speed_um_s:g} um/s over {path.length_um / 1e3:.1f} mm at "
-                        f"{resolved.point_rate_hz:g} Hz needs {steps + 1} points, more than {MAX_POINTS}")
+                        f"{point_rate_hz:g} Hz needs {steps + 1} points, more than {MAX_POINTS}")
     s_um = np.arange(steps + 1) * step_um
     if path.length_um - s_um[-1] > 1e-9 * max(path.length_um, 1.0):
         s_um = np.append(s_um, path.length_um)
     xy_um = path.at(s_um) + np.array([resolved.centre_x_um, resolved.centre_y_um])
     return Trajectory(t_s=s_um / resolved.speed_um_s, xy_um=xy_um, plan=resolved,
-                      point_rate_hz=float(resolved.point_rate_hz))
+                      point_rate_hz=float(point_rate_hz))
 
 
 def check_workspace(trajectory: Trajectory, workspace: WorkspaceConfig) -> None:

@@ -51,7 +51,7 @@ def write_scan_outputs(session: InstrumentSession, record: ScanRecord, truth_um:
         write_png(out_dir / f"{prefix}mosaic.png", record.mosaic)
     samples = record.sample_array()
     if samples.shape[0] == 0:
-        return record.summary()
+        return record.summary().as_dict()
     n = samples.shape[0]
     truth = truth_um[:n]
     if truth.shape[0] < n:
@@ -59,8 +59,8 @@ def write_scan_outputs(session: InstrumentSession, record: ScanRecord, truth_um:
     relative_truth = truth - truth[0]
     write_trajectory_csv(out_dir / f"{prefix}trajectory.csv", record,
                          extra={"true_x_um": relative_truth[:, 0], "true_y_um": relative_truth[:, 1]})
-    summary = record.summary()
-    summary["control_loop"] = session.engine.loop_stats.snapshot()
+    summary = record.summary().as_dict()
+    summary["control_loop"] = session.engine.loop_stats.snapshot().as_dict()
     summary["simulation"] = scan_metrics(record, truth_um, session.engine.config.active_probe.fov_um)
     return summary
 

@@ -69,7 +69,7 @@ class InstrumentSession:
 
     def _check_not_faulted(self, what: str) -> None:
         if self._stopped():
-            cause = self.engine.state.state_snapshot().get("fault_cause")
+            cause = self.engine.state.state_snapshot().fault_cause
             raise SessionError(f"{what}: instrument in {self.engine.state.current.value} ({cause})")
 
     def require(self, decision: Decision, what: str) -> None:

@@ -2,24 +2,58 @@
 
 The engine calls advance() from the control loop and on_frame() / on_estimate() from the acquisition; a routine
 commands motion and reports its end only through the engine's public methods (move_by, finish_routine,
-install_pipeline, install_calibration), so it cannot bypass the state machine.
+install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names exactly those: the
+routines depend on that protocol, not on the Engine class that steps them.
 """
 
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
+from engine.bundle_calibration import BundleCalibration
+from engine.config import InstrumentConfig
+from engine.engine_settings import EngineSettings
 from engine.events import EventCode
+from engine.json_types import JsonValue
 from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram
 from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
 
-if TYPE_CHECKING:
-    from engine.engine import Engine
+
+class RoutineHost(Protocol):
+    """What a calibration routine uses of the engine (engine.engine.Engine is the one implementation)."""
+
+    @property
+    def config(self) -> InstrumentConfig: ...
+
+    @property
+    def settings(self) -> EngineSettings: ...
+
+    @property
+    def commanded_um(self) -> np.ndarray:
+        """Where the tip is commanded now (drive frame, um)."""
+        ...
+
+    @property
+    def bundle_calibration(self) -> BundleCalibration | None: ...
+
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
+        """Move the tip by offset_um from where it is commanded; returns the start."""
+        ...
+
+    def install_pipeline(self, background: np.ndarray) -> None:
+        """Calibrate the bundle on a darkfield background (ValueError if it cannot) and start tracking."""
+        ...
+
+    def install_calibration(self, calibration: ProbeCalibration) -> None: ...
+
+    def finish_routine(self, ok: bool, code: EventCode, message: str, **details: JsonValue) -> None:
+        """The routine's end, logged with code and details; the state leaves calibrating."""
+        ...
 
 
 class CalibrationRoutine:
@@ -28,7 +62,7 @@ class CalibrationRoutine:
     name = "routine"
     wants_frames = False
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: RoutineHost) -> None:
         self.engine = engine
 
     def begin(self, t_s: float) -> None:
@@ -51,7 +85,7 @@ class BackgroundRoutine(CalibrationRoutine):
     name = "background"
     wants_frames = True
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: RoutineHost) -> None:
         super().__init__(engine)
         self._sum: np.ndarray | None = None
         self._count = 0
@@ -83,7 +117,7 @@ class PhiRoutine(CalibrationRoutine):
 
     name = "phi"
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: RoutineHost) -> None:
         super().__init__(engine)
         self._legs_done = 0
         self._outward = True

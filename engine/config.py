@@ -17,9 +17,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from engine.json_types import JsonDict
 
 
 class ConfigError(Exception):
@@ -168,7 +170,7 @@ class InstrumentConfig(Strict):
     def active_probe(self) -> ProbeProfile:
         return self.probes[self.probe]
 
-    def instrument_data(self) -> dict[str, Any]:
+    def instrument_data(self) -> JsonDict:
         """The instrument's own sections as JSON data, for a child process to parse back into an InstrumentConfig:
         a composed configuration carries sections InstrumentConfig does not accept."""
         return self.model_dump(mode="json", include=set(InstrumentConfig.model_fields))
@@ -205,7 +207,7 @@ def validation_error_line(error: ValidationError, top_level: str = "(top level)"
 StrictModel = TypeVar("StrictModel", bound=Strict)
 
 
-def parse_model(model: type[StrictModel], data: Mapping[str, Any], source: Path | str) -> StrictModel:
+def parse_model(model: type[StrictModel], data: Mapping[str, object], source: Path | str) -> StrictModel:
     """Validate a configuration mapping as model; errors become one-line ConfigError naming source and key."""
     try:
         return model.model_validate(data)

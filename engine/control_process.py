@@ -31,16 +31,17 @@ import signal
 import time
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Literal
 
 import numpy as np
 
-from engine.child_process import stop_worker
+from engine.child_process import StopMessage, stop_worker
 from engine.clock import RealClock
 from engine.config import InstrumentConfig, parse_model
 from engine.control_timing import DeadlineLoop, LoopTimingStats
+from engine.json_types import JsonDict
 from engine.motion import Hold, MotionProgram
-from engine.ports import AnalogOutOpener
+from engine.ports import AnalogOut, AnalogOutOpener
 from engine.servo import CorrectionRamp
 from engine.setpoint import SetpointKernel
 
@@ -56,6 +57,12 @@ _STARTUP_TIMEOUT_S = 30.0
 
 class ControlProcessError(RuntimeError):
     """The control loop's process could not start, failed, or stopped ticking."""
+
+
+_ToChild = tuple[Literal["program"], MotionProgram, bool] | tuple[Literal["hold"]] | StopMessage
+"""The engine's messages to the child (see "programs" in the module docstring)."""
+_ToEngine = tuple[Literal["ready", "failed"], str]
+"""The child's messages to the engine: ready with its scheduler, or failed with the error."""
 
 
 class ControlProcess:
@@ -77,6 +84,7 @@ class ControlProcess:
         self._missed_seen = 0
         self.failure: str | None = None
         context = mp.get_context("spawn")
+        self._connection: Connection[_ToChild, _ToEngine]
         self._connection, child_end = context.Pipe()
         self._process = context.Process(
             target=_child_main, name="endoscan-control", daemon=True,
@@ -103,7 +111,7 @@ class ControlProcess:
         """From the next tick on, the tip holds where it is commanded then."""
         self._send(("hold",))
 
-    def _send(self, message: tuple) -> None:
+    def _send(self, message: _ToChild) -> None:
         """A loop whose process has ended takes no more messages: that is a failure (the engine faults on it), never
         an exception in the command or fault handling that sent it."""
         try:
@@ -178,7 +186,8 @@ def excess_of(row: np.ndarray) -> np.ndarray:
 class _ChildLoop:
     """The child's side: one tick = messages, set-point, analog output, record."""
 
-    def __init__(self, kernel: SetpointKernel, analog_out: Any, clock: RealClock, connection: Connection,
+    def __init__(self, kernel: SetpointKernel, analog_out: AnalogOut, clock: RealClock,
+                 connection: Connection[_ToEngine, _ToChild],
                  records: np.ndarray, ramp: np.ndarray) -> None:
         self._kernel = kernel
         self._analog_out = analog_out
@@ -235,8 +244,9 @@ class _ChildLoop:
             records[RECORD_SLOTS, 1] = self.loop.stats.ticks_missed
 
 
-def _child_main(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
-                fifo_priority: int | None, records_name: str, ramp_name: str, connection: Connection) -> None:
+def _child_main(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
+                fifo_priority: int | None, records_name: str, ramp_name: str,
+                connection: Connection[_ToEngine, _ToChild]) -> None:
     # Stopped by the engine (which first holds the motion) or by its own watchdog when the engine is gone, never by a
     # Ctrl-C or a service stop aimed at the whole process group.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -258,8 +268,9 @@ def _child_main(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float,
         ramp_memory.close()
 
 
-def _run_child(config_data: dict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
-               fifo_priority: int | None, connection: Connection, records: np.ndarray, ramp: np.ndarray) -> None:
+def _run_child(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
+               fifo_priority: int | None, connection: Connection[_ToEngine, _ToChild], records: np.ndarray,
+               ramp: np.ndarray) -> None:
     config = parse_model(InstrumentConfig, config_data, source="control loop")
     kernel = SetpointKernel(config)
     analog_out = opener.open()

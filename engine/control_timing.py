@@ -32,10 +32,12 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from engine.clock import Clock, VirtualClock
+from engine.json_types import JsonDict
 
 logger = logging.getLogger(__name__)
 
@@ -44,6 +46,28 @@ Tick = Callable[[int, float], None]
 
 # Deadlines within this fraction of a period of until_s count as at until_s (floating-point slack of k * period).
 _DEADLINE_SLACK_PERIODS = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class LoopTimingSnapshot:
+    """The loop's timing figures at one time, in us. Counters cover every tick; the percentiles (None before the
+    first tick) cover the last window_ticks; lateness_max_total_us is the worst lateness of all ticks run."""
+
+    period_us: float
+    ticks_run: int
+    ticks_missed: int
+    window_ticks: int
+    lateness_p50_us: float | None
+    lateness_p99_us: float | None
+    lateness_max_us: float | None
+    lateness_max_total_us: float | None
+    duration_p50_us: float | None
+    duration_p99_us: float | None
+    duration_max_us: float | None
+
+    def as_dict(self) -> JsonDict:
+        """The JSON document (its keys are the field names), as the console and the scan summaries hold it."""
+        return asdict(self)
 
 
 class LoopTimingStats:
@@ -83,7 +107,7 @@ class LoopTimingStats:
     def ticks_missed(self) -> int:
         return self._ticks_missed
 
-    def snapshot(self) -> dict[str, float | int | None]:
+    def snapshot(self) -> LoopTimingSnapshot:
         """Figures for the UI and benchmarks, in us; percentiles are None before the first tick."""
         with self._lock:
             n = min(self._ticks_run, len(self._lateness_s))
@@ -94,19 +118,19 @@ class LoopTimingStats:
         def us(values: np.ndarray, q: float) -> float | None:
             return float(np.percentile(values, q)) * 1e6 if len(values) else None
 
-        return {
-            "period_us": self.period_s * 1e6,
-            "ticks_run": ticks_run,
-            "ticks_missed": ticks_missed,
-            "window_ticks": n,
-            "lateness_p50_us": us(lateness_s, 50),
-            "lateness_p99_us": us(lateness_s, 99),
-            "lateness_max_us": us(lateness_s, 100),
-            "lateness_max_total_us": max_total_s * 1e6 if ticks_run else None,
-            "duration_p50_us": us(duration_s, 50),
-            "duration_p99_us": us(duration_s, 99),
-            "duration_max_us": us(duration_s, 100),
-        }
+        return LoopTimingSnapshot(
+            period_us=self.period_s * 1e6,
+            ticks_run=ticks_run,
+            ticks_missed=ticks_missed,
+            window_ticks=n,
+            lateness_p50_us=us(lateness_s, 50),
+            lateness_p99_us=us(lateness_s, 99),
+            lateness_max_us=us(lateness_s, 100),
+            lateness_max_total_us=max_total_s * 1e6 if ticks_run else None,
+            duration_p50_us=us(duration_s, 50),
+            duration_p99_us=us(duration_s, 99),
+            duration_max_us=us(duration_s, 100),
+        )
 
 
 class DeadlineLoop:

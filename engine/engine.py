@@ -44,7 +44,6 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -61,6 +60,7 @@ from engine.engine_settings import EngineSettings
 from engine.events import EventCode, EventLog
 from engine.imaging import ImagingPipeline
 from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
+from engine.json_types import JsonDict, JsonValue
 from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
 from engine.mosaicker import FrameEstimate, MosaickerConfig
@@ -76,7 +76,7 @@ from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import ImageToDrive, ServoConfig, VisualServo
 from engine.targeting import Targeting
 from engine.telemetry import EngineStatus, MosaicUpdate, StateUpdate, Telemetry
-from engine.trajectory import PlanError, ScanPlan
+from engine.trajectory import PlanError, PlanFigures, ScanPlan
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ class Engine:
         state.on_enter(S.estop, lambda tr: self._halt("e-stop", ScanStatus.aborted))
         state.on_enter(S.estop, lambda tr: self.interlock.estop())
         state.on_enter(S.fault, lambda tr: self._halt("fault", ScanStatus.faulted))
-        state.on_enter(S.fault, lambda tr: self.interlock.fault(state.state_snapshot().get("fault_cause") or "fault"))
+        state.on_enter(S.fault, lambda tr: self.interlock.fault(state.state_snapshot().fault_cause or "fault"))
         state.on_exit(S.laser_armed, self._leave_armed)
         state.set_gate(C.start_scan, self._gate_scan)
         state.set_gate(C.move_to_target, self._targeting.gate_move)
@@ -196,7 +196,7 @@ class Engine:
 
     # ------------------------------------------------------------------------------------------------- commands
 
-    def _decide(self, command: Command, source: str, **details: Any) -> Decision:
+    def _decide(self, command: Command, source: str, **details: JsonValue) -> Decision:
         return self.state.request(command, source=source, **details)
 
     def _refuse(self, command: Command, source: str, reason: str) -> Decision:
@@ -280,7 +280,7 @@ class Engine:
             routine.begin(self.clock.now_s())
         return decision
 
-    def finish_routine(self, ok: bool, code: EventCode, message: str, **details: Any) -> None:
+    def finish_routine(self, ok: bool, code: EventCode, message: str, **details: JsonValue) -> None:
         """A calibration routine's end: logged, saved when it succeeded, and the state leaves calibrating."""
         with self._lock:
             self._acquisition.routine = None
@@ -312,7 +312,7 @@ class Engine:
             return
         calibration, background = loaded
         self.install_calibration(calibration)
-        details: dict[str, Any] = {"phi_deg": calibration.phi_deg, "created_utc": calibration.created_utc.isoformat()}
+        details: JsonDict = {"phi_deg": calibration.phi_deg, "created_utc": calibration.created_utc.isoformat()}
         if background is not None:
             self.install_pipeline(background)
             details["background_file"] = calibration.background_file
@@ -329,7 +329,7 @@ class Engine:
 
     # ---- scans
 
-    def validate_plan(self, plan: ScanPlan) -> dict:
+    def validate_plan(self, plan: ScanPlan) -> PlanFigures:
         """Dry-run a plan: its figures, or PlanError naming the field or the first point outside the workspace."""
         return self._scans.validate_plan(plan)
 

@@ -36,9 +36,10 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, TextIO
+from typing import TextIO
 
 from engine.clock import Clock
+from engine.json_types import JsonDict, JsonValue
 
 logger = logging.getLogger(__name__)
 
@@ -135,19 +136,20 @@ def scan_end_code(status: str) -> EventCode:
 
 @dataclass(frozen=True)
 class Event:
-    """One entry of the log. details is a read-only view of JSON values (a private copy of what was appended)."""
+    """One entry of the log. details is a read-only view of JSON values (a private copy of what was appended, as
+    json.loads returns it: lists and dicts)."""
 
     seq: int
     t_s: float
     code: EventCode
     message: str
-    details: Mapping[str, Any]
+    details: Mapping[str, JsonValue]
 
     @property
     def kind(self) -> EventKind:
         return self.code.kind
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonDict:
         """Plain JSON-able form, as written to JSON Lines and sent to clients."""
         return {"seq": self.seq, "t_s": self.t_s, "kind": self.kind.value, "code": self.code.value,
                 "message": self.message, "details": dict(self.details)}
@@ -156,13 +158,16 @@ class Event:
 EventListener = Callable[[Event], None]
 
 
-def jsonable_details(details: Mapping[str, Any]) -> dict[str, Any]:
+def jsonable_details(details: Mapping[str, object]) -> JsonDict:
     """A private JSON copy of event details; raises ValueError naming the first key whose value is not JSON.
+
+    Takes any object, not only JsonValue: details come from callers across the engine (and from a console command's
+    body), and this is the check that refuses what is not JSON, with the key that holds it.
 
     Checked at append time rather than when the log is written, so the code that produced a bad value is the code
     that fails. Non-finite floats are refused because browsers' JSON parsers reject NaN and Infinity.
     """
-    clean: dict[str, Any] = {}
+    clean: JsonDict = {}
     for key, value in details.items():
         if not isinstance(key, str):
             raise ValueError(f"event detail keys must be strings, got {key!r}")
@@ -211,7 +216,7 @@ class EventLog:
     def __len__(self) -> int:
         return len(self._events)
 
-    def append(self, code: EventCode, message: str, **details: Any) -> Event:
+    def append(self, code: EventCode, message: str, **details: JsonValue) -> Event:
         """Record one event and hand it to every listener; returns the stored Event."""
         if not isinstance(code, EventCode):
             raise ValueError(f"code must be an EventCode, got {code!r}")

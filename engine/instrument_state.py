@@ -81,10 +81,10 @@ from dataclasses import dataclass
 from enum import Enum
 from functools import cache
 from types import MappingProxyType
-from typing import Any
 
 from engine.clock import Clock
 from engine.events import EventCode, EventLog, jsonable_details
+from engine.json_types import JsonDict, JsonValue
 
 logger = logging.getLogger(__name__)
 
@@ -198,11 +198,27 @@ Gate = Callable[[], str | None]
 
 
 @dataclass(frozen=True)
-class _Snapshot:
+class StateSnapshot:
+    """The state at one time: current and desired, since when (clock s), and why it is in fault (None otherwise).
+
+    Immutable: the machine replaces its snapshot on every transition, so a reader holds a consistent one.
+    """
+
     current: InstrumentState
     desired: InstrumentState
     since_s: float
     fault_cause: str | None
+
+    @property
+    def valid_commands(self) -> list[Command]:
+        """Commands the table allows in the current state (gates may still refuse), for the UI's buttons."""
+        return _valid_commands(self.current)
+
+    def as_dict(self) -> JsonDict:
+        """The JSON document of the state, as the console reads it."""
+        return {"current": self.current.value, "desired": self.desired.value, "since_s": self.since_s,
+                "fault_cause": self.fault_cause,
+                "valid_commands": [command.value for command in self.valid_commands]}
 
 
 def _as_command(command: Command | str) -> Command:
@@ -270,7 +286,7 @@ class InstrumentStateMachine:
         self._clock = clock
         self._events = events
         self._lock = threading.RLock()
-        self._snapshot = _Snapshot(S.disconnected, S.disconnected, clock.now_s(), None)
+        self._snapshot = StateSnapshot(S.disconnected, S.disconnected, clock.now_s(), None)
         self._entry_actions: dict[InstrumentState, list[StateAction]] = {state: [] for state in InstrumentState}
         self._exit_actions: dict[InstrumentState, list[StateAction]] = {state: [] for state in InstrumentState}
         self._gates: dict[Command, Gate] = {}
@@ -291,11 +307,8 @@ class InstrumentStateMachine:
         """Commands the table allows in the current state (gates may still refuse), for the UI's buttons."""
         return _valid_commands(self._snapshot.current)
 
-    def state_snapshot(self) -> dict[str, Any]:
-        snapshot = self._snapshot
-        return {"current": snapshot.current.value, "desired": snapshot.desired.value, "since_s": snapshot.since_s,
-                "fault_cause": snapshot.fault_cause,
-                "valid_commands": [command.value for command in _valid_commands(snapshot.current)]}
+    def state_snapshot(self) -> StateSnapshot:
+        return self._snapshot
 
     # -- registration ---------------------------------------------------------------------------------------------
 
@@ -317,7 +330,7 @@ class InstrumentStateMachine:
 
     # -- commands and engine reports ------------------------------------------------------------------------------
 
-    def request(self, command: Command | str, *, source: str = "local", **details: Any) -> Decision:
+    def request(self, command: Command | str, *, source: str = "local", **details: JsonValue) -> Decision:
         """Accept or refuse one command; details (JSON values, e.g. scan_id) go into its event."""
         command = _as_command(command)
         if not source:
@@ -396,7 +409,7 @@ class InstrumentStateMachine:
 
     # -- internals ------------------------------------------------------------------------------------------------
 
-    def _command_details(self, command: Command, details: dict[str, Any]) -> dict[str, Any]:
+    def _command_details(self, command: Command, details: Mapping[str, JsonValue]) -> JsonDict:
         """Validated details; for estop, which can never be refused, bad details are recorded instead of raised."""
         try:
             reserved = _RESERVED_DETAIL_KEYS.intersection(details)
@@ -413,7 +426,7 @@ class InstrumentStateMachine:
             raise RuntimeError(f"{what} called during a transition (from a state action, a gate or an event "
                                f"listener): state actions must not change the state")
 
-    def _refuse(self, command: Command, source: str, reason: str, details: dict[str, Any]) -> Decision:
+    def _refuse(self, command: Command, source: str, reason: str, details: JsonDict) -> Decision:
         state = self._snapshot
         self._events.append(EventCode.command_refused, reason, command=command.value, source=source,
                             from_state=state.current.value, to_state=state.current.value, **details)
@@ -467,7 +480,7 @@ class InstrumentStateMachine:
                 if target is S.fault:
                     self._events.append(EventCode.fault_entered, f"fault in {old.value}: {cause}", cause=cause,
                                         source=source, state=old.value)
-                self._snapshot = _Snapshot(target, COMPLETES_TO.get(target, target), self._clock.now_s(),
+                self._snapshot = StateSnapshot(target, COMPLETES_TO.get(target, target), self._clock.now_s(),
                                            cause if target is S.fault else None)
                 self._events.append(EventCode.state_changed, f"{old.value} -> {target.value}",
                                     from_state=old.value, to_state=target.value,

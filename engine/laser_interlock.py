@@ -32,11 +32,11 @@ import math
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
 
 from engine.clock import Clock
 from engine.config import LaserConfig
 from engine.events import EventCode, EventLog
+from engine.json_types import JsonDict, JsonValue
 
 # Slack for comparing times built from sums of control-tick periods (0.001 added 200 times is not exactly 0.2).
 _TIME_SLACK_S = 1e-9
@@ -77,9 +77,9 @@ class InterlockStatus:
     latched_by: str | None
     pulses_permitted: int
 
-    def as_dict(self) -> dict[str, object]:
+    def as_dict(self) -> JsonDict:
         """The JSON form the console reads (points as [x, y] lists)."""
-        wire: dict[str, object] = dict(self.__dict__)
+        wire: JsonDict = dict(self.__dict__)
         for key in ("target_um", "aim_um", "measured_tip_um"):
             point = getattr(self, key)
             wire[key] = None if point is None else list(point)
@@ -349,7 +349,7 @@ class LaserInterlock:
 
     # -- internals (lock held) ------------------------------------------------------------------------------------
 
-    def _log(self, code: EventCode, message: str, **details: Any) -> None:
+    def _log(self, code: EventCode, message: str, **details: JsonValue) -> None:
         self._events.append(code, message, **details)
 
     def _latch(self, cause: str) -> None:

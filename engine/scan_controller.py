@@ -24,7 +24,7 @@ from engine.motion_control import MotionControl
 from engine.ports import Frame
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import VisualServo
-from engine.trajectory import ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
+from engine.trajectory import PlanFigures, ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
 from engine.vectors import pair
 
 S = InstrumentState
@@ -59,8 +59,8 @@ class ScanController:
         check_workspace(trajectory, self._config.workspace)
         return trajectory
 
-    def validate_plan(self, plan: ScanPlan) -> dict:
-        return plan_figures(self.trajectory_of(plan), self._probe).to_dict()
+    def validate_plan(self, plan: ScanPlan) -> PlanFigures:
+        return plan_figures(self.trajectory_of(plan), self._probe)
 
     # --- lifecycle --------------------------------------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.json_types import JsonDict
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate
 from engine.trajectory import PlanFigures, ScanPlan
@@ -43,6 +44,29 @@ class ScanStatus(str, Enum):
     interrupted = "interrupted"
 
 
+@dataclass(frozen=True)
+class ScanSummary:
+    """A scan's outcome at one time: its plan and figures, how many frames it took and rejected, how long it ran
+    (None until it has ended) and the tissue area its mosaic covers."""
+
+    scan_id: int
+    status: ScanStatus
+    plan: ScanPlan
+    figures: PlanFigures
+    frames: int
+    rejected_frames: int
+    duration_s: float | None
+    mosaic_coverage_mm2: float
+
+    def as_dict(self) -> JsonDict:
+        """The JSON document of the summary (scan results, the console's status), keys as the field names."""
+        return {
+            "scan_id": self.scan_id, "status": self.status.value, "plan": self.plan.model_dump(mode="json"),
+            "figures": self.figures.to_dict(), "frames": self.frames, "rejected_frames": self.rejected_frames,
+            "duration_s": self.duration_s, "mosaic_coverage_mm2": self.mosaic_coverage_mm2,
+        }
+
+
 @dataclass
 class ScanRecord:
     plan: ScanPlan
@@ -64,16 +88,14 @@ class ScanRecord:
         """(N, 9): t_s, planned x/y, commanded x/y, estimated x/y, measured x/y (drive frame, absolute um)."""
         return np.array(self.samples, dtype=float).reshape(-1, 9)
 
-    def summary(self) -> dict:
+    def summary(self) -> ScanSummary:
         rejected = sum(1 for e in self.estimates if not e.accepted)
         duration = None
         if self.t_started_s is not None and self.t_ended_s is not None:
             duration = self.t_ended_s - self.t_started_s
-        return {
-            "scan_id": self.scan_id, "status": self.status.value, "plan": self.plan.model_dump(mode="json"),
-            "figures": self.figures.to_dict(), "frames": len(self.estimates), "rejected_frames": rejected,
-            "duration_s": duration, "mosaic_coverage_mm2": self.mosaic.coverage_mm2,
-        }
+        return ScanSummary(scan_id=self.scan_id, status=self.status, plan=self.plan, figures=self.figures,
+                           frames=len(self.estimates), rejected_frames=rejected, duration_s=duration,
+                           mosaic_coverage_mm2=self.mosaic.coverage_mm2)
 
 
 TRAJECTORY_COLUMNS = ("t_s", "planned_x_um", "planned_y_um", "commanded_x_um", "commanded_y_um",

@@ -78,7 +78,6 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -86,6 +85,7 @@ from pydantic import Field
 
 from engine.clock import Clock
 from engine.config import Strict
+from engine.json_types import JsonDict
 
 # The correction history needed by the delay compensation: ~1 s of updates at 120 fps, far more than any delay.
 _HISTORY_POINTS = 256
@@ -173,7 +173,7 @@ class ServoStatus:
     workspace_clamped: tuple[bool, bool]
     rate_limited: bool
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonDict:
         return asdict(self)
 
 

@@ -13,10 +13,13 @@ validating model would cost more than the sample is worth.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
 
+from engine.control_timing import LoopTimingSnapshot
 from engine.events import Event
+from engine.instrument_state import StateSnapshot
+from engine.json_types import JsonDict
 from engine.laser_interlock import InterlockStatus
+from engine.scan_record import ScanSummary
 
 Pair = tuple[float, float]
 
@@ -54,7 +57,7 @@ class Telemetry:
     scan_id: int | None
     laser: InterlockStatus
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonDict:
         """The JSON document of a telemetry message (without its "type"), keys as the console reads them."""
         return {
             "t_s": self.t_s, "state": self.state, "desired": self.desired,
@@ -81,11 +84,10 @@ class MosaicUpdate:
 
 @dataclass(frozen=True, slots=True)
 class StateUpdate:
-    """One event of the log and the state machine's snapshot just after it (InstrumentStateMachine.state_snapshot,
-    a JSON document whose keys that class documents)."""
+    """One event of the log and the state machine's snapshot just after it."""
 
     event: Event
-    state: dict[str, Any]
+    state: StateSnapshot
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,19 +101,15 @@ class CalibrationStatus:
 
 @dataclass(frozen=True, slots=True)
 class EngineStatus:
-    """Engine.status(): the state, calibration, loop timing, laser and current scan, read on the caller's thread.
+    """Engine.status(): the state, calibration, loop timing, laser and current scan, read on the caller's thread."""
 
-    state, loop and scan are the JSON documents of InstrumentStateMachine.state_snapshot(),
-    LoopTimingStats.snapshot() and ScanRecord.summary(), whose keys those methods document.
-    """
-
-    state: dict[str, Any]
+    state: StateSnapshot
     calibrated: CalibrationStatus
-    loop: dict[str, float | int | None]
+    loop: LoopTimingSnapshot
     laser: InterlockStatus
-    scan: dict[str, Any] | None
+    scan: ScanSummary | None
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonDict:
         """The JSON document the server sends (its keys are the field names)."""
-        return {"state": self.state, "calibrated": asdict(self.calibrated), "loop": self.loop,
-                "laser": self.laser.as_dict(), "scan": self.scan}
+        return {"state": self.state.as_dict(), "calibrated": asdict(self.calibrated), "loop": self.loop.as_dict(),
+                "laser": self.laser.as_dict(), "scan": None if self.scan is None else self.scan.as_dict()}

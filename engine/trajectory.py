@@ -32,7 +32,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from pydantic_core import PydanticCustomError
 
 from engine.config import InstrumentConfig, ProbeProfile, WorkspaceConfig, validation_error_line
+from engine.json_types import JsonDict
 
 DEFAULT_PITCH_FOV_FRACTION = 2.0 / 3.0
 MAX_POINTS = 5_000_000
@@ -117,7 +118,7 @@ class ScanPlan(BaseModel):
         return value
 
 
-def parse_plan(data: Mapping[str, Any]) -> ScanPlan:
+def parse_plan(data: Mapping[str, object]) -> ScanPlan:
     """Validate a plan mapping (from a request or a file); errors become one PlanError line naming the field."""
     try:
         return ScanPlan.model_validate(dict(data))
@@ -357,7 +358,7 @@ class PlanFigures:
     fov_um: float
     speed_um_s: float
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonDict:
         return {
             "pattern": self.pattern,
             "points": self.points,

@@ -15,17 +15,24 @@ from __future__ import annotations
 import multiprocessing as mp
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Literal
 
 import numpy as np
 
-from engine.child_process import stop_worker
+from engine.child_process import StopMessage, stop_worker
 from engine.imaging import ImagingPipeline
+from engine.json_types import JsonDict
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
 from engine.ports import Frame
 
 _REPLY_TIMEOUT_S = 5.0
+
+_FrameMessage = tuple[Literal["frame"], int, float, float, str, tuple[int, ...], tuple[float, float] | None, bool]
+"""A frame in shared memory: seq, t_acq_s, um_per_px, dtype, shape, commanded shift, insert."""
+_ToWorker = _FrameMessage | tuple[Literal["new_mosaic"]] | StopMessage
+_FromWorker = Literal["ready"] | FrameEstimate | str | np.ndarray | None
+"""ready once; then per frame its estimate (or the error as a string), then its working image (None if not inserted)."""
 
 
 class VisionProcessError(RuntimeError):
@@ -46,6 +53,7 @@ class ProcessMosaicker:
         self._frame_memory = shared_memory.SharedMemory(create=True, size=int(np.prod(shape)) * 2)
         self._shape = shape
         context = mp.get_context("spawn")
+        self._connection: Connection[_ToWorker, _FromWorker]
         self._connection, child_end = context.Pipe()
         self._process = context.Process(
             target=_worker_main, name="endoscan-vision", daemon=True,
@@ -78,6 +86,8 @@ class ProcessMosaicker:
         estimate = self._reply()
         if isinstance(estimate, str):
             raise VisionProcessError(estimate)
+        if not isinstance(estimate, FrameEstimate):
+            raise VisionProcessError(f"the image pipeline sent {type(estimate).__name__} for a frame's estimate")
         self._awaiting_image = estimate
         if not defer_insert:
             self.finish_insert()
@@ -92,10 +102,12 @@ class ProcessMosaicker:
         image = self._reply()
         if image is None:
             return False
+        if not isinstance(image, np.ndarray):
+            raise VisionProcessError(f"the image pipeline sent {type(image).__name__} for a frame's working image")
         self.mosaic.insert(image, self._mask, estimate.position_um, seq=estimate.seq)
         return True
 
-    def _reply(self) -> Any:
+    def _reply(self) -> _FromWorker:
         if not self._connection.poll(_REPLY_TIMEOUT_S):
             raise VisionProcessError(f"the image pipeline did not answer within {_REPLY_TIMEOUT_S:g} s")
         return self._connection.recv()
@@ -106,8 +118,8 @@ class ProcessMosaicker:
         self._frame_memory.unlink()
 
 
-def _worker_main(background: np.ndarray, um_per_camera_px: float, config_data: dict, frame_memory_name: str,
-                 connection: Connection) -> None:
+def _worker_main(background: np.ndarray, um_per_camera_px: float, config_data: JsonDict, frame_memory_name: str,
+                 connection: Connection[_FromWorker, _ToWorker]) -> None:
     """The worker: the same pipeline and Mosaicker the engine would run in-process."""
     import cv2
 

@@ -118,7 +118,7 @@ class CommandGuard:
             result = action()
             if isinstance(result, Decision):
                 refused_unless_accepted(result)
-                result = {"accepted": True, "state": self.runtime.engine.state.state_snapshot()}
+                result = {"accepted": True, "state": self.runtime.engine.state.state_snapshot().as_dict()}
         except ApiError as error:
             self.audit(principal, command, body, error.status, error.reason)
             raise

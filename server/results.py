@@ -165,7 +165,7 @@ class ScanArchiver:
             now = time.time()
             summary = self.summary(record, partial=not final)
             if final:
-                summary["control_loop"] = self._engine.loop_stats.snapshot()
+                summary["control_loop"] = self._engine.loop_stats.snapshot().as_dict()
             _replace(directory / "summary.json",
                      lambda path: path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8"), ".json")
             self._store.update_scan(record.scan_id, record.status.value, summary, summary["started_at"],
@@ -176,7 +176,7 @@ class ScanArchiver:
 
     def summary(self, record: ScanRecord, partial: bool) -> dict:
         """The scan's summary as the files and the database keep it, with wall-clock times."""
-        summary = record.summary()
+        summary = record.summary().as_dict()
         summary.update({
             "session_id": self._session_id, "partial": partial,
             "started_at": None if record.t_started_s is None else self._wall_time_of(record.t_started_s),

@@ -128,7 +128,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
             runtime.archiver.track(record)
             return {"accepted": True, "scan_id": record.scan_id, "plan_id": stored.plan_id,
                     "status": record.status.value, "estimate": stored.figures,
-                    "state": runtime.engine.state.state_snapshot()}
+                    "state": runtime.engine.state.state_snapshot().as_dict()}
 
         return guard.run(request, principal, body.model_dump(mode="json"), act)
 

@@ -192,7 +192,8 @@ class ServerRuntime:
     def _on_event(self, event: Event) -> None:
         """EventLog listener, on whichever engine thread appended: tag the event with its scan, queue it."""
         details = event.details
-        scan_id = details.get("scan_id") if isinstance(details.get("scan_id"), int) else self._current_scan_id
+        tagged_scan_id = details.get("scan_id")
+        scan_id = tagged_scan_id if isinstance(tagged_scan_id, int) else self._current_scan_id
         if event.kind is EventKind.scan and scan_id is not None:
             self._current_scan_id = None if event.code in SCAN_END_CODES else scan_id
             if self.archiver is not None:
@@ -209,7 +210,8 @@ class ServerRuntime:
     def state_document(self) -> dict:
         """GET /api/state, and the state messages of /ws/state."""
         engine = self.engine
-        status = engine.status().as_dict()
+        engine_status = engine.status()
+        status = engine_status.as_dict()
         backends = self.session.device_backends
         delays_ms = np.asarray(engine.acquisition_delays_s, dtype=float) * 1e3
         telemetry = self.hub.latest_telemetry if self.hub is not None else None
@@ -223,7 +225,7 @@ class ServerRuntime:
                         "sim": dict(self.sim_state),
                         "probe": self.config.probe},
             "calibration": status["calibrated"],
-            "timing": {**status["loop"], "scheduler": engine.loop_scheduler,
+            "timing": {**engine_status.loop.as_dict(), "scheduler": engine.loop_scheduler,
                        "frames_seen": engine.frames_seen,
                        "frame_rate_hz": None if telemetry is None else telemetry.frame_rate_hz,
                        "frame_to_correction_p50_ms": float(np.percentile(delays_ms, 50)) if delays_ms.size else None,

@@ -234,7 +234,7 @@ class FakeRig:
         started_s = self.clock.now_s()
         if not self.engine.run_until(condition, timeout_s, step_s=0.001):
             raise AssertionError(f"{what}: not within {timeout_s:g} s (state {self.engine.state.current.value}, "
-                                 f"fault {self.engine.state.state_snapshot().get('fault_cause')})")
+                                 f"fault {self.engine.state.state_snapshot().fault_cause})")
         return self.clock.now_s() - started_s
 
     def bring_to_ready(self) -> None:

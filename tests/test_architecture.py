@@ -4,7 +4,8 @@ engine/ defines its ports and depends on no device, server or command line; driv
 serves an engine it is handed; endoscan/ (the composition root) wires them together. No module and no package may
 depend on itself through others: each cycle found is reported with its path.
 
-Imports under `if TYPE_CHECKING:` are left out: they exist only for annotations and do not run.
+Imports under `if TYPE_CHECKING:` count like any other: they do not run, but a module that needs another's types
+for its annotations depends on it all the same, and a cycle through annotations is a cycle in the design.
 """
 
 from __future__ import annotations
@@ -48,21 +49,11 @@ def modules() -> dict[str, Module]:
     return found
 
 
-def _is_type_checking_block(node: ast.AST) -> bool:
-    if not isinstance(node, ast.If):
-        return False
-    test = node.test
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def _import_nodes(node: ast.AST) -> Iterator[ast.Import | ast.ImportFrom]:
-    """Every import statement, at any depth (lazy imports in functions count), except in TYPE_CHECKING blocks."""
-    for child in ast.iter_child_nodes(node):
+    """Every import statement, at any depth: lazy imports in functions and TYPE_CHECKING blocks count."""
+    for child in ast.walk(node):
         if isinstance(child, (ast.Import, ast.ImportFrom)):
             yield child
-        elif not _is_type_checking_block(child):
-            yield from _import_nodes(child)
 
 
 def _imported_names(module: Module, node: ast.Import | ast.ImportFrom) -> list[str]:
@@ -140,6 +131,9 @@ def test_the_walk_sees_the_project() -> None:
     assert "engine.ports" in graph["engine.engine"]
     assert "drivers.canopen.faulhaber_master" in graph["drivers.sim.canopen.sim_bus"]
     assert find_cycle({"a": frozenset({"b"}), "b": frozenset({"c"}), "c": frozenset({"a"})}) == ["a", "b", "c", "a"]
+    annotation_only = ast.parse("if TYPE_CHECKING:\n    from engine.engine import Engine\n")
+    assert [node.module for node in _import_nodes(annotation_only) if isinstance(node, ast.ImportFrom)] == [
+        "engine.engine"]
 
 
 def test_no_import_cycle_between_modules() -> None:

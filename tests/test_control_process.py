@@ -77,8 +77,8 @@ def test_each_tick_sends_the_programs_setpoint_at_its_own_deadline_and_the_tip_g
     tip = np.array(forward.tip_um(*sim.motors.measured_deg()))
     assert np.hypot(*(tip - [300.0, -150.0])) < 5.0, tip
     snapshot = loop.stats.snapshot()
-    print(f"control process: lateness p50 {snapshot['lateness_p50_us']:.0f} us, "
-          f"p99 {snapshot['lateness_p99_us']:.0f} us, max {snapshot['lateness_max_us']:.0f} us; "
+    print(f"control process: lateness p50 {snapshot.lateness_p50_us:.0f} us, "
+          f"p99 {snapshot.lateness_p99_us:.0f} us, max {snapshot.lateness_max_us:.0f} us; "
           f"missed {loop.stats.ticks_missed} of {ran}")
 
 
@@ -162,8 +162,8 @@ def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
     ticks_before = engine.loop_stats.ticks_run
     time.sleep(0.3)  # a window of wall time in which at least 200 of the 300 ticks must be handled
     assert engine.loop_stats.ticks_run - ticks_before >= 200, "the engine handles every tick the process records"
-    assert engine.status().loop["lateness_p50_us"] is not None
+    assert engine.status().loop.lateness_p50_us is not None
     engine._runner.control_process._process.kill()  # the loop's process dies: the instrument must stop, with the cause
     live_session.wait(lambda: engine.state.current is InstrumentState.fault, 2.0, "the fault")
-    cause = engine.state.state_snapshot()["fault_cause"]
+    cause = engine.state.state_snapshot().fault_cause
     assert cause.startswith("control loop:"), cause

@@ -36,8 +36,8 @@ def test_exactly_one_tick_per_period_and_no_drift_over_100_s():
     assert max(abs(deadline_s - (5.0 + k * 0.001)) for k, deadline_s in ticks.calls) < 1e-9
     assert clock.now_s() == 105.0
     snapshot = loop.stats.snapshot()
-    assert snapshot["ticks_run"] == 100_000 and snapshot["ticks_missed"] == 0
-    assert snapshot["lateness_max_total_us"] == 0.0 and snapshot["window_ticks"] == 10_000
+    assert snapshot.ticks_run == 100_000 and snapshot.ticks_missed == 0
+    assert snapshot.lateness_max_total_us == 0.0 and snapshot.window_ticks == 10_000
 
 
 def test_an_overrunning_tick_makes_the_late_ticks_skip_never_repeat():
@@ -49,9 +49,9 @@ def test_an_overrunning_tick_makes_the_late_ticks_skip_never_repeat():
     assert 11 not in run and 12 not in run and run[10:12] == [10, 13]
     assert len(run) == len(set(run))
     snapshot = loop.stats.snapshot()
-    assert snapshot["ticks_missed"] == 2
-    assert snapshot["lateness_max_us"] == pytest.approx(500.0)
-    assert snapshot["duration_max_us"] == pytest.approx(3500.0)
+    assert snapshot.ticks_missed == 2
+    assert snapshot.lateness_max_us == pytest.approx(500.0)
+    assert snapshot.duration_max_us == pytest.approx(3500.0)
 
 
 def test_a_tick_exactly_one_period_late_still_runs():
@@ -60,7 +60,7 @@ def test_a_tick_exactly_one_period_late_still_runs():
     loop = DeadlineLoop(0.25, clock, ticks)
     loop.step_virtual(2.0)
     assert [k for k, _ in ticks.calls] == [0, 1, 2, 3, 4, 5, 6, 7]
-    assert loop.stats.snapshot()["lateness_max_us"] == pytest.approx(250_000.0)
+    assert loop.stats.snapshot().lateness_max_us == pytest.approx(250_000.0)
 
 
 def test_missed_ticks_are_counted_across_calls():
@@ -77,18 +77,18 @@ def test_missed_ticks_are_counted_across_calls():
 
 def test_stats_keep_a_window_and_totals():
     stats = LoopTimingStats(0.001, window_ticks=10)
-    assert stats.snapshot()["lateness_p50_us"] is None
+    assert stats.snapshot().lateness_p50_us is None
     for i in range(15):
         stats.record(lateness_s=(100 - i) * 1e-6, duration_s=i * 1e-6)
     stats.record_missed(3)
     snapshot = stats.snapshot()
-    assert snapshot["window_ticks"] == 10 and snapshot["ticks_run"] == 15 and snapshot["ticks_missed"] == 3
+    assert snapshot.window_ticks == 10 and snapshot.ticks_run == 15 and snapshot.ticks_missed == 3
     # The window holds ticks 5..14: lateness 95..86 us, duration 5..14 us.
-    assert snapshot["lateness_max_us"] == pytest.approx(95.0)
-    assert snapshot["lateness_p50_us"] == pytest.approx(90.5)
-    assert snapshot["lateness_max_total_us"] == pytest.approx(100.0)
-    assert snapshot["duration_max_us"] == pytest.approx(14.0)
-    assert snapshot["duration_p99_us"] == pytest.approx(13.91)
+    assert snapshot.lateness_max_us == pytest.approx(95.0)
+    assert snapshot.lateness_p50_us == pytest.approx(90.5)
+    assert snapshot.lateness_max_total_us == pytest.approx(100.0)
+    assert snapshot.duration_max_us == pytest.approx(14.0)
+    assert snapshot.duration_p99_us == pytest.approx(13.91)
 
 
 def test_the_loop_refuses_the_wrong_clock_and_bad_settings():

@@ -47,7 +47,7 @@ def drive_states(sim: SimInstrument) -> list[str]:
 
 
 def fault_cause(engine: Engine) -> str:
-    return engine.state.state_snapshot().get("fault_cause") or ""
+    return engine.state.state_snapshot().fault_cause or ""
 
 
 @pytest.fixture(scope="module")

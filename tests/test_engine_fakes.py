@@ -52,7 +52,7 @@ def _target_under_the_fibre(rig: FakeRig) -> tuple[float, float]:
 
 
 def _fault_cause(rig: FakeRig) -> str | None:
-    return rig.engine.state.state_snapshot().get("fault_cause")
+    return rig.engine.state.state_snapshot().fault_cause
 
 
 # ------------------------------------------------------------------------------------------ bring-up and gates

@@ -180,7 +180,7 @@ def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(r
     t_fail_s = engine.clock.now_s()
     engine.advance(0.3)
     assert engine.state.current is S.fault
-    cause = engine.state.state_snapshot().get("fault_cause")
+    cause = engine.state.state_snapshot().fault_cause
     assert f"{device} unplugged" in cause
     faults = engine.events.events(kinds=[EventKind.fault], t_from_s=t_fail_s)
     assert any(f"{device} unplugged" in event.details["cause"] for event in faults), faults

@@ -121,7 +121,7 @@ def test_every_command_in_every_state_follows_the_table(machine: InstrumentState
     else:
         assert (machine.current, machine.desired) == (target, COMPLETES_TO.get(target, target))
         assert decision.to_state is target and decision.desired_state is machine.desired
-        assert machine.state_snapshot()["since_s"] == clock.now_s()
+        assert machine.state_snapshot().since_s == clock.now_s()
         assert [event.code for event in new_events] == [EventCode.command_accepted, EventCode.state_changed]
         assert (new_events[1].details["from_state"], new_events[1].details["to_state"]) == (state.value,
                                                                                              target.value)
@@ -149,7 +149,7 @@ def test_desired_and_current_during_homing(machine: InstrumentStateMachine, cloc
     decision = machine.request(C.power_on)
     assert (decision.to_state, decision.desired_state) == (S.homing, S.ready)
     assert (machine.current, machine.desired) == (S.homing, S.ready)
-    assert machine.state_snapshot()["desired"] == "ready"
+    assert machine.state_snapshot().desired == "ready"
 
     stale = machine.complete(S.scanning)
     assert not stale.accepted and stale.reason == "completion of scanning ignored in homing"
@@ -159,7 +159,7 @@ def test_desired_and_current_during_homing(machine: InstrumentStateMachine, cloc
     done = machine.complete(S.homing)
     assert done.accepted and (done.from_state, done.to_state) == (S.homing, S.ready)
     assert (machine.current, machine.desired) == (S.ready, S.ready)
-    assert machine.state_snapshot()["since_s"] == clock.now_s()
+    assert machine.state_snapshot().since_s == clock.now_s()
 
 
 def test_complete_rejects_states_that_do_not_complete(machine: InstrumentStateMachine) -> None:
@@ -219,7 +219,7 @@ def test_reset_leads_to_idle_with_motors_off(machine: InstrumentStateMachine, cl
     drive_to(machine, clock, state)
     decision = machine.request(C.reset, source="supervisor")
     assert decision.accepted and (machine.current, machine.desired) == (S.idle, S.idle)
-    assert machine.state_snapshot()["fault_cause"] is None
+    assert machine.state_snapshot().fault_cause is None
     assert not machine.request(C.start_scan).accepted
 
 
@@ -234,8 +234,8 @@ def test_enter_fault_from_any_state_but_estop(machine: InstrumentStateMachine, c
     decision = machine.enter_fault("registration lost for 50 frames")
     assert decision.accepted and (machine.current, machine.desired) == (S.fault, S.fault)
     snapshot = machine.state_snapshot()
-    assert snapshot["fault_cause"] == "registration lost for 50 frames"
-    assert snapshot["valid_commands"] == ["estop", "reset"]
+    assert snapshot.fault_cause == "registration lost for 50 frames"
+    assert snapshot.valid_commands == ["estop", "reset"]
     fault_event = log.events(kinds=[EventKind.fault])[-1]
     assert fault_event.details == {"cause": "registration lost for 50 frames", "source": "engine",
                                    "state": "scanning"}
@@ -244,7 +244,7 @@ def test_enter_fault_from_any_state_but_estop(machine: InstrumentStateMachine, c
     repeated = machine.enter_fault("second symptom")
     assert not again.accepted and again.reason == "already in fault: registration lost for 50 frames"
     assert not repeated.accepted
-    assert machine.state_snapshot()["fault_cause"] == "registration lost for 50 frames"
+    assert machine.state_snapshot().fault_cause == "registration lost for 50 frames"
     assert [event.details["cause"] for event in log.events(kinds=[EventKind.fault])] == [
         "registration lost for 50 frames", "second symptom"]
 
@@ -257,7 +257,7 @@ def test_fail_reports_the_operation_that_failed(machine: InstrumentStateMachine,
     drive_to(machine, clock, S.homing)
     decision = machine.fail("axis 1 did not reach its index")
     assert decision.accepted and machine.current is S.fault
-    assert machine.state_snapshot()["fault_cause"] == "homing towards ready failed: axis 1 did not reach its index"
+    assert machine.state_snapshot().fault_cause == "homing towards ready failed: axis 1 did not reach its index"
 
 
 def test_actions_run_exit_then_change_then_enter(machine: InstrumentStateMachine, clock: VirtualClock) -> None:
@@ -287,7 +287,7 @@ def test_an_entry_action_exception_sends_the_machine_to_fault(machine: Instrumen
     assert decision.accepted and decision.to_state is S.fault
     assert decision.reason == "entry action of laser_armed failed: RuntimeError('laser controller did not " \
                               "acknowledge')"
-    assert machine.current is S.fault and machine.state_snapshot()["fault_cause"] == decision.reason
+    assert machine.current is S.fault and machine.state_snapshot().fault_cause == decision.reason
     assert calls == ["enter laser_armed", "exit laser_armed -> fault", "enter fault from laser_armed"]
     states = [(event.details["from_state"], event.details["to_state"]) for event in log.events(kinds=[EventKind.state])]
     assert states[-2:] == [("ready", "laser_armed"), ("laser_armed", "fault")]

@@ -85,7 +85,7 @@ def measure(seconds: float, fifo_priority: int | None, switch_interval_s: float,
         loop.run_in_thread()
         time.sleep(seconds)
         loop.stop()
-    figures = loop.stats.snapshot()
+    figures = loop.stats.snapshot().as_dict()
     figures["scheduler"] = loop.scheduler
     figures["pipeline_fps"] = pipeline.frames / seconds
     return figures

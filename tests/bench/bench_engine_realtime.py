@@ -45,10 +45,10 @@ def main() -> None:
     period_ms = 1e3 / config.rates.daq_hz
     print(f"scan: {record.status.value}, {duration_s:.2f} s, frames {len(record.estimates)} of {expected:.0f} "
           f"expected, rejected {sum(not e.accepted for e in record.estimates)}")
-    print(f"control loop: lateness p50 {timing['lateness_p50_us']:.0f} us, p99 {timing['lateness_p99_us']:.0f} us, "
-          f"max {timing['lateness_max_us']:.0f} us; missed ticks {timing['ticks_missed'] - before['ticks_missed']} "
-          f"of {timing['ticks_run'] - before['ticks_run']}; tick duration p50 {timing['duration_p50_us']:.0f} us, "
-          f"p99 {timing['duration_p99_us']:.0f} us; scheduler {engine.loop_scheduler}")
+    print(f"control loop: lateness p50 {timing.lateness_p50_us:.0f} us, p99 {timing.lateness_p99_us:.0f} us, "
+          f"max {timing.lateness_max_us:.0f} us; missed ticks {timing.ticks_missed - before.ticks_missed} "
+          f"of {timing.ticks_run - before.ticks_run}; tick duration p50 {timing.duration_p50_us:.0f} us, "
+          f"p99 {timing.duration_p99_us:.0f} us; scheduler {engine.loop_scheduler}")
     if delays_ms.size:
         print(f"frame to servo correction: p50 {np.percentile(delays_ms, 50):.1f} ms, "
               f"p95 {np.percentile(delays_ms, 95):.1f} ms (+ up to {period_ms:.0f} ms to the next tick); "

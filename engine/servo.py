@@ -76,8 +76,8 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -85,6 +85,7 @@ from pydantic import Field
 
 from engine.clock import Clock
 from engine.config import Strict
+from engine.json_types import JsonDict
 
 # The correction history needed by the delay compensation: ~1 s of updates at 120 fps, far more than any delay.
 _HISTORY_POINTS = 256
@@ -172,7 +173,7 @@ class ServoStatus:
     workspace_clamped: tuple[bool, bool]
     rate_limited: bool
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonDict:
         return asdict(self)
 
 
@@ -415,7 +416,7 @@ class VisualServo:
         a median, so one aberrant measurement (a frame off and back) does not move the lead.
         """
         self._disturbances.append((t_meas_s, disturbance_um))
-        if len(self._disturbances) < self._disturbances.maxlen:
+        if len(self._disturbances) < _VELOCITY_POINTS:
             return np.zeros(2)
         times = np.array([t for t, _ in self._disturbances])
         positions = np.array([d for _, d in self._disturbances])

@@ -7,14 +7,18 @@ opens its bus with receive_own_messages and wraps canopen's listener in Received
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import can
 
-WRITERS: dict[str, type[can.Listener]] = {".asc": can.ASCWriter, ".blf": can.BLFWriter}
+#: A python-can writer class as the master uses it: called with a path, it opens the file and logs every frame.
+LogWriter = Callable[[Path], can.Listener]
+
+WRITERS: dict[str, LogWriter] = {".asc": can.ASCWriter, ".blf": can.BLFWriter}
 
 
-def log_writer_for(path: Path) -> type[can.Listener]:
+def log_writer_for(path: Path) -> LogWriter:
     """The writer class for the file's suffix; ValueError naming the file for anything but .asc / .blf."""
     writer = WRITERS.get(path.suffix.lower())
     if writer is None:

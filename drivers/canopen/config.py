@@ -32,7 +32,7 @@ class CanConfig(Strict):
     log_file: Path | None = Field(None, description="CAN traffic log, .asc or .blf")
 
     @model_validator(mode="after")
-    def _distinct_nodes(self) -> "CanConfig":
+    def _distinct_nodes(self) -> CanConfig:
         if self.node_ids[0] == self.node_ids[1]:
             raise ValueError("node_ids must be two different node ids")
         return self

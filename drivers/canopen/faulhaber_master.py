@@ -69,6 +69,7 @@ from canopen.profiles.p402 import State402
 
 from drivers.canopen.can_log import ReceivedOnly, log_writer_for, open_traffic_log
 from drivers.canopen.cia402 import DriveState, state_from_statusword
+from drivers.canopen.config import CanConfig
 from drivers.canopen.faulhaber_protocol import (
     CommandResult,
     FaulhaberCommand,
@@ -76,7 +77,7 @@ from drivers.canopen.faulhaber_protocol import (
     analog_limit_increments,
     command_name,
 )
-from drivers.canopen.network import new_network
+from drivers.canopen.network import new_network, notifier_listeners
 from drivers.canopen.object_dictionary import (
     CIA402_PROFILE,
     DEVICE_NAME,
@@ -92,8 +93,8 @@ from drivers.canopen.object_dictionary import (
     STATUSWORD,
     ControllerIdentity,
     build_object_dictionary,
+    integer_value,
 )
-from drivers.canopen.config import CanConfig
 from engine.clock import RealClock
 from engine.config import InstrumentConfig
 
@@ -168,6 +169,7 @@ class _Controller:
     """Per-controller bookkeeping; fields written on the notifier thread are guarded by `changed`."""
 
     node: canopen.RemoteNode
+    node_id: int
     axis: int
     changed: threading.Condition = field(default_factory=threading.Condition)
     command_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -192,7 +194,7 @@ class _Controller:
 
     @property
     def name(self) -> str:
-        return f"node {self.node.id} ({'xy'[self.axis]} axis)"
+        return f"node {self.node_id} ({'xy'[self.axis]} axis)"
 
     @property
     def drive_state(self) -> DriveState | None:
@@ -238,7 +240,7 @@ class FaulhaberMotors:
         node = canopen.RemoteNode(node_id, build_object_dictionary(node_id))
         node.sdo.RESPONSE_TIMEOUT = self._can.response_timeout_s
         self._network.add_node(node)
-        controller = _Controller(node, axis)
+        controller = _Controller(node, node_id, axis)
         self._network.subscribe(0x700 + node_id, lambda _id, data, _ts: self._on_guard_answer(controller, data))
         node.emcy.add_callback(lambda emcy: self._on_emcy(controller, emcy))
         return controller
@@ -272,8 +274,9 @@ class FaulhaberMotors:
                 writer = open_traffic_log(self._log_path)
             except OSError as error:
                 raise CanopenFault(f"CAN log {self._log_path}: cannot be created: {error.strerror}") from None
-            self._network.listeners[0] = ReceivedOnly(self._network.listeners[0])
-            self._network.listeners.append(writer)
+            listeners = notifier_listeners(self._network)
+            listeners[0] = ReceivedOnly(listeners[0])
+            listeners.append(writer)
             bus_args["receive_own_messages"] = True
         try:
             self._network.connect(**bus_args)
@@ -337,7 +340,8 @@ class FaulhaberMotors:
         if not controller.booted.wait(self._can.bootup_timeout_s):
             raise BringUpError(
                 f"{controller.name}: no boot-up message within {self._can.bootup_timeout_s} s of NMT reset "
-                f"communication: is the controller powered, at node id {node.id} and at {self._can.bitrate} bit/s?")
+                f"communication: is the controller powered, at node id {controller.node_id} "
+                f"and at {self._can.bitrate} bit/s?")
         controller.identity = self._read_identity(controller)
         with self._step(controller, "configuring node guarding (0x100C / 0x100D)"):
             node.sdo[GUARD_TIME].raw = self._can.guard_time_ms
@@ -362,7 +366,7 @@ class FaulhaberMotors:
         else:
             node.nmt.start_node_guarding(self._guard_s)
             node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
-        self._wait(controller, lambda: controller.guard_state_code == _OPERATIONAL_CODE,
+        self._wait(controller, lambda waited: waited.guard_state_code == _OPERATIONAL_CODE,
                    self._can.response_timeout_s + 2 * self._guard_s, BringUpError, "NMT operational")
         controller.expect_operational = True
 
@@ -402,10 +406,10 @@ class FaulhaberMotors:
         for layout in FIXED_PDOS:
             pdo = (node.tpdo if layout.transmit else node.rpdo)[layout.number]
             mapped = tuple((var.index, var.subindex, var.length) for var in pdo.map)
-            if not pdo.enabled or pdo.cob_id != layout.cob_id(node.id) or mapped != layout.entries:
+            if not pdo.enabled or pdo.cob_id != layout.cob_id(controller.node_id) or mapped != layout.entries:
                 raise BringUpError(
                     f"{controller.name}: {pdo.name} is {'enabled' if pdo.enabled else 'disabled'} at COB-ID "
-                    f"0x{pdo.cob_id:X} mapping {mapped}; a CF controller has 0x{layout.cob_id(node.id):X} "
+                    f"0x{pdo.cob_id:X} mapping {mapped}; a CF controller has 0x{layout.cob_id(controller.node_id):X} "
                     f"mapping {layout.entries}")
 
     def _start_polling(self) -> None:
@@ -424,13 +428,13 @@ class FaulhaberMotors:
                     self._network.send_periodic(rpdo.cob_id, controller.query, self._status_period_s))
         # The first readback is there when start() returns, so a reader never sees "no readback yet".
         for controller in self._controllers:
-            self._wait(controller, lambda: controller.readback_count > 0, self._can.response_timeout_s,
+            self._wait(controller, lambda waited: waited.readback_count > 0, self._can.response_timeout_s,
                        BringUpError, "answer to the position query (POS)")
         self._next_query_s = now_s + self._status_period_s
         self._next_guard_s = now_s + self._guard_s
 
     def _send_guard_request(self, controller: _Controller) -> None:
-        self._network.send_message(0x700 + controller.node.id, b"", remote=True)
+        self._network.send_message(0x700 + controller.node_id, b"", remote=True)
 
     # --------------------------------------------------------------------------------------------- stepped time
 
@@ -470,16 +474,19 @@ class FaulhaberMotors:
                 awaited.append((controller, *counts))
         deadline_s = time.monotonic() + self._can.response_timeout_s
         for controller, readbacks, guard_answers in awaited:
-            with controller.changed:
-                answered = controller.changed.wait_for(
-                    lambda: controller.readback_count >= readbacks and controller.guard_count >= guard_answers,
-                    max(0.0, deadline_s - time.monotonic()))
-            if not answered:
+            if not self._await_answers(controller, readbacks, guard_answers, max(0.0, deadline_s - time.monotonic())):
                 logger.warning("%s: no answer within %.3g s of wall time at instrument time %.3f s", controller.name,
                                self._can.response_timeout_s, t_s)
         for controller in self._controllers:
             self._check_guarding(controller, t_s)
             self._check_readback(controller, t_s)
+
+    @staticmethod
+    def _await_answers(controller: _Controller, readbacks: int, guard_answers: int, timeout_s: float) -> bool:
+        """Whether the controller's readback and guard-answer counts reach these within timeout_s of wall time."""
+        with controller.changed:
+            return controller.changed.wait_for(
+                lambda: controller.readback_count >= readbacks and controller.guard_count >= guard_answers, timeout_s)
 
     # ------------------------------------------------------------------------------------------ motor commands
 
@@ -574,7 +581,7 @@ class FaulhaberMotors:
             rpdo[0].raw = command
             rpdo[1].raw = argument
             rpdo.transmit()
-            answer = self._wait(controller, lambda: controller.answer, self._can.response_timeout_s, error,
+            answer = self._wait(controller, lambda waited: waited.answer, self._can.response_timeout_s, error,
                                 f"an answer to {command.name} {argument}")
             with controller.changed:
                 controller.pending_command = None
@@ -582,10 +589,11 @@ class FaulhaberMotors:
             raise error(f"{controller.name}: {command.name} {argument} refused: {answer.describe_status()}")
         return answer
 
-    def _wait(self, controller: _Controller, predicate: Callable[[], T], timeout_s: float,
+    def _wait(self, controller: _Controller, predicate: Callable[[_Controller], T | None], timeout_s: float,
               error: type[CanopenFault], what: str) -> T:
+        """predicate(controller)'s first true value, waited for up to timeout_s; error naming what otherwise."""
         with controller.changed:
-            result = controller.changed.wait_for(predicate, timeout_s)
+            result = controller.changed.wait_for(lambda: predicate(controller), timeout_s)
         if not result:
             raise error(f"{controller.name}: no {what} within {timeout_s:.3g} s")
         return result
@@ -630,7 +638,7 @@ class FaulhaberMotors:
                 sample = controller.position
                 drive_state = controller.drive_state
                 snapshots.append(ControllerState(
-                    node_id=controller.node.id, axis="xy"[controller.axis], nmt_state=controller.node.nmt.state,
+                    node_id=controller.node_id, axis="xy"[controller.axis], nmt_state=controller.node.nmt.state,
                     drive_state=drive_state.value if drive_state else "UNKNOWN", statusword=controller.statusword,
                     position_increments=sample[0] if sample else None,
                     readback_age_s=now_s - sample[1] if sample else None, readback_count=controller.readback_count,
@@ -679,7 +687,7 @@ class FaulhaberMotors:
 
     def _on_statusword(self, controller: _Controller, pdo: PdoMap) -> None:
         with controller.changed:
-            controller.statusword = pdo[0].raw
+            controller.statusword = integer_value(pdo[0])
             drive_state = controller.drive_state
             controller.changed.notify_all()
         if controller.expect_enabled and drive_state is not DriveState.OPERATION_ENABLED:
@@ -687,7 +695,8 @@ class FaulhaberMotors:
             self._report(controller, "drive", f"{controller.name}: drive left Operation Enabled ({seen})")
 
     def _on_result(self, controller: _Controller, pdo: PdoMap) -> None:
-        result = CommandResult(command=pdo[0].raw, value=pdo[1].raw, status=pdo[2].raw)
+        result = CommandResult(command=integer_value(pdo[0]), value=integer_value(pdo[1]),
+                               status=integer_value(pdo[2]))
         with controller.changed:
             if result.command == FaulhaberCommand.POS and result.ok:
                 controller.position = (result.value, self._now_s())

@@ -8,6 +8,9 @@ when its bus closes raises in that thread ("Cannot operate on a closed bus").
 
 from __future__ import annotations
 
+from typing import cast
+
+import can
 import canopen
 
 NOTIFIER_CYCLE_S = 0.05
@@ -19,3 +22,12 @@ def new_network() -> canopen.Network:
     network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
     network.NOTIFIER_SHUTDOWN_TIMEOUT = NOTIFIER_SHUTDOWN_TIMEOUT_S
     return network
+
+
+def notifier_listeners(network: canopen.Network) -> list[can.Listener]:
+    """The listeners connect() hands to the network's notifier; add to it before connect().
+
+    canopen documents Network.listeners as a list of can.Listener objects but its annotation is inferred from the
+    first element (list[MessageListener]), so a listener of another class would not type-check without this view.
+    """
+    return cast(list[can.Listener], network.listeners)

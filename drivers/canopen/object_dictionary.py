@@ -24,6 +24,7 @@ from canopen.objectdictionary import (
     ODRecord,
     ODVariable,
 )
+from canopen.variable import Variable
 
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
@@ -104,8 +105,28 @@ class ControllerIdentity:
     software_version: str
 
 
+def integer_value(variable: Variable) -> int:
+    """The value of an integer object (a PDO entry or an SDO variable) as an int.
+
+    canopen types a raw value as whatever any data type could hold (int, float, str or bytes); the objects read
+    this way are integers in this dictionary, so anything else means the dictionary and the code disagree.
+    """
+    return _as_integer(variable.raw, variable.od)
+
+
+def decode_integer(od: ODVariable, data: bytes) -> int:
+    """An integer object's value from its encoded bytes (an SDO write), checked as integer_value() checks."""
+    return _as_integer(od.decode_raw(data), od)
+
+
+def _as_integer(value: object, od: ODVariable) -> int:
+    if not isinstance(value, int):
+        raise TypeError(f"{od.name} (0x{od.index:04X}:{od.subindex:02X}) holds {value!r}, not an integer")
+    return value
+
+
 def _variable(name: str, index: int, subindex: int, data_type: int, access: str,
-              default: int | str | None = None, mappable: bool = False) -> ODVariable:
+              default: int | None = None, mappable: bool = False) -> ODVariable:
     variable = ODVariable(name, index, subindex)
     variable.data_type = data_type
     variable.access_type = access

@@ -34,7 +34,7 @@ import logging
 import struct
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import can
 import canopen
@@ -56,7 +56,7 @@ from drivers.canopen.faulhaber_protocol import (
     FaulhaberCommand,
     SetValueSource,
 )
-from drivers.canopen.network import new_network
+from drivers.canopen.network import new_network, notifier_listeners
 from drivers.canopen.object_dictionary import (
     CONTROLWORD,
     DEVICE_NAME,
@@ -77,6 +77,8 @@ from drivers.canopen.object_dictionary import (
     VELOCITY_ACTUAL,
     ControllerIdentity,
     build_object_dictionary,
+    decode_integer,
+    integer_value,
 )
 from drivers.sim.canopen.motor_channel import MotorChannel
 
@@ -166,10 +168,11 @@ class FaulhaberControllerSim:
         self._silent = False
 
         self._network = new_network()
-        self._network.listeners.append(_GuardRequestListener(0x700 + node_id, self._on_guard_request))
+        notifier_listeners(self._network).append(_GuardRequestListener(0x700 + node_id, self._on_guard_request))
         self._node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
         self._nmt = _ControllerNmt(node_id, self._on_nmt_command)
-        self._node.nmt = self._nmt
+        # LocalNode annotates nmt as NmtSlave but uses only what NmtBase has (network, on_command).
+        self._node.nmt = self._nmt  # type: ignore[assignment]
         self._network.add_node(self._node)
         self._node.add_read_callback(self._on_sdo_read)
         self._node.add_write_callback(self._on_sdo_write)
@@ -384,7 +387,7 @@ class FaulhaberControllerSim:
     def _on_controlword_pdo(self, pdo: canopen.pdo.PdoMap) -> None:
         with self._lock:
             if self._operational and not self._silent:
-                self._apply_controlword(pdo[0].raw)
+                self._apply_controlword(integer_value(pdo[0]))
 
     # -------------------------------------------------------------------------------------- FAULHABER commands
 
@@ -392,7 +395,7 @@ class FaulhaberControllerSim:
         with self._lock:
             if not self._operational or self._silent:
                 return
-            command, argument = pdo[0].raw, pdo[1].raw
+            command, argument = integer_value(pdo[0]), integer_value(pdo[1])
             value, status = self._execute(command, argument)
             answer = self._node.tpdo[2]
             answer[0].raw = command
@@ -477,7 +480,9 @@ class FaulhaberControllerSim:
             return live.get((index, subindex))
 
     def _on_sdo_write(self, index: int, subindex: int, od: canopen.objectdictionary.ODVariable, data: bytes) -> None:
-        value = od.decode_raw(data)
+        if index not in (GUARD_TIME, LIFE_TIME_FACTOR, CONTROLWORD, MODES_OF_OPERATION):
+            return
+        value = decode_integer(od, data)
         with self._lock:
             if index == GUARD_TIME:
                 self._guard_time_ms = value

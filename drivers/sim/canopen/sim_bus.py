@@ -44,7 +44,7 @@ import uuid
 from pathlib import Path
 
 from drivers.canopen.config import CanConfig
-from drivers.canopen.faulhaber_master import ControllerState, FaultHandler, FaulhaberMotors, TimeSource
+from drivers.canopen.faulhaber_master import ControllerState, FaulhaberMotors, FaultHandler, TimeSource
 from drivers.sim.canopen.faulhaber_sim import FaulhaberControllerSim
 from drivers.sim.canopen.motor_channel import AxesDrive
 from engine.config import InstrumentConfig

@@ -22,12 +22,13 @@ class RecordingError(Exception):
 
 def read_image(path: Path) -> np.ndarray:
     """One image as a 2-D array (colour images are converted to grey), uint8 or uint16 as stored."""
+    image: np.ndarray | None
     if path.suffix.lower() in (".tif", ".tiff"):
         image = tifffile.imread(path)
     else:
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise RecordingError(f"{path}: not a readable image")
+    if image is None:
+        raise RecordingError(f"{path}: not a readable image")
     if image.ndim == 3 and image.shape[-1] in (3, 4):
         image = cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2GRAY)
     if image.ndim != 2:

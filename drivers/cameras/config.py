@@ -39,7 +39,7 @@ class CameraConfig(Strict):
     realtime: bool = Field(True, description="replay: at the recording's rate (True) or as fast as possible")
 
     @model_validator(mode="after")
-    def _source_matches_kind(self) -> "CameraConfig":
+    def _source_matches_kind(self) -> CameraConfig:
         required = {CameraKind.REPLAY: "path", CameraKind.OPENCV: "device", CameraKind.GENICAM: "cti_file"}
         needed = required.get(self.kind)
         if needed is not None and getattr(self, needed) is None:
@@ -53,10 +53,13 @@ class CameraConfig(Strict):
 def make_camera(config: CameraConfig, clock: Clock, probe_um_per_px: float) -> Camera:
     """The configured non-simulated camera; probe_um_per_px is the scale used when the config gives none."""
     um_per_px = config.um_per_px if config.um_per_px is not None else probe_um_per_px
-    if config.kind is CameraKind.REPLAY:
+    if config.kind is CameraKind.SIM:
+        raise ValueError("camera kind 'sim' is built with the simulated instrument, not by make_camera")
+    if config.kind is CameraKind.REPLAY and config.path is not None:
         return ReplayCamera(config.path, um_per_px, fps=config.fps, realtime=config.realtime)
-    if config.kind is CameraKind.OPENCV:
+    if config.kind is CameraKind.OPENCV and config.device is not None:
         return OpenCvCamera(config.device, um_per_px, clock, fps=config.fps)
-    if config.kind is CameraKind.GENICAM:
+    if config.kind is CameraKind.GENICAM and config.cti_file is not None:
         return GenICamCamera(config.cti_file, um_per_px, clock, fps=config.fps)
-    raise ValueError("camera kind 'sim' is built with the simulated instrument, not by make_camera")
+    # Only a model built without validation (model_construct) gets here: validation requires the kind's source.
+    raise ValueError(f"camera kind {config.kind.value!r} has no source configured")

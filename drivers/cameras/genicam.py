@@ -21,6 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def _harvester_class() -> Any:
+    """harvesters' Harvester class, imported on first use (an optional extra); Any, as harvesters is untyped."""
     try:
         from harvesters.core import Harvester
     except ImportError:

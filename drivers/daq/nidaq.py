@@ -38,7 +38,10 @@ def _one_line(message: str) -> str:
 
 
 def _open_task(what: str, add_channels: Callable[[Any], None]) -> Any:
-    """A started NI-DAQmx task holding the channels add_channels creates, or DaqUnavailableError naming `what`."""
+    """A started NI-DAQmx task holding the channels add_channels creates, or DaqUnavailableError naming `what`.
+
+    The task is Any: nidaqmx is an optional extra and is not type-checked here.
+    """
     try:
         import nidaqmx
     except ImportError as exc:

@@ -11,6 +11,7 @@ Camera pixel convention: pixel (row r, column c) has its centre at (c, r); the b
 from __future__ import annotations
 
 import math
+
 import cv2
 import numpy as np
 import scipy.sparse

@@ -18,7 +18,9 @@ class MechanicsSimConfig(Strict):
     damping: float = Field(0.9, gt=0, le=5)
     max_speed_deg_s: float = Field(900.0, gt=0, description="output-shaft speed limit")
     max_accel_deg_s2: float = Field(40_000.0, gt=0)
-    error_median_um: float = Field(10.7, ge=0, le=200, description="repeatable cam/lever error, median over the workspace")
+    error_median_um: float = Field(
+        10.7, ge=0, le=200, description="repeatable cam/lever error, median over the workspace"
+    )
     error_max_um: float = Field(30.0, ge=0, le=500, description="the repeatable error never exceeds this")
     jitter_um: float = Field(0.3, ge=0, le=50, description="non-repeatable error per control tick (RMS)")
 

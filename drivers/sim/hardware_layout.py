@@ -1,4 +1,5 @@
-"""The shared memory between the simulated hardware's process and the engine's: names, shapes and fields.
+"""The shared memory between the simulated hardware's process and the engine's: names, shapes and fields, and the
+commands the engine's side queues for the hardware's loop.
 
 Both sides of the simulated hardware use it: the parent's handle and proxies (drivers.sim.hardware_process) and the
 child's loop (drivers.sim.hardware_main). See drivers.sim.hardware_process for what each block holds.
@@ -18,6 +19,10 @@ SETPOINT_SLOTS = 256
 """Set-values buffered for the child: a quarter second at 1 kHz, far more than a frame render holds its loop up."""
 STATE_FIELDS = 6
 STATE_T, STATE_A1, STATE_A2, STATE_LIFTED, STATE_PULSES, STATE_ALIVE = range(STATE_FIELDS)
+
+#: An event for the hardware's loop: ("stop",), ("lift",), ("lower",), ("stage", running), ("motors_powered",
+#: powered) or ("fire", t_s). Set-values go through shared memory instead, being many and periodic.
+HardwareCommand = tuple[str] | tuple[str, float]
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,22 @@ import cv2
 import numpy as np
 
 from drivers.sim.config import SimulationConfig
-from drivers.sim.hardware_layout import (FRAME_SLOTS, MAX_SHOTS, SETPOINT_SLOTS, STATE_A1, STATE_A2, STATE_ALIVE,
-                                         STATE_FIELDS, STATE_LIFTED, STATE_PULSES, STATE_T, TRUTH_SLOTS, Layout,
-                                         shared_block)
+from drivers.sim.hardware_layout import (
+    FRAME_SLOTS,
+    MAX_SHOTS,
+    SETPOINT_SLOTS,
+    STATE_A1,
+    STATE_A2,
+    STATE_ALIVE,
+    STATE_FIELDS,
+    STATE_LIFTED,
+    STATE_PULSES,
+    STATE_T,
+    TRUTH_SLOTS,
+    HardwareCommand,
+    Layout,
+    shared_block,
+)
 from drivers.sim.physics import build_sim_physics
 from engine.config import InstrumentConfig, parse_model
 
@@ -34,7 +47,7 @@ PREFETCH_HALF_WIDTH_UM = 1300.0
 
 
 def run_hardware(instrument_data: dict[str, Any], simulation_data: dict[str, Any], seed: int | None,
-                 epoch_perf_s: float, layout: Layout, commands: mp.Queue) -> None:
+                 epoch_perf_s: float, layout: Layout, commands: mp.Queue[HardwareCommand]) -> None:
     """The simulated hardware's loop: physics at the DAQ rate, a frame at each exposure end, commands as they come.
 
     The configuration arrives as JSON data (InstrumentConfig.instrument_data and the simulation's section), parsed
@@ -89,21 +102,21 @@ def run_hardware(instrument_data: dict[str, Any], simulation_data: dict[str, Any
                 command = commands.get_nowait()
             except queue.Empty:
                 command = None
-            if command is not None:
-                if command[0] == "stop":
+            match command:
+                case ("stop",):
                     break
-                if command[0] == "lift":
+                case ("lift",):
                     world.set_probe_lifted(True)
                     state[STATE_LIFTED] = 1.0
-                elif command[0] == "lower":
+                case ("lower",):
                     world.set_probe_lifted(False)
                     state[STATE_LIFTED] = 0.0
-                elif command[0] == "stage":
-                    world.set_stage_running(bool(command[1]))
-                elif command[0] == "motors_powered":  # the motor controllers, in the engine's process
-                    world.axes.enabled = bool(command[1])
-                elif command[0] == "fire":
-                    sim.laser.fire(max(command[1], world.t_s))
+                case ("stage", running):
+                    world.set_stage_running(bool(running))
+                case ("motors_powered", powered):  # the motor controllers, in the engine's process
+                    world.axes.enabled = bool(powered)
+                case ("fire", fire_t_s):
+                    sim.laser.fire(max(fire_t_s, world.t_s))
                     shot = world.laser_shots[-1]
                     index = int(shots[MAX_SHOTS, 0])
                     if index < MAX_SHOTS:

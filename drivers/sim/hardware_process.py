@@ -32,9 +32,21 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from drivers.sim.config import SimulationConfig
-from drivers.sim.hardware_layout import (FRAME_SLOTS, MAX_SHOTS, SETPOINT_SLOTS, STATE_A1, STATE_A2, STATE_ALIVE,
-                                         STATE_FIELDS, STATE_LIFTED, STATE_PULSES, TRUTH_SLOTS, Layout,
-                                         shared_block)
+from drivers.sim.hardware_layout import (
+    FRAME_SLOTS,
+    MAX_SHOTS,
+    SETPOINT_SLOTS,
+    STATE_A1,
+    STATE_A2,
+    STATE_ALIVE,
+    STATE_FIELDS,
+    STATE_LIFTED,
+    STATE_PULSES,
+    TRUTH_SLOTS,
+    HardwareCommand,
+    Layout,
+    shared_block,
+)
 from drivers.sim.hardware_main import run_hardware
 from drivers.sim.world import LaserShot
 from engine.clock import RealClock
@@ -62,7 +74,7 @@ class SimHardwareProcess:
                          truth_mem.name, shots_mem.name)
         self.layout = layout
         context = mp.get_context("spawn")
-        self.commands: mp.Queue = context.Queue()
+        self.commands: mp.Queue[HardwareCommand] = context.Queue()
         self._process = context.Process(
             target=run_hardware, name="endoscan-sim-hardware", daemon=True,
             args=(config.instrument_data(), simulation.model_dump(mode="json"), seed, clock.epoch_perf_s, layout,
@@ -76,7 +88,9 @@ class SimHardwareProcess:
                 raise RuntimeError("the simulated instrument's process did not start")
             time.sleep(0.01)
 
-    def _create(self, name: str | None, shape: tuple[int, ...], dtype: str) -> tuple[shared_memory.SharedMemory, np.ndarray]:
+    def _create(
+        self, name: str | None, shape: tuple[int, ...], dtype: str
+    ) -> tuple[shared_memory.SharedMemory, np.ndarray]:
         memory, array = shared_block(name, shape, dtype, create=True)
         self._blocks.append(memory)
         return memory, array

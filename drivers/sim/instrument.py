@@ -23,8 +23,14 @@ import numpy as np
 from drivers.canopen.config import CanConfig
 from drivers.sim.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.config import SimulationConfig
-from drivers.sim.hardware_process import (ProcessAnalogOut, ProcessCamera, ProcessLaser, ProcessOperator, ProcessTruth,
-                                          SimHardwareProcess)
+from drivers.sim.hardware_process import (
+    ProcessAnalogOut,
+    ProcessCamera,
+    ProcessLaser,
+    ProcessOperator,
+    ProcessTruth,
+    SimHardwareProcess,
+)
 from drivers.sim.physics import SimPhysics, build_sim_physics
 from drivers.sim.process_channel import ProcessAxesDrive
 from drivers.sim.servo_channel import ServoAxesDrive

@@ -51,7 +51,8 @@ class ServoAxes:
             self.velocity_deg_s[:] = 0.0
             return
         omega = self._omega_rad_s
-        accel = omega * omega * (self._command_deg - self.angle_deg) - 2.0 * self._mech.damping * omega * self.velocity_deg_s
+        spring_deg_s2 = omega * omega * (self._command_deg - self.angle_deg)
+        accel = spring_deg_s2 - 2.0 * self._mech.damping * omega * self.velocity_deg_s
         np.clip(accel, -self._mech.max_accel_deg_s2, self._mech.max_accel_deg_s2, out=accel)
         self.velocity_deg_s += accel * dt_s
         np.clip(self.velocity_deg_s, -self._mech.max_speed_deg_s, self._mech.max_speed_deg_s, out=self.velocity_deg_s)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -475,7 +476,7 @@ class ImagePhantom:
         self._image = _to_uint8(gray)
 
     @classmethod
-    def from_file(cls, path: Path, image_um_per_px: float | None) -> "ImagePhantom":
+    def from_file(cls, path: Path, image_um_per_px: float | None) -> ImagePhantom:
         if image_um_per_px is None:
             raise ValueError(f"image phantom {path}: image_um_per_px is required (the image's scale, um per pixel)")
         return cls(_read_image(path), image_um_per_px)
@@ -499,11 +500,10 @@ def _read_image(path: Path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"image phantom {path}: file not found")
     if path.suffix.lower() in (".tif", ".tiff"):
-        image = tifffile.imread(path)
-    else:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
-        if image is None:
-            raise ValueError(f"image phantom {path}: not an image OpenCV can read")
+        return tifffile.imread(path)
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
+    if image is None:
+        raise ValueError(f"image phantom {path}: not an image OpenCV can read")
     return image
 
 
@@ -532,4 +532,6 @@ def _full_scale(array: np.ndarray) -> float:
     raise ValueError(f"image phantom: unsupported pixel type {array.dtype}")
 
 
-PROCEDURAL_PHANTOMS = {"grid": GridPhantom, "fibres": FibrePhantom, "cells": CellPhantom}
+PROCEDURAL_PHANTOMS: dict[str, Callable[[int], TileSource]] = {
+    "grid": GridPhantom, "fibres": FibrePhantom, "cells": CellPhantom,
+}

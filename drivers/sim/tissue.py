@@ -132,7 +132,7 @@ class TissueMap:
         iy0 = math.floor(fy0) - margin
         w_src = int(math.ceil((w_px - 1) * ratio)) + 2 * margin + 2
         h_src = int(math.ceil((h_px - 1) * ratio)) + 2 * margin + 2
-        source = self.patch_px(ix0, iy0, w_src, h_src).astype(np.float32) * np.float32(1.0 / 255.0)
+        source: np.ndarray = self.patch_px(ix0, iy0, w_src, h_src).astype(np.float32) * np.float32(1.0 / 255.0)
         if ratio > 1.0:
             source = cv2.GaussianBlur(source, (0, 0), 0.5 * ratio)
         to_source = np.array([[ratio, 0.0, fx0 - ix0], [0.0, ratio, fy0 - iy0]])
@@ -307,7 +307,9 @@ def make_phantom(name_or_path: str | Path, seed: int, image_um_per_px: float | N
         return TissueMap(PROCEDURAL_PHANTOMS[name](seed), seed)
     path = Path(name).expanduser()
     if not path.is_file():
-        raise PhantomError(f"phantom {name!r} is neither one of {sorted(PROCEDURAL_PHANTOMS)} nor an existing image file")
+        raise PhantomError(
+            f"phantom {name!r} is neither one of {sorted(PROCEDURAL_PHANTOMS)} nor an existing image file"
+        )
     try:
         return TissueMap(ImagePhantom.from_file(path, image_um_per_px), seed)
     except ValueError as error:

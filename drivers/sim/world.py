@@ -118,8 +118,12 @@ class SimWorld:
         laser = self.config.laser
         spot_drive = self.tip_um + np.array([laser.offset_x_um, laser.offset_y_um])
         spot_tissue = spot_drive - self.tissue_displacement_um
-        self.tissue.mark_ablation(float(spot_tissue[0]), float(spot_tissue[1]), laser.spot_diameter_um, laser.thermal_spread_um)
-        shot = LaserShot(t_s, (float(spot_drive[0]), float(spot_drive[1])), (float(spot_tissue[0]), float(spot_tissue[1])))
+        self.tissue.mark_ablation(
+            float(spot_tissue[0]), float(spot_tissue[1]), laser.spot_diameter_um, laser.thermal_spread_um
+        )
+        shot = LaserShot(
+            t_s, (float(spot_drive[0]), float(spot_drive[1])), (float(spot_tissue[0]), float(spot_tissue[1]))
+        )
         self.laser_shots.append(shot)
         return shot
 

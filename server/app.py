@@ -5,14 +5,14 @@ messages (server.ws_messages, listed under x-websocket-messages): the web consol
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic.json_schema import models_json_schema
@@ -30,15 +30,15 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
     guard = CommandGuard(runtime)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await runtime.hub.start()
         yield
         await runtime.hub.stop()
 
-    app = FastAPI(title="endoscan console", version="0.1.0", lifespan=lifespan,
-                  description="The robotic endomicroscopy scanner's console API. Roles: surgeon, automation, "
-                              "observer; instrument commands need the control lease. Errors: {\"detail\": "
-                              "{\"error\", \"reason\"}}; POST /api/sim/* are simulation-only operator actions.")
+    app = ConsoleApp(title="endoscan console", version="0.1.0", lifespan=lifespan,
+                     description="The robotic endomicroscopy scanner's console API. Roles: surgeon, automation, "
+                                 "observer; instrument commands need the control lease. Errors: {\"detail\": "
+                                 "{\"error\", \"reason\"}}; POST /api/sim/* are simulation-only operator actions.")
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, error: ApiError):
@@ -66,25 +66,21 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
     app.add_api_route("/", console, methods=["GET"], include_in_schema=False)
     app.add_api_route("/observer", console, methods=["GET"], include_in_schema=False)
     app.mount("/static", StaticFiles(directory=WEB_DIR, check_dir=False), name="static")
-    app.openapi = openapi_with_streams(app)
     return app
 
 
-def openapi_with_streams(app: FastAPI) -> Callable[[], dict]:
-    """FastAPI's schema of the app, with the WebSocket messages' models added to its components (OpenAPI has no
-    words for WebSocket messages; their names are listed under x-websocket-messages)."""
+class ConsoleApp(FastAPI):
+    """The console's FastAPI app: its schema has the WebSocket messages' models added to its components (OpenAPI has
+    no words for WebSocket messages; their names are listed under x-websocket-messages)."""
 
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description,
-                                 routes=app.routes)
+    def openapi(self) -> dict[str, Any]:
+        if self.openapi_schema is None:
+            schema = super().openapi()
             _, definitions = models_json_schema([(model, "serialization") for model in STREAM_MESSAGES],
                                                 ref_template="#/components/schemas/{model}")
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             for name, definition in definitions.get("$defs", {}).items():
                 components.setdefault(name, definition)
             schema["x-websocket-messages"] = [model.__name__ for model in STREAM_MESSAGES]
-            app.openapi_schema = schema
-        return app.openapi_schema
-
-    return openapi
+            self.openapi_schema = schema
+        return self.openapi_schema

@@ -125,6 +125,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
                 stored = validate_plan(runtime, body)
             decision, record = runtime.engine.start_scan(stored.plan, source=source_of(principal))
             refused_unless_accepted(decision)
+            if record is None:  # the engine returns no record only with a refusal
+                raise RuntimeError("the engine accepted the scan but returned no record of it")
             runtime.archiver.track(record)
             return {"accepted": True, "scan_id": record.scan_id, "plan_id": stored.plan_id,
                     "status": record.status.value, "estimate": stored.figures,

@@ -15,10 +15,11 @@ import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, TypeVar
 
 import numpy as np
 
+from engine.clock import RealClock
 from engine.config import InstrumentConfig
 from engine.engine import Engine
 from engine.events import SCAN_END_CODES, Event, EventCode, EventKind
@@ -33,9 +34,13 @@ from server.settings import ServerSettings
 from server.store import Store
 from server.streams import Channel, Hub
 
+if TYPE_CHECKING:
+    from server.scene3d import TipScene
+
 log = logging.getLogger(__name__)
 
 _PLANS_KEPT = 256
+_Part = TypeVar("_Part")
 
 
 class ServerStartError(RuntimeError):
@@ -72,8 +77,9 @@ class PlanBook:
 class ServerRuntime:
     """See the module docstring. start() and stop() run on the main thread, around uvicorn.
 
-    open_session builds the session (its engine live) when start() has opened the database; config is the one the
-    session was built from (the devices and probe reported in the state, the plans' workspace)."""
+    open_session builds the session (its engine live, on the RealClock) when start() has opened the database;
+    config is the one the session was built from (the devices and probe reported in the state, the plans'
+    workspace). The store, session, archiver and hub exist from start() on: the routes read them only then."""
 
     def __init__(self, settings: ServerSettings, config: InstrumentConfig, open_session: SessionFactory) -> None:
         self.settings = settings
@@ -85,12 +91,13 @@ class ServerRuntime:
         self.plans = PlanBook()
         self.sim_state = {"probe_lifted": False, "stage_moving": False}
         self._lock_file: IO[str] | None = None
-        self.store: Store | None = None
-        self.session: ServedSession | None = None
+        self._store: Store | None = None
+        self._session: ServedSession | None = None
+        self._clock: RealClock | None = None
         self.session_id = 0
-        self.archiver: ScanArchiver | None = None
-        self.hub: Hub | None = None
-        self.viewer: Any = None
+        self._archiver: ScanArchiver | None = None
+        self._hub: Hub | None = None
+        self.viewer: TipScene | None = None
         self._wall_offset_s = 0.0
         self._current_scan_id: int | None = None
 
@@ -100,15 +107,20 @@ class ServerRuntime:
         self.paths.root.mkdir(parents=True, exist_ok=True)
         self._take_data_dir()
         store = Store(self.paths.database)
-        self.store = store
+        self._store = store
         interrupted = store.close_previous_sessions()
         mark_interrupted(interrupted)
         number_scans_from(store.max_scan_id() + 1)
         self.session_id = store.begin_session(self.settings.host, self.settings.port, os.getpid())
         store.start()
         session = self._open_session()
-        self.session = session
         engine = session.engine
+        if not isinstance(engine.clock, RealClock):
+            session.close()
+            raise ServerStartError(f"the console server serves a live session (on the RealClock), not one on a "
+                                   f"{type(engine.clock).__name__}")
+        self._session = session
+        self._clock = engine.clock
         self._wall_offset_s = time.time() - engine.clock.now_s()
         # Events the engine logged while it was built (a calibration loaded) are recorded too.
         built = engine.events.last_seq
@@ -124,11 +136,13 @@ class ServerRuntime:
                                                              f"session {row['session_id']} stopped while it ran; "
                                                              f"partial results kept",
                                  scan_id=row["id"])
-        self.archiver = ScanArchiver(engine, store, self.paths, self.session_id, self.wall_time_of,
-                                     self.settings.snapshot_interval_s)
-        self.archiver.start()
-        self.hub = Hub(engine, self.settings, self.state_document, self.wall_time_of)
-        self.lease.on_change(lambda state: self.hub.broadcast_threadsafe(
+        archiver = ScanArchiver(engine, store, self.paths, self.session_id, self.wall_time_of,
+                                self.settings.snapshot_interval_s)
+        self._archiver = archiver
+        archiver.start()
+        hub = Hub(engine, self.settings, self.state_document, self.wall_time_of)
+        self._hub = hub
+        self.lease.on_change(lambda state: hub.broadcast_threadsafe(
             Channel.state, to_json({"type": "lease", "lease": state.as_dict()})))
         if self.settings.viewer_port is not None:
             self._start_viewer()
@@ -152,25 +166,25 @@ class ServerRuntime:
         viewer = TipScene(self.config, self.settings.host, self.settings.viewer_port or 0,
                           auth_configured=self.tokens.configured)
         viewer.start()
-        viewer.attach(self.session.engine)
+        viewer.attach(self.engine)
         self.viewer = viewer
 
     def stop(self) -> None:
         """End the session cleanly: a running scan is aborted and archived, then everything closes."""
         if self.viewer is not None:
             self.viewer.stop()
-        session = self.session
+        session = self._session
         if session is not None:
             scan = session.engine.current_scan
             if scan is not None and not scan.finished:
                 session.engine.abort_scan(source="server shutdown")
-        if self.archiver is not None:
-            self.archiver.stop()
+        if self._archiver is not None:
+            self._archiver.stop()
         if session is not None:
             session.close()
-        if self.store is not None:
-            self.store.end_session(self.session_id, "stopped")
-            self.store.stop()
+        if self._store is not None:
+            self._store.end_session(self.session_id, "stopped")
+            self._store.stop()
         if self._lock_file is not None:
             self._lock_file.close()
             self._lock_file = None
@@ -178,8 +192,33 @@ class ServerRuntime:
     # ---------------------------------------------------------------------------------------------- read-outs
 
     @property
+    def store(self) -> Store:
+        """The session's database (opened by start())."""
+        return _started(self._store, "store")
+
+    @property
+    def session(self) -> ServedSession:
+        """The instrument session served (built by start())."""
+        return _started(self._session, "session")
+
+    @property
     def engine(self) -> Engine:
         return self.session.engine
+
+    @property
+    def clock(self) -> RealClock:
+        """The engine's clock: a live session's, so that clients can relate its times to time.perf_counter."""
+        return _started(self._clock, "clock")
+
+    @property
+    def archiver(self) -> ScanArchiver:
+        """What writes each scan's results to disk (started by start())."""
+        return _started(self._archiver, "archiver")
+
+    @property
+    def hub(self) -> Hub:
+        """The WebSocket streams' hub (made by start(); its pumps run for the app's lifespan)."""
+        return _started(self._hub, "hub")
 
     def wall_time_of(self, t_s: float) -> float:
         """Unix time of an engine-clock time of this session."""
@@ -195,8 +234,8 @@ class ServerRuntime:
         scan_id = details.get("scan_id") if isinstance(details.get("scan_id"), int) else self._current_scan_id
         if event.kind is EventKind.scan and scan_id is not None:
             self._current_scan_id = None if event.code in SCAN_END_CODES else scan_id
-            if self.archiver is not None:
-                self.archiver.wake()
+            if self._archiver is not None:
+                self._archiver.wake()
         self.store.add_event(self.session_id, event.as_dict(), self.wall_time_of(event.t_s), scan_id)
 
     def session_document(self, principal: Principal) -> dict:
@@ -212,8 +251,8 @@ class ServerRuntime:
         status = engine.status().as_dict()
         backends = self.session.device_backends
         delays_ms = np.asarray(engine.acquisition_delays_s, dtype=float) * 1e3
-        telemetry = self.hub.latest_telemetry if self.hub is not None else None
-        clock = engine.clock
+        telemetry = self._hub.latest_telemetry if self._hub is not None else None
+        clock = self.clock
         scan = status["scan"]
         return {
             "session_id": self.session_id,
@@ -234,3 +273,10 @@ class ServerRuntime:
             "clock": {"now_s": clock.now_s(), "epoch_perf_s": clock.epoch_perf_s, "wall_time": time.time()},
             "storage": {"data_dir": str(self.paths.root), "database_write_failures": self.store.write_failures},
         }
+
+
+def _started(part: _Part | None, name: str) -> _Part:
+    """part, which exists once the runtime has started; before that a route or stream has nothing to read."""
+    if part is None:
+        raise RuntimeError(f"the server runtime has no {name} before start()")
+    return part

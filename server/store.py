@@ -123,7 +123,9 @@ class Store:
         cursor = self._writer_connection.execute(
             "INSERT INTO sessions (started_at, host, port, pid) VALUES (?, ?, ?, ?)", (time.time(), host, port, pid))
         self._writer_connection.commit()
-        return int(cursor.lastrowid)
+        if cursor.lastrowid is None:  # sqlite3 leaves it unset only when no row was inserted
+            raise StoreError(f"{self.path}: the new session was not recorded")
+        return cursor.lastrowid
 
     def max_scan_id(self) -> int:
         return int(self._writer_connection.execute("SELECT COALESCE(MAX(id), 0) FROM scans").fetchone()[0])

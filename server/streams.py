@@ -159,7 +159,7 @@ class Hub:
         self._subscriptions: list[Subscription] = []
         self._frame_period_s = 1.0 / engine.config.active_probe.fps
         self._telemetry_period_s = 1.0 / engine.settings.telemetry_hz
-        self._images_wanted: asyncio.Event | None = None
+        self._images_wanted = asyncio.Event()  # bound to the event loop that first waits on it (start()'s)
         self._mosaic: Mosaic | None = None
         self._mosaic_scan_id: int | None = None
         self._viewer_id: int | None = None
@@ -171,7 +171,6 @@ class Hub:
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._images_wanted = asyncio.Event()
         engine = self._engine
         telemetry = engine.telemetry.subscribe(maxlen=64)
         state = engine.state_updates.subscribe(maxlen=4096)

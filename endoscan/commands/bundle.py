@@ -43,6 +43,7 @@ def read_grey_image(path: Path) -> np.ndarray:
     """A 2-D uint8 or uint16 image from a file, or a CommandError that says what is wrong with it."""
     if not path.is_file():
         raise CommandError(f"{path}: file not found")
+    image: np.ndarray | None  # cv2.imread's None: a file it cannot decode
     try:
         if path.suffix.lower() in _TIFF_SUFFIXES:
             image = tifffile.imread(path)

@@ -2,7 +2,7 @@
 
 One model per document, field for field as the handlers, the engine and the streaming hub build them (units in the
 names, as everywhere), so that the OpenAPI schema shows every field and the web console's types are generated from
-it (server.openapi_types writes web/js/api_types.d.ts). A REST response is validated against its model on the way
+it (endoscan.openapi_types writes web/js/api_types.d.ts). A REST response is validated against its model on the way
 out: a field a model does not declare is not sent. The WebSocket messages are not validated per message (60 Hz
 telemetry to every client); tests validate samples of them against these models instead.
 """
@@ -294,8 +294,8 @@ class EventDocument(Document):
     seq: int = Field(description="order within the server session")
     t_s: float = Field(description="engine clock")
     kind: EventKind
-    code: str | None = Field(None, description="what happened, for programs (e.g. laser.pulse); message is for "
-                                               "people")
+    code: str = Field(description="what happened, for programs (e.g. laser.pulse; empty for an event recorded "
+                                  "before events had codes); message is for people")
     message: str
     details: dict[str, Any]
 
@@ -359,17 +359,22 @@ class InvalidRequest(Document):
     detail: ErrorDetail | list[ValidationIssue]
 
 
+RouteResponses = dict[int | str, dict[str, Any]]
+"""FastAPI's responses= of a route: status -> the model and description of its body."""
+
+
 def _error(description: str, model: type[BaseModel] = ErrorResponse) -> dict[str, Any]:
     return {"model": model, "description": description}
 
 
-UNAUTHENTICATED = {401: _error("no valid bearer token (unauthenticated)")}
-NOT_FOUND = {404: _error("no such plan, scan, result file or 3D view")}
-INVALID_PARAMETERS = {422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)}
-INVALID_BODY = {422: _error("the body is invalid", InvalidRequest)}
-INTERNAL_ERROR = {500: _error("the command failed inside the server (internal_error)")}
-LEASE_HELD = {409: _error("the control lease is held by someone else (lease_held)")}
-COMMAND_ERRORS: dict[int | str, dict[str, Any]] = {
+UNAUTHENTICATED: RouteResponses = {401: _error("no valid bearer token (unauthenticated)")}
+NOT_FOUND: RouteResponses = {404: _error("no such plan, scan, result file or 3D view")}
+INVALID_PARAMETERS: RouteResponses = {
+    422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)}
+INVALID_BODY: RouteResponses = {422: _error("the body is invalid", InvalidRequest)}
+INTERNAL_ERROR: RouteResponses = {500: _error("the command failed inside the server (internal_error)")}
+LEASE_HELD: RouteResponses = {409: _error("the control lease is held by someone else (lease_held)")}
+COMMAND_ERRORS: RouteResponses = {
     **UNAUTHENTICATED,
     403: _error("the role may not do this (forbidden_role, forbidden_fire), or the lease is not held (no_lease)"),
     409: _error("refused: by the engine in its current state (refused, with the state), the lease held by "

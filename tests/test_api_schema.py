@@ -15,7 +15,7 @@ from websockets.sync.client import connect
 from server import api_responses as api
 from server import ws_messages as ws
 from server.messages import unpack
-from server.openapi_types import openapi_schema
+from endoscan.openapi_types import openapi_schema
 from server_harness import SMALL_SPIRAL, alice, command, scan_completed, server_calibration_dir, token_server
 
 __all__ = ["alice", "server_calibration_dir", "token_server"]

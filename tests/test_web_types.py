@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from server.openapi_types import OUTPUT_PATH, openapi_schema, typescript
+from endoscan.openapi_types import OUTPUT_PATH, openapi_schema, typescript
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 TSC = WEB_DIR / "node_modules" / ".bin" / "tsc"
@@ -20,7 +20,7 @@ CHECK_TIMEOUT_S = 300
 
 def test_the_checked_in_declarations_are_generated_from_the_schema():
     assert OUTPUT_PATH.read_text(encoding="utf-8") == typescript(openapi_schema()), (
-        f"{OUTPUT_PATH.name} is out of date: run python -m server.openapi_types")
+        f"{OUTPUT_PATH.name} is out of date: run python -m endoscan.openapi_types")
 
 
 def test_every_script_of_the_console_is_type_checked():

@@ -120,7 +120,7 @@ export class StatusPanel {
       ["Planned", fmt.point(t.planned_um)],
       ["Commanded", fmt.point(t.commanded_um)],
       ["Measured", fmt.point(t.measured_um)],
-      ["Estimated (mosaic)", fmt.point(t.estimated_um)],
+      ["Estimated (registration)", fmt.point(t.estimated_um)],
       ["Servo error", servoError(t.servo_error_um)],
     ]);
     this.kv(this.imagingKv, "imaging", [

@@ -43,7 +43,7 @@ class DevicesConfig(Strict):
     laser: Backend = Backend.SIM
 
     @model_validator(mode="after")
-    def _backends_fit_devices(self) -> "DevicesConfig":
+    def _backends_fit_devices(self) -> DevicesConfig:
         for device, backend in self:
             if backend not in DEVICE_BACKENDS[device]:
                 choices = ", ".join(choice.value for choice in DEVICE_BACKENDS[device])

@@ -3,8 +3,8 @@
 The engine sees only its ports (engine.ports); which driver stands behind each one is data
 (endoscan.configuration.DevicesConfig). Devices of backend "sim" all come from one simulated instrument, built the
 first time one of them is asked for: in this process on a VirtualClock (deterministic, faster than real time), as
-separate hardware in its own process on a RealClock (live). Its motors are simulated Faulhaber controllers behind the real
-CANopen master on a python-can virtual bus (drivers.sim.instrument), so "sim" and "canopen" run the same driver.
+separate hardware in its own process on a RealClock (live). Its motors are simulated Faulhaber controllers behind the
+real CANopen master on a python-can virtual bus (drivers.sim.instrument), so "sim" and "canopen" run the same driver.
 Every other backend is the real driver.
 
 A device that cannot be opened (driver package missing, camera absent, CAN interface missing, a controller that does
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from drivers.cameras.config import make_camera
 from drivers.cameras.errors import CameraUnavailableError
-from drivers.canopen.faulhaber_master import CanopenFault, FaultHandler, FaulhaberMotors
+from drivers.canopen.faulhaber_master import CanopenFault, FaulhaberMotors, FaultHandler
 from drivers.daq.nidaq import DaqUnavailableError, NiAnalogOut, open_laser_lines
 from drivers.laser.daq_trigger import DaqTriggerLaser
 from drivers.recorded_frames import RecordingError

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from drivers.sim.instrument import SimInstrument
+from endoscan.configuration import EndoscanConfig
 from endoscan.scan_outputs import write_events, write_scan_outputs, write_summary
 from endoscan.session import InstrumentSession, SessionError, build_session
-from endoscan.configuration import EndoscanConfig
 from engine.scan_record import ScanRecord
 from engine.trajectory import ScanPlan, parse_plan
 

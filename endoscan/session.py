@@ -9,18 +9,17 @@ thread outlives it.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from drivers.sim.instrument import SimInstrument
+from endoscan.configuration import EndoscanConfig
 from endoscan.devices import DeviceUnavailable, InstrumentDevices, open_devices
 from engine.clock import Clock, RealClock, VirtualClock
-from endoscan.configuration import EndoscanConfig
 from engine.engine import Engine
-from engine.process_setup import use_one_opencv_thread
 from engine.instrument_state import Decision, InstrumentState
+from engine.process_setup import use_one_opencv_thread
 
 S = InstrumentState
 

@@ -22,7 +22,7 @@ import re
 import secrets
 import threading
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from enum import Enum
 from pathlib import Path
 
@@ -132,7 +132,7 @@ class TokenStore:
             if any(entry["name"] == name for entry in entries):
                 raise TokenError(f"user {name!r} already has a token (remove it first)")
             entries.append({"name": name, "role": role.value, "may_fire": may_fire, "sha256": _hash(token),
-                            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+                            "created_utc": datetime.now(UTC).isoformat(timespec="seconds")})
             self._write_locked(entries)
         return token
 

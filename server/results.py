@@ -166,8 +166,7 @@ class ScanArchiver:
             summary = self.summary(record, partial=not final)
             if final:
                 summary["control_loop"] = self._engine.loop_stats.snapshot()
-            _replace(directory / "summary.json",
-                     lambda path: path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8"), ".json")
+            _replace_json(directory / "summary.json", summary)
             self._store.update_scan(record.scan_id, record.status.value, summary, summary["started_at"],
                                     summary["ended_at"], now, final)
             tracked.snapshot_at = now
@@ -195,6 +194,12 @@ def _replace(target: Path, write: Callable[[Path], object], suffix: str) -> None
         temporary.unlink(missing_ok=True)
 
 
+def _replace_json(target: Path, document: dict) -> None:
+    """A JSON document (indented, for people too) written as _replace writes."""
+    text = json.dumps(document, indent=2) + "\n"
+    _replace(target, lambda path: path.write_text(text, encoding="utf-8"), ".json")
+
+
 def mark_interrupted(rows: list) -> None:
     """After a restart: the summary.json of each scan the previous server left running says interrupted, ended at
     its last snapshot (its other files are that snapshot, kept as they are)."""
@@ -207,5 +212,4 @@ def mark_interrupted(rows: list) -> None:
         ended = row["snapshot_at"] or row["started_at"] or row["created_at"]
         summary.update({"status": "interrupted", "partial": True, "ended_at": ended})
         path.parent.mkdir(parents=True, exist_ok=True)
-        _replace(path, lambda temporary: temporary.write_text(json.dumps(summary, indent=2) + "\n",
-                                                             encoding="utf-8"), ".json")
+        _replace_json(path, summary)

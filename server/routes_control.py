@@ -3,15 +3,27 @@ the 3D view's address."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from enum import Enum
-from typing import Any, Callable
+from typing import Any
 
 from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel
 
 from server.api_models import LeaseRequest, SimProbe, SimStage
-from server.api_responses import (COMMAND_ERRORS, INTERNAL_ERROR, LEASE_HELD, NOT_FOUND, UNAUTHENTICATED,
-                                  CommandAccepted, Lease, SessionDocument, SimState, StateDocument, ViewerAddress)
+from server.api_responses import (
+    COMMAND_ERRORS,
+    INTERNAL_ERROR,
+    LEASE_HELD,
+    NOT_FOUND,
+    UNAUTHENTICATED,
+    CommandAccepted,
+    Lease,
+    SessionDocument,
+    SimState,
+    StateDocument,
+    ViewerAddress,
+)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, source_of
 from server.lease import LeaseRefused

@@ -11,12 +11,30 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
 from engine.scan_record import ScanRecord
-from engine.trajectory import (Pattern, PlanError, WorkspaceViolation, build_trajectory, check_workspace,
-                               parse_plan, plan_figures)
+from engine.trajectory import (
+    Pattern,
+    PlanError,
+    WorkspaceViolation,
+    build_trajectory,
+    check_workspace,
+    parse_plan,
+    plan_figures,
+)
 from server.api_models import PlanRequest, StartScanById
-from server.api_responses import (COMMAND_ERRORS, INTERNAL_ERROR, INVALID_BODY, INVALID_PARAMETERS, NOT_FOUND,
-                                  UNAUTHENTICATED, CommandAccepted, PlanDocument, ScanDetail, ScanDocument,
-                                  ScanStarted, StoredScanSummary)
+from server.api_responses import (
+    COMMAND_ERRORS,
+    INTERNAL_ERROR,
+    INVALID_BODY,
+    INVALID_PARAMETERS,
+    NOT_FOUND,
+    UNAUTHENTICATED,
+    CommandAccepted,
+    PlanDocument,
+    ScanDetail,
+    ScanDocument,
+    ScanStarted,
+    StoredScanSummary,
+)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, refused_unless_accepted, source_of
 from server.results import RESULT_FILES

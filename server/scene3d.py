@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
-from viser import _messages as viser_messages
 from numpy.typing import ArrayLike
+from viser import _messages as viser_messages
 
 from engine.config import InstrumentConfig
 from engine.events import EventCode

@@ -267,7 +267,7 @@ class Hub:
             self._follow_current_mosaic()
             try:
                 await asyncio.wait_for(self._images_wanted.wait(), _TILE_FOLLOW_S)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             subscription = self._engine.mosaic_updates.subscribe(maxlen=512)
             try:
@@ -353,7 +353,7 @@ async def _next_batch(subscription: Subscription, timeout_s: float) -> list[Deli
     """The next delivery and everything already buffered behind it; empty after timeout_s without one."""
     try:
         first = await asyncio.wait_for(subscription.get(), timeout_s)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         return []
     batch = [first]
     while (more := subscription.get_nowait()) is not None:

@@ -12,10 +12,10 @@ import pytest
 from pydantic import BaseModel
 from websockets.sync.client import connect
 
+from endoscan.openapi_types import openapi_schema
 from server import api_responses as api
 from server import ws_messages as ws
 from server.messages import unpack
-from endoscan.openapi_types import openapi_schema
 from server_harness import SMALL_SPIRAL, alice, command, scan_completed, server_calibration_dir, token_server
 
 __all__ = ["alice", "server_calibration_dir", "token_server"]

@@ -40,7 +40,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     add_sim_arguments(parser)
     parser.add_argument("--realtime", action="store_true", help="run live on the real clock")
     parser.add_argument("--calibration-dir", type=Path,
-                        help="load the probe's phi calibration from here if present (skipping the phi scans); save new ones here")
+                        help="load the probe's phi calibration from here if present (skipping the phi scans); "
+                             "save new ones here")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
 
 

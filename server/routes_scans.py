@@ -11,12 +11,30 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
 from engine.scan_record import ScanRecord
-from engine.trajectory import (Pattern, PlanError, WorkspaceViolation, build_trajectory, check_workspace,
-                               parse_plan, plan_figures)
+from engine.trajectory import (
+    Pattern,
+    PlanError,
+    WorkspaceViolation,
+    build_trajectory,
+    check_workspace,
+    parse_plan,
+    plan_figures,
+)
 from server.api_models import PlanRequest, StartScanById
-from server.api_responses import (COMMAND_ERRORS, INTERNAL_ERROR, INVALID_BODY, INVALID_PARAMETERS, NOT_FOUND,
-                                  UNAUTHENTICATED, CommandAccepted, PlanDocument, ScanDetail, ScanDocument,
-                                  ScanStarted, StoredScanSummary)
+from server.api_responses import (
+    COMMAND_ERRORS,
+    INTERNAL_ERROR,
+    INVALID_BODY,
+    INVALID_PARAMETERS,
+    NOT_FOUND,
+    UNAUTHENTICATED,
+    CommandAccepted,
+    PlanDocument,
+    ScanDetail,
+    ScanDocument,
+    ScanStarted,
+    StoredScanSummary,
+)
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, refused_unless_accepted, source_of
 from server.results import RESULT_FILES
@@ -125,6 +143,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
                 stored = validate_plan(runtime, body)
             decision, record = runtime.engine.start_scan(stored.plan, source=source_of(principal))
             refused_unless_accepted(decision)
+            if record is None:  # the engine returns no record only with a refusal
+                raise RuntimeError("the engine accepted the scan but returned no record of it")
             runtime.archiver.track(record)
             return {"accepted": True, "scan_id": record.scan_id, "plan_id": stored.plan_id,
                     "status": record.status.value, "estimate": stored.figures,

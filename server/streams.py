@@ -159,7 +159,7 @@ class Hub:
         self._subscriptions: list[Subscription] = []
         self._frame_period_s = 1.0 / engine.config.active_probe.fps
         self._telemetry_period_s = 1.0 / engine.settings.telemetry_hz
-        self._images_wanted: asyncio.Event | None = None
+        self._images_wanted = asyncio.Event()  # bound to the event loop that first waits on it (start()'s)
         self._mosaic: Mosaic | None = None
         self._mosaic_scan_id: int | None = None
         self._viewer_id: int | None = None
@@ -171,7 +171,6 @@ class Hub:
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._images_wanted = asyncio.Event()
         engine = self._engine
         telemetry = engine.telemetry.subscribe(maxlen=64)
         state = engine.state_updates.subscribe(maxlen=4096)
@@ -268,7 +267,7 @@ class Hub:
             self._follow_current_mosaic()
             try:
                 await asyncio.wait_for(self._images_wanted.wait(), _TILE_FOLLOW_S)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             subscription = self._engine.mosaic_updates.subscribe(maxlen=512)
             try:
@@ -354,7 +353,7 @@ async def _next_batch(subscription: Subscription, timeout_s: float) -> list[Deli
     """The next delivery and everything already buffered behind it; empty after timeout_s without one."""
     try:
         first = await asyncio.wait_for(subscription.get(), timeout_s)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         return []
     batch = [first]
     while (more := subscription.get_nowait()) is not None:

@@ -9,7 +9,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from playwright.sync_api import Browser, BrowserContext, Page, Playwright, sync_playwright
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
@@ -124,7 +123,8 @@ def pinch(page: Page, selector: str, spread_px: float, steps: int = 8) -> None:
     start = 40.0
     cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": points(start)})
     for step in range(1, steps + 1):
-        cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": points(start + spread_px / 2 * step / steps)})
+        touch_points = points(start + spread_px / 2 * step / steps)
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": touch_points})
     cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
     cdp.detach()
 
@@ -139,7 +139,8 @@ def small_touch_targets(page: Page) -> list[str]:
             if (!rect.width || !rect.height || style.visibility === "hidden" || node.disabled) continue;
             if (node.closest(".stepper") && node.tagName === "INPUT") continue;  // the typed value sits between +/-
             if (rect.width < min - 0.5 || rect.height < min - 0.5) {
-                small.push(`${node.id || node.textContent.trim().slice(0, 20)} ${rect.width.toFixed(0)}x${rect.height.toFixed(0)}`);
+                const name = node.id || node.textContent.trim().slice(0, 20);
+                small.push(`${name} ${rect.width.toFixed(0)}x${rect.height.toFixed(0)}`);
             }
         }
         return small;

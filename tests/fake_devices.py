@@ -16,19 +16,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import cv2
 import numpy as np
 
-from engine.clock import VirtualClock
 from endoscan.configuration import load_config
+from engine.clock import VirtualClock
 from engine.config import InstrumentConfig
 from engine.engine import Engine
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
-from engine.ports import Frame
 from engine.instrument_state import Decision, InstrumentState
+from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration
 from engine.process_setup import use_one_opencv_thread
 
@@ -249,7 +249,7 @@ class FakeRig:
         darkfield, tissue = bundle_images(self.camera.shape_px, seed)
         self.engine.install_pipeline(darkfield)
         self.engine.install_calibration(ProbeCalibration(probe=self.engine.config.probe,
-                                                         created_utc=datetime.now(timezone.utc),
+                                                         created_utc=datetime.now(UTC),
                                                          phi_deg=0.0, scale=1.0))
         self.camera.show(tissue)
 

@@ -19,11 +19,32 @@ import pytest
 from playwright.sync_api import Browser, Page, expect
 from playwright.sync_api import Error as PlaywrightError
 
-from browser_support import (DESKTOP, TABLET_LANDSCAPE, TABLET_PORTRAIT, bright_pixel_count, browser, estop_uncovered,
-                             hold, open_console, pinch, screenshot, shown_state, small_touch_targets, tablet,
-                             wait_state, watch_console)
-from server_harness import (ServerHandle, bring_to_ready, command, running_server, server_calibration_dir,
-                            state, wait_for)
+from browser_support import (
+    DESKTOP,
+    TABLET_LANDSCAPE,
+    TABLET_PORTRAIT,
+    bright_pixel_count,
+    browser,
+    estop_uncovered,
+    hold,
+    open_console,
+    pinch,
+    screenshot,
+    shown_state,
+    small_touch_targets,
+    tablet,
+    wait_state,
+    watch_console,
+)
+from server_harness import (
+    ServerHandle,
+    bring_to_ready,
+    command,
+    running_server,
+    server_calibration_dir,
+    state,
+    wait_for,
+)
 
 __all__ = ["browser", "server_calibration_dir"]
 

@@ -1,4 +1,4 @@
-"""`endoscan sim record`: raw frames as a camera delivers them, a darkfield, and the ground truth that goes with them."""
+"""`endoscan sim record`: raw frames as a camera delivers them, a darkfield, and the ground truth for them."""
 
 from __future__ import annotations
 

@@ -9,8 +9,15 @@ import pytest
 from pydantic import ValidationError
 
 from drivers.daq.config import DaqConfig
-from drivers.daq.nidaq import (DRIVER_MISSING_MESSAGE, PACKAGE_MISSING_MESSAGE, DaqUnavailableError, NiAnalogOut,
-                               NiDigitalIn, NiDigitalOut, open_laser_lines)
+from drivers.daq.nidaq import (
+    DRIVER_MISSING_MESSAGE,
+    PACKAGE_MISSING_MESSAGE,
+    DaqUnavailableError,
+    NiAnalogOut,
+    NiDigitalIn,
+    NiDigitalOut,
+    open_laser_lines,
+)
 from drivers.daq.setpoint_limits import limit_setpoints_v, output_limit_v
 from drivers.daq.sim import SimDaqWriteError, SimDigitalIn, SimDigitalOut
 from engine.config import ActuatorConfig

@@ -15,7 +15,6 @@ from endoscan.procedures import open_session
 from endoscan.session import InstrumentSession
 from engine.events import EventKind
 from engine.instrument_state import InstrumentState
-from engine.process_setup import use_one_opencv_thread
 from engine.scan_record import ScanStatus
 from engine_sessions import (
     FailingCamera,

@@ -47,7 +47,8 @@ def test_forward_table_matches_the_exact_readback_to_a_twentieth_of_a_micrometre
 def test_points_off_the_grid_go_to_the_exact_kinematics(setup) -> None:
     _, kinematics, inverse, forward = setup
     inside_reach_um = (1950.0, -10.0)  # beyond the linear square, within the reachable one
-    assert inverse.volts(*inside_reach_um) == pytest.approx(tuple(kinematics.tip_um_to_volts(np.array(inside_reach_um))))
+    exact_volts = tuple(kinematics.tip_um_to_volts(np.array(inside_reach_um)))
+    assert inverse.volts(*inside_reach_um) == pytest.approx(exact_volts)
     with pytest.raises(UnreachableError, match="reach"):
         inverse.volts(2500.0, 0.0)
     far_deg = (40.0, 0.0)

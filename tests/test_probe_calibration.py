@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ from engine.servo import ImageToDrive
 
 PHI_DEG = 12.0
 SCALE = 1.02
-T0 = datetime(2024, 5, 6, 9, 30, 0, tzinfo=timezone.utc)
+T0 = datetime(2024, 5, 6, 9, 30, 0, tzinfo=UTC)
 
 
 def repeated_scans(repeats: int = 5, points: int = 120, length_um: float = 800.0, noise_um: float = 1.0,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import urllib.request
 from collections.abc import Iterator
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,7 @@ def config() -> EndoscanConfig:
 @pytest.fixture(scope="module")
 def session(config: EndoscanConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[InstrumentSession]:
     directory: Path = tmp_path_factory.mktemp("calibration")
-    save_probe_calibration(ProbeCalibration(probe=config.probe, created_utc=datetime.now(timezone.utc),
+    save_probe_calibration(ProbeCalibration(probe=config.probe, created_utc=datetime.now(UTC),
                                             phi_deg=config.simulation.phi_deg, scale=1.0), directory)
     session = open_session(config, calibration_dir=directory)
     yield session

@@ -16,8 +16,18 @@ import numpy as np
 import pytest
 import tifffile
 
-from server_harness import (ENGINE_FAILURES, SMALL_SPIRAL, alice, bring_to_ready, command, scan_completed,
-                            server_calibration_dir, state, token_server, wait_for)
+from server_harness import (
+    ENGINE_FAILURES,
+    SMALL_SPIRAL,
+    alice,
+    bring_to_ready,
+    command,
+    scan_completed,
+    server_calibration_dir,
+    state,
+    token_server,
+    wait_for,
+)
 
 __all__ = ["alice", "server_calibration_dir", "token_server"]  # fixtures used through token_server
 

@@ -55,7 +55,7 @@ def test_a_damaged_tokens_file_is_an_error_naming_it(tmp_path):
     path = tmp_path / "tokens.json"
     path.write_text('{"tokens": [{"name": "x"}]}')
     with pytest.raises(TokenError, match=r"tokens\[0\]"):
-        TokenStore(path).configured
+        _ = TokenStore(path).configured  # the first read parses the file
 
 
 def test_bearer_header_wins_over_the_query_token():

@@ -12,8 +12,14 @@ import cv2
 import numpy as np
 
 from endoscan.cli import main
-from server_harness import (ENGINE_FAILURES, bring_to_ready, command, running_server, scan_completed,
-                            server_calibration_dir)
+from server_harness import (
+    ENGINE_FAILURES,
+    bring_to_ready,
+    command,
+    running_server,
+    scan_completed,
+    server_calibration_dir,
+)
 from waiting import wait_until
 
 __all__ = ["server_calibration_dir"]

@@ -16,11 +16,11 @@ import cv2
 import numpy as np
 import pytest
 import tifffile
+from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
 from server.messages import unpack
-from server_harness import (ENGINE_FAILURES, alice, command, scan_completed,
-                            server_calibration_dir, state, token_server)
+from server_harness import ENGINE_FAILURES, alice, command, scan_completed, server_calibration_dir, state, token_server
 
 __all__ = ["alice", "server_calibration_dir", "token_server"]
 
@@ -101,7 +101,7 @@ def test_a_websocket_without_a_valid_token_is_closed_with_the_reason(token_serve
     with connect(token_server.ws_url("telemetry") + "?token=forged") as websocket:
         message = json.loads(websocket.recv(timeout=10))
         assert message["error"] == "unauthenticated"
-        with pytest.raises(Exception):
+        with pytest.raises(ConnectionClosedError):
             websocket.recv(timeout=10)
         assert websocket.close_code == 4401
 

@@ -5,15 +5,16 @@ position-controlled axes (second order, the simulator's 40 Hz and damping 0.9); 
 along by 0.145 of the tip's excursion through a 0.3 s lag (the simulator's TissueDrag) and may sit on a stage moving
 at random within +-100 um at 1.25 mm/s (the simulator's StageMotion); every 1/120 s a frame measures the tip relative
 to the tissue with 0.2 um noise, and the measurement reaches the servo 8 ms after the exposure. The measurement may be
-mapped into the drive frame with a phi off by phi_error_deg: the phi calibration's error, which the servo cannot see. The plan is the
-paper's 1.1 mm Archimedean spiral at 1 mm/s, pitch 160 um. Everything is seeded, so the figures are exact.
+mapped into the drive frame with a phi off by phi_error_deg: the phi calibration's error, which the servo cannot see.
+The plan is the paper's 1.1 mm Archimedean spiral at 1 mm/s, pitch 160 um. Everything is seeded, so the figures are
+exact.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -161,9 +162,9 @@ def spiral() -> Trajectory:
     return build_trajectory(plan, InstrumentConfig())
 
 
-def closed_loop(config: ServoConfig = ServoConfig(), **plant_options) -> tuple[VisualServo, Plant]:
+def closed_loop(config: ServoConfig | None = None, **plant_options) -> tuple[VisualServo, Plant]:
     plant = Plant(**plant_options)
-    return VisualServo(config, plant.clock, FRAME_PERIOD_S), plant
+    return VisualServo(ServoConfig() if config is None else config, plant.clock, FRAME_PERIOD_S), plant
 
 
 def step_at(t0_s: float, offset_um: tuple[float, float]) -> Callable[[np.ndarray], np.ndarray]:

@@ -16,7 +16,6 @@ from drivers.sim.camera_render import NOISE_BANK_SLOTS, BundleCameraRenderer, _N
 from drivers.sim.config import SimulationConfig
 from drivers.sim.phantoms import ImagePhantom
 from drivers.sim.tissue import TissueMap, make_phantom
-from drivers.sim.config import SimulationConfig
 from endoscan.configuration import load_config
 from engine.config import ProbeProfile
 from waiting import wait_until

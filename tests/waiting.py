@@ -9,7 +9,8 @@ that nothing happens, a measurement window, a client paced on purpose) stay slee
 from __future__ import annotations
 
 import time
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 T = TypeVar("T")
 

@@ -71,7 +71,7 @@ def silent_free_running(config: EndoscanConfig, repeats: int) -> None:
     for _ in range(repeats):
         reports: queue.Queue[tuple[float, str]] = queue.Queue()
         motors = SimCanopenMotors(_drive(config), config, config.can,
-                                  on_fault=lambda cause: reports.put((time.perf_counter(), cause)))
+                                  on_fault=lambda cause, reports=reports: reports.put((time.perf_counter(), cause)))
         motors.start()
         motors.power_on()
         silent_at = time.perf_counter()

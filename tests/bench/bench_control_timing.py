@@ -49,7 +49,7 @@ class Pipeline:
             self.checksum += sum(bookkeeping.values())
             self.frames += 1
 
-    def __enter__(self) -> "Pipeline":
+    def __enter__(self) -> Pipeline:
         self._thread.start()
         return self
 

@@ -39,8 +39,8 @@ sys.path.insert(0, str(TESTS.parent))
 from browser_support import TABLET_LANDSCAPE, launch_chromium, open_console, tablet  # noqa: E402
 from server_harness import bring_to_ready, calibrate, command, running_server, wait_for  # noqa: E402
 
-RAF_COUNTER = """() => { window.__rafCount = 0; const step = () => { window.__rafCount += 1; requestAnimationFrame(step); };
-requestAnimationFrame(step); }"""
+RAF_COUNTER = """() => { window.__rafCount = 0;
+const step = () => { window.__rafCount += 1; requestAnimationFrame(step); }; requestAnimationFrame(step); }"""
 
 
 def cpu_seconds(name_part: bytes) -> float:
@@ -83,8 +83,8 @@ def measure(base_url: str, diameter_um: float, speed_um_s: float, view: str) -> 
             t0 = time.monotonic()
             chromium_cpu0 = cpu_seconds(b"chromium")
             machine_load = os.getloadavg()[0]
-            document = wait_for(rest, lambda s: s["state"]["current"] != "scanning", planned["estimate"]["duration_s"] * 3
-                                + 20.0, "scan end")
+            scan_end_timeout_s = planned["estimate"]["duration_s"] * 3 + 20.0
+            document = wait_for(rest, lambda s: s["state"]["current"] != "scanning", scan_end_timeout_s, "scan end")
             elapsed_s = time.monotonic() - t0
             chromium_cpu = (cpu_seconds(b"chromium") - chromium_cpu0) / elapsed_s
             camera_hz = document["timing"].get("frame_rate_hz")
@@ -132,9 +132,10 @@ def main() -> int:
           f"scanning ({figures['scan_status']}), camera {figures['camera_hz'] or 0:.0f} fps, "
           f"{figures['frames_registered']} frames registered")
     print(f"mosaic on screen behind the engine (newest frame shown): p50 {figures['delay_newest_p50_ms']:.0f} ms, "
-          f"p95 {figures['delay_newest_p95_ms']:.0f} ms, max {figures['delay_newest_max_ms']:.0f} ms  (aim: p95 < 150 ms)")
-    print(f"mosaic on screen behind the engine (oldest frame of each batch): p50 {figures['delay_oldest_p50_ms']:.0f} ms, "
-          f"p95 {figures['delay_oldest_p95_ms']:.0f} ms")
+          f"p95 {figures['delay_newest_p95_ms']:.0f} ms, max {figures['delay_newest_max_ms']:.0f} ms  "
+          "(aim: p95 < 150 ms)")
+    print("mosaic on screen behind the engine (oldest frame of each batch): "
+          f"p50 {figures['delay_oldest_p50_ms']:.0f} ms, p95 {figures['delay_oldest_p95_ms']:.0f} ms")
     print(f"mosaic repaints: {figures['mosaic_repaints_per_s']:.1f} /s ({figures['mosaic_repaints']} in the scan)")
     print(f"live probe view: {figures['live_view_fps']:.1f} fps shown (aim: >= 30), delay p50 "
           f"{figures['frame_delay_p50_ms']:.0f} ms, p95 {figures['frame_delay_p95_ms']:.0f} ms")

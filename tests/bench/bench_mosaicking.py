@@ -47,9 +47,9 @@ import tifffile  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the recording helpers
 
 from engine.bundle_calibration import calibrate_bundle  # noqa: E402
-from engine.ports import Frame  # noqa: E402
 from engine.imaging import ImagingPipeline  # noqa: E402
 from engine.mosaicker import Mosaicker  # noqa: E402
+from engine.ports import Frame  # noqa: E402
 from sim_recordings import drift_of_estimates, record_spiral  # noqa: E402
 
 SPIRAL_DIAMETER_UM = 1100.0

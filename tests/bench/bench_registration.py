@@ -13,8 +13,8 @@ import argparse
 import math
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -112,7 +112,9 @@ def main() -> None:
             mosaic = Mosaic(UM_PER_PX, mode=mode, subpixel=subpixel)
             # A sub-pixel offset on every frame, as integrated positions have.
             centres = [((x + 0.37) * UM_PER_PX, (y - 0.21) * UM_PER_PX) for x, y in positions]
-            durations = timed([lambda f=f, c=c: mosaic.insert(f, mask, c) for f, c in zip(frames, centres)])
+            durations = timed(
+                [lambda f=f, c=c, mosaic=mosaic: mosaic.insert(f, mask, c) for f, c in zip(frames, centres)]
+            )
             label = f"insert {mode.value}, {'sub-pixel' if subpixel else 'nearest pixel'}"
             report(label, durations)
             mib = mosaic.memory_bytes() / 2**20

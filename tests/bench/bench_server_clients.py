@@ -31,8 +31,16 @@ from websockets.asyncio.client import connect
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from server.messages import unpack  # noqa: E402
-from server_harness import (ENGINE_FAILURES, _alive, _group_members, bring_to_ready,  # noqa: E402
-                            calibrate_until_done, running_server, scan_completed, state)
+from server_harness import (  # noqa: E402
+    ENGINE_FAILURES,
+    _alive,
+    _group_members,
+    bring_to_ready,
+    calibrate_until_done,
+    running_server,
+    scan_completed,
+    state,
+)
 
 
 @dataclass
@@ -55,7 +63,7 @@ async def _telemetry(url: str, figures: ClientFigures, stop: asyncio.Event) -> N
         while not stop.is_set():
             try:
                 message = await asyncio.wait_for(websocket.recv(), 0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if '"telemetry"' in message[:40]:
                 figures.telemetry += 1
@@ -66,7 +74,7 @@ async def _images(url: str, figures: ClientFigures, epoch_perf_s: float, stop: a
         while not stop.is_set():
             try:
                 message = await asyncio.wait_for(websocket.recv(), 0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             now = time.perf_counter()
             if isinstance(message, str):
@@ -91,7 +99,7 @@ async def _state(url: str, stop: asyncio.Event) -> None:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(websocket.recv(), 0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
 
 

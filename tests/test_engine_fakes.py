@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.events import EventKind
+from engine.events import EventCode, EventKind
 from engine.instrument_state import InstrumentState
 from engine.trajectory import parse_plan
 from fake_devices import FakeRig, bundle_images, fake_engine
@@ -221,8 +221,8 @@ def test_the_enable_input_opening_disarms_within_a_tick_and_leaves_laser_armed(a
     aimed.laser.enable_ok = False
     engine.advance(2 * PERIOD_S)
     assert engine.state.current is S.ready and not engine.interlock.armed
-    disarmed = [event for event in engine.events.events(kinds=[EventKind.laser], t_from_s=t_opened_s)
-                if event.message == "laser disarmed: hardware enable input opened"]
+    disarmed = [event for event in engine.events.events(codes=[EventCode.laser_disarmed], t_from_s=t_opened_s)
+                if event.details["reason"] == "hardware enable input opened"]
     assert len(disarmed) == 1 and disarmed[0].t_s - t_opened_s <= PERIOD_S + 1e-9
     assert aimed.laser.fired_at_s == []
 

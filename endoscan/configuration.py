@@ -73,8 +73,10 @@ class EndoscanConfig(InstrumentConfig):
     def _camera_named_once(self) -> EndoscanConfig:
         # devices.camera picks the backend, camera.kind describes its source: two names for one camera must agree.
         if self.devices.camera.value != self.camera.kind.value:
-            raise ValueError(f"devices.camera is {self.devices.camera.value!r} but camera.kind is "
-                             f"{self.camera.kind.value!r}: they name the same camera and must agree")
+            raise ValueError(
+                f"devices.camera is {self.devices.camera.value!r} but camera.kind is "
+                f"{self.camera.kind.value!r}: they name the same camera and must agree"
+            )
         return self
 
 

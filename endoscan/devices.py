@@ -88,11 +88,12 @@ class DeviceBuilder:
                 if isinstance(self.clock, VirtualClock):
                     self._sim = build_sim_instrument(self.config, self.config.simulation, self.config.can)
                 elif isinstance(self.clock, RealClock):
-                    self._sim = start_sim_hardware(self.config, self.config.simulation, self.config.can,
-                                                   self.clock)
+                    self._sim = start_sim_hardware(self.config, self.config.simulation, self.config.can, self.clock)
                 else:
-                    raise TypeError(f"the simulated instrument runs on a VirtualClock or a RealClock, not "
-                                    f"{type(self.clock).__name__}")
+                    raise TypeError(
+                        f"the simulated instrument runs on a VirtualClock or a RealClock, not "
+                        f"{type(self.clock).__name__}"
+                    )
             except _UNAVAILABLE_ERRORS as error:
                 raise DeviceUnavailable("simulated instrument", Backend.SIM, _one_line(str(error))) from error
             self._stack.callback(self._sim.close)
@@ -124,8 +125,11 @@ class DeviceBuilder:
         """The CANopen master on the configured interface, started (the controllers up, power stages off)."""
         with self._opening("motors"):
             if not isinstance(self.clock, RealClock):
-                raise DeviceUnavailable("motors", Backend.CANOPEN, "real motor controllers run on the real clock, "
-                                                                   f"not a {type(self.clock).__name__}")
+                raise DeviceUnavailable(
+                    "motors",
+                    Backend.CANOPEN,
+                    f"real motor controllers run on the real clock, not a {type(self.clock).__name__}",
+                )
             motors = FaulhaberMotors(self.config, self.config.can, on_fault=self._on_motor_fault, clock=self.clock)
             motors.start()
             self._stack.callback(motors.close)
@@ -174,13 +178,17 @@ class InstrumentDevices(EngineDevices):
         self.builder.close()
 
 
-def open_devices(config: EndoscanConfig, clock: Clock,
-                 on_motor_fault: FaultHandler | None = None) -> InstrumentDevices:
+def open_devices(config: EndoscanConfig, clock: Clock, on_motor_fault: FaultHandler | None = None) -> InstrumentDevices:
     """All four configured devices, opened; DeviceUnavailable (after closing what was opened) if one cannot be."""
     builder = DeviceBuilder(config, clock, on_motor_fault)
     try:
-        return InstrumentDevices(analog_out=builder.analog_out(), camera=builder.camera(), motors=builder.motors(),
-                                 laser=builder.laser(), builder=builder)
+        return InstrumentDevices(
+            analog_out=builder.analog_out(),
+            camera=builder.camera(),
+            motors=builder.motors(),
+            laser=builder.laser(),
+            builder=builder,
+        )
     except BaseException:
         builder.close()
         raise

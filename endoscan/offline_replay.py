@@ -37,9 +37,14 @@ class ReplaySummary:
     mosaic_size_um: tuple[float, float]
 
     def to_dict(self) -> dict:
-        return {"frames": self.frames, "rejected": self.rejected, "elapsed_s": round(self.elapsed_s, 4),
-                "fps": round(self.fps, 1), "um_per_px": self.um_per_px,
-                "mosaic_size_um": [round(v, 1) for v in self.mosaic_size_um]}
+        return {
+            "frames": self.frames,
+            "rejected": self.rejected,
+            "elapsed_s": round(self.elapsed_s, 4),
+            "fps": round(self.fps, 1),
+            "um_per_px": self.um_per_px,
+            "mosaic_size_um": [round(v, 1) for v in self.mosaic_size_um],
+        }
 
 
 def recording_um_per_px(frames_path: Path) -> float | None:
@@ -52,8 +57,14 @@ def recording_um_per_px(frames_path: Path) -> float | None:
     return float(value) if value is not None else None
 
 
-def replay(frames_path: Path, out_dir: Path, probe: ProbeProfile, background_path: Path | None = None,
-           um_per_camera_px: float | None = None, config: MosaickerConfig | None = None) -> ReplaySummary:
+def replay(
+    frames_path: Path,
+    out_dir: Path,
+    probe: ProbeProfile,
+    background_path: Path | None = None,
+    um_per_camera_px: float | None = None,
+    config: MosaickerConfig | None = None,
+) -> ReplaySummary:
     """Mosaic a recording and write mosaic.ome.tif, mosaic.png, positions.csv and summary.json into out_dir."""
     recording = RecordedFrames(frames_path)
     if background_path is not None and not background_path.is_file():
@@ -78,8 +89,11 @@ def replay(frames_path: Path, out_dir: Path, probe: ProbeProfile, background_pat
     write_png(out_dir / "mosaic.png", mosaicker.mosaic)
     bounds = mosaicker.mosaic.bounds_um() or (0.0, 0.0, 0.0, 0.0)
     summary = ReplaySummary(
-        frames=len(estimates), rejected=mosaicker.rejected, elapsed_s=elapsed_s,
-        fps=len(estimates) / elapsed_s if elapsed_s > 0 else 0.0, um_per_px=mosaicker.um_per_px,
+        frames=len(estimates),
+        rejected=mosaicker.rejected,
+        elapsed_s=elapsed_s,
+        fps=len(estimates) / elapsed_s if elapsed_s > 0 else 0.0,
+        um_per_px=mosaicker.um_per_px,
         mosaic_size_um=(bounds[2] - bounds[0], bounds[3] - bounds[1]),
     )
     (out_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
@@ -94,5 +108,13 @@ def _write_positions(path: Path, estimates: list[FrameEstimate]) -> None:
         for estimate in estimates:
             quality = "" if estimate.quality is None else f"{estimate.quality:.4f}"
             reason = "" if estimate.reason is None else estimate.reason.value
-            writer.writerow([estimate.seq, f"{estimate.position_um[0]:.4f}", f"{estimate.position_um[1]:.4f}",
-                             quality, int(estimate.accepted), reason])
+            writer.writerow(
+                [
+                    estimate.seq,
+                    f"{estimate.position_um[0]:.4f}",
+                    f"{estimate.position_um[1]:.4f}",
+                    quality,
+                    int(estimate.accepted),
+                    reason,
+                ]
+            )

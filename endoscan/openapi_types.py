@@ -114,14 +114,18 @@ def _declaration(name: str, schema: dict[str, Any]) -> str:
 
 def _responses(paths: dict[str, Any]) -> str:
     """Responses: "METHOD /path" -> the JSON a successful request returns."""
-    lines = ["/** What each REST request returns when it succeeds (JSON responses only). */",
-             "export interface Responses {"]
+    lines = [
+        "/** What each REST request returns when it succeeds (JSON responses only). */",
+        "export interface Responses {",
+    ]
     for path, operations in paths.items():
         for method, operation in operations.items():
             content = operation.get("responses", {}).get("200", {}).get("content", {})
             if "application/json" in content:
-                lines.append(f'  {json.dumps(f"{method.upper()} {path}")}: '
-                             f"{_type_of(content['application/json']['schema'], '  ')};")
+                lines.append(
+                    f"  {json.dumps(f'{method.upper()} {path}')}: "
+                    f"{_type_of(content['application/json']['schema'], '  ')};"
+                )
     lines.append("}")
     return "\n".join(lines) + "\n"
 

@@ -21,8 +21,9 @@ from engine.scan_record import ScanRecord
 from engine.trajectory import ScanPlan, parse_plan
 
 
-def open_session(config: EndoscanConfig, realtime: bool = False,
-                 calibration_dir: Path | None = None) -> InstrumentSession:
+def open_session(
+    config: EndoscanConfig, realtime: bool = False, calibration_dir: Path | None = None
+) -> InstrumentSession:
     """Build the simulated instrument and an engine on it (endoscan.session), prepared: calibrated and ready to scan.
 
     With calibration_dir, a phi calibration saved there by an earlier session is loaded at start-up and the phi
@@ -40,8 +41,10 @@ def open_session(config: EndoscanConfig, realtime: bool = False,
 def _simulated(session: InstrumentSession) -> SimInstrument:
     """The simulated instrument the scripted procedures act on as the operator, and read the ground truth of."""
     if session.sim is None:
-        raise SessionError("the scripted procedure needs the simulated instrument's operator (to lift the probe for "
-                           "the darkfield): configure the devices as \"sim\" in [devices]")
+        raise SessionError(
+            "the scripted procedure needs the simulated instrument's operator (to lift the probe for "
+            'the darkfield): configure the devices as "sim" in [devices]'
+        )
     return session.sim
 
 
@@ -107,8 +110,15 @@ def aim_arm_fire(session: InstrumentSession, target_um: tuple[float, float]) -> 
     session.wait(session.ready, 1.0, "laser pulse")
 
 
-def ablate(config: EndoscanConfig, target_um: tuple[float, float], diameter_um: float, speed_um_s: float,
-           out_dir: Path, realtime: bool = False, calibration_dir: Path | None = None) -> dict:
+def ablate(
+    config: EndoscanConfig,
+    target_um: tuple[float, float],
+    diameter_um: float,
+    speed_um_s: float,
+    out_dir: Path,
+    realtime: bool = False,
+    calibration_dir: Path | None = None,
+) -> dict:
     """The ablation procedure of the paper: scan and mosaic, aim at a mosaic point, arm, fire once, re-scan the same
     area to see the mark. Writes scan1_* and scan2_* outputs, events.jsonl and summary.json into out_dir; returns
     the summary."""
@@ -119,14 +129,24 @@ def ablate(config: EndoscanConfig, target_um: tuple[float, float], diameter_um: 
         first, truth_first = run_scan(session, plan)
         aim_arm_fire(session, target_um)
         shot = sim.truth.laser_shots[-1]
-        rescan_plan = parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s,
-                                  "centre_x_um": first.plan.centre_x_um, "centre_y_um": first.plan.centre_y_um})
+        rescan_plan = parse_plan(
+            {
+                "pattern": "spiral",
+                "diameter_um": diameter_um,
+                "speed_um_s": speed_um_s,
+                "centre_x_um": first.plan.centre_x_um,
+                "centre_y_um": first.plan.centre_y_um,
+            }
+        )
         second, truth_second = run_scan(session, rescan_plan)
         summary = {
             "scan1": write_scan_outputs(session, first, truth_first, out_dir, prefix="scan1_"),
             "scan2": write_scan_outputs(session, second, truth_second, out_dir, prefix="scan2_"),
-            "laser": {"target_um": list(target_um), "spot_tissue_um": list(shot.spot_tissue_um),
-                      "pulses": sim.laser.pulses_delivered},
+            "laser": {
+                "target_um": list(target_um),
+                "spot_tissue_um": list(shot.spot_tissue_um),
+                "pulses": sim.laser.pulses_delivered,
+            },
         }
         write_events(session, out_dir)
     finally:

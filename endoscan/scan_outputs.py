@@ -42,8 +42,9 @@ def scan_metrics(record: ScanRecord, truth_um: np.ndarray, fov_um: float) -> dic
     }
 
 
-def write_scan_outputs(session: InstrumentSession, record: ScanRecord, truth_um: np.ndarray, out_dir: Path,
-                       prefix: str = "") -> dict:
+def write_scan_outputs(
+    session: InstrumentSession, record: ScanRecord, truth_um: np.ndarray, out_dir: Path, prefix: str = ""
+) -> dict:
     """mosaic.ome.tif, mosaic.png, trajectory.csv (with true_*), and the scan's summary dict."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if record.mosaic is not None and record.mosaic.bounds_um() is not None:
@@ -57,8 +58,11 @@ def write_scan_outputs(session: InstrumentSession, record: ScanRecord, truth_um:
     if truth.shape[0] < n:
         truth = np.vstack([truth, np.full((n - truth.shape[0], 2), math.nan)])
     relative_truth = truth - truth[0]
-    write_trajectory_csv(out_dir / f"{prefix}trajectory.csv", record,
-                         extra={"true_x_um": relative_truth[:, 0], "true_y_um": relative_truth[:, 1]})
+    write_trajectory_csv(
+        out_dir / f"{prefix}trajectory.csv",
+        record,
+        extra={"true_x_um": relative_truth[:, 0], "true_y_um": relative_truth[:, 1]},
+    )
     summary = record.summary().as_dict()
     summary["control_loop"] = session.engine.loop_stats.snapshot().as_dict()
     summary["simulation"] = scan_metrics(record, truth_um, session.engine.config.active_probe.fov_um)

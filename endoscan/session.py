@@ -89,8 +89,9 @@ class InstrumentSession:
             self.sim.close()
 
 
-def build_session(config: EndoscanConfig, realtime: bool = False,
-                  calibration_dir: Path | None = None) -> InstrumentSession:
+def build_session(
+    config: EndoscanConfig, realtime: bool = False, calibration_dir: Path | None = None
+) -> InstrumentSession:
     """The instrument [devices] names (endoscan.devices: the simulated one by default, its motors behind the CANopen
     driver) and an engine on it, nothing commanded yet; live (realtime) the engine is started.
 

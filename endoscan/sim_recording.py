@@ -47,8 +47,9 @@ def record_open_loop(config: EndoscanConfig, trajectory: Trajectory, out_dir: Pa
         instrument.close()
 
 
-def _record(instrument: SimInstrument, config: EndoscanConfig, trajectory: Trajectory,
-            out_dir: Path) -> RecordingSummary:
+def _record(
+    instrument: SimInstrument, config: EndoscanConfig, trajectory: Trajectory, out_dir: Path
+) -> RecordingSummary:
     physics = instrument.physics
     if physics is None:
         raise RuntimeError("an open-loop recording needs the simulated instrument in this process")
@@ -66,8 +67,10 @@ def _record(instrument: SimInstrument, config: EndoscanConfig, trajectory: Traje
     planned_v = kinematics.tip_um_to_volts(trajectory.xy_um)
     n_ticks = len(trajectory.t_s)
     frames = 0
-    with tifffile.TiffWriter(out_dir / "frames.tif", bigtiff=True) as frames_tif, \
-            open(out_dir / "truth.csv", "w", newline="") as truth_file:
+    with (
+        tifffile.TiffWriter(out_dir / "frames.tif", bigtiff=True) as frames_tif,
+        open(out_dir / "truth.csv", "w", newline="") as truth_file,
+    ):
         truth = csv.writer(truth_file)
         truth.writerow(["seq", "t_s", "x_um", "y_um"])
         for tick in range(n_ticks):

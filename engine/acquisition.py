@@ -45,9 +45,18 @@ class Acquisition:
     engine's lock: the control tick records it with each sample) and the frame-rate and delay bookkeeping. Runs on
     the acquisition thread live, on the caller's thread right after each control tick on a VirtualClock."""
 
-    def __init__(self, clock: Clock, devices: EngineDevices, motion: MotionControl, scans: ScanController,
-                 state: InstrumentStateMachine, frames: Topic[Frame], mosaic_updates: Topic[MosaicUpdate],
-                 max_bridge_frames: int, fault: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        clock: Clock,
+        devices: EngineDevices,
+        motion: MotionControl,
+        scans: ScanController,
+        state: InstrumentStateMachine,
+        frames: Topic[Frame],
+        mosaic_updates: Topic[MosaicUpdate],
+        max_bridge_frames: int,
+        fault: Callable[[str], None],
+    ) -> None:
         self._clock = clock
         self._devices = devices
         self._lock: threading.RLock = motion.lock

@@ -255,9 +255,7 @@ def _validated_image(image: np.ndarray) -> np.ndarray:
 def _rough_disc(pixels: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre (x, y) and radius of the largest bright region: a starting point for the edge search."""
     factor = max(1, min(pixels.shape) // _COARSE_SIDE_PX)
-    coarse = cv2.resize(
-        pixels, (pixels.shape[1] // factor, pixels.shape[0] // factor), interpolation=cv2.INTER_AREA
-    )
+    coarse = cv2.resize(pixels, (pixels.shape[1] // factor, pixels.shape[0] // factor), interpolation=cv2.INTER_AREA)
     coarse = cv2.GaussianBlur(coarse, (0, 0), 2.0)
     low, high = np.percentile(coarse, [1.0, 99.0])
     if high - low <= 1e-6 * max(1.0, abs(high)):

@@ -104,10 +104,14 @@ class BackgroundRoutine(CalibrationRoutine):
             self.engine.finish_routine(False, EventCode.background_failed, f"background calibration failed: {error}")
             return
         bundle = self.engine.bundle_calibration
-        self.engine.finish_routine(True, EventCode.background_captured, "darkfield background captured",
-                                   frames=self._count,
-                                   bundle_center_px=None if bundle is None else list(bundle.center_px),
-                                   bundle_radius_px=None if bundle is None else bundle.radius_px)
+        self.engine.finish_routine(
+            True,
+            EventCode.background_captured,
+            "darkfield background captured",
+            frames=self._count,
+            bundle_center_px=None if bundle is None else list(bundle.center_px),
+            bundle_radius_px=None if bundle is None else bundle.radius_px,
+        )
 
 
 class PhiRoutine(CalibrationRoutine):
@@ -163,21 +167,35 @@ class PhiRoutine(CalibrationRoutine):
     def _finish(self) -> None:
         engine = self.engine
         if len(self._pairs_drive) < 2:
-            engine.finish_routine(False, EventCode.phi_failed,
-                                  "phi calibration failed: the mosaic did not track the calibration scans")
+            engine.finish_routine(
+                False, EventCode.phi_failed, "phi calibration failed: the mosaic did not track the calibration scans"
+            )
             return
         fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
         limit_um = engine.settings.calibration_max_residual_um
         if fit.residual_um > limit_um:
-            engine.finish_routine(False, EventCode.phi_rejected,
-                                  f"phi calibration refused: the scans disagree by {fit.residual_um:.1f} um "
-                                  f"(limit {limit_um:g} um); is the specimen moving?",
-                                  phi_deg=fit.phi_deg, residual_um=fit.residual_um)
+            engine.finish_routine(
+                False,
+                EventCode.phi_rejected,
+                f"phi calibration refused: the scans disagree by {fit.residual_um:.1f} um "
+                f"(limit {limit_um:g} um); is the specimen moving?",
+                phi_deg=fit.phi_deg,
+                residual_um=fit.residual_um,
+            )
             return
         # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
         # optics with the drag of the tissue by the probe, which is exactly what the servo has to correct.
-        engine.install_calibration(ProbeCalibration(probe=engine.config.probe, created_utc=datetime.now(UTC),
-                                                    phi_deg=fit.phi_deg, scale=1.0, fit=fit))
-        engine.finish_routine(True, EventCode.phi_calibrated, f"phi calibrated: {fit.phi_deg:.2f} deg",
-                              phi_deg=fit.phi_deg,
-                              fitted_scale=fit.scale, residual_um=fit.residual_um, legs=len(self._pairs_drive))
+        engine.install_calibration(
+            ProbeCalibration(
+                probe=engine.config.probe, created_utc=datetime.now(UTC), phi_deg=fit.phi_deg, scale=1.0, fit=fit
+            )
+        )
+        engine.finish_routine(
+            True,
+            EventCode.phi_calibrated,
+            f"phi calibrated: {fit.phi_deg:.2f} deg",
+            phi_deg=fit.phi_deg,
+            fitted_scale=fit.scale,
+            residual_um=fit.residual_um,
+            legs=len(self._pairs_drive),
+        )

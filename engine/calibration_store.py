@@ -36,8 +36,9 @@ class CalibrationStore:
             background = tifffile.imread(directory / calibration.background_file)
         return calibration, background
 
-    def save(self, calibration: ProbeCalibration, background: np.ndarray | None,
-             bundle: BundleCalibration | None) -> tuple[ProbeCalibration, Path]:
+    def save(
+        self, calibration: ProbeCalibration, background: np.ndarray | None, bundle: BundleCalibration | None
+    ) -> tuple[ProbeCalibration, Path]:
         """Save calibration, stamped now, with the bundle and (when given) the background beside it; returns the
         calibration as saved and its file."""
         directory = self.directory

@@ -82,7 +82,8 @@ class WorkspaceConfig(Strict):
     half_width_y_um: float = Field(1850.0, gt=0, le=5000)
     tip_um_per_v: float = Field(664.0, gt=0, description="calibrated voltage-to-tip scale in the linear region")
     reachable_half_width_um: float = Field(
-        2000.0, gt=0, le=10_000, description="unloaded tube at (+this, -this), mechanical stops at (-this, +this)")
+        2000.0, gt=0, le=10_000, description="unloaded tube at (+this, -this), mechanical stops at (-this, +this)"
+    )
     edge_blend_um: float = Field(100.0, gt=0, le=2000, description="half width of the soft lift-off / stop transition")
 
     @model_validator(mode="after")
@@ -179,18 +180,37 @@ class InstrumentConfig(Strict):
 DEFAULT_PROBES: dict[str, ProbeProfile] = {
     "gastroflex_uhd": ProbeProfile(
         label="Gastroflex UHD, 488 nm slit-scanning confocal",
-        fov_um=240.0, cores=30_000, core_spacing_um=3.0, magnification=2.5, resolution_um=2.0, fps=120.0,
-        camera_px=640, bundle_diameter_px=600.0,
+        fov_um=240.0,
+        cores=30_000,
+        core_spacing_um=3.0,
+        magnification=2.5,
+        resolution_um=2.0,
+        fps=120.0,
+        camera_px=640,
+        bundle_diameter_px=600.0,
     ),
     "dual_wavelength": ProbeProfile(
         label="Dual-wavelength 488/660 nm slit-scanning system",
-        fov_um=240.0, cores=30_000, core_spacing_um=3.0, magnification=2.5, resolution_um=2.0, fps=60.0,
-        camera_px=640, bundle_diameter_px=600.0,
+        fov_um=240.0,
+        cores=30_000,
+        core_spacing_um=3.0,
+        magnification=2.5,
+        resolution_um=2.0,
+        fps=60.0,
+        camera_px=640,
+        bundle_diameter_px=600.0,
     ),
     "endocytoscope": ProbeProfile(
         label="Colour endocytoscope",
-        fov_um=600.0, cores=30_000, core_spacing_um=3.0, magnification=1.0, resolution_um=6.0, fps=15.0,
-        camera_px=640, bundle_diameter_px=600.0, colour=True,
+        fov_um=600.0,
+        cores=30_000,
+        core_spacing_um=3.0,
+        magnification=1.0,
+        resolution_um=6.0,
+        fps=15.0,
+        camera_px=640,
+        bundle_diameter_px=600.0,
+        colour=True,
     ),
 }
 

@@ -68,13 +68,23 @@ _ToEngine = tuple[Literal["ready", "failed"], str]
 class ControlProcess:
     """Starts, feeds and stops the control loop's process; see the module docstring."""
 
-    def __init__(self, config: InstrumentConfig, opener: AnalogOutOpener, clock: RealClock, first: MotionProgram,
-                 ramp: CorrectionRamp, *, spin_s: float, fifo_priority: int | None = 50) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        opener: AnalogOutOpener,
+        clock: RealClock,
+        first: MotionProgram,
+        ramp: CorrectionRamp,
+        *,
+        spin_s: float,
+        fifo_priority: int | None = 50,
+    ) -> None:
         self.period_s = 1.0 / config.rates.daq_hz
         self.stats = LoopTimingStats(self.period_s)
         self._records_memory = shared_memory.SharedMemory(create=True, size=(RECORD_SLOTS + 1) * _RECORD_FIELDS * 8)
-        self._records = np.ndarray((RECORD_SLOTS + 1, _RECORD_FIELDS), dtype=np.float64,
-                                   buffer=self._records_memory.buf)
+        self._records = np.ndarray(
+            (RECORD_SLOTS + 1, _RECORD_FIELDS), dtype=np.float64, buffer=self._records_memory.buf
+        )
         self._records[...] = 0.0
         self._ramp_memory = shared_memory.SharedMemory(create=True, size=_RAMP_FIELDS * 8)
         self._ramp = np.ndarray((_RAMP_FIELDS,), dtype=np.float64, buffer=self._ramp_memory.buf)
@@ -87,9 +97,20 @@ class ControlProcess:
         self._connection: Connection[_ToChild, _ToEngine]
         self._connection, child_end = context.Pipe()
         self._process = context.Process(
-            target=_child_main, name="endoscan-control", daemon=True,
-            args=(config.instrument_data(), opener, clock.epoch_perf_s, spin_s, fifo_priority,
-                  self._records_memory.name, self._ramp_memory.name, child_end))
+            target=_child_main,
+            name="endoscan-control",
+            daemon=True,
+            args=(
+                config.instrument_data(),
+                opener,
+                clock.epoch_perf_s,
+                spin_s,
+                fifo_priority,
+                self._records_memory.name,
+                self._ramp_memory.name,
+                child_end,
+            ),
+        )
         self.send_program(first, servo_on=False)
         self._process.start()
         if not self._connection.poll(_STARTUP_TIMEOUT_S):
@@ -138,8 +159,9 @@ class ControlProcess:
             self.stats.record_missed(missed - self._missed_seen)
             self._missed_seen = missed
         if written - self._drained > RECORD_SLOTS:
-            log.warning("the engine fell %d ticks behind the control loop's records",
-                        written - self._drained - RECORD_SLOTS)
+            log.warning(
+                "the engine fell %d ticks behind the control loop's records", written - self._drained - RECORD_SLOTS
+            )
             self._drained = written - RECORD_SLOTS
         order = np.arange(self._drained, written) % RECORD_SLOTS
         rows = self._records[order].copy()
@@ -172,23 +194,29 @@ class ControlProcess:
 
 
 def planned_of(row: np.ndarray) -> np.ndarray:
-    return row[_PLANNED:_PLANNED + 2]
+    return row[_PLANNED : _PLANNED + 2]
 
 
 def commanded_of(row: np.ndarray) -> np.ndarray:
-    return row[_COMMANDED:_COMMANDED + 2]
+    return row[_COMMANDED : _COMMANDED + 2]
 
 
 def excess_of(row: np.ndarray) -> np.ndarray:
-    return row[_EXCESS:_EXCESS + 2]
+    return row[_EXCESS : _EXCESS + 2]
 
 
 class _ChildLoop:
     """The child's side: one tick = messages, set-point, analog output, record."""
 
-    def __init__(self, kernel: SetpointKernel, analog_out: AnalogOut, clock: RealClock,
-                 connection: Connection[_ToEngine, _ToChild],
-                 records: np.ndarray, ramp: np.ndarray) -> None:
+    def __init__(
+        self,
+        kernel: SetpointKernel,
+        analog_out: AnalogOut,
+        clock: RealClock,
+        connection: Connection[_ToEngine, _ToChild],
+        records: np.ndarray,
+        ramp: np.ndarray,
+    ) -> None:
         self._kernel = kernel
         self._analog_out = analog_out
         self._clock = clock
@@ -220,8 +248,12 @@ class _ChildLoop:
         if sequence != self._ramp_sequence and sequence % 2.0 == 0.0:
             values = shared[1:].copy()
             if shared[0] == sequence:  # not rewritten meanwhile
-                self._ramp = CorrectionRamp(float(values[0]), (float(values[1]), float(values[2])),
-                                            float(values[3]), (float(values[4]), float(values[5])))
+                self._ramp = CorrectionRamp(
+                    float(values[0]),
+                    (float(values[1]), float(values[2])),
+                    float(values[3]),
+                    (float(values[4]), float(values[5])),
+                )
                 self._ramp_sequence = sequence
         return np.array(self._ramp.at(t_s))
 
@@ -236,17 +268,33 @@ class _ChildLoop:
         records = self._records
         commanded, excess = setpoint.commanded_um, setpoint.excess_um
         records[self._written % RECORD_SLOTS] = (
-            k, deadline_s, planned[0], planned[1], commanded[0], commanded[1], excess[0], excess[1],
-            start_s - deadline_s, self._clock.now_s() - start_s)
+            k,
+            deadline_s,
+            planned[0],
+            planned[1],
+            commanded[0],
+            commanded[1],
+            excess[0],
+            excess[1],
+            start_s - deadline_s,
+            self._clock.now_s() - start_s,
+        )
         self._written += 1
         records[RECORD_SLOTS, 0] = self._written  # after the row: the engine never reads a torn one
         if self.loop is not None:
             records[RECORD_SLOTS, 1] = self.loop.stats.ticks_missed
 
 
-def _child_main(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
-                fifo_priority: int | None, records_name: str, ramp_name: str,
-                connection: Connection[_ToEngine, _ToChild]) -> None:
+def _child_main(
+    config_data: JsonDict,
+    opener: AnalogOutOpener,
+    epoch_perf_s: float,
+    spin_s: float,
+    fifo_priority: int | None,
+    records_name: str,
+    ramp_name: str,
+    connection: Connection[_ToEngine, _ToChild],
+) -> None:
     # Stopped by the engine (which first holds the motion) or by its own watchdog when the engine is gone, never by a
     # Ctrl-C or a service stop aimed at the whole process group.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -254,9 +302,16 @@ def _child_main(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: fl
     records_memory = shared_memory.SharedMemory(name=records_name)
     ramp_memory = shared_memory.SharedMemory(name=ramp_name)
     try:
-        _run_child(config_data, opener, epoch_perf_s, spin_s, fifo_priority, connection,
-                   np.ndarray((RECORD_SLOTS + 1, _RECORD_FIELDS), dtype=np.float64, buffer=records_memory.buf),
-                   np.ndarray((_RAMP_FIELDS,), dtype=np.float64, buffer=ramp_memory.buf))
+        _run_child(
+            config_data,
+            opener,
+            epoch_perf_s,
+            spin_s,
+            fifo_priority,
+            connection,
+            np.ndarray((RECORD_SLOTS + 1, _RECORD_FIELDS), dtype=np.float64, buffer=records_memory.buf),
+            np.ndarray((_RAMP_FIELDS,), dtype=np.float64, buffer=ramp_memory.buf),
+        )
     except Exception as error:  # start-up failures are reported to the engine, which names them
         log.exception("the control loop's process failed")
         try:
@@ -268,9 +323,16 @@ def _child_main(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: fl
         ramp_memory.close()
 
 
-def _run_child(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: float, spin_s: float,
-               fifo_priority: int | None, connection: Connection[_ToEngine, _ToChild], records: np.ndarray,
-               ramp: np.ndarray) -> None:
+def _run_child(
+    config_data: JsonDict,
+    opener: AnalogOutOpener,
+    epoch_perf_s: float,
+    spin_s: float,
+    fifo_priority: int | None,
+    connection: Connection[_ToEngine, _ToChild],
+    records: np.ndarray,
+    ramp: np.ndarray,
+) -> None:
     config = parse_model(InstrumentConfig, config_data, source="control loop")
     kernel = SetpointKernel(config)
     analog_out = opener.open()
@@ -282,8 +344,15 @@ def _run_child(config_data: JsonDict, opener: AnalogOutOpener, epoch_perf_s: flo
         def failed(error: BaseException) -> None:
             connection.send(("failed", f"{type(error).__name__}: {error}"))
 
-        loop = DeadlineLoop(1.0 / config.rates.daq_hz, clock, child.tick, spin_s=spin_s,
-                            fifo_priority=fifo_priority, on_failure=failed, name="endoscan-control")
+        loop = DeadlineLoop(
+            1.0 / config.rates.daq_hz,
+            clock,
+            child.tick,
+            spin_s=spin_s,
+            fifo_priority=fifo_priority,
+            on_failure=failed,
+            name="endoscan-control",
+        )
         child.loop = loop
         loop.run_in_thread()
         while loop.scheduler == "not started" and loop.running:

@@ -41,10 +41,23 @@ class ControlTick:
     with; it reads and advances the engine's parts, taking the engine's lock (MotionControl.lock) for what it shares
     with the acquisition and the commands."""
 
-    def __init__(self, config: InstrumentConfig, devices: EngineDevices, motion: MotionControl, scans: ScanController,
-                 targeting: Targeting, acquisition: Acquisition, servo: VisualServo, interlock: LaserInterlock,
-                 state: InstrumentStateMachine, telemetry: Topic[Telemetry], loop_stats: Callable[[], LoopTimingStats],
-                 readback_every_ticks: int, telemetry_every_ticks: int, fault: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        devices: EngineDevices,
+        motion: MotionControl,
+        scans: ScanController,
+        targeting: Targeting,
+        acquisition: Acquisition,
+        servo: VisualServo,
+        interlock: LaserInterlock,
+        state: InstrumentStateMachine,
+        telemetry: Topic[Telemetry],
+        loop_stats: Callable[[], LoopTimingStats],
+        readback_every_ticks: int,
+        telemetry_every_ticks: int,
+        fault: Callable[[str], None],
+    ) -> None:
         self._forward_table = kinematics_tables(config)[1]
         self._setpoint_kernel = SetpointKernel(config)
         self._devices = devices
@@ -78,8 +91,15 @@ class ControlTick:
             return
         self.after_setpoint(tick, t_s, motion, planned, setpoint.commanded_um, setpoint.excess_um)
 
-    def after_setpoint(self, tick: int, t_s: float, motion: MotionProgram, planned: np.ndarray,
-                       commanded: np.ndarray, excess: np.ndarray) -> None:
+    def after_setpoint(
+        self,
+        tick: int,
+        t_s: float,
+        motion: MotionProgram,
+        planned: np.ndarray,
+        commanded: np.ndarray,
+        excess: np.ndarray,
+    ) -> None:
         """The rest of tick `tick` (deadline t_s) once its set-point is out: readback, records, laser interlock,
         phase changes, telemetry."""
         if excess[0] != 0.0 or excess[1] != 0.0:
@@ -98,8 +118,19 @@ class ControlTick:
             if scan is not None and scan.status is ScanStatus.running:
                 est = self._acquisition.last_estimate_drive_um
                 ex, ey = (float(est[0]), float(est[1])) if est is not None else (math.nan, math.nan)
-                scan.samples.append((t_s, float(planned[0]), float(planned[1]), float(commanded[0]),
-                                     float(commanded[1]), ex, ey, float(measured[0]), float(measured[1])))
+                scan.samples.append(
+                    (
+                        t_s,
+                        float(planned[0]),
+                        float(planned[1]),
+                        float(commanded[0]),
+                        float(commanded[1]),
+                        ex,
+                        ey,
+                        float(measured[0]),
+                        float(measured[1]),
+                    )
+                )
         try:
             enable_ok = bool(self._devices.laser.interlock_ok())
         except Exception as error:
@@ -112,9 +143,20 @@ class ControlTick:
         self._interlock.tick(t_s)
         self._advance_programs(t_s, motion)
         if tick % self._telemetry_every_ticks == 0:
-            self._telemetry.publish(telemetry_sample(t_s, self._state, planned, commanded, measured, self._acquisition,
-                                                      self._servo, self._loop_stats(), self._scans.current,
-                                                      self._interlock))
+            self._telemetry.publish(
+                telemetry_sample(
+                    t_s,
+                    self._state,
+                    planned,
+                    commanded,
+                    measured,
+                    self._acquisition,
+                    self._servo,
+                    self._loop_stats(),
+                    self._scans.current,
+                    self._interlock,
+                )
+            )
 
     def _advance_programs(self, t_s: float, motion: MotionProgram) -> None:
         """Phase changes that follow from time: a move done, a scan done, a pulse over, an arming expired."""

@@ -141,10 +141,21 @@ class DeadlineLoop:
     on_failure (from the loop's thread), so the engine can stop the instrument.
     """
 
-    def __init__(self, period_s: float, clock: Clock, tick: Tick, *, t0_s: float | None = None,
-                 stats_window_ticks: int = 10_000, spin_s: float = 0.0003, switch_interval_s: float = 0.0005,
-                 fifo_priority: int | None = 50, cpu: int | None = None,
-                 on_failure: Callable[[BaseException], None] | None = None, name: str = "control-loop") -> None:
+    def __init__(
+        self,
+        period_s: float,
+        clock: Clock,
+        tick: Tick,
+        *,
+        t0_s: float | None = None,
+        stats_window_ticks: int = 10_000,
+        spin_s: float = 0.0003,
+        switch_interval_s: float = 0.0005,
+        fifo_priority: int | None = 50,
+        cpu: int | None = None,
+        on_failure: Callable[[BaseException], None] | None = None,
+        name: str = "control-loop",
+    ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be a positive number of seconds, got {period_s!r}")
         if not (0 <= spin_s < period_s):

@@ -92,9 +92,17 @@ class Engine:
     is done by its parts (engine.motion_control, engine.scan_controller, engine.targeting, engine.acquisition,
     engine.control_tick), run by a runner (engine.runner)."""
 
-    def __init__(self, config: InstrumentConfig, devices: EngineDevices, clock: Clock, *,
-                 calibration_dir: Path | None = None, servo_config: ServoConfig | None = None,
-                 mosaicker_config: MosaickerConfig | None = None, settings: EngineSettings | None = None) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        devices: EngineDevices,
+        clock: Clock,
+        *,
+        calibration_dir: Path | None = None,
+        servo_config: ServoConfig | None = None,
+        mosaicker_config: MosaickerConfig | None = None,
+        settings: EngineSettings | None = None,
+    ) -> None:
         self.config = config
         self.devices = devices
         self.clock = clock
@@ -114,20 +122,54 @@ class Engine:
         self.state_updates = Topic[StateUpdate]("state")
         self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
-        self._motion = MotionControl(self._lock, clock, settings.approach_speed_um_s, settings.settle_s,
-                                     settings.samples_history)
+        self._motion = MotionControl(
+            self._lock, clock, settings.approach_speed_um_s, settings.settle_s, settings.samples_history
+        )
         self._scans = ScanController(config, clock, self._motion, self.servo, self.interlock, self.events, self.state)
-        self._acquisition = Acquisition(clock, devices, self._motion, self._scans, self.state, self.frames,
-                                        self.mosaic_updates, self._mosaicker_config.max_bridge_frames, self._fault)
-        self._targeting = Targeting(config.laser, clock, self._motion, self.interlock, self.events, self.state,
-                                    devices, self._acquisition, settings.target_tolerance_um,
-                                    settings.target_iterations, self._fault)
+        self._acquisition = Acquisition(
+            clock,
+            devices,
+            self._motion,
+            self._scans,
+            self.state,
+            self.frames,
+            self.mosaic_updates,
+            self._mosaicker_config.max_bridge_frames,
+            self._fault,
+        )
+        self._targeting = Targeting(
+            config.laser,
+            clock,
+            self._motion,
+            self.interlock,
+            self.events,
+            self.state,
+            devices,
+            self._acquisition,
+            settings.target_tolerance_um,
+            settings.target_iterations,
+            self._fault,
+        )
         telemetry_every_ticks = max(1, round(config.rates.daq_hz / settings.telemetry_hz))
-        self._tick = ControlTick(config, devices, self._motion, self._scans, self._targeting, self._acquisition,
-                                 self.servo, self.interlock, self.state, self.telemetry, lambda: self.loop_stats,
-                                 settings.readback_every_ticks, telemetry_every_ticks, self._fault)
-        self._runner = runner_for(config, clock, settings, devices, self._motion, self.servo, self._tick,
-                                  self._acquisition, self._fault)
+        self._tick = ControlTick(
+            config,
+            devices,
+            self._motion,
+            self._scans,
+            self._targeting,
+            self._acquisition,
+            self.servo,
+            self.interlock,
+            self.state,
+            self.telemetry,
+            lambda: self.loop_stats,
+            settings.readback_every_ticks,
+            telemetry_every_ticks,
+            self._fault,
+        )
+        self._runner = runner_for(
+            config, clock, settings, devices, self._motion, self.servo, self._tick, self._acquisition, self._fault
+        )
         self._calibration_store = None if calibration_dir is None else CalibrationStore(calibration_dir, config.probe)
         self._wire_state_machine()
         if self._calibration_store is not None:
@@ -202,8 +244,13 @@ class Engine:
     def _refuse(self, command: Command, source: str, reason: str) -> Decision:
         """A refusal decided before the state machine (an invalid argument): logged like any refusal."""
         current = self.state.current
-        self.events.append(EventCode.command_refused, f"{command.value} refused in {current.value}: {reason}",
-                           command=command.value, source=source, reason=reason)
+        self.events.append(
+            EventCode.command_refused,
+            f"{command.value} refused in {current.value}: {reason}",
+            command=command.value,
+            source=source,
+            reason=reason,
+        )
         return Decision(False, reason, current, current, self.state.desired)
 
     def connect(self, source: str = "local") -> Decision:
@@ -297,9 +344,10 @@ class Engine:
         self.background = background
         pipeline = ImagingPipeline(bundle, background=background)
         self._runner.close_mosaicker(self._acquisition.mosaicker)
-        self._acquisition.install(pipeline, self._runner.new_mosaicker(pipeline, background,
-                                                                       self._probe.um_per_camera_px,
-                                                                       self._mosaicker_config))
+        self._acquisition.install(
+            pipeline,
+            self._runner.new_mosaicker(pipeline, background, self._probe.um_per_camera_px, self._mosaicker_config),
+        )
 
     def install_calibration(self, calibration: ProbeCalibration) -> None:
         self.calibration = calibration
@@ -316,8 +364,11 @@ class Engine:
         if background is not None:
             self.install_pipeline(background)
             details["background_file"] = calibration.background_file
-        self.events.append(EventCode.calibration_loaded,
-                           f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC loaded", **details)
+        self.events.append(
+            EventCode.calibration_loaded,
+            f"calibration of {calibration.created_utc:%Y-%m-%d %H:%M} UTC loaded",
+            **details,
+        )
 
     def _save_calibration(self) -> None:
         """Persist phi, the bundle and the background (when both are known) so the next start-up loads them."""
@@ -460,5 +511,12 @@ class Engine:
         return self._acquisition.pipeline_delays_s
 
     def status(self) -> EngineStatus:
-        return engine_status(self.state, self._acquisition, self.calibration, self.loop_stats, self.interlock,
-                              self.clock.now_s(), self._scans.current)
+        return engine_status(
+            self.state,
+            self._acquisition,
+            self.calibration,
+            self.loop_stats,
+            self.interlock,
+            self.clock.now_s(),
+            self._scans.current,
+        )

@@ -119,8 +119,9 @@ class EventCode(str, Enum):
     """A scan of an earlier server session that stopped while it ran (logged by the next session at start-up)."""
 
 
-SCAN_END_CODES = frozenset({EventCode.scan_completed, EventCode.scan_stopped, EventCode.scan_aborted,
-                            EventCode.scan_faulted})
+SCAN_END_CODES = frozenset(
+    {EventCode.scan_completed, EventCode.scan_stopped, EventCode.scan_aborted, EventCode.scan_faulted}
+)
 
 
 _SCAN_END_CODE_BY_STATUS = {code.value.removeprefix("scan."): code for code in SCAN_END_CODES}
@@ -151,8 +152,14 @@ class Event:
 
     def as_dict(self) -> JsonDict:
         """Plain JSON-able form, as written to JSON Lines and sent to clients."""
-        return {"seq": self.seq, "t_s": self.t_s, "kind": self.kind.value, "code": self.code.value,
-                "message": self.message, "details": dict(self.details)}
+        return {
+            "seq": self.seq,
+            "t_s": self.t_s,
+            "kind": self.kind.value,
+            "code": self.code.value,
+            "message": self.message,
+            "details": dict(self.details),
+        }
 
 
 EventListener = Callable[[Event], None]
@@ -174,8 +181,7 @@ def jsonable_details(details: Mapping[str, object]) -> JsonDict:
         try:
             clean[key] = json.loads(json.dumps(value, allow_nan=False))
         except (TypeError, ValueError) as error:
-            raise ValueError(
-                f"event detail {key!r} is not JSON-able ({type(value).__name__}): {error}") from None
+            raise ValueError(f"event detail {key!r} is not JSON-able ({type(value).__name__}): {error}") from None
     return clean
 
 
@@ -259,9 +265,15 @@ class EventLog:
 
         return unsubscribe
 
-    def events(self, since_seq: int | None = None, kinds: Iterable[EventKind] | None = None,
-               t_from_s: float | None = None, t_to_s: float | None = None,
-               scan_id: str | int | None = None, codes: Iterable[EventCode] | None = None) -> list[Event]:
+    def events(
+        self,
+        since_seq: int | None = None,
+        kinds: Iterable[EventKind] | None = None,
+        t_from_s: float | None = None,
+        t_to_s: float | None = None,
+        scan_id: str | int | None = None,
+        codes: Iterable[EventCode] | None = None,
+    ) -> list[Event]:
         """Retained events in seq order that match every given filter.
 
         since_seq: only events after it (seq > since_seq), the usual "what is new since I last looked". t_from_s and
@@ -280,12 +292,15 @@ class EventLog:
                         break
                     newer.append(event)
                 candidates = newer[::-1]
-        return [event for event in candidates
-                if (wanted_kinds is None or event.kind in wanted_kinds)
-                and (wanted_codes is None or event.code in wanted_codes)
-                and (t_from_s is None or event.t_s >= t_from_s)
-                and (t_to_s is None or event.t_s <= t_to_s)
-                and (scan_id is None or event.details.get("scan_id") == scan_id)]
+        return [
+            event
+            for event in candidates
+            if (wanted_kinds is None or event.kind in wanted_kinds)
+            and (wanted_codes is None or event.code in wanted_codes)
+            and (t_from_s is None or event.t_s >= t_from_s)
+            and (t_to_s is None or event.t_s <= t_to_s)
+            and (scan_id is None or event.details.get("scan_id") == scan_id)
+        ]
 
     def to_jsonl(self, target: str | Path | TextIO) -> int:
         """Write the retained events as JSON Lines (one Event.as_dict() per line) to a path or an open text file.

@@ -136,17 +136,41 @@ _TABLE: dict[InstrumentState, dict[Command, InstrumentState | None]] = {
     S.disconnected: {C.connect: S.idle},
     S.idle: {C.disconnect: S.disconnected, C.power_on: S.homing},
     S.homing: {C.power_off: S.idle},
-    S.ready: {C.power_off: S.idle, C.home: S.homing, C.calibrate: S.calibrating, C.start_scan: S.scanning,
-              C.set_target: STAY, C.move_to_target: S.moving_to_target, C.arm_laser: S.laser_armed},
+    S.ready: {
+        C.power_off: S.idle,
+        C.home: S.homing,
+        C.calibrate: S.calibrating,
+        C.start_scan: S.scanning,
+        C.set_target: STAY,
+        C.move_to_target: S.moving_to_target,
+        C.arm_laser: S.laser_armed,
+    },
     S.calibrating: {C.power_off: S.idle, C.abort_scan: S.ready},
-    S.scanning: {C.power_off: S.idle, C.pause: S.paused, C.stop_scan: S.ready, C.abort_scan: S.ready,
-                 C.set_target: STAY},
-    S.paused: {C.power_off: S.idle, C.resume: S.scanning, C.stop_scan: S.ready, C.abort_scan: S.ready,
-               C.set_target: STAY},
+    S.scanning: {
+        C.power_off: S.idle,
+        C.pause: S.paused,
+        C.stop_scan: S.ready,
+        C.abort_scan: S.ready,
+        C.set_target: STAY,
+    },
+    S.paused: {
+        C.power_off: S.idle,
+        C.resume: S.scanning,
+        C.stop_scan: S.ready,
+        C.abort_scan: S.ready,
+        C.set_target: STAY,
+    },
     S.moving_to_target: {C.power_off: S.idle, C.abort_scan: S.ready},
-    S.laser_armed: {C.power_off: S.idle, C.home: S.homing, C.calibrate: S.calibrating, C.start_scan: S.scanning,
-                    C.set_target: S.ready, C.move_to_target: S.moving_to_target, C.disarm_laser: S.ready,
-                    C.fire_laser: S.firing},
+    S.laser_armed: {
+        C.power_off: S.idle,
+        C.home: S.homing,
+        C.calibrate: S.calibrating,
+        C.start_scan: S.scanning,
+        C.set_target: S.ready,
+        C.move_to_target: S.moving_to_target,
+        C.disarm_laser: S.ready,
+        C.fire_laser: S.firing,
+    },
     S.firing: {},
     S.fault: {C.reset: S.idle},
     S.estop: {C.reset: S.idle},
@@ -156,11 +180,13 @@ for _state, _row in _TABLE.items():
     _row[C.estop] = STAY if _state is S.estop else S.estop
 
 TRANSITIONS: Mapping[InstrumentState, Mapping[Command, InstrumentState | None]] = MappingProxyType(
-    {state: MappingProxyType(row) for state, row in _TABLE.items()})
+    {state: MappingProxyType(row) for state, row in _TABLE.items()}
+)
 
 # Transitional states and the desired state the engine reports reaching with complete().
-COMPLETES_TO: Mapping[InstrumentState, InstrumentState] = MappingProxyType({
-    S.homing: S.ready, S.calibrating: S.ready, S.scanning: S.ready, S.moving_to_target: S.ready, S.firing: S.ready})
+COMPLETES_TO: Mapping[InstrumentState, InstrumentState] = MappingProxyType(
+    {S.homing: S.ready, S.calibrating: S.ready, S.scanning: S.ready, S.moving_to_target: S.ready, S.firing: S.ready}
+)
 
 # States whose own actions cannot divert a transition: they are where failures go.
 _FAILURE_STATES = frozenset({S.fault, S.estop})
@@ -216,9 +242,13 @@ class StateSnapshot:
 
     def as_dict(self) -> JsonDict:
         """The JSON document of the state, as the console reads it."""
-        return {"current": self.current.value, "desired": self.desired.value, "since_s": self.since_s,
-                "fault_cause": self.fault_cause,
-                "valid_commands": [command.value for command in self.valid_commands]}
+        return {
+            "current": self.current.value,
+            "desired": self.desired.value,
+            "since_s": self.since_s,
+            "fault_cause": self.fault_cause,
+            "valid_commands": [command.value for command in self.valid_commands],
+        }
 
 
 def _as_command(command: Command | str) -> Command:
@@ -253,8 +283,11 @@ def _steps_to(start: InstrumentState, goals: frozenset[InstrumentState]) -> list
         edges: list[tuple[str, InstrumentState]] = []
         if state in COMPLETES_TO:
             edges.append((f"wait for {state.value} to complete", COMPLETES_TO[state]))
-        edges.extend((command.value, target) for command, target in TRANSITIONS[state].items()
-                     if command is not C.estop and target is not STAY)
+        edges.extend(
+            (command.value, target)
+            for command, target in TRANSITIONS[state].items()
+            if command is not C.estop and target is not STAY
+        )
         for step, target in edges:
             if target not in previous:
                 previous[target] = (state, step)
@@ -344,19 +377,25 @@ class InstrumentStateMachine:
                 return self._refuse(command, source, refusal_reason(command, before.current), clean)
             gate_refusal = self._run_gate(command)
             if gate_refusal is not None:
-                return self._refuse(command, source, f"{command.value} refused in {before.current.value}: "
-                                                     f"{gate_refusal}", clean)
+                return self._refuse(
+                    command, source, f"{command.value} refused in {before.current.value}: {gate_refusal}", clean
+                )
             target = row[command]
             entered = before.current if target is STAY else target
-            self._events.append(EventCode.command_accepted, f"{command.value} accepted in {before.current.value}",
-                                command=command.value, source=source, from_state=before.current.value,
-                                to_state=entered.value, **clean)
+            self._events.append(
+                EventCode.command_accepted,
+                f"{command.value} accepted in {before.current.value}",
+                command=command.value,
+                source=source,
+                from_state=before.current.value,
+                to_state=entered.value,
+                **clean,
+            )
             if target is not STAY:
                 self._change(target, trigger=command.value, source=source)
             after = self._snapshot
             diverted = after.current is S.fault and target is not S.fault
-            return Decision(True, after.fault_cause if diverted else None, before.current, after.current,
-                            after.desired)
+            return Decision(True, after.fault_cause if diverted else None, before.current, after.current, after.desired)
 
     def complete(self, expected_state: InstrumentState) -> Decision:
         """The engine reached the desired state of the operation it was doing in expected_state.
@@ -372,8 +411,12 @@ class InstrumentStateMachine:
             before = self._snapshot
             if before.current is not expected_state:
                 reason = f"completion of {expected_state.value} ignored in {before.current.value}"
-                self._events.append(EventCode.completion_ignored, reason, expected_state=expected_state.value,
-                                    current=before.current.value)
+                self._events.append(
+                    EventCode.completion_ignored,
+                    reason,
+                    expected_state=expected_state.value,
+                    current=before.current.value,
+                )
                 return Decision(False, reason, before.current, before.current, before.desired)
             self._change(COMPLETES_TO[expected_state], trigger="complete", source="engine")
             after = self._snapshot
@@ -389,11 +432,18 @@ class InstrumentStateMachine:
             if before.current in _FAILURE_STATES:
                 if cause not in self._fault_causes_logged:
                     self._fault_causes_logged.add(cause)
-                    self._events.append(EventCode.fault_reported,
-                                        f"fault reported in {before.current.value}: {cause}",
-                                        cause=cause, source=source, state=before.current.value)
-                reason = ("estop takes precedence over a fault" if before.current is S.estop
-                          else f"already in fault: {before.fault_cause}")
+                    self._events.append(
+                        EventCode.fault_reported,
+                        f"fault reported in {before.current.value}: {cause}",
+                        cause=cause,
+                        source=source,
+                        state=before.current.value,
+                    )
+                reason = (
+                    "estop takes precedence over a fault"
+                    if before.current is S.estop
+                    else f"already in fault: {before.fault_cause}"
+                )
                 return Decision(False, reason, before.current, before.current, before.desired)
             self._change(S.fault, trigger="fault", source=source, cause=cause)
             after = self._snapshot
@@ -423,13 +473,22 @@ class InstrumentStateMachine:
 
     def _refuse_reentry(self, what: str) -> None:
         if self._busy:
-            raise RuntimeError(f"{what} called during a transition (from a state action, a gate or an event "
-                               f"listener): state actions must not change the state")
+            raise RuntimeError(
+                f"{what} called during a transition (from a state action, a gate or an event "
+                f"listener): state actions must not change the state"
+            )
 
     def _refuse(self, command: Command, source: str, reason: str, details: JsonDict) -> Decision:
         state = self._snapshot
-        self._events.append(EventCode.command_refused, reason, command=command.value, source=source,
-                            from_state=state.current.value, to_state=state.current.value, **details)
+        self._events.append(
+            EventCode.command_refused,
+            reason,
+            command=command.value,
+            source=source,
+            from_state=state.current.value,
+            to_state=state.current.value,
+            **details,
+        )
         return Decision(False, reason, state.current, state.current, state.desired)
 
     def _run_gate(self, command: Command) -> str | None:
@@ -445,8 +504,14 @@ class InstrumentStateMachine:
         finally:
             self._busy = False
 
-    def _run_actions(self, actions: list[StateAction], kind: str, state: InstrumentState,
-                     transition: Transition, stop_at_failure: bool) -> list[str]:
+    def _run_actions(
+        self,
+        actions: list[StateAction],
+        kind: str,
+        state: InstrumentState,
+        transition: Transition,
+        stop_at_failure: bool,
+    ) -> list[str]:
         """Run actions in order; returns one cause per failure (kind is "entry" or "exit")."""
         failures: list[str] = []
         for action in list(actions):
@@ -478,16 +543,29 @@ class InstrumentStateMachine:
                 self._log_unrouted_failures(failures, old)
                 self._fault_causes_logged = {cause} if target is S.fault and cause else set()
                 if target is S.fault:
-                    self._events.append(EventCode.fault_entered, f"fault in {old.value}: {cause}", cause=cause,
-                                        source=source, state=old.value)
-                self._snapshot = StateSnapshot(target, COMPLETES_TO.get(target, target), self._clock.now_s(),
-                                           cause if target is S.fault else None)
-                self._events.append(EventCode.state_changed, f"{old.value} -> {target.value}",
-                                    from_state=old.value, to_state=target.value,
-                                    desired=self._snapshot.desired.value, trigger=trigger, source=source)
+                    self._events.append(
+                        EventCode.fault_entered,
+                        f"fault in {old.value}: {cause}",
+                        cause=cause,
+                        source=source,
+                        state=old.value,
+                    )
+                self._snapshot = StateSnapshot(
+                    target, COMPLETES_TO.get(target, target), self._clock.now_s(), cause if target is S.fault else None
+                )
+                self._events.append(
+                    EventCode.state_changed,
+                    f"{old.value} -> {target.value}",
+                    from_state=old.value,
+                    to_state=target.value,
+                    desired=self._snapshot.desired.value,
+                    trigger=trigger,
+                    source=source,
+                )
                 terminal = target in _FAILURE_STATES
-                failures = self._run_actions(self._entry_actions[target], "entry", target, transition,
-                                             stop_at_failure=not terminal)
+                failures = self._run_actions(
+                    self._entry_actions[target], "entry", target, transition, stop_at_failure=not terminal
+                )
                 if not failures:
                     return
                 if terminal:

@@ -173,8 +173,9 @@ class Kinematics:
         self._centre_beam_tip_um = np.array([-reach_um, reach_um])
         self._centre_cam_um = self._beam_cam_um(self._centre_beam_tip_um)
         span_cam_um = 2.0 * reach_um / self._tip_per_cam
-        self._edges = _EdgeBlend(np.array([-span_cam_um, 0.0]), np.array([0.0, span_cam_um]),
-                                 workspace.edge_blend_um / self._tip_per_cam)
+        self._edges = _EdgeBlend(
+            np.array([-span_cam_um, 0.0]), np.array([0.0, span_cam_um]), workspace.edge_blend_um / self._tip_per_cam
+        )
 
         # The mechanism in per-lever coordinates: index i is lever i; "normal" is the lever's own axis (x for lever
         # 1, y for lever 2), "along" the direction along its flank (y for lever 1, x for lever 2).
@@ -207,8 +208,10 @@ class Kinematics:
         v = _pairs(volts, "volts")
         if np.abs(v).max(initial=0.0) > self._input_limit_v:
             index = _first(np.abs(v) > self._input_limit_v)
-            raise ValueError(f"volts {_point_label(index[:-1])}: v{index[-1] + 1} = {v[index]:.3f} V is outside the "
-                             f"analog input range +-{self._input_limit_v:g} V")
+            raise ValueError(
+                f"volts {_point_label(index[:-1])}: v{index[-1] + 1} = {v[index]:.3f} V is outside the "
+                f"analog input range +-{self._input_limit_v:g} V"
+            )
         return v * self._deg_per_v
 
     def motor_deg_to_volts(self, motor_deg: ArrayLike) -> np.ndarray:
@@ -222,8 +225,9 @@ class Kinematics:
         along = self._pivot_along_um + self._lever_side * self._lever_um * np.cos(theta_rad)
         return normal, along
 
-    def _contact_geometry(self, normal: np.ndarray, along: np.ndarray,
-                          cam_um: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _contact_geometry(
+        self, normal: np.ndarray, along: np.ndarray, cam_um: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where each bearing alone would put the cam along its axis (h, before the edge blends), given where the
         cam really is along the other axis. Also returns each bearing's offset along its flank from the crown's
         apex and the root of its contact constraint, from which the derivatives follow."""
@@ -261,8 +265,7 @@ class Kinematics:
         return self._towards_rest * h < self._edges.w
 
     def _outside_cam_box(self, cam_um: np.ndarray) -> np.ndarray:
-        return ((cam_um < self._edges.lo - _BOUNDARY_TOLERANCE_UM)
-                | (cam_um > self._edges.hi + _BOUNDARY_TOLERANCE_UM))
+        return (cam_um < self._edges.lo - _BOUNDARY_TOLERANCE_UM) | (cam_um > self._edges.hi + _BOUNDARY_TOLERANCE_UM)
 
     def _motor_rad_for_cam(self, cam_um: np.ndarray) -> np.ndarray:
         """Closed-form inverse of the mechanism, for cam points inside the reachable box.
@@ -289,8 +292,10 @@ class Kinematics:
             point, axis = index[:-1], index[-1]
             name = "xy"[axis]
             bounds = f"{self._edges.lo[axis]:.1f} <= {name} <= {self._edges.hi[axis]:.1f} um"
-            raise UnreachableError(f"cam {_point_label(point)} (x={cam[point][0]:.1f} um, y={cam[point][1]:.1f} um) "
-                                   f"is outside the cam's travel: {bounds}")
+            raise UnreachableError(
+                f"cam {_point_label(point)} (x={cam[point][0]:.1f} um, y={cam[point][1]:.1f} um) "
+                f"is outside the cam's travel: {bounds}"
+            )
         return np.degrees(self._motor_rad_for_cam(cam))
 
     # --- cam point <-> tip (the beam) ---------------------------------------------------------------------------
@@ -342,12 +347,15 @@ class Kinematics:
         beyond = np.stack([tip[..., 0] > reach, tip[..., 1] < -reach, tip[..., 0] < -reach, tip[..., 1] > reach], -1)
         index = _first(beyond)
         point, edge = index[:-1], index[-1]
-        limit = (f"beyond the right edge, where lever 1 lifts off the cam: x <= {reach:g} um",
-                 f"beyond the upper edge, where lever 2 lifts off the cam: y >= {-reach:g} um",
-                 f"beyond the left edge, at the mechanical stop: x >= {-reach:g} um",
-                 f"beyond the lower edge, at the mechanical stop: y <= {reach:g} um")[edge]
-        raise UnreachableError(f"tip {_point_label(point)} (x={tip[point][0]:.1f} um, y={tip[point][1]:.1f} um) "
-                               f"is unreachable: {limit}")
+        limit = (
+            f"beyond the right edge, where lever 1 lifts off the cam: x <= {reach:g} um",
+            f"beyond the upper edge, where lever 2 lifts off the cam: y >= {-reach:g} um",
+            f"beyond the left edge, at the mechanical stop: x >= {-reach:g} um",
+            f"beyond the lower edge, at the mechanical stop: y <= {reach:g} um",
+        )[edge]
+        raise UnreachableError(
+            f"tip {_point_label(point)} (x={tip[point][0]:.1f} um, y={tip[point][1]:.1f} um) is unreachable: {limit}"
+        )
 
     def tip_um_to_volts(self, tip_um: ArrayLike) -> np.ndarray:
         """Analog setpoints for tip targets; UnreachableError outside the reachable workspace or beyond v_limit_v."""
@@ -356,9 +364,11 @@ class Kinematics:
         if np.abs(volts).max(initial=0.0) > self._v_limit_v:
             index = _first(np.abs(volts) > self._v_limit_v)
             point = index[:-1]
-            raise UnreachableError(f"tip {_point_label(point)} (x={tip[point][0]:.1f} um, y={tip[point][1]:.1f} um) "
-                                   f"needs v{index[-1] + 1} = {volts[index]:.3f} V, beyond the output limit "
-                                   f"+-{self._v_limit_v:g} V")
+            raise UnreachableError(
+                f"tip {_point_label(point)} (x={tip[point][0]:.1f} um, y={tip[point][1]:.1f} um) "
+                f"needs v{index[-1] + 1} = {volts[index]:.3f} V, beyond the output limit "
+                f"+-{self._v_limit_v:g} V"
+            )
         return volts
 
     def reachable(self, tip_um: ArrayLike) -> np.ndarray:

@@ -57,8 +57,7 @@ class _Grid:
         a01, b01 = row1[i]
         a11, b11 = row1[i + 1]
         w00, w10, w01, w11 = (1 - tu) * (1 - tv), tu * (1 - tv), (1 - tu) * tv, tu * tv
-        return (a00 * w00 + a10 * w10 + a01 * w01 + a11 * w11,
-                b00 * w00 + b10 * w10 + b01 * w01 + b11 * w11)
+        return (a00 * w00 + a10 * w10 + a01 * w01 + a11 * w11, b00 * w00 + b10 * w10 + b01 * w01 + b11 * w11)
 
 
 def _grid_axis(half_width: float, step: float) -> tuple[float, int]:

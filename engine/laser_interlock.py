@@ -110,11 +110,20 @@ def _format_point(point: Point) -> str:
 class LaserInterlock:
     """Whether the laser may be armed and fired now; fed by the engine, consulted by the engine and the UI."""
 
-    def __init__(self, clock: Clock, laser_config: LaserConfig, events: EventLog,
-                 settle_tolerance_um: float = 5.0, settle_time_s: float = 0.2,
-                 position_timeout_s: float = 0.1) -> None:
-        for name, value in (("settle_tolerance_um", settle_tolerance_um), ("settle_time_s", settle_time_s),
-                            ("position_timeout_s", position_timeout_s)):
+    def __init__(
+        self,
+        clock: Clock,
+        laser_config: LaserConfig,
+        events: EventLog,
+        settle_tolerance_um: float = 5.0,
+        settle_time_s: float = 0.2,
+        position_timeout_s: float = 0.1,
+    ) -> None:
+        for name, value in (
+            ("settle_tolerance_um", settle_tolerance_um),
+            ("settle_time_s", settle_time_s),
+            ("position_timeout_s", position_timeout_s),
+        ):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value}")
         self._clock = clock
@@ -182,8 +191,10 @@ class LaserInterlock:
             self._distance_um = math.hypot(x - self._aim_um[0], y - self._aim_um[1])
             if self._distance_um > self._settle_tolerance_um:
                 self._within_since_s = None
-                self._disarm_locked(f"probe tip left the aim point ({self._distance_um:.1f} um from it, "
-                                    f"tolerance {self._settle_tolerance_um:.1f} um)")
+                self._disarm_locked(
+                    f"probe tip left the aim point ({self._distance_um:.1f} um from it, "
+                    f"tolerance {self._settle_tolerance_um:.1f} um)"
+                )
             elif self._scanning or self._moving:
                 self._within_since_s = None
             elif self._within_since_s is None:
@@ -256,9 +267,13 @@ class LaserInterlock:
             target_um, aim_um, _ = self._aimed_points_locked()
             self._armed_at_s = now
             expires_at_s = now + self._config.arm_timeout_s
-            self._log(EventCode.laser_armed, f"laser armed for {self._config.arm_timeout_s:.1f} s, target "
-                      f"{_format_point(target_um)}", target_um=list(target_um),
-                      aim_um=list(aim_um), expires_at_s=expires_at_s)
+            self._log(
+                EventCode.laser_armed,
+                f"laser armed for {self._config.arm_timeout_s:.1f} s, target {_format_point(target_um)}",
+                target_um=list(target_um),
+                aim_um=list(aim_um),
+                expires_at_s=expires_at_s,
+            )
             return InterlockDecision(True, None)
 
     def fire(self, now_s: float | None = None) -> InterlockDecision:
@@ -266,8 +281,11 @@ class LaserInterlock:
         with self._lock:
             now = self._now(now_s)
             self._check_armed_locked(now)
-            reason = ("not armed: arm first (one pulse per arming)" if self._armed_at_s is None
-                      else self._conditions_refusal_locked(now))
+            reason = (
+                "not armed: arm first (one pulse per arming)"
+                if self._armed_at_s is None
+                else self._conditions_refusal_locked(now)
+            )
             if reason is not None:
                 self._log(EventCode.laser_fire_refused, f"laser fire refused: {reason}", reason=reason)
                 self._disarm_locked(reason)
@@ -275,12 +293,17 @@ class LaserInterlock:
             target_um, aim_um, measured_um = self._aimed_points_locked()
             self._armed_at_s = None
             self._pulses_permitted += 1
-            self._log(EventCode.laser_fire_permitted,
-                      f"laser fire permitted: one {self._config.pulse_ms:.0f} ms pulse at "
-                      f"{self._config.power_w:.1f} W, target {_format_point(target_um)}",
-                      target_um=list(target_um), aim_um=list(aim_um),
-                      measured_tip_um=list(measured_um), distance_um=self._distance_um,
-                      pulse_ms=self._config.pulse_ms, power_w=self._config.power_w)
+            self._log(
+                EventCode.laser_fire_permitted,
+                f"laser fire permitted: one {self._config.pulse_ms:.0f} ms pulse at "
+                f"{self._config.power_w:.1f} W, target {_format_point(target_um)}",
+                target_um=list(target_um),
+                aim_um=list(aim_um),
+                measured_tip_um=list(measured_um),
+                distance_um=self._distance_um,
+                pulse_ms=self._config.pulse_ms,
+                power_w=self._config.power_w,
+            )
             return InterlockDecision(True, None)
 
     def disarm(self, reason: str = "operator") -> bool:
@@ -300,8 +323,11 @@ class LaserInterlock:
         """Clear the latch (the state machine's reset); arming still needs every condition afresh."""
         with self._lock:
             if self._latched_by is not None:
-                self._log(EventCode.laser_interlock_reset, f"laser interlock reset (was latched by {self._latched_by})",
-                          latched_by=self._latched_by)
+                self._log(
+                    EventCode.laser_interlock_reset,
+                    f"laser interlock reset (was latched by {self._latched_by})",
+                    latched_by=self._latched_by,
+                )
                 self._latched_by = None
 
     def tick(self, now_s: float | None = None) -> None:
@@ -338,14 +364,24 @@ class LaserInterlock:
             now = self._now(now_s)
             self._check_armed_locked(now)
             return InterlockStatus(
-                armed=self._armed_at_s is not None, remaining_arm_s=self._remaining_locked(now),
-                arm_timeout_s=self._config.arm_timeout_s, arm_refusal=self._arm_refusal_locked(now),
-                target_um=self._target_um, aim_um=self._aim_um, measured_tip_um=self._measured_um,
-                distance_um=self._distance_um, settle_tolerance_um=self._settle_tolerance_um,
-                settled_for_s=self._settled_for_s(), settle_time_s=self._settle_time_s,
-                position_age_s=self._position_age_s(now), hardware_enable_ok=self._hardware_enable_ok,
-                scanning=self._scanning, moving=self._moving, latched_by=self._latched_by,
-                pulses_permitted=self._pulses_permitted)
+                armed=self._armed_at_s is not None,
+                remaining_arm_s=self._remaining_locked(now),
+                arm_timeout_s=self._config.arm_timeout_s,
+                arm_refusal=self._arm_refusal_locked(now),
+                target_um=self._target_um,
+                aim_um=self._aim_um,
+                measured_tip_um=self._measured_um,
+                distance_um=self._distance_um,
+                settle_tolerance_um=self._settle_tolerance_um,
+                settled_for_s=self._settled_for_s(),
+                settle_time_s=self._settle_time_s,
+                position_age_s=self._position_age_s(now),
+                hardware_enable_ok=self._hardware_enable_ok,
+                scanning=self._scanning,
+                moving=self._moving,
+                latched_by=self._latched_by,
+                pulses_permitted=self._pulses_permitted,
+            )
 
     # -- internals (lock held) ------------------------------------------------------------------------------------
 
@@ -385,13 +421,17 @@ class LaserInterlock:
         expires_at_s = self._armed_at_s + self._config.arm_timeout_s
         if now >= expires_at_s - _TIME_SLACK_S:
             self._armed_at_s = None
-            self._log(EventCode.laser_arm_expired, f"laser arming expired after {self._config.arm_timeout_s:.1f} s",
-                      expired_at_s=expires_at_s)
+            self._log(
+                EventCode.laser_arm_expired,
+                f"laser arming expired after {self._config.arm_timeout_s:.1f} s",
+                expired_at_s=expires_at_s,
+            )
             return
         age_s = self._position_age_s(now)
         if age_s is not None and age_s > self._position_timeout_s:
-            self._disarm_locked(f"tip position reading is stale ({age_s:.3f} s old, "
-                                f"limit {self._position_timeout_s:.3f} s)")
+            self._disarm_locked(
+                f"tip position reading is stale ({age_s:.3f} s old, limit {self._position_timeout_s:.3f} s)"
+            )
 
     def _aimed_points_locked(self) -> tuple[Point, Point, Point]:
         """The target, its aim point and the measured tip: all known whenever the conditions for arming hold."""
@@ -424,8 +464,10 @@ class LaserInterlock:
         if self._distance_um is None:
             return "no probe tip reading since the target was set"
         if self._distance_um > self._settle_tolerance_um:
-            return (f"probe tip is {self._distance_um:.1f} um from the aim point {_format_point(self._aim_um)} "
-                    f"(tolerance {self._settle_tolerance_um:.1f} um)")
+            return (
+                f"probe tip is {self._distance_um:.1f} um from the aim point {_format_point(self._aim_um)} "
+                f"(tolerance {self._settle_tolerance_um:.1f} um)"
+            )
         settled_for_s = self._settled_for_s()
         if settled_for_s < self._settle_time_s - _TIME_SLACK_S:
             return f"probe tip not settled: {settled_for_s:.3f} s of the {self._settle_time_s:.3f} s needed"

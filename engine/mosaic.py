@@ -187,9 +187,7 @@ class Mosaic:
         inside = mask.astype(np.uint8)
         # A shifted pixel (r, c) mixes source rows r - 2 .. r + 1 and columns c - 2 .. c + 1 (_shift_kernel): it is
         # inside only if all of them are. Eroding by the 5 x 5 square around it is that test with a pixel to spare.
-        inside_subpixel = cv2.erode(
-            inside, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0
-        )
+        inside_subpixel = cv2.erode(inside, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
         if self.subpixel and not inside_subpixel.any():
             raise ValueError("mask is too small for sub-pixel placement: it must contain a 5 x 5 square")
         weight = None
@@ -230,8 +228,7 @@ class Mosaic:
         new = [key for key in keys if key not in self._tiles]
         if len(self._tiles) + len(new) > self.max_tiles:
             raise MosaicCapacityError(
-                f"inserting at tiles {new} would exceed max_tiles = {self.max_tiles} "
-                f"({len(self._tiles)} tiles in use)"
+                f"inserting at tiles {new} would exceed max_tiles = {self.max_tiles} ({len(self._tiles)} tiles in use)"
             )
         shape = (self.tile_px, self.tile_px)
         for key in new:

@@ -48,20 +48,28 @@ class MosaickerConfig(BaseModel):
     command_tolerance_px: float = Field(8.0, gt=0, le=200)
     min_quality: float = Field(0.5, gt=0, lt=1)
     max_ambiguity: float = Field(
-        0.97, gt=0, le=1,
+        0.97,
+        gt=0,
+        le=1,
         description="rival peak over main peak above which a shift is rejected; along a straight line (a grid "
-                    "phantom's lines, a fibre) the correlation is a ridge whose texture bumps reach 0.96 of the peak")
+        "phantom's lines, a fibre) the correlation is a ridge whose texture bumps reach 0.96 of the peak",
+    )
     insert_mode: InsertMode = InsertMode.dead_leaf
     tile_px: int = Field(256, ge=16, le=4096)
     dark_fraction: float = Field(0.01, ge=0, lt=1, description="mean signal below this fraction of full scale: dark")
-    saturation_fraction: float = Field(0.9, gt=0, le=1,
-                                       description="signal above this fraction of full scale: saturated")
+    saturation_fraction: float = Field(
+        0.9, gt=0, le=1, description="signal above this fraction of full scale: saturated"
+    )
     max_surprise_um_s: float = Field(
-        3600.0, gt=0, le=100_000,
+        3600.0,
+        gt=0,
+        le=100_000,
         description="largest departure from the prediction (tissue motion) accepted, per second since the last "
-                    "accepted frame (30 um a frame at 120 fps)")
+        "accepted frame (30 um a frame at 120 fps)",
+    )
     max_extrapolation_s: float = Field(
-        0.05, ge=0, le=5, description="longest gap over which the unexplained motion is extrapolated")
+        0.05, ge=0, le=5, description="longest gap over which the unexplained motion is extrapolated"
+    )
     relocalise_radius_px: int = Field(60, ge=4, le=500, description="search radius in the mosaic after a gap")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
 
@@ -88,8 +96,14 @@ class FrameEstimate:
 class Mosaicker:
     """Owns the registration state and the mosaic of one scan; not thread-safe (one acquisition thread feeds it)."""
 
-    _WINDOW_MISSES = frozenset({RejectReason.peak_at_search_edge, RejectReason.no_overlap, RejectReason.weak_peak,
-                                RejectReason.disagrees_with_command})
+    _WINDOW_MISSES = frozenset(
+        {
+            RejectReason.peak_at_search_edge,
+            RejectReason.no_overlap,
+            RejectReason.weak_peak,
+            RejectReason.disagrees_with_command,
+        }
+    )
 
     RELOCALISE_MIN_COVERAGE = 0.8
     """Fraction of the searched mosaic region that must hold data for a relocalisation to be tried."""
@@ -97,8 +111,9 @@ class Mosaicker:
     UNEXPLAINED_GAIN = 0.5
     """Smoothing of the per-frame motion that the commands do not explain (exponential, per accepted frame)."""
 
-    def __init__(self, pipeline: ImagingPipeline, um_per_camera_px: float,
-                 config: MosaickerConfig | None = None) -> None:
+    def __init__(
+        self, pipeline: ImagingPipeline, um_per_camera_px: float, config: MosaickerConfig | None = None
+    ) -> None:
         self.config = config or MosaickerConfig()
         self._pipeline = pipeline
         self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
@@ -128,9 +143,12 @@ class Mosaicker:
         full_scale = float(np.iinfo(pixels.dtype).max)
         saturated = np.full(pixels.shape, round(self.config.saturation_fraction * full_scale), pixels.dtype)
         return Registrar(
-            template_px=self.config.template_px, working_px=self._pipeline.working_px,
-            search_radius_px=self.config.search_radius_px, command_tolerance_px=self.config.command_tolerance_px,
-            min_quality=self.config.min_quality, max_ambiguity=self.config.max_ambiguity,
+            template_px=self.config.template_px,
+            working_px=self._pipeline.working_px,
+            search_radius_px=self.config.search_radius_px,
+            command_tolerance_px=self.config.command_tolerance_px,
+            min_quality=self.config.min_quality,
+            max_ambiguity=self.config.max_ambiguity,
             dark_level=self.config.dark_fraction * full_scale,
             saturation_level=self._pipeline.process(saturated),
         )
@@ -149,8 +167,14 @@ class Mosaicker:
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         return self.mosaic
 
-    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
-            insert: bool = True, *, defer_insert: bool = False) -> FrameEstimate:
+    def add(
+        self,
+        frame: Frame,
+        commanded_shift_um: tuple[float, float] | None = None,
+        insert: bool = True,
+        *,
+        defer_insert: bool = False,
+    ) -> FrameEstimate:
         """Process, register and (with insert) add one frame to the mosaic; insert=False only tracks the probe.
 
         defer_insert: the frame goes into the mosaic at finish_insert() (or the next add), so that a caller who needs
@@ -189,14 +213,18 @@ class Mosaicker:
         if commanded:
             self._commanded_since_um += np.asarray(commanded_shift_um, dtype=float)
         since_s = 0.0 if self._last_accepted_t_s is None else max(frame.t_acq_s - self._last_accepted_t_s, 0.0)
-        predicted_um = (self._measured_um + self._commanded_since_um
-                        + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s))
+        predicted_um = (
+            self._measured_um
+            + self._commanded_since_um
+            + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s)
+        )
         if self._keyframe is None or self.tracking_lost:
             return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
         predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
-        result = registrar.register(self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])),
-                                    check_prediction=commanded)
+        result = registrar.register(
+            self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])), check_prediction=commanded
+        )
         reference, reference_um = self._keyframe, self._key_position_um
         if result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
@@ -207,8 +235,9 @@ class Mosaicker:
                 reference, reference_um = self._last_image, self._measured_um
             result = registrar.register(reference, image, mask, None)
             if result.accepted and commanded:
-                surprise_um = float(np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px
-                                               - predicted_um)))
+                surprise_um = float(
+                    np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px - predicted_um))
+                )
                 if surprise_um > self.config.max_surprise_um_s * since_s:
                     result = replace(result, reason=RejectReason.disagrees_with_command)
         if not result.accepted and result.reason in self._WINDOW_MISSES:
@@ -242,8 +271,17 @@ class Mosaicker:
         if ahead_um >= self.config.keyframe_shift_px * self.um_per_px:
             self._keyframe = image
             self._key_position_um = measured.copy()
-        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, (float(shift_um[0]), float(shift_um[1])),
-                             result.quality, True, None, False, False)
+        return FrameEstimate(
+            frame.seq,
+            frame.t_acq_s,
+            self.position_um,
+            (float(shift_um[0]), float(shift_um[1])),
+            result.quality,
+            True,
+            None,
+            False,
+            False,
+        )
 
     def _beyond_reach(self, predicted_um: np.ndarray) -> bool:
         """Whether the predicted position is too far from the last accepted frame for a whole-frame registration."""
@@ -258,7 +296,7 @@ class Mosaicker:
         t = self.config.template_px
         side = image.shape[0]
         t0 = (side - t) // 2
-        template = np.ascontiguousarray(image[t0:t0 + t, t0:t0 + t])
+        template = np.ascontiguousarray(image[t0 : t0 + t, t0 : t0 + t])
         if float(template.std()) <= 0.0:
             return None
         # The template's centre sits (t0 + (t - 1) / 2) - (side - 1) / 2 px from the frame's centre.
@@ -274,12 +312,17 @@ class Mosaicker:
         if located is None or located[1] < self.config.min_quality:
             return None
         (x, y), quality = located
-        centre = np.array([origin_um[0] + (x + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px,
-                           origin_um[1] + (y + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px])
+        centre = np.array(
+            [
+                origin_um[0] + (x + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px,
+                origin_um[1] + (y + (t - 1) / 2.0 - centre_offset_px) * self.um_per_px,
+            ]
+        )
         return centre, quality
 
-    def _accept_relocated(self, frame: Frame, image: np.ndarray, mask: np.ndarray,
-                          relocated: tuple[np.ndarray, float], insert: bool) -> FrameEstimate:
+    def _accept_relocated(
+        self, frame: Frame, image: np.ndarray, mask: np.ndarray, relocated: tuple[np.ndarray, float], insert: bool
+    ) -> FrameEstimate:
         measured, quality = relocated
         log.info("frame %d relocated on the mosaic after %d rejected frames", frame.seq, self._consecutive_rejects)
         self._keyframe = image
@@ -294,15 +337,25 @@ class Mosaicker:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
-    def _anchor(self, registrar: Registrar, frame: Frame, image: np.ndarray, mask: np.ndarray, bridged_um: np.ndarray,
-                insert: bool) -> FrameEstimate:
+    def _anchor(
+        self,
+        registrar: Registrar,
+        frame: Frame,
+        image: np.ndarray,
+        mask: np.ndarray,
+        bridged_um: np.ndarray,
+        insert: bool,
+    ) -> FrameEstimate:
         """Start (or restart after a lost track) from this frame if it is usable, at the bridged position."""
         reason = registrar.check_frame(image, mask)
         if reason is not None:
             return self._reject(frame, bridged_um, reason, None)
         if self._keyframe is not None:
-            log.warning("registration track re-anchored at frame %d after %d rejected frames",
-                        frame.seq, self._consecutive_rejects)
+            log.warning(
+                "registration track re-anchored at frame %d after %d rejected frames",
+                frame.seq,
+                self._consecutive_rejects,
+            )
         self._keyframe = image
         self._last_image = image
         self._key_position_um = bridged_um.copy()
@@ -316,10 +369,12 @@ class Mosaicker:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
-    def _reject(self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None,
-                quality: float | None) -> FrameEstimate:
+    def _reject(
+        self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None, quality: float | None
+    ) -> FrameEstimate:
         self.rejected += 1
         self._consecutive_rejects += 1
         self._position_um = bridged_um.copy()
-        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True,
-                             self.tracking_lost)
+        return FrameEstimate(
+            frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True, self.tracking_lost
+        )

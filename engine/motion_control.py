@@ -27,8 +27,9 @@ class MotionControl:
     reset it, under lock, when they start a move).
     """
 
-    def __init__(self, lock: threading.RLock, clock: Clock, approach_speed_um_s: float, settle_s: float,
-                 history_samples: int) -> None:
+    def __init__(
+        self, lock: threading.RLock, clock: Clock, approach_speed_um_s: float, settle_s: float, history_samples: int
+    ) -> None:
         self.lock = lock
         self._clock = clock
         self._approach_speed_um_s = approach_speed_um_s
@@ -59,8 +60,15 @@ class MotionControl:
         """A straight move from where the tip is commanded to goal_um (at the approach speed unless told)."""
         with self.lock:
             self._settle_deadline_s = None
-            self.set(MoveTo(self.last_commanded_um.copy(), np.asarray(goal_um, dtype=float), self._clock.now_s(),
-                            speed_um_s or self._approach_speed_um_s), servo_on=False)
+            self.set(
+                MoveTo(
+                    self.last_commanded_um.copy(),
+                    np.asarray(goal_um, dtype=float),
+                    self._clock.now_s(),
+                    speed_um_s or self._approach_speed_um_s,
+                ),
+                servo_on=False,
+            )
 
     def record_commanded(self, t_s: float, commanded_um: np.ndarray) -> None:
         """The tick at t_s commanded commanded_um; under lock."""
@@ -85,4 +93,3 @@ class MotionControl:
         elif t_s >= self._settle_deadline_s:
             self._settle_deadline_s = None
             then()
-

@@ -29,8 +29,9 @@ class MotorCommands:
         return failure
 
     def gate_reset(self) -> str | None:
-        return (self._run("fault reset", self._devices.motors.reset_fault)
-                or self._run("power off", self._devices.motors.power_off))
+        return self._run("fault reset", self._devices.motors.reset_fault) or self._run(
+            "power off", self._devices.motors.power_off
+        )
 
     def power_off(self) -> str | None:
         return self._run("power off", self._devices.motors.power_off)

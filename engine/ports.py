@@ -39,8 +39,7 @@ class AnalogOut(Protocol):
 class AnalogOutOpener(Protocol):
     """A picklable recipe that opens the same analog outputs again in another process."""
 
-    def open(self) -> AnalogOut:
-        ...
+    def open(self) -> AnalogOut: ...
 
 
 @runtime_checkable

@@ -90,13 +90,15 @@ def _similarity(drive: np.ndarray, image: np.ndarray, what: str) -> complex:
         raise ProbeCalibrationError(f"{what}: the commanded drive displacements do not move: nothing to fit")
     b = complex(np.sum(np.conj(d) * z)) / motion
     if abs(b) < 1.0 / _MAX_SCALE:
-        raise ProbeCalibrationError(f"{what}: the mosaic displacements stay (nearly) zero: the mosaic did not "
-                                    "follow the scan")
+        raise ProbeCalibrationError(
+            f"{what}: the mosaic displacements stay (nearly) zero: the mosaic did not follow the scan"
+        )
     return 1.0 / b
 
 
-def fit_image_to_drive(drive_um: ArrayLike, image_um: ArrayLike,
-                       repeat: ArrayLike | None = None) -> ProbeCalibrationFit:
+def fit_image_to_drive(
+    drive_um: ArrayLike, image_um: ArrayLike, repeat: ArrayLike | None = None
+) -> ProbeCalibrationFit:
     """Fit phi and L of ImageToDrive to pairs of commanded drive and measured mosaic displacements (N, 2), in um.
 
     Both are displacements from the start of the scan each pair belongs to. repeat (N,) labels that scan, when each
@@ -126,11 +128,18 @@ def fit_image_to_drive(drive_um: ArrayLike, image_um: ArrayLike,
     residual_um = float(np.sqrt(np.mean(np.sum((mapping.to_drive(image) - drive) ** 2, axis=1))))
     spread_deg = None
     if len(repeats) > 1:
-        phis_rad = [-np.angle(_similarity(drive[labels == r], image[labels == r], f"repeat {r!r}") / a)
-                    for r in repeats]
+        phis_rad = [
+            -np.angle(_similarity(drive[labels == r], image[labels == r], f"repeat {r!r}") / a) for r in repeats
+        ]
         spread_deg = float(np.degrees(np.std(phis_rad, ddof=1)))
-    return ProbeCalibrationFit(phi_deg=math.degrees(mapping.phi_rad), scale=mapping.scale, residual_um=residual_um,
-                               repeat_spread_deg=spread_deg, samples=len(drive), repeats=len(repeats))
+    return ProbeCalibrationFit(
+        phi_deg=math.degrees(mapping.phi_rad),
+        scale=mapping.scale,
+        residual_um=residual_um,
+        repeat_spread_deg=spread_deg,
+        samples=len(drive),
+        repeats=len(repeats),
+    )
 
 
 # --- the saved calibration ---------------------------------------------------------------------------------------
@@ -165,10 +174,23 @@ class ProbeCalibration:
             raise ProbeCalibrationError(f"scale must be within (0, {_MAX_SCALE:g}], got {self.scale!r}")
 
     @classmethod
-    def from_fit(cls, probe: str, fit: ProbeCalibrationFit, created_utc: datetime | None = None,
-                 background_file: str | None = None, bundle: BundleCalibration | None = None) -> ProbeCalibration:
-        return cls(probe=probe, created_utc=created_utc or datetime.now(UTC), phi_deg=fit.phi_deg,
-                   scale=fit.scale, background_file=background_file, bundle=bundle, fit=fit)
+    def from_fit(
+        cls,
+        probe: str,
+        fit: ProbeCalibrationFit,
+        created_utc: datetime | None = None,
+        background_file: str | None = None,
+        bundle: BundleCalibration | None = None,
+    ) -> ProbeCalibration:
+        return cls(
+            probe=probe,
+            created_utc=created_utc or datetime.now(UTC),
+            phi_deg=fit.phi_deg,
+            scale=fit.scale,
+            background_file=background_file,
+            bundle=bundle,
+            fit=fit,
+        )
 
     def image_to_drive(self) -> ImageToDrive:
         return ImageToDrive(self.scale, math.radians(self.phi_deg))
@@ -239,14 +261,27 @@ def save_probe_calibration(calibration: ProbeCalibration, path: Path | str) -> P
         "phi_deg": calibration.phi_deg,
         "scale": calibration.scale,
         "background_file": calibration.background_file,
-        "bundle": None if bundle is None else {
-            "center_x_px": bundle.center_px[0], "center_y_px": bundle.center_px[1], "radius_px": bundle.radius_px,
-            "core_spacing_px": bundle.core_spacing_px, "image_rows": bundle.image_shape[0],
-            "image_cols": bundle.image_shape[1], "edge_fit_rms_px": bundle.edge_fit_rms_px},
-        "fit": None if calibration.fit is None else {
-            "phi_deg": calibration.fit.phi_deg, "scale": calibration.fit.scale,
-            "residual_um": calibration.fit.residual_um, "repeat_spread_deg": calibration.fit.repeat_spread_deg,
-            "samples": calibration.fit.samples, "repeats": calibration.fit.repeats},
+        "bundle": None
+        if bundle is None
+        else {
+            "center_x_px": bundle.center_px[0],
+            "center_y_px": bundle.center_px[1],
+            "radius_px": bundle.radius_px,
+            "core_spacing_px": bundle.core_spacing_px,
+            "image_rows": bundle.image_shape[0],
+            "image_cols": bundle.image_shape[1],
+            "edge_fit_rms_px": bundle.edge_fit_rms_px,
+        },
+        "fit": None
+        if calibration.fit is None
+        else {
+            "phi_deg": calibration.fit.phi_deg,
+            "scale": calibration.fit.scale,
+            "residual_um": calibration.fit.residual_um,
+            "repeat_spread_deg": calibration.fit.repeat_spread_deg,
+            "samples": calibration.fit.samples,
+            "repeats": calibration.fit.repeats,
+        },
     }
     target.write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
     return target
@@ -258,23 +293,37 @@ def _parse(source: Path, text: str, data: object) -> ProbeCalibration:
     if data.get("format") != CALIBRATION_FORMAT:
         raise ProbeCalibrationError(f"{source}: format: expected {CALIBRATION_FORMAT!r}, got {data.get('format')!r}")
     if data.get("format_version") != CALIBRATION_FORMAT_VERSION:
-        raise ProbeCalibrationError(f"{source}: format_version: expected {CALIBRATION_FORMAT_VERSION}, "
-                                    f"got {data.get('format_version')!r}")
+        raise ProbeCalibrationError(
+            f"{source}: format_version: expected {CALIBRATION_FORMAT_VERSION}, got {data.get('format_version')!r}"
+        )
     try:
         document = _CalibrationDocument.model_validate_json(text)
     except ValidationError as error:
         raise ProbeCalibrationError(f"{source}: {validation_error_line(error)}") from None
     try:
-        bundle = None if document.bundle is None else BundleCalibration(
-            center_px=(document.bundle.center_x_px, document.bundle.center_y_px),
-            radius_px=document.bundle.radius_px, core_spacing_px=document.bundle.core_spacing_px,
-            image_shape=(document.bundle.image_rows, document.bundle.image_cols),
-            edge_fit_rms_px=document.bundle.edge_fit_rms_px)
+        bundle = (
+            None
+            if document.bundle is None
+            else BundleCalibration(
+                center_px=(document.bundle.center_x_px, document.bundle.center_y_px),
+                radius_px=document.bundle.radius_px,
+                core_spacing_px=document.bundle.core_spacing_px,
+                image_shape=(document.bundle.image_rows, document.bundle.image_cols),
+                edge_fit_rms_px=document.bundle.edge_fit_rms_px,
+            )
+        )
     except BundleCalibrationError as error:
         raise ProbeCalibrationError(f"{source}: bundle: {error}") from None
     fit = None if document.fit is None else ProbeCalibrationFit(**document.fit.model_dump())
-    return ProbeCalibration(probe=document.probe, created_utc=document.created_utc, phi_deg=document.phi_deg,
-                            scale=document.scale, background_file=document.background_file, bundle=bundle, fit=fit)
+    return ProbeCalibration(
+        probe=document.probe,
+        created_utc=document.created_utc,
+        phi_deg=document.phi_deg,
+        scale=document.scale,
+        background_file=document.background_file,
+        bundle=bundle,
+        fit=fit,
+    )
 
 
 def load_probe_calibration(path: Path | str) -> ProbeCalibration:

@@ -177,7 +177,8 @@ class Topic(Generic[T]):
         """Hand item to every subscription; never waits for a consumer."""
         with self._lock:
             self._published_count += 1
-            waiters = [waiter for subscription in self._subscriptions
-                       if (waiter := subscription._offer(item)) is not None]
+            waiters = [
+                waiter for subscription in self._subscriptions if (waiter := subscription._offer(item)) is not None
+            ]
         for waiter in waiters:
             _notify(waiter)

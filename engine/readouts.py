@@ -18,18 +18,32 @@ from engine.telemetry import CalibrationStatus, EngineStatus, LoopCounters, Stat
 from engine.vectors import pair
 
 
-def telemetry_sample(t_s: float, state: InstrumentStateMachine, planned: np.ndarray, commanded: np.ndarray,
-                     measured: np.ndarray, acquisition: Acquisition, servo: VisualServo, loop_stats: LoopTimingStats,
-                     scan: ScanRecord | None, interlock: LaserInterlock) -> Telemetry:
+def telemetry_sample(
+    t_s: float,
+    state: InstrumentStateMachine,
+    planned: np.ndarray,
+    commanded: np.ndarray,
+    measured: np.ndarray,
+    acquisition: Acquisition,
+    servo: VisualServo,
+    loop_stats: LoopTimingStats,
+    scan: ScanRecord | None,
+    interlock: LaserInterlock,
+) -> Telemetry:
     """One tick's telemetry (built in the control loop: counters only, nothing that sorts or scans a window)."""
     estimate = acquisition.last_estimate
     est_drive = acquisition.last_estimate_drive_um
     status = servo.status
     return Telemetry(
-        t_s=t_s, state=state.current.value, desired=state.desired.value,
-        planned_um=pair(planned), commanded_um=pair(commanded), measured_um=pair(measured),
+        t_s=t_s,
+        state=state.current.value,
+        desired=state.desired.value,
+        planned_um=pair(planned),
+        commanded_um=pair(commanded),
+        measured_um=pair(measured),
         estimated_um=None if est_drive is None else pair(est_drive),
-        servo_error_um=status.error_um, servo_correction_um=status.correction_um,
+        servo_error_um=status.error_um,
+        servo_correction_um=status.correction_um,
         registration_quality=None if estimate is None else estimate.quality,
         registration_accepted=None if estimate is None else estimate.accepted,
         # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
@@ -41,15 +55,23 @@ def telemetry_sample(t_s: float, state: InstrumentStateMachine, planned: np.ndar
     )
 
 
-def engine_status(state: InstrumentStateMachine, acquisition: Acquisition, calibration: ProbeCalibration | None,
-                  loop_stats: LoopTimingStats, interlock: LaserInterlock, now_s: float,
-                  scan: ScanRecord | None) -> EngineStatus:
+def engine_status(
+    state: InstrumentStateMachine,
+    acquisition: Acquisition,
+    calibration: ProbeCalibration | None,
+    loop_stats: LoopTimingStats,
+    interlock: LaserInterlock,
+    now_s: float,
+    scan: ScanRecord | None,
+) -> EngineStatus:
     """The engine's status now, with the control loop's timing percentiles (on the reader's thread)."""
     return EngineStatus(
         state=state.state_snapshot(),
-        calibrated=CalibrationStatus(background=acquisition.pipeline is not None,
-                                     phi=acquisition.image_to_drive is not None,
-                                     phi_deg=None if calibration is None else calibration.phi_deg),
+        calibrated=CalibrationStatus(
+            background=acquisition.pipeline is not None,
+            phi=acquisition.image_to_drive is not None,
+            phi_deg=None if calibration is None else calibration.phi_deg,
+        ),
         loop=loop_stats.snapshot(),
         laser=interlock.snapshot(now_s),
         scan=None if scan is None else scan.summary(),

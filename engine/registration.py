@@ -302,9 +302,7 @@ class Registrar:
         if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
             raise ValueError("mask must be a bool numpy array")
         if mask.shape != (self.working_px, self.working_px):
-            raise ValueError(
-                f"mask must be {self.working_px} x {self.working_px} (working_px), got shape {mask.shape}"
-            )
+            raise ValueError(f"mask must be {self.working_px} x {self.working_px} (working_px), got shape {mask.shape}")
         t = self.template_px
         outside = cv2.integral((~mask).astype(np.uint8))
         outside_in_window = outside[t:, t:] - outside[:-t, t:] - outside[t:, :-t] + outside[:-t, :-t]
@@ -357,8 +355,11 @@ class Registrar:
         if self.saturation_level is not None:
             level = self.saturation_level
             # OpenCV compares with a scalar as well as with an array; its stubs declare only the array.
-            at_level = cv2.compare(region, level if isinstance(level, float) else level[window],  # type: ignore[arg-type]
-                                   cv2.CMP_GE)
+            at_level = cv2.compare(
+                region,
+                level if isinstance(level, float) else level[window],  # type: ignore[arg-type]
+                cv2.CMP_GE,
+            )
             inside = cv2.countNonZero(inside_u8)
             saturated_fraction = cv2.countNonZero(at_level & inside_u8) / inside if inside else 0.0
         return FrameStatistics(mean_level, contrast, saturated_fraction)

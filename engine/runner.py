@@ -69,8 +69,9 @@ class Runner:
         """How the 1 kHz loop is scheduled, and where."""
         return self.loop.scheduler
 
-    def new_mosaicker(self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float,
-                      config: MosaickerConfig) -> Mosaicker | ProcessMosaicker:
+    def new_mosaicker(
+        self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float, config: MosaickerConfig
+    ) -> Mosaicker | ProcessMosaicker:
         raise NotImplementedError
 
     def close_mosaicker(self, mosaicker: Mosaicker | ProcessMosaicker | None) -> None:
@@ -80,8 +81,15 @@ class Runner:
 class InlineRunner(Runner):
     """VirtualClock: see the module docstring."""
 
-    def __init__(self, period_s: float, clock: VirtualClock, settings: EngineSettings, tick: ControlTick,
-                 acquisition: Acquisition, fault: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        clock: VirtualClock,
+        settings: EngineSettings,
+        tick: ControlTick,
+        acquisition: Acquisition,
+        fault: Callable[[str], None],
+    ) -> None:
         super().__init__(_deadline_loop(period_s, clock, settings, self._tick, fault))
         self._control_tick = tick
         self._acquisition = acquisition
@@ -101,8 +109,9 @@ class InlineRunner(Runner):
         """Run every control tick and camera frame due up to t_s, in time order."""
         self.loop.step_virtual(t_s)
 
-    def new_mosaicker(self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float,
-                      config: MosaickerConfig) -> Mosaicker:
+    def new_mosaicker(
+        self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float, config: MosaickerConfig
+    ) -> Mosaicker:
         return Mosaicker(pipeline, um_per_camera_px, config)
 
 
@@ -110,9 +119,20 @@ class LiveRunner(Runner):
     """A real clock: see the module docstring. process_clock: the clock the control loop's process can share (None:
     the loop stays on a thread of this process)."""
 
-    def __init__(self, config: InstrumentConfig, period_s: float, clock: Clock, process_clock: RealClock | None,
-                 settings: EngineSettings, devices: EngineDevices, motion: MotionControl, servo: VisualServo,
-                 tick: ControlTick, acquisition: Acquisition, fault: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        period_s: float,
+        clock: Clock,
+        process_clock: RealClock | None,
+        settings: EngineSettings,
+        devices: EngineDevices,
+        motion: MotionControl,
+        servo: VisualServo,
+        tick: ControlTick,
+        acquisition: Acquisition,
+        fault: Callable[[str], None],
+    ) -> None:
         super().__init__(_deadline_loop(period_s, clock, settings, tick.tick, fault))
         self._config = config
         self._clock = clock
@@ -137,18 +157,25 @@ class LiveRunner(Runner):
         if self._settings.control_process and isinstance(analog_out, HandoverAnalogOut) and process_clock is not None:
             motion = self._motion
             with motion.lock:
-                self.control_process = ControlProcess(self._config, analog_out.hand_over(), process_clock,
-                                                      motion.program, self._servo.ramp,
-                                                      spin_s=self._settings.control_process_spin_s)
+                self.control_process = ControlProcess(
+                    self._config,
+                    analog_out.hand_over(),
+                    process_clock,
+                    motion.program,
+                    self._servo.ramp,
+                    spin_s=self._settings.control_process_spin_s,
+                )
                 motion.control_process = self.control_process
                 self._servo.on_ramp = self.control_process.publish_ramp
-            self._supervisor_thread = threading.Thread(target=self._supervise_control_process,
-                                                       name="endoscan-supervisor", daemon=True)
+            self._supervisor_thread = threading.Thread(
+                target=self._supervise_control_process, name="endoscan-supervisor", daemon=True
+            )
             self._supervisor_thread.start()
         else:
             self.loop.run_in_thread()
-        self._acquisition_thread = threading.Thread(target=self._acquisition_loop, name="endoscan-acquisition",
-                                                    daemon=True)
+        self._acquisition_thread = threading.Thread(
+            target=self._acquisition_loop, name="endoscan-acquisition", daemon=True
+        )
         self._acquisition_thread.start()
 
     def stop(self) -> None:
@@ -175,8 +202,9 @@ class LiveRunner(Runner):
     def loop_scheduler(self) -> str:
         return self.loop.scheduler if self.control_process is None else self.control_process.scheduler
 
-    def new_mosaicker(self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float,
-                      config: MosaickerConfig) -> ProcessMosaicker:
+    def new_mosaicker(
+        self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float, config: MosaickerConfig
+    ) -> ProcessMosaicker:
         return ProcessMosaicker(pipeline, background, um_per_camera_px, config)
 
     def close_mosaicker(self, mosaicker: Mosaicker | ProcessMosaicker | None) -> None:
@@ -203,8 +231,9 @@ class LiveRunner(Runner):
             for row in rows:
                 with self._motion.lock:
                     motion = self._motion.program  # per tick, as the inline tick reads it: a tick may change it
-                self._control_tick.after_setpoint(int(row[0]), float(row[1]), motion, planned_of(row),
-                                                  commanded_of(row), excess_of(row))
+                self._control_tick.after_setpoint(
+                    int(row[0]), float(row[1]), motion, planned_of(row), commanded_of(row), excess_of(row)
+                )
             if not faulted and process.failure is not None:
                 faulted = True
                 self._fault(f"control loop: {process.failure}")
@@ -214,20 +243,40 @@ class LiveRunner(Runner):
             time.sleep(_SUPERVISE_EVERY_S)
 
 
-def runner_for(config: InstrumentConfig, clock: Clock, settings: EngineSettings, devices: EngineDevices,
-               motion: MotionControl, servo: VisualServo, tick: ControlTick, acquisition: Acquisition,
-               fault: Callable[[str], None]) -> Runner:
+def runner_for(
+    config: InstrumentConfig,
+    clock: Clock,
+    settings: EngineSettings,
+    devices: EngineDevices,
+    motion: MotionControl,
+    servo: VisualServo,
+    tick: ControlTick,
+    acquisition: Acquisition,
+    fault: Callable[[str], None],
+) -> Runner:
     """The runner for this clock: inline on a VirtualClock, live otherwise (with the control loop's process possible
     only on a RealClock, whose time another process can keep)."""
     period_s = 1.0 / config.rates.daq_hz
     if isinstance(clock, VirtualClock):
         return InlineRunner(period_s, clock, settings, tick, acquisition, fault)
     process_clock = clock if isinstance(clock, RealClock) else None
-    return LiveRunner(config, period_s, clock, process_clock, settings, devices, motion, servo, tick, acquisition,
-                      fault)
+    return LiveRunner(
+        config, period_s, clock, process_clock, settings, devices, motion, servo, tick, acquisition, fault
+    )
 
 
-def _deadline_loop(period_s: float, clock: Clock, settings: EngineSettings, tick: Callable[[int, float], None],
-                   fault: Callable[[str], None]) -> DeadlineLoop:
-    return DeadlineLoop(period_s, clock, tick, spin_s=settings.spin_s, switch_interval_s=settings.switch_interval_s,
-                        on_failure=lambda error: fault(f"control loop: {error}"))
+def _deadline_loop(
+    period_s: float,
+    clock: Clock,
+    settings: EngineSettings,
+    tick: Callable[[int, float], None],
+    fault: Callable[[str], None],
+) -> DeadlineLoop:
+    return DeadlineLoop(
+        period_s,
+        clock,
+        tick,
+        spin_s=settings.spin_s,
+        switch_interval_s=settings.switch_interval_s,
+        on_failure=lambda error: fault(f"control loop: {error}"),
+    )

@@ -35,8 +35,16 @@ class ScanController:
     session's past scans. The current scan's fields are under the engine's lock (MotionControl.lock): the control
     tick advances the scan's phases, the acquisition adds its estimates, the commands start, pause and end it."""
 
-    def __init__(self, config: InstrumentConfig, clock: Clock, motion: MotionControl, servo: VisualServo,
-                 interlock: LaserInterlock, events: EventLog, state: InstrumentStateMachine) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        clock: Clock,
+        motion: MotionControl,
+        servo: VisualServo,
+        interlock: LaserInterlock,
+        events: EventLog,
+        state: InstrumentStateMachine,
+    ) -> None:
         self._config = config
         self._probe = config.active_probe
         self._clock = clock
@@ -76,8 +84,12 @@ class ScanController:
             self._motion.start_move(trajectory.xy_um[0].copy())
             self._servo.set_enabled(plan.servo)
             self._interlock.scanning = True
-        self._events.append(EventCode.scan_started, f"scan {record.scan_id} started ({plan.pattern.value})",
-                            scan_id=record.scan_id, plan=plan.model_dump(mode="json"))
+        self._events.append(
+            EventCode.scan_started,
+            f"scan {record.scan_id} started ({plan.pattern.value})",
+            scan_id=record.scan_id,
+            plan=plan.model_dump(mode="json"),
+        )
         return record
 
     @property
@@ -122,8 +134,13 @@ class ScanController:
         scan.t_ended_s = self._clock.now_s()
         self._motion.hold_here()
         self._interlock.scanning = False
-        self._events.append(scan_end_code(status.value), f"scan {scan.scan_id} {status.value}", scan_id=scan.scan_id,
-                            status=status.value, frames=len(scan.estimates))
+        self._events.append(
+            scan_end_code(status.value),
+            f"scan {scan.scan_id} {status.value}",
+            scan_id=scan.scan_id,
+            status=status.value,
+            frames=len(scan.estimates),
+        )
 
     def end_unfinished_locked(self, status: ScanStatus) -> None:
         """End the current scan with status if it has not ended yet (e-stop, fault, abort); under the lock."""
@@ -154,8 +171,9 @@ class ScanController:
 
     # --- from the acquisition ---------------------------------------------------------------------------------------
 
-    def record_estimate(self, scan: ScanRecord, frame: Frame, estimate: FrameEstimate, est_drive_um: np.ndarray,
-                        calibrated: bool) -> None:
+    def record_estimate(
+        self, scan: ScanRecord, frame: Frame, estimate: FrameEstimate, est_drive_um: np.ndarray, calibrated: bool
+    ) -> None:
         """A running scan's frame: its estimate kept, and (servoed scans, once phi is calibrated) the servo fed with
         the tracked position relative to the scan's first accepted frame against the planned one."""
         scan.estimates.append(estimate)

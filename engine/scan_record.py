@@ -61,9 +61,14 @@ class ScanSummary:
     def as_dict(self) -> JsonDict:
         """The JSON document of the summary (scan results, the console's status), keys as the field names."""
         return {
-            "scan_id": self.scan_id, "status": self.status.value, "plan": self.plan.model_dump(mode="json"),
-            "figures": self.figures.to_dict(), "frames": self.frames, "rejected_frames": self.rejected_frames,
-            "duration_s": self.duration_s, "mosaic_coverage_mm2": self.mosaic_coverage_mm2,
+            "scan_id": self.scan_id,
+            "status": self.status.value,
+            "plan": self.plan.model_dump(mode="json"),
+            "figures": self.figures.to_dict(),
+            "frames": self.frames,
+            "rejected_frames": self.rejected_frames,
+            "duration_s": self.duration_s,
+            "mosaic_coverage_mm2": self.mosaic_coverage_mm2,
         }
 
 
@@ -93,13 +98,29 @@ class ScanRecord:
         duration = None
         if self.t_started_s is not None and self.t_ended_s is not None:
             duration = self.t_ended_s - self.t_started_s
-        return ScanSummary(scan_id=self.scan_id, status=self.status, plan=self.plan, figures=self.figures,
-                           frames=len(self.estimates), rejected_frames=rejected, duration_s=duration,
-                           mosaic_coverage_mm2=self.mosaic.coverage_mm2)
+        return ScanSummary(
+            scan_id=self.scan_id,
+            status=self.status,
+            plan=self.plan,
+            figures=self.figures,
+            frames=len(self.estimates),
+            rejected_frames=rejected,
+            duration_s=duration,
+            mosaic_coverage_mm2=self.mosaic.coverage_mm2,
+        )
 
 
-TRAJECTORY_COLUMNS = ("t_s", "planned_x_um", "planned_y_um", "commanded_x_um", "commanded_y_um",
-                      "estimated_x_um", "estimated_y_um", "measured_x_um", "measured_y_um")
+TRAJECTORY_COLUMNS = (
+    "t_s",
+    "planned_x_um",
+    "planned_y_um",
+    "commanded_x_um",
+    "commanded_y_um",
+    "estimated_x_um",
+    "estimated_y_um",
+    "measured_x_um",
+    "measured_y_um",
+)
 
 
 def write_trajectory_csv(path: Path, record: ScanRecord, extra: dict[str, np.ndarray] | None = None) -> None:

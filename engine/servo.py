@@ -108,11 +108,15 @@ class ServoConfig(Strict):
     actuation_lag_s: float = Field(0.009, ge=0, le=0.1, description="setpoint-to-tip delay of the axes")
     ramp_frames: float = Field(0.5, ge=0, le=2, description="frame periods over which a new correction is ramped in")
     velocity_lead: float = Field(
-        0.5, ge=0, le=1.5, description="fraction of the latency over which the disturbance's velocity is extrapolated")
+        0.5, ge=0, le=1.5, description="fraction of the latency over which the disturbance's velocity is extrapolated"
+    )
     max_lead_delay_s: float = Field(
-        0.008, gt=0, le=0.1,
+        0.008,
+        gt=0,
+        le=0.1,
         description="measurement delay (median of recent frames) up to which the lead is used in full; it fades out "
-                    "linearly to nothing at twice this")
+        "linearly to nothing at twice this",
+    )
 
 
 class ImageToDrive:
@@ -254,9 +258,19 @@ class VisualServo:
         with self._clamp_lock:
             self._clamp_excess_um = np.zeros(2)
         self._status = ServoStatus(
-            enabled=self._enabled, updates=0, rejected=0, clamped_frames=0, t_meas_s=None, error_um=_ZERO,
-            predicted_error_um=_ZERO, integral_um_s=_ZERO, correction_um=_ZERO, saturated=(False, False),
-            workspace_clamped=(False, False), rate_limited=False)
+            enabled=self._enabled,
+            updates=0,
+            rejected=0,
+            clamped_frames=0,
+            t_meas_s=None,
+            error_um=_ZERO,
+            predicted_error_um=_ZERO,
+            integral_um_s=_ZERO,
+            correction_um=_ZERO,
+            saturated=(False, False),
+            workspace_clamped=(False, False),
+            rate_limited=False,
+        )
 
     @property
     def enabled(self) -> bool:
@@ -301,8 +315,9 @@ class VisualServo:
     def status(self) -> ServoStatus:
         return self._status
 
-    def update(self, t_meas_s: float, estimate_drive_um: ArrayLike, planned_drive_um: ArrayLike,
-               valid: bool) -> np.ndarray:
+    def update(
+        self, t_meas_s: float, estimate_drive_um: ArrayLike, planned_drive_um: ArrayLike, valid: bool
+    ) -> np.ndarray:
         """Feed one frame's measurement; returns the new correction (x, y) um (the value correction_at ramps to).
 
         t_meas_s: the frame's exposure time (clock seconds), strictly increasing; estimate_drive_um: the mosaic's
@@ -341,11 +356,17 @@ class VisualServo:
 
         self._updates += 1
         self._status = ServoStatus(
-            enabled=True, updates=self._updates, rejected=self._rejected, clamped_frames=self._clamped_frames,
+            enabled=True,
+            updates=self._updates,
+            rejected=self._rejected,
+            clamped_frames=self._clamped_frames,
             t_meas_s=float(t_meas_s),
-            error_um=_pair(error_um), predicted_error_um=_pair(predicted_um),
-            integral_um_s=_pair(self._integral_um_s), correction_um=_pair(self._target_um),
-            saturated=self._saturated, workspace_clamped=(bool(clamp_excess_um[0]), bool(clamp_excess_um[1])),
+            error_um=_pair(error_um),
+            predicted_error_um=_pair(predicted_um),
+            integral_um_s=_pair(self._integral_um_s),
+            correction_um=_pair(self._target_um),
+            saturated=self._saturated,
+            workspace_clamped=(bool(clamp_excess_um[0]), bool(clamp_excess_um[1])),
             rate_limited=self._rate_limited,
         )
         return self._target_um.copy()

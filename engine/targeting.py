@@ -31,9 +31,20 @@ class Targeting:
     """Owns the target (mosaic frame, um; under the engine's lock), the count of aiming moves so far, and the end of
     the pulse in progress. Reads the probe's position on the mosaic and the calibration from the acquisition."""
 
-    def __init__(self, laser_config: LaserConfig, clock: Clock, motion: MotionControl, interlock: LaserInterlock,
-                 events: EventLog, state: InstrumentStateMachine, devices: EngineDevices, acquisition: Acquisition,
-                 tolerance_um: float, max_iterations: int, fault: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        laser_config: LaserConfig,
+        clock: Clock,
+        motion: MotionControl,
+        interlock: LaserInterlock,
+        events: EventLog,
+        state: InstrumentStateMachine,
+        devices: EngineDevices,
+        acquisition: Acquisition,
+        tolerance_um: float,
+        max_iterations: int,
+        fault: Callable[[str], None],
+    ) -> None:
         self._laser_config = laser_config
         self._clock = clock
         self._lock: threading.RLock = motion.lock
@@ -93,16 +104,21 @@ class Targeting:
         if float(np.hypot(*error)) <= self._tolerance_um:
             self._interlock.moving = False
             self._interlock.set_target(self._motion.last_commanded_um + self._offset_um)
-            self._events.append(EventCode.laser_aimed, "laser aimed at the target",
-                                target_um=pair(target), residual_um=float(np.hypot(*error)),
-                                iterations=self._iteration + 1)
+            self._events.append(
+                EventCode.laser_aimed,
+                "laser aimed at the target",
+                target_um=pair(target),
+                residual_um=float(np.hypot(*error)),
+                iterations=self._iteration + 1,
+            )
             self._state.complete(S.moving_to_target)
             return
         self._iteration += 1
         if self._iteration >= self._max_iterations:
             self._interlock.moving = False
-            self._fault(f"laser target not reached after {self._iteration} moves "
-                        f"(residual {float(np.hypot(*error)):.1f} um)")
+            self._fault(
+                f"laser target not reached after {self._iteration} moves (residual {float(np.hypot(*error)):.1f} um)"
+            )
             return
         self._motion.start_move(self._motion.last_commanded_um + error)
 
@@ -125,10 +141,14 @@ class Targeting:
             return
         laser = self._laser_config
         self._fire_end_s = now + laser.pulse_ms / 1000.0
-        self._events.append(EventCode.laser_pulse, "laser pulse delivered",
-                            power_w=laser.power_w, pulse_ms=laser.pulse_ms,
-                            target_um=None if self.target_image_um is None else pair(self.target_image_um),
-                            probe_drive_um=pair(self._motion.last_commanded_um))
+        self._events.append(
+            EventCode.laser_pulse,
+            "laser pulse delivered",
+            power_w=laser.power_w,
+            pulse_ms=laser.pulse_ms,
+            target_um=None if self.target_image_um is None else pair(self.target_image_um),
+            probe_drive_um=pair(self._motion.last_commanded_um),
+        )
 
     def pulse_ended(self, t_s: float) -> bool:
         """From the control tick in firing: True once, when the pulse is over."""

@@ -60,10 +60,15 @@ class Telemetry:
     def as_dict(self) -> JsonDict:
         """The JSON document of a telemetry message (without its "type"), keys as the console reads them."""
         return {
-            "t_s": self.t_s, "state": self.state, "desired": self.desired,
-            "planned_um": self.planned_um, "commanded_um": self.commanded_um, "measured_um": self.measured_um,
+            "t_s": self.t_s,
+            "state": self.state,
+            "desired": self.desired,
+            "planned_um": self.planned_um,
+            "commanded_um": self.commanded_um,
+            "measured_um": self.measured_um,
             "estimated_um": self.estimated_um,
-            "servo_error_um": self.servo_error_um, "servo_correction_um": self.servo_correction_um,
+            "servo_error_um": self.servo_error_um,
+            "servo_correction_um": self.servo_correction_um,
             "registration_quality": self.registration_quality,
             "registration_accepted": self.registration_accepted,
             "frame_rate_hz": self.frame_rate_hz,
@@ -111,5 +116,10 @@ class EngineStatus:
 
     def as_dict(self) -> JsonDict:
         """The JSON document the server sends (its keys are the field names)."""
-        return {"state": self.state.as_dict(), "calibrated": asdict(self.calibrated), "loop": self.loop.as_dict(),
-                "laser": self.laser.as_dict(), "scan": None if self.scan is None else self.scan.as_dict()}
+        return {
+            "state": self.state.as_dict(),
+            "calibrated": asdict(self.calibrated),
+            "loop": self.loop.as_dict(),
+            "laser": self.laser.as_dict(),
+            "scan": None if self.scan is None else self.scan.as_dict(),
+        }

@@ -110,11 +110,13 @@ class ScanPlan(BaseModel):
         if pattern is None or name is None:
             return value
         if value is None and name in _REQUIRED_FIELDS and pattern in _FIELD_PATTERNS[name]:
-            raise PydanticCustomError("plan_field_required", "required for a {pattern} plan",
-                                      {"pattern": pattern.value})
+            raise PydanticCustomError(
+                "plan_field_required", "required for a {pattern} plan", {"pattern": pattern.value}
+            )
         if value is not None and pattern not in _FIELD_PATTERNS[name]:
-            raise PydanticCustomError("plan_field_not_applicable", "does not apply to a {pattern} plan",
-                                      {"pattern": pattern.value})
+            raise PydanticCustomError(
+                "plan_field_not_applicable", "does not apply to a {pattern} plan", {"pattern": pattern.value}
+            )
         return value
 
 
@@ -152,8 +154,10 @@ class _RasterPath:
 
     def __init__(self, width_um: float, height_um: float, pitch_um: float) -> None:
         if width_um <= pitch_um:
-            raise PlanError(f"width_um: {width_um:g} um leaves no straight line between turns of diameter "
-                            f"pitch_um = {pitch_um:g} um (it must exceed the pitch)")
+            raise PlanError(
+                f"width_um: {width_um:g} um leaves no straight line between turns of diameter "
+                f"pitch_um = {pitch_um:g} um (it must exceed the pitch)"
+            )
         self._lines = int(math.floor(height_um / pitch_um + 1e-9)) + 1
         self._straight_um = width_um - pitch_um
         self._radius_um = pitch_um / 2.0
@@ -223,8 +227,9 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         if self.t_s.ndim != 1 or self.xy_um.shape != (len(self.t_s), 2) or len(self.t_s) < 2:
-            raise ValueError(f"a trajectory needs t_s (N,) and xy_um (N, 2), N >= 2; got {self.t_s.shape} and "
-                             f"{self.xy_um.shape}")
+            raise ValueError(
+                f"a trajectory needs t_s (N,) and xy_um (N, 2), N >= 2; got {self.t_s.shape} and {self.xy_um.shape}"
+            )
         self.t_s.setflags(write=False)
         self.xy_um.setflags(write=False)
 
@@ -265,8 +270,9 @@ def _path_for(plan: ScanPlan) -> _Path:
     if plan.pattern is Pattern.LINEAR:
         return _LinePath(_given(plan.length_um, "length_um"), plan.angle_deg or 0.0)
     if plan.pattern is Pattern.RASTER:
-        return _RasterPath(_given(plan.width_um, "width_um"), _given(plan.height_um, "height_um"),
-                           _given(plan.pitch_um, "pitch_um"))
+        return _RasterPath(
+            _given(plan.width_um, "width_um"), _given(plan.height_um, "height_um"), _given(plan.pitch_um, "pitch_um")
+        )
     return _SpiralPath(_given(plan.diameter_um, "diameter_um") / 2.0, _given(plan.pitch_um, "pitch_um"))
 
 
@@ -283,14 +289,15 @@ def build_trajectory(plan: ScanPlan, config: InstrumentConfig) -> Trajectory:
     step_um = resolved.speed_um_s / point_rate_hz
     steps = int(math.floor(path.length_um / step_um + 1e-9))
     if steps + 2 > MAX_POINTS:
-        raise PlanError(f"speed_um_s: {resolved.speed_um_s:g} um/s over {path.length_um / 1e3:.1f} mm at "
-                        f"{point_rate_hz:g} Hz needs {steps + 1} points, more than {MAX_POINTS}")
+        raise PlanError(
+            f"speed_um_s: {resolved.speed_um_s:g} um/s over {path.length_um / 1e3:.1f} mm at "
+            f"{point_rate_hz:g} Hz needs {steps + 1} points, more than {MAX_POINTS}"
+        )
     s_um = np.arange(steps + 1) * step_um
     if path.length_um - s_um[-1] > 1e-9 * max(path.length_um, 1.0):
         s_um = np.append(s_um, path.length_um)
     xy_um = path.at(s_um) + np.array([resolved.centre_x_um, resolved.centre_y_um])
-    return Trajectory(t_s=s_um / resolved.speed_um_s, xy_um=xy_um, plan=resolved,
-                      point_rate_hz=float(point_rate_hz))
+    return Trajectory(t_s=s_um / resolved.speed_um_s, xy_um=xy_um, plan=resolved, point_rate_hz=float(point_rate_hz))
 
 
 def check_workspace(trajectory: Trajectory, workspace: WorkspaceConfig) -> None:
@@ -303,8 +310,10 @@ def check_workspace(trajectory: Trajectory, workspace: WorkspaceConfig) -> None:
     index = int(np.argmax(outside.any(axis=1)))
     axis = 0 if outside[index, 0] else 1
     x, y = xy[index]
-    raise WorkspaceViolation(f"point {index} (t={trajectory.t_s[index]:.3f} s, x={x:.1f} um, y={y:.1f} um) leaves "
-                             f"the linear workspace: |{'xy'[axis]}| <= {limits[axis]:g} um")
+    raise WorkspaceViolation(
+        f"point {index} (t={trajectory.t_s[index]:.3f} s, x={x:.1f} um, y={y:.1f} um) leaves "
+        f"the linear workspace: |{'xy'[axis]}| <= {limits[axis]:g} um"
+    )
 
 
 # --- dry-run figures --------------------------------------------------------------------------------------------
@@ -336,8 +345,15 @@ def swept_area_mm2(xy_um: np.ndarray, fov_um: float, grid_um: float = AREA_GRID_
     subpixel_bits = 4
     points = np.round((xy_um[keep] - origin) / grid_um * (1 << subpixel_bits)).astype(np.int32)
     canvas = np.full((size[1], size[0]), 255, dtype=np.uint8)
-    cv2.polylines(canvas, [points.reshape(-1, 1, 2)], isClosed=False, color=0, thickness=1, lineType=cv2.LINE_8,
-                  shift=subpixel_bits)
+    cv2.polylines(
+        canvas,
+        [points.reshape(-1, 1, 2)],
+        isClosed=False,
+        color=0,
+        thickness=1,
+        lineType=cv2.LINE_8,
+        shift=subpixel_bits,
+    )
     distance_px = cv2.distanceTransform(canvas, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     coverage = np.clip(radius_px + 0.5 - distance_px, 0.0, 1.0)
     return float(coverage.sum(dtype=np.float64)) * grid_um**2 * 1e-6

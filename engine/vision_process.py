@@ -42,8 +42,13 @@ class VisionProcessError(RuntimeError):
 class ProcessMosaicker:
     """A Mosaicker whose work happens in a worker process; see the module docstring."""
 
-    def __init__(self, pipeline: ImagingPipeline, background: np.ndarray, um_per_camera_px: float,
-                 config: MosaickerConfig | None = None) -> None:
+    def __init__(
+        self,
+        pipeline: ImagingPipeline,
+        background: np.ndarray,
+        um_per_camera_px: float,
+        config: MosaickerConfig | None = None,
+    ) -> None:
         self.config = config or MosaickerConfig()
         self._mask = pipeline.mask
         self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
@@ -56,9 +61,16 @@ class ProcessMosaicker:
         self._connection: Connection[_ToWorker, _FromWorker]
         self._connection, child_end = context.Pipe()
         self._process = context.Process(
-            target=_worker_main, name="endoscan-vision", daemon=True,
-            args=(background, um_per_camera_px, self.config.model_dump(mode="json"), self._frame_memory.name,
-                  child_end),
+            target=_worker_main,
+            name="endoscan-vision",
+            daemon=True,
+            args=(
+                background,
+                um_per_camera_px,
+                self.config.model_dump(mode="json"),
+                self._frame_memory.name,
+                child_end,
+            ),
         )
         self._process.start()
         if not self._connection.poll(30.0) or self._connection.recv() != "ready":
@@ -74,15 +86,22 @@ class ProcessMosaicker:
         self.mosaic = self._fresh_mosaic()
         return self.mosaic
 
-    def add(self, frame: Frame, commanded_shift_um: tuple[float, float] | None = None,
-            insert: bool = True, *, defer_insert: bool = False) -> FrameEstimate:
+    def add(
+        self,
+        frame: Frame,
+        commanded_shift_um: tuple[float, float] | None = None,
+        insert: bool = True,
+        *,
+        defer_insert: bool = False,
+    ) -> FrameEstimate:
         self.finish_insert()
         pixels = frame.pixels
         view = np.ndarray(pixels.shape, dtype=pixels.dtype, buffer=self._frame_memory.buf)
         view[...] = pixels
         shift = None if commanded_shift_um is None else (float(commanded_shift_um[0]), float(commanded_shift_um[1]))
-        self._connection.send(("frame", frame.seq, frame.t_acq_s, frame.um_per_px, pixels.dtype.str, pixels.shape,
-                               shift, insert))
+        self._connection.send(
+            ("frame", frame.seq, frame.t_acq_s, frame.um_per_px, pixels.dtype.str, pixels.shape, shift, insert)
+        )
         estimate = self._reply()
         if isinstance(estimate, str):
             raise VisionProcessError(estimate)
@@ -118,8 +137,13 @@ class ProcessMosaicker:
         self._frame_memory.unlink()
 
 
-def _worker_main(background: np.ndarray, um_per_camera_px: float, config_data: JsonDict, frame_memory_name: str,
-                 connection: Connection[_FromWorker, _ToWorker]) -> None:
+def _worker_main(
+    background: np.ndarray,
+    um_per_camera_px: float,
+    config_data: JsonDict,
+    frame_memory_name: str,
+    connection: Connection[_FromWorker, _ToWorker],
+) -> None:
     """The worker: the same pipeline and Mosaicker the engine would run in-process."""
     import cv2
 

@@ -106,14 +106,18 @@ def calibrate_if_needed(console: Console) -> None:
 def scan(console: Console, plan: dict, out: Path) -> str:
     planned = console.post("/api/plans", plan)
     estimate = planned["estimate"]
-    print(f"plan {planned['plan_id']}: {estimate['duration_s']:.1f} s, {estimate['area_mm2']:.2f} mm^2, "
-          f"frame-to-frame overlap {estimate['overlap']['frame_to_frame']:.2f}")
+    print(
+        f"plan {planned['plan_id']}: {estimate['duration_s']:.1f} s, {estimate['area_mm2']:.2f} mm^2, "
+        f"frame-to-frame overlap {estimate['overlap']['frame_to_frame']:.2f}"
+    )
     scan_id = console.post("/api/scans", {"plan_id": planned["plan_id"]})["scan_id"]
     while (document := console.get(f"/api/scans/{scan_id}"))["status"] in ("approaching", "running", "paused"):
         print(f"\rscan {scan_id}: {document['status']}, {document['frames'] or 0} frames", end="", flush=True)
         time.sleep(0.5)
-    print(f"\rscan {scan_id}: {document['status']}, {document['frames']} frames, "
-          f"{document['coverage_mm2']:.2f} mm^2 of mosaic")
+    print(
+        f"\rscan {scan_id}: {document['status']}, {document['frames']} frames, "
+        f"{document['coverage_mm2']:.2f} mm^2 of mosaic"
+    )
     out.mkdir(parents=True, exist_ok=True)
     for name in RESULTS:
         if name in document["results"]:
@@ -138,8 +142,9 @@ def main() -> int:
         try:
             bring_to_ready(console)
             calibrate_if_needed(console)
-            status = scan(console, {"pattern": "spiral", "diameter_um": args.diameter_um,
-                                    "speed_um_s": args.speed_um_s}, args.out)
+            status = scan(
+                console, {"pattern": "spiral", "diameter_um": args.diameter_um, "speed_um_s": args.speed_um_s}, args.out
+            )
         finally:
             console.post("/api/lease/release")
     except (Refused, urllib.error.URLError) as error:

@@ -46,8 +46,9 @@ class User(Document):
 class SessionDocument(Document):
     """GET /api/session, and the hello of /ws/state."""
 
-    auth: Literal["token", "none"] = Field(description="none: no tokens configured, every client is the surgeon "
-                                                       "'local' (loopback only)")
+    auth: Literal["token", "none"] = Field(
+        description="none: no tokens configured, every client is the surgeon 'local' (loopback only)"
+    )
     user: User
     lease: Lease
     holds_lease: bool
@@ -142,8 +143,9 @@ class LaserStatus(Document):
 
 class Overlap(Document):
     frame_to_frame: float = Field(description="shared area of two consecutive frames' fields of view (fraction)")
-    turn_to_turn: float | None = Field(description="(FoV - pitch) / FoV between neighbouring turns or lines "
-                                                   "(negative: a gap); None for a linear scan")
+    turn_to_turn: float | None = Field(
+        description="(FoV - pitch) / FoV between neighbouring turns or lines (negative: a gap); None for a linear scan"
+    )
 
 
 class PlanFigures(Document):
@@ -294,8 +296,10 @@ class EventDocument(Document):
     seq: int = Field(description="order within the server session")
     t_s: float = Field(description="engine clock")
     kind: EventKind
-    code: str = Field(description="what happened, for programs (e.g. laser.pulse; empty for an event recorded "
-                                  "before events had codes); message is for people")
+    code: str = Field(
+        description="what happened, for programs (e.g. laser.pulse; empty for an event recorded "
+        "before events had codes); message is for people"
+    )
     message: str
     details: dict[str, Any]
 
@@ -329,12 +333,15 @@ class AuditRow(Document):
 class ErrorDetail(Document):
     """Why a request was refused: a short code for programs, a sentence for people, and what it depends on."""
 
-    error: str = Field(description="e.g. unauthenticated, forbidden_role, forbidden_fire, no_lease, lease_held, "
-                                   "refused, invalid_plan, unknown_plan, unknown_scan, no_result, not_simulated")
+    error: str = Field(
+        description="e.g. unauthenticated, forbidden_role, forbidden_fire, no_lease, lease_held, "
+        "refused, invalid_plan, unknown_plan, unknown_scan, no_result, not_simulated"
+    )
     reason: str
     lease: Lease | None = Field(None, description="lease refusals: the lease as it is")
-    state: InstrumentState | None = Field(None, description="engine refusals (409 refused): the state it was "
-                                                            "refused in")
+    state: InstrumentState | None = Field(
+        None, description="engine refusals (409 refused): the state it was refused in"
+    )
     field: str | None = Field(None, description="422 invalid_plan: the plan field at fault")
 
 
@@ -370,15 +377,18 @@ def _error(description: str, model: type[BaseModel] = ErrorResponse) -> dict[str
 UNAUTHENTICATED: RouteResponses = {401: _error("no valid bearer token (unauthenticated)")}
 NOT_FOUND: RouteResponses = {404: _error("no such plan, scan, result file or 3D view")}
 INVALID_PARAMETERS: RouteResponses = {
-    422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)}
+    422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)
+}
 INVALID_BODY: RouteResponses = {422: _error("the body is invalid", InvalidRequest)}
 INTERNAL_ERROR: RouteResponses = {500: _error("the command failed inside the server (internal_error)")}
 LEASE_HELD: RouteResponses = {409: _error("the control lease is held by someone else (lease_held)")}
 COMMAND_ERRORS: RouteResponses = {
     **UNAUTHENTICATED,
     403: _error("the role may not do this (forbidden_role, forbidden_fire), or the lease is not held (no_lease)"),
-    409: _error("refused: by the engine in its current state (refused, with the state), the lease held by "
-                "someone else (lease_held), or not possible here (not_simulated, not_latest_scan)"),
+    409: _error(
+        "refused: by the engine in its current state (refused, with the state), the lease held by "
+        "someone else (lease_held), or not possible here (not_simulated, not_latest_scan)"
+    ),
     **INVALID_BODY,
     **INTERNAL_ERROR,
 }

@@ -35,10 +35,14 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
         yield
         await runtime.hub.stop()
 
-    app = ConsoleApp(title="endoscan console", version="0.1.0", lifespan=lifespan,
-                     description="The robotic endomicroscopy scanner's console API. Roles: surgeon, automation, "
-                                 "observer; instrument commands need the control lease. Errors: {\"detail\": "
-                                 "{\"error\", \"reason\"}}; POST /api/sim/* are simulation-only operator actions.")
+    app = ConsoleApp(
+        title="endoscan console",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="The robotic endomicroscopy scanner's console API. Roles: surgeon, automation, "
+        'observer; instrument commands need the control lease. Errors: {"detail": '
+        '{"error", "reason"}}; POST /api/sim/* are simulation-only operator actions.',
+    )
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, error: ApiError):
@@ -76,8 +80,9 @@ class ConsoleApp(FastAPI):
     def openapi(self) -> dict[str, Any]:
         if self.openapi_schema is None:
             schema = super().openapi()
-            _, definitions = models_json_schema([(model, "serialization") for model in STREAM_MESSAGES],
-                                                ref_template="#/components/schemas/{model}")
+            _, definitions = models_json_schema(
+                [(model, "serialization") for model in STREAM_MESSAGES], ref_template="#/components/schemas/{model}"
+            )
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             for name, definition in definitions.get("$defs", {}).items():
                 components.setdefault(name, definition)

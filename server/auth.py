@@ -111,8 +111,10 @@ class TokenStore:
     def users(self) -> list[dict]:
         """Every token's user (name, role, may_fire, created_utc), never the hash."""
         with self._lock:
-            return [{key: entry[key] for key in ("name", "role", "may_fire", "created_utc")}
-                    for entry in self._load_locked()]
+            return [
+                {key: entry[key] for key in ("name", "role", "may_fire", "created_utc")}
+                for entry in self._load_locked()
+            ]
 
     # -- changing
 
@@ -131,8 +133,15 @@ class TokenStore:
             entries = list(self._load_locked())
             if any(entry["name"] == name for entry in entries):
                 raise TokenError(f"user {name!r} already has a token (remove it first)")
-            entries.append({"name": name, "role": role.value, "may_fire": may_fire, "sha256": _hash(token),
-                            "created_utc": datetime.now(UTC).isoformat(timespec="seconds")})
+            entries.append(
+                {
+                    "name": name,
+                    "role": role.value,
+                    "may_fire": may_fire,
+                    "sha256": _hash(token),
+                    "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+                }
+            )
             self._write_locked(entries)
         return token
 
@@ -160,11 +169,15 @@ def _parse_tokens(path: Path) -> list[dict]:
         raise TokenError(f"{path}: not valid JSON: {error}") from None
     entries = data.get("tokens") if isinstance(data, dict) else None
     if not isinstance(entries, list):
-        raise TokenError(f"{path}: expected {{\"tokens\": [...]}}")
+        raise TokenError(f'{path}: expected {{"tokens": [...]}}')
     for index, entry in enumerate(entries):
-        if not (isinstance(entry, dict) and isinstance(entry.get("name"), str)
-                and entry.get("role") in {role.value for role in Role}
-                and isinstance(entry.get("sha256"), str) and len(entry["sha256"]) == 64):
+        if not (
+            isinstance(entry, dict)
+            and isinstance(entry.get("name"), str)
+            and entry.get("role") in {role.value for role in Role}
+            and isinstance(entry.get("sha256"), str)
+            and len(entry["sha256"]) == 64
+        ):
             raise TokenError(f"{path}: tokens[{index}] needs name, role (surgeon, automation, observer) and sha256")
     return entries
 

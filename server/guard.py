@@ -37,8 +37,11 @@ class ApiError(Exception):
 
     def response(self) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if self.status == 401 else None
-        return JSONResponse({"detail": {"error": self.error, "reason": self.reason, **self.extra}},
-                            status_code=self.status, headers=headers)
+        return JSONResponse(
+            {"detail": {"error": self.error, "reason": self.reason, **self.extra}},
+            status_code=self.status,
+            headers=headers,
+        )
 
 
 def refused_unless_accepted(decision: Decision) -> None:
@@ -85,13 +88,28 @@ class CommandGuard:
 
     # --------------------------------------------------------------------------------------------------- audit
 
-    def audit(self, principal: Principal | None, command: str, body: Any, status: int, reason: str | None,
-              scan_id: int | None = None) -> None:
+    def audit(
+        self,
+        principal: Principal | None,
+        command: str,
+        body: Any,
+        status: int,
+        reason: str | None,
+        scan_id: int | None = None,
+    ) -> None:
         runtime = self.runtime
         outcome = "accepted" if status < 300 else _OUTCOMES.get(status, "error")
-        runtime.store.add_audit(runtime.session_id, None if principal is None else principal.name,
-                                None if principal is None else principal.role.value, command, body, outcome, reason,
-                                status, scan_id if scan_id is not None else runtime.current_scan_id())
+        runtime.store.add_audit(
+            runtime.session_id,
+            None if principal is None else principal.name,
+            None if principal is None else principal.role.value,
+            command,
+            body,
+            outcome,
+            reason,
+            status,
+            scan_id if scan_id is not None else runtime.current_scan_id(),
+        )
 
     # ------------------------------------------------------------------------------------------------ commands
 
@@ -99,17 +117,30 @@ class CommandGuard:
         if not principal.may_control:
             raise ApiError(403, "forbidden_role", f"{principal.role.value} {principal.name!r} is read-only")
         if needs_fire and not principal.can_fire:
-            raise ApiError(403, "forbidden_fire", f"{principal.role.value} {principal.name!r} may not fire the laser"
-                                                  " (an automation token needs may_fire: endoscan token add NAME "
-                                                  "--role automation --may-fire)")
+            raise ApiError(
+                403,
+                "forbidden_fire",
+                f"{principal.role.value} {principal.name!r} may not fire the laser"
+                " (an automation token needs may_fire: endoscan token add NAME "
+                "--role automation --may-fire)",
+            )
         lease = self.runtime.lease
         if needs_lease and not lease.held_by(principal):
             state = lease.state
             held = "nobody holds it" if state.holder is None else state.describe()
             raise ApiError(403, "no_lease", f"take the control lease first ({held})", lease=state.as_dict())
 
-    def run(self, request: Request, principal: Principal, body: Any, action: Callable[[], Decision | dict], *,
-            needs_lease: bool = True, needs_fire: bool = False, needs_control: bool = True) -> dict:
+    def run(
+        self,
+        request: Request,
+        principal: Principal,
+        body: Any,
+        action: Callable[[], Decision | dict],
+        *,
+        needs_lease: bool = True,
+        needs_fire: bool = False,
+        needs_control: bool = True,
+    ) -> dict:
         """Check, act, audit. action returns the engine's Decision (200 or 409) or a response dict."""
         command = command_name(request)
         try:

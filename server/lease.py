@@ -23,8 +23,7 @@ class LeaseState:
     since_s: float | None  # Unix time the holder took it
 
     def as_dict(self) -> dict:
-        return {"holder": self.holder, "role": None if self.role is None else self.role.value,
-                "since_s": self.since_s}
+        return {"holder": self.holder, "role": None if self.role is None else self.role.value, "since_s": self.since_s}
 
     def describe(self) -> str:
         if self.holder is None:
@@ -63,18 +62,26 @@ class ControlLease:
 
     def take(self, principal: Principal, force: bool = False) -> LeaseState:
         if not principal.may_control:
-            raise LeaseRefused(403, "forbidden_role", f"{principal.role.value} {principal.name!r} is read-only "
-                                                      "and cannot take the control lease")
+            raise LeaseRefused(
+                403,
+                "forbidden_role",
+                f"{principal.role.value} {principal.name!r} is read-only and cannot take the control lease",
+            )
         with self._lock:
             current = self._state
             if current.holder == principal.name:
                 return current
             if current.holder is not None and not force:
-                raise LeaseRefused(409, "lease_held", f"{current.describe()}; they must release it first"
-                                   + (" (or take it over with force)" if principal.role is Role.surgeon else ""))
+                raise LeaseRefused(
+                    409,
+                    "lease_held",
+                    f"{current.describe()}; they must release it first"
+                    + (" (or take it over with force)" if principal.role is Role.surgeon else ""),
+                )
             if current.holder is not None and principal.role is not Role.surgeon:
-                raise LeaseRefused(403, "forbidden_role", f"only a surgeon may take over the lease; "
-                                                          f"{current.describe()}")
+                raise LeaseRefused(
+                    403, "forbidden_role", f"only a surgeon may take over the lease; {current.describe()}"
+                )
             self._state = LeaseState(principal.name, principal.role, time.time())
             new = self._state
         self._notify(new)

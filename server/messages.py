@@ -49,7 +49,7 @@ def unpack(message: bytes) -> tuple[dict, bytes]:
     (length,) = struct.unpack(">I", message[:4])
     if 4 + length > len(message):
         raise ValueError(f"header length {length} runs past the message's {len(message)} bytes")
-    return json.loads(message[4:4 + length].decode("utf-8")), message[4 + length:]
+    return json.loads(message[4 : 4 + length].decode("utf-8")), message[4 + length :]
 
 
 def _jpeg(image: np.ndarray, quality: int) -> bytes:
@@ -66,14 +66,26 @@ def frame_message(frame: Frame, quality: int, t_server_s: float) -> bytes:
     if pixels.dtype != np.uint8:
         pixels = (pixels >> 8).astype(np.uint8) if pixels.dtype == np.uint16 else cv2.convertScaleAbs(pixels)
     rows, columns = pixels.shape[:2]
-    header = {"kind": "frame", "seq": frame.seq, "t_acq_s": frame.t_acq_s, "t_server_s": t_server_s, "width": columns,
-              "height": rows}
+    header = {
+        "kind": "frame",
+        "seq": frame.seq,
+        "t_acq_s": frame.t_acq_s,
+        "t_server_s": t_server_s,
+        "width": columns,
+        "height": rows,
+    }
     return pack(header, _jpeg(pixels, quality))
 
 
-def tile_messages(mosaic: Mosaic, keys: list[tuple[int, int]], scan_id: int, t_acq_s: float | None,
-                  t_acq_first_s: float | None, t_server_s: float | None,
-                  quality: int) -> list[tuple[tuple[int, int], bytes]]:
+def tile_messages(
+    mosaic: Mosaic,
+    keys: list[tuple[int, int]],
+    scan_id: int,
+    t_acq_s: float | None,
+    t_acq_first_s: float | None,
+    t_server_s: float | None,
+    quality: int,
+) -> list[tuple[tuple[int, int], bytes]]:
     """Changed tiles of a scan's mosaic. t_acq_s: acquisition time of the newest frame they show; t_acq_first_s:
     of the oldest frame inserted since the previous batch (so a client can measure the worst delay too);
     t_server_s: when the server took the newest frame's mosaic update (so a client can tell the engine's part of
@@ -84,14 +96,22 @@ def tile_messages(mosaic: Mosaic, keys: list[tuple[int, int]], scan_id: int, t_a
             image, origin_um = mosaic.tile_image(key)
         except KeyError:
             continue
-        header = {"kind": "tile", "scan_id": scan_id, "tx": key[0], "ty": key[1], "tile_px": mosaic.tile_px,
-                  "um_per_px": mosaic.um_per_px, "origin_um": list(mosaic.tile_origin_um((0, 0))),
-                  "tile_origin_um": list(origin_um), "t_acq_s": t_acq_s, "t_acq_first_s": t_acq_first_s,
-                  "t_server_s": t_server_s}
+        header = {
+            "kind": "tile",
+            "scan_id": scan_id,
+            "tx": key[0],
+            "ty": key[1],
+            "tile_px": mosaic.tile_px,
+            "um_per_px": mosaic.um_per_px,
+            "origin_um": list(mosaic.tile_origin_um((0, 0))),
+            "tile_origin_um": list(origin_um),
+            "t_acq_s": t_acq_s,
+            "t_acq_first_s": t_acq_first_s,
+            "t_server_s": t_server_s,
+        }
         messages.append((key, pack(header, _jpeg(image, quality))))
     return messages
 
 
 def mosaic_reset_message(scan_id: int, mosaic: Mosaic) -> bytes:
-    return pack({"kind": "mosaic_reset", "scan_id": scan_id, "tile_px": mosaic.tile_px,
-                 "um_per_px": mosaic.um_per_px})
+    return pack({"kind": "mosaic_reset", "scan_id": scan_id, "tile_px": mosaic.tile_px, "um_per_px": mosaic.um_per_px})

@@ -51,8 +51,15 @@ class _Tracked:
 class ScanArchiver:
     """Keeps every scan of this session on disk and in the database; see the module docstring."""
 
-    def __init__(self, engine: Engine, store: Store, paths: DataDir, session_id: int,
-                 wall_time_of: Callable[[float], float], snapshot_interval_s: float) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        store: Store,
+        paths: DataDir,
+        session_id: int,
+        wall_time_of: Callable[[float], float],
+        snapshot_interval_s: float,
+    ) -> None:
         self._engine = engine
         self._store = store
         self._paths = paths
@@ -116,9 +123,15 @@ class ScanArchiver:
             tracked = _Tracked(record, directory, time.time())
             self._tracked[record.scan_id] = tracked
         directory.mkdir(parents=True, exist_ok=True)
-        self._store.add_scan(record.scan_id, self._session_id, record.status.value,
-                             record.plan.model_dump(mode="json"), record.figures.to_dict(), tracked.created_at,
-                             str(directory))
+        self._store.add_scan(
+            record.scan_id,
+            self._session_id,
+            record.status.value,
+            record.plan.model_dump(mode="json"),
+            record.figures.to_dict(),
+            tracked.created_at,
+            str(directory),
+        )
         return tracked
 
     def live_record(self, scan_id: int) -> ScanRecord | None:
@@ -155,20 +168,27 @@ class ScanArchiver:
             if region_um is not None:
                 # One region for both, so that the PNG and the OME-TIFF match pixel for pixel.
                 _replace(directory / "mosaic.png", lambda path: write_png(path, mosaic, region_um), ".png")
-                _replace(directory / "mosaic.ome.tif", lambda path: write_ome_tiff(path, mosaic, region_um=region_um),
-                         ".ome.tif")
+                _replace(
+                    directory / "mosaic.ome.tif",
+                    lambda path: write_ome_tiff(path, mosaic, region_um=region_um),
+                    ".ome.tif",
+                )
             if record.samples:
                 _replace(directory / "trajectory.csv", lambda path: write_trajectory_csv(path, record), ".csv")
             events = self._store.events(scan_id=record.scan_id, limit=100_000)
-            _replace(directory / "events.jsonl", lambda path: path.write_text(
-                "".join(json.dumps(event) + "\n" for event in events), encoding="utf-8"), ".jsonl")
+            _replace(
+                directory / "events.jsonl",
+                lambda path: path.write_text("".join(json.dumps(event) + "\n" for event in events), encoding="utf-8"),
+                ".jsonl",
+            )
             now = time.time()
             summary = self.summary(record, partial=not final)
             if final:
                 summary["control_loop"] = self._engine.loop_stats.snapshot().as_dict()
             _replace_json(directory / "summary.json", summary)
-            self._store.update_scan(record.scan_id, record.status.value, summary, summary["started_at"],
-                                    summary["ended_at"], now, final)
+            self._store.update_scan(
+                record.scan_id, record.status.value, summary, summary["started_at"], summary["ended_at"], now, final
+            )
             tracked.snapshot_at = now
             tracked.final = final
         log.info("scan %d: %s results written to %s", record.scan_id, "final" if final else "partial", directory)
@@ -176,11 +196,14 @@ class ScanArchiver:
     def summary(self, record: ScanRecord, partial: bool) -> dict:
         """The scan's summary as the files and the database keep it, with wall-clock times."""
         summary = record.summary().as_dict()
-        summary.update({
-            "session_id": self._session_id, "partial": partial,
-            "started_at": None if record.t_started_s is None else self._wall_time_of(record.t_started_s),
-            "ended_at": None if record.t_ended_s is None else self._wall_time_of(record.t_ended_s),
-        })
+        summary.update(
+            {
+                "session_id": self._session_id,
+                "partial": partial,
+                "started_at": None if record.t_started_s is None else self._wall_time_of(record.t_started_s),
+                "ended_at": None if record.t_ended_s is None else self._wall_time_of(record.t_ended_s),
+            }
+        )
         return summary
 
 

@@ -28,22 +28,33 @@ def build_router(guard: CommandGuard) -> APIRouter:
     @router.post("/target", response_model=CommandAccepted)
     def set_target(request: Request, body: LaserTarget, principal: Principal = authenticated) -> dict:
         """Aim at a point of the latest scan's mosaic (mosaic frame, um)."""
+
         def act():
             latest = runtime.engine.current_scan
             if body.scan_id is not None and (latest is None or latest.scan_id != body.scan_id):
-                raise ApiError(409, "not_latest_scan", f"the laser aims on the latest scan's mosaic "
-                               f"({'none yet' if latest is None else f'scan {latest.scan_id}'}), not scan "
-                               f"{body.scan_id}: re-scan the area to aim there")
+                raise ApiError(
+                    409,
+                    "not_latest_scan",
+                    f"the laser aims on the latest scan's mosaic "
+                    f"({'none yet' if latest is None else f'scan {latest.scan_id}'}), not scan "
+                    f"{body.scan_id}: re-scan the area to aim there",
+                )
             return runtime.engine.set_target(body.x_um, body.y_um, source=source_of(principal))
+
         return guard.run(request, principal, body.model_dump(), act)
 
     @router.post("/{action}", response_model=CommandAccepted)
     def laser(request: Request, action: LaserAction, principal: Principal = authenticated) -> dict:
         """move (bring the fibre over the target), arm, fire (one super pulse), disarm."""
         engine = runtime.engine
-        method = {LaserAction.move: engine.move_to_target, LaserAction.arm: engine.arm_laser,
-                  LaserAction.fire: engine.fire_laser, LaserAction.disarm: engine.disarm_laser}[action]
-        return guard.run(request, principal, None, lambda: method(source=source_of(principal)),
-                         needs_fire=action is LaserAction.fire)
+        method = {
+            LaserAction.move: engine.move_to_target,
+            LaserAction.arm: engine.arm_laser,
+            LaserAction.fire: engine.fire_laser,
+            LaserAction.disarm: engine.disarm_laser,
+        }[action]
+        return guard.run(
+            request, principal, None, lambda: method(source=source_of(principal)), needs_fire=action is LaserAction.fire
+        )
 
     return router

@@ -17,26 +17,32 @@ def build_router(guard: CommandGuard) -> APIRouter:
     authenticated = Depends(guard.principal)
 
     @router.get("/events", response_model=list[StoredEvent], response_model_exclude_unset=True)
-    def events(principal: Principal = authenticated,
-               since_seq: int | None = Query(None, description="only events after this seq (of the session)"),
-               scan_id: int | None = Query(None, description="the events during this scan (any session)"),
-               session_id: int | None = Query(None, description="default: this session, unless scan_id is given"),
-               since_s: float | None = Query(None, description="Unix time, inclusive"),
-               until_s: float | None = Query(None, description="Unix time, inclusive"),
-               limit: int = Query(1000, ge=1, le=_MAX_ROWS)) -> list[dict]:
+    def events(
+        principal: Principal = authenticated,
+        since_seq: int | None = Query(None, description="only events after this seq (of the session)"),
+        scan_id: int | None = Query(None, description="the events during this scan (any session)"),
+        session_id: int | None = Query(None, description="default: this session, unless scan_id is given"),
+        since_s: float | None = Query(None, description="Unix time, inclusive"),
+        until_s: float | None = Query(None, description="Unix time, inclusive"),
+        limit: int = Query(1000, ge=1, le=_MAX_ROWS),
+    ) -> list[dict]:
         """Events in order: state changes, commands (accepted or refused, with who sent them), faults, laser,
         scans, calibration."""
         if session_id is None and scan_id is None:
             session_id = runtime.session_id
-        return runtime.store.events(session_id=session_id, since_seq=since_seq, scan_id=scan_id, since_s=since_s,
-                                    until_s=until_s, limit=limit)
+        return runtime.store.events(
+            session_id=session_id, since_seq=since_seq, scan_id=scan_id, since_s=since_s, until_s=until_s, limit=limit
+        )
 
     @router.get("/audit", response_model=list[AuditRow])
-    def audit(principal: Principal = authenticated,
-              since_s: float | None = Query(None, description="Unix time, inclusive"),
-              until_s: float | None = Query(None, description="Unix time, inclusive"),
-              scan_id: int | None = None, user: str | None = None,
-              limit: int = Query(1000, ge=1, le=_MAX_ROWS)) -> list[dict]:
+    def audit(
+        principal: Principal = authenticated,
+        since_s: float | None = Query(None, description="Unix time, inclusive"),
+        until_s: float | None = Query(None, description="Unix time, inclusive"),
+        scan_id: int | None = None,
+        user: str | None = None,
+        limit: int = Query(1000, ge=1, le=_MAX_ROWS),
+    ) -> list[dict]:
         """Every command sent to the server, with who, when, what body, and its outcome (accepted, refused,
         forbidden, invalid, unauthenticated, error) and reason."""
         return runtime.store.audit(since_s=since_s, until_s=until_s, scan_id=scan_id, user=user, limit=limit)

@@ -41,13 +41,21 @@ from server.results import RESULT_FILES
 from server.runtime import ServerRuntime, StoredPlan
 
 OUTLINE_POINTS = 400
-_MEDIA_TYPES = {"mosaic.png": "image/png", "mosaic.ome.tif": "image/tiff", "trajectory.csv": "text/csv",
-                "events.jsonl": "application/x-ndjson", "summary.json": "application/json"}
+_MEDIA_TYPES = {
+    "mosaic.png": "image/png",
+    "mosaic.ome.tif": "image/tiff",
+    "trajectory.csv": "text/csv",
+    "events.jsonl": "application/x-ndjson",
+    "summary.json": "application/json",
+}
 _FILE_SCHEMA = {"type": "string", "format": "binary"}
 _PLAN_FIELD = re.compile(r"^([a-z_]+): ")
 # The size field that grows a pattern along each drive axis: what to shrink when a plan leaves the workspace.
-_SIZE_FIELDS = {Pattern.SPIRAL: ("diameter_um", "diameter_um"), Pattern.RASTER: ("width_um", "height_um"),
-                Pattern.LINEAR: ("length_um", "length_um")}
+_SIZE_FIELDS = {
+    Pattern.SPIRAL: ("diameter_um", "diameter_um"),
+    Pattern.RASTER: ("width_um", "height_um"),
+    Pattern.LINEAR: ("length_um", "length_um"),
+}
 
 
 class ScanAction(str, Enum):
@@ -81,8 +89,12 @@ def validate_plan(runtime: ServerRuntime, request: PlanRequest) -> StoredPlan:
 
 
 def plan_document(stored: StoredPlan) -> dict:
-    return {"plan_id": stored.plan_id, "plan": stored.plan.model_dump(mode="json"), "estimate": stored.figures,
-            "outline_um": stored.outline_um}
+    return {
+        "plan_id": stored.plan_id,
+        "plan": stored.plan.model_dump(mode="json"),
+        "estimate": stored.figures,
+        "outline_um": stored.outline_um,
+    }
 
 
 def scan_document(runtime: ServerRuntime, row: dict, live: ScanRecord | None) -> dict:
@@ -104,12 +116,18 @@ def scan_document(runtime: ServerRuntime, row: dict, live: ScanRecord | None) ->
         available = {name for name in RESULT_FILES if (directory / name).is_file()}
     base = f"/api/scans/{row['scan_id']}"
     return {
-        "scan_id": row["scan_id"], "session_id": row["session_id"], "status": status,
-        "created_at": row["created_at"], "started_at": summary.get("started_at") or row["started_at"],
+        "scan_id": row["scan_id"],
+        "session_id": row["session_id"],
+        "status": status,
+        "created_at": row["created_at"],
+        "started_at": summary.get("started_at") or row["started_at"],
         "ended_at": summary.get("ended_at") or row["ended_at"],
-        "plan": row["plan"], "figures": row["figures"],
-        "frames": summary.get("frames"), "rejected_frames": summary.get("rejected_frames"),
-        "duration_s": summary.get("duration_s"), "coverage_mm2": summary.get("mosaic_coverage_mm2"),
+        "plan": row["plan"],
+        "figures": row["figures"],
+        "frames": summary.get("frames"),
+        "rejected_frames": summary.get("rejected_frames"),
+        "duration_s": summary.get("duration_s"),
+        "coverage_mm2": summary.get("mosaic_coverage_mm2"),
         "partial": (not live.finished) if live is not None else not row["final"],
         "results": {name: f"{base}/{name}" for name in RESULT_FILES if name in available},
     }
@@ -120,14 +138,18 @@ def build_router(guard: CommandGuard) -> APIRouter:
     router = APIRouter(prefix="/api", tags=["scans"])
     authenticated = Depends(guard.principal)
 
-    @router.post("/plans", response_model=PlanDocument,
-                 responses={**UNAUTHENTICATED, **INVALID_BODY, **INTERNAL_ERROR})
+    @router.post("/plans", response_model=PlanDocument, responses={**UNAUTHENTICATED, **INVALID_BODY, **INTERNAL_ERROR})
     def create_plan(request: Request, body: PlanRequest, principal: Principal = authenticated) -> dict:
         """Validate and dry-run a plan: its estimate (duration, area, overlaps) and outline; nothing moves.
         An invalid plan is 422 invalid_plan naming the field and the limit (leaving the workspace included).
         Any user may plan (observers included): nothing moves."""
-        return guard.run(request, principal, body.model_dump(mode="json"),
-                         lambda: plan_document(validate_plan(runtime, body)), needs_control=False)
+        return guard.run(
+            request,
+            principal,
+            body.model_dump(mode="json"),
+            lambda: plan_document(validate_plan(runtime, body)),
+            needs_control=False,
+        )
 
     @router.post("/scans", response_model=ScanStarted, responses={**COMMAND_ERRORS, **NOT_FOUND})
     def start_scan(request: Request, body: StartScanById | PlanRequest, principal: Principal = authenticated) -> dict:
@@ -146,9 +168,14 @@ def build_router(guard: CommandGuard) -> APIRouter:
             if record is None:  # the engine returns no record only with a refusal
                 raise RuntimeError("the engine accepted the scan but returned no record of it")
             runtime.archiver.track(record)
-            return {"accepted": True, "scan_id": record.scan_id, "plan_id": stored.plan_id,
-                    "status": record.status.value, "estimate": stored.figures,
-                    "state": runtime.engine.state.state_snapshot().as_dict()}
+            return {
+                "accepted": True,
+                "scan_id": record.scan_id,
+                "plan_id": stored.plan_id,
+                "status": record.status.value,
+                "estimate": stored.figures,
+                "state": runtime.engine.state.state_snapshot().as_dict(),
+            }
 
         return guard.run(request, principal, body.model_dump(mode="json"), act)
 
@@ -156,16 +183,26 @@ def build_router(guard: CommandGuard) -> APIRouter:
     def scan_action(request: Request, action: ScanAction, principal: Principal = authenticated) -> dict:
         """pause, resume, stop (ends it, kept as stopped) or abort (ends it at once, kept as aborted)."""
         engine = runtime.engine
-        method = {ScanAction.pause: engine.pause, ScanAction.resume: engine.resume,
-                  ScanAction.stop: engine.stop_scan, ScanAction.abort: engine.abort_scan}[action]
+        method = {
+            ScanAction.pause: engine.pause,
+            ScanAction.resume: engine.resume,
+            ScanAction.stop: engine.stop_scan,
+            ScanAction.abort: engine.abort_scan,
+        }[action]
         return guard.run(request, principal, None, lambda: method(source=source_of(principal)))
 
-    @router.get("/scans", response_model=list[ScanDocument], response_model_exclude_unset=True,
-                responses={**UNAUTHENTICATED, **INVALID_PARAMETERS})
+    @router.get(
+        "/scans",
+        response_model=list[ScanDocument],
+        response_model_exclude_unset=True,
+        responses={**UNAUTHENTICATED, **INVALID_PARAMETERS},
+    )
     def list_scans(principal: Principal = authenticated, limit: int = 200) -> list[dict]:
         """Every scan, newest first, of this session and the earlier ones (ids are kept across restarts)."""
-        return [scan_document(runtime, row, runtime.archiver.live_record(row["scan_id"]))
-                for row in runtime.store.scans(limit=max(1, min(limit, 10_000)))]
+        return [
+            scan_document(runtime, row, runtime.archiver.live_record(row["scan_id"]))
+            for row in runtime.store.scans(limit=max(1, min(limit, 10_000)))
+        ]
 
     def row_of(scan_id: int) -> dict:
         row = runtime.store.scan(scan_id)
@@ -173,8 +210,12 @@ def build_router(guard: CommandGuard) -> APIRouter:
             raise ApiError(404, "unknown_scan", f"no scan {scan_id}")
         return row
 
-    @router.get("/scans/{scan_id}", response_model=ScanDetail, response_model_exclude_unset=True,
-                responses={**UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS})
+    @router.get(
+        "/scans/{scan_id}",
+        response_model=ScanDetail,
+        response_model_exclude_unset=True,
+        responses={**UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS},
+    )
     def get_scan(scan_id: int, principal: Principal = authenticated) -> dict:
         row = row_of(scan_id)
         document = scan_document(runtime, row, runtime.archiver.live_record(scan_id))
@@ -187,24 +228,37 @@ def build_router(guard: CommandGuard) -> APIRouter:
         try:
             content = (directory / name).read_bytes()
         except FileNotFoundError:
-            what = {"mosaic.png": "a mosaic (no frame was inserted)", "mosaic.ome.tif": "a mosaic (no frame was "
-                    "inserted)", "trajectory.csv": "a trajectory (it never began scanning)"}.get(name, name)
+            what = {
+                "mosaic.png": "a mosaic (no frame was inserted)",
+                "mosaic.ome.tif": "a mosaic (no frame was inserted)",
+                "trajectory.csv": "a trajectory (it never began scanning)",
+            }.get(name, name)
             raise ApiError(404, "no_result", f"scan {scan_id} has no {what}") from None
-        return Response(content, media_type=_MEDIA_TYPES[name],
-                        headers={"Content-Disposition": f'attachment; filename="scan-{scan_id:06d}-{name}"'})
+        return Response(
+            content,
+            media_type=_MEDIA_TYPES[name],
+            headers={"Content-Disposition": f'attachment; filename="scan-{scan_id:06d}-{name}"'},
+        )
 
     def add_result_route(name: str) -> None:
         def download(scan_id: int, principal: Principal = authenticated) -> Response:
             return result_file(scan_id, name)
+
         download.__doc__ = f"The scan's {name} (while it runs: as it is now)."
         media_type = _MEDIA_TYPES[name]
         # summary.json is the scan's StoredScanSummary (in the schema's components through ScanDetail).
-        schema = {"$ref": f"#/components/schemas/{StoredScanSummary.__name__}"} if name == "summary.json" \
-            else _FILE_SCHEMA
+        schema = (
+            {"$ref": f"#/components/schemas/{StoredScanSummary.__name__}"} if name == "summary.json" else _FILE_SCHEMA
+        )
         ok = {"description": f"the file ({media_type})", "content": {media_type: {"schema": schema}}}
-        router.add_api_route(f"/scans/{{scan_id}}/{name}", download, methods=["GET"], response_class=Response,
-                             name=f"download_{name.replace('.', '_')}",
-                             responses={200: ok, **UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS})
+        router.add_api_route(
+            f"/scans/{{scan_id}}/{name}",
+            download,
+            methods=["GET"],
+            response_class=Response,
+            name=f"download_{name.replace('.', '_')}",
+            responses={200: ok, **UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS},
+        )
 
     for result_name in RESULT_FILES:
         add_result_route(result_name)

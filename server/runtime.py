@@ -117,8 +117,10 @@ class ServerRuntime:
         engine = session.engine
         if not isinstance(engine.clock, RealClock):
             session.close()
-            raise ServerStartError(f"the console server serves a live session (on the RealClock), not one on a "
-                                   f"{type(engine.clock).__name__}")
+            raise ServerStartError(
+                f"the console server serves a live session (on the RealClock), not one on a "
+                f"{type(engine.clock).__name__}"
+            )
         self._session = session
         self._clock = engine.clock
         self._wall_offset_s = time.time() - engine.clock.now_s()
@@ -128,22 +130,31 @@ class ServerRuntime:
         for event in engine.events.events():
             if event.seq <= built:
                 self._on_event(event)
-        engine.events.append(EventCode.session_started, f"console server session {self.session_id} started",
-                             session_id=self.session_id, data_dir=str(self.paths.root),
-                             calibration_dir=str(self.settings.effective_calibration_dir))
+        engine.events.append(
+            EventCode.session_started,
+            f"console server session {self.session_id} started",
+            session_id=self.session_id,
+            data_dir=str(self.paths.root),
+            calibration_dir=str(self.settings.effective_calibration_dir),
+        )
         for row in interrupted:
-            engine.events.append(EventCode.scan_interrupted, f"scan {row['id']} was interrupted: the server of "
-                                                             f"session {row['session_id']} stopped while it ran; "
-                                                             f"partial results kept",
-                                 scan_id=row["id"])
-        archiver = ScanArchiver(engine, store, self.paths, self.session_id, self.wall_time_of,
-                                self.settings.snapshot_interval_s)
+            engine.events.append(
+                EventCode.scan_interrupted,
+                f"scan {row['id']} was interrupted: the server of "
+                f"session {row['session_id']} stopped while it ran; "
+                f"partial results kept",
+                scan_id=row["id"],
+            )
+        archiver = ScanArchiver(
+            engine, store, self.paths, self.session_id, self.wall_time_of, self.settings.snapshot_interval_s
+        )
         self._archiver = archiver
         archiver.start()
         hub = Hub(engine, self.settings, self.state_document, self.wall_time_of)
         self._hub = hub
-        self.lease.on_change(lambda state: hub.broadcast_threadsafe(
-            Channel.state, to_json({"type": "lease", "lease": state.as_dict()})))
+        self.lease.on_change(
+            lambda state: hub.broadcast_threadsafe(Channel.state, to_json({"type": "lease", "lease": state.as_dict()}))
+        )
         if self.settings.viewer_port is not None:
             self._start_viewer()
 
@@ -163,8 +174,9 @@ class ServerRuntime:
     def _start_viewer(self) -> None:
         from server.scene3d import TipScene
 
-        viewer = TipScene(self.config, self.settings.host, self.settings.viewer_port or 0,
-                          auth_configured=self.tokens.configured)
+        viewer = TipScene(
+            self.config, self.settings.host, self.settings.viewer_port or 0, auth_configured=self.tokens.configured
+        )
         viewer.start()
         viewer.attach(self.engine)
         self.viewer = viewer
@@ -241,10 +253,15 @@ class ServerRuntime:
 
     def session_document(self, principal: Principal) -> dict:
         """GET /api/session, and the hello of /ws/state."""
-        return {"auth": "token" if self.tokens.configured else "none", "user": principal.as_dict(),
-                "lease": self.lease.state.as_dict(), "holds_lease": self.lease.held_by(principal),
-                "can_control": principal.may_control, "can_fire": principal.can_fire,
-                "session_id": self.session_id}
+        return {
+            "auth": "token" if self.tokens.configured else "none",
+            "user": principal.as_dict(),
+            "lease": self.lease.state.as_dict(),
+            "holds_lease": self.lease.held_by(principal),
+            "can_control": principal.may_control,
+            "can_fire": principal.can_fire,
+            "session_id": self.session_id,
+        }
 
     def state_document(self) -> dict:
         """GET /api/state, and the state messages of /ws/state."""
@@ -259,16 +276,24 @@ class ServerRuntime:
         return {
             "session_id": self.session_id,
             "state": status["state"],
-            "devices": {"motors": backends["motors"], "daq": backends["daq"], "camera": backends["camera"],
-                        "laser": backends["laser"], "simulated": self.session.sim is not None,
-                        "sim": dict(self.sim_state),
-                        "probe": self.config.probe},
+            "devices": {
+                "motors": backends["motors"],
+                "daq": backends["daq"],
+                "camera": backends["camera"],
+                "laser": backends["laser"],
+                "simulated": self.session.sim is not None,
+                "sim": dict(self.sim_state),
+                "probe": self.config.probe,
+            },
             "calibration": status["calibrated"],
-            "timing": {**engine_status.loop.as_dict(), "scheduler": engine.loop_scheduler,
-                       "frames_seen": engine.frames_seen,
-                       "frame_rate_hz": None if telemetry is None else telemetry.frame_rate_hz,
-                       "frame_to_correction_p50_ms": float(np.percentile(delays_ms, 50)) if delays_ms.size else None,
-                       "frame_to_correction_p95_ms": float(np.percentile(delays_ms, 95)) if delays_ms.size else None},
+            "timing": {
+                **engine_status.loop.as_dict(),
+                "scheduler": engine.loop_scheduler,
+                "frames_seen": engine.frames_seen,
+                "frame_rate_hz": None if telemetry is None else telemetry.frame_rate_hz,
+                "frame_to_correction_p50_ms": float(np.percentile(delays_ms, 50)) if delays_ms.size else None,
+                "frame_to_correction_p95_ms": float(np.percentile(delays_ms, 95)) if delays_ms.size else None,
+            },
             "laser": status["laser"],
             "scan": scan,
             "lease": self.lease.state.as_dict(),

@@ -106,8 +106,10 @@ def check_bind_host(host: str, auth_configured: bool) -> None:
     if not host:
         raise BindRefused("the 3D view needs a host to bind to, got an empty string")
     if not auth_configured and not is_loopback(host):
-        raise BindRefused(f"refusing to bind the 3D view to {host!r}: without authentication configured only "
-                          "loopback addresses (127.0.0.1, ::1, localhost) are allowed")
+        raise BindRefused(
+            f"refusing to bind the 3D view to {host!r}: without authentication configured only "
+            "loopback addresses (127.0.0.1, ::1, localhost) are allowed"
+        )
 
 
 def _finite_pair(value: Any) -> tuple[float, float] | None:
@@ -156,17 +158,27 @@ class TipScene:
     engine: its plan, target and marks come from the current scan, the laser interlock and the event log.
     """
 
-    def __init__(self, config: InstrumentConfig, host: str = "127.0.0.1", port: int = 8080, *,
-                 auth_configured: bool = False, rate_hz: float = DEFAULT_RATE_HZ,
-                 trail_chunk_points: int = TRAIL_CHUNK_POINTS, trail_max_chunks: int = TRAIL_MAX_CHUNKS) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        auth_configured: bool = False,
+        rate_hz: float = DEFAULT_RATE_HZ,
+        trail_chunk_points: int = TRAIL_CHUNK_POINTS,
+        trail_max_chunks: int = TRAIL_MAX_CHUNKS,
+    ) -> None:
         check_bind_host(host, auth_configured)
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be 0..65535 (0: any free port), got {port}")
         if not (math.isfinite(rate_hz) and 0.1 <= rate_hz <= 60.0):
             raise ValueError(f"rate_hz must be between 0.1 and 60 Hz, got {rate_hz}")
         if trail_chunk_points < 2 or trail_max_chunks < 1:
-            raise ValueError(f"the trail needs chunks of at least 2 points and at least 1 chunk, got "
-                             f"trail_chunk_points={trail_chunk_points}, trail_max_chunks={trail_max_chunks}")
+            raise ValueError(
+                f"the trail needs chunks of at least 2 points and at least 1 chunk, got "
+                f"trail_chunk_points={trail_chunk_points}, trail_max_chunks={trail_max_chunks}"
+            )
         self.config = config
         self.host = host.strip("[]")
         self.port = port
@@ -185,8 +197,9 @@ class TipScene:
         x_mm = np.linspace(0.0, tube.length_mm, TUBE_RINGS)
         a, s_l = tube.cam_distance_mm, tube.length_mm
         self._ring_fraction = x_mm / s_l
-        self._elastic_shape = np.where(x_mm <= a, x_mm**2 * (3 * a - x_mm) / (a**2 * (3 * s_l - a)),
-                                       (3 * x_mm - a) / (3 * s_l - a))
+        self._elastic_shape = np.where(
+            x_mm <= a, x_mm**2 * (3 * a - x_mm) / (a**2 * (3 * s_l - a)), (3 * x_mm - a) / (3 * s_l - a)
+        )
         angles = np.linspace(0.0, 2.0 * math.pi, TUBE_SIDES, endpoint=False)
         circle = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
         self._outer_ring_mm = circle * tube.outer_diameter_mm / 2.0
@@ -363,22 +376,38 @@ class TipScene:
         ws = self.config.workspace
         reach = ws.reachable_half_width_um
         self.reachable_workspace = scene.add_line_segments(
-            "/workspace/reachable", _segments(self.surface_points_mm(_square_outline_um(reach, reach))),
-            _REACHABLE_WORKSPACE, thickness=1.5, thickness_units="screen")
+            "/workspace/reachable",
+            _segments(self.surface_points_mm(_square_outline_um(reach, reach))),
+            _REACHABLE_WORKSPACE,
+            thickness=1.5,
+            thickness_units="screen",
+        )
         self.linear_workspace = scene.add_line_segments(
             "/workspace/linear",
             _segments(self.surface_points_mm(_square_outline_um(ws.half_width_x_um, ws.half_width_y_um))),
-            _LINEAR_WORKSPACE, thickness=2.5, thickness_units="screen")
-        self.tube = scene.add_mesh_simple("/instrument/tube", self._tube_vertices_mm(self._tip_um),
-                                          self._tube_faces, color=_STEEL, side="double", opacity=TUBE_OPACITY)
+            _LINEAR_WORKSPACE,
+            thickness=2.5,
+            thickness_units="screen",
+        )
+        self.tube = scene.add_mesh_simple(
+            "/instrument/tube",
+            self._tube_vertices_mm(self._tip_um),
+            self._tube_faces,
+            color=_STEEL,
+            side="double",
+            opacity=TUBE_OPACITY,
+        )
         # The tip is drawn as the probe's field of view: the patch of tissue imaged at this moment.
         fov_radius_mm = self.config.active_probe.fov_um / 2000.0
-        self.tip = scene.add_icosphere("/instrument/tip", radius=fov_radius_mm, color=_TIP,
-                                       position=tuple(self.surface_points_mm(self._tip_um)))
-        self.tip_label = scene.add_label("/instrument/tip_label", self._label_text(),
-                                         position=tuple(self.surface_points_mm(self._tip_um)))
-        self.plan = scene.add_line_segments("/scan/plan", self._plan_segments(), _PLAN, thickness=1.5,
-                                            thickness_units="screen")
+        self.tip = scene.add_icosphere(
+            "/instrument/tip", radius=fov_radius_mm, color=_TIP, position=tuple(self.surface_points_mm(self._tip_um))
+        )
+        self.tip_label = scene.add_label(
+            "/instrument/tip_label", self._label_text(), position=tuple(self.surface_points_mm(self._tip_um))
+        )
+        self.plan = scene.add_line_segments(
+            "/scan/plan", self._plan_segments(), _PLAN, thickness=1.5, thickness_units="screen"
+        )
         self._trail_handles = []
         for index, chunk in enumerate(self._trail_chunks):
             self._trail_handles.append(self._add_trail_handle(scene, index, chunk))
@@ -386,16 +415,33 @@ class TipScene:
         laser = self.config.laser
         angles = np.linspace(0.0, 2.0 * math.pi, TARGET_CIRCLE_POINTS + 1)
         circle_mm = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], 1) * laser.spot_diameter_um / 2e3
-        self.target = scene.add_line_segments("/laser/target", _segments(circle_mm), _TARGET, thickness=2.5,
-                                              thickness_units="screen",
-                                              position=self._target_position(), visible=self._target_um is not None)
-        self.marks = scene.add_point_cloud("/laser/marks", self._marks_points(), _MARK,
-                                           point_size=laser.spot_diameter_um / 1000.0, point_shape="circle",
-                                           precision="float32")
+        self.target = scene.add_line_segments(
+            "/laser/target",
+            _segments(circle_mm),
+            _TARGET,
+            thickness=2.5,
+            thickness_units="screen",
+            position=self._target_position(),
+            visible=self._target_um is not None,
+        )
+        self.marks = scene.add_point_cloud(
+            "/laser/marks",
+            self._marks_points(),
+            _MARK,
+            point_size=laser.spot_diameter_um / 1000.0,
+            point_shape="circle",
+            precision="float32",
+        )
 
     def _add_trail_handle(self, scene: viser.SceneApi, index: int, points_mm: np.ndarray) -> Any:
-        return scene.add_line_segments(f"/scan/measured/{index:05d}", _segments(points_mm), _TRAIL, thickness=3.0,
-                                       thickness_units="screen", position=TRAIL_NODE_OFFSET_MM)
+        return scene.add_line_segments(
+            f"/scan/measured/{index:05d}",
+            _segments(points_mm),
+            _TRAIL,
+            thickness=3.0,
+            thickness_units="screen",
+            position=TRAIL_NODE_OFFSET_MM,
+        )
 
     # ------------------------------------------------------------------------------------------------ read-outs
 
@@ -445,8 +491,9 @@ class TipScene:
     def _label_text(self) -> str:
         deviation_um = float(self._kinematics.tip_axial_deviation_um(self._tip_um))
         state = f"{self._state}  " if self._state else ""
-        return (f"{state}tip x {self._tip_um[0]:.0f} um, y {self._tip_um[1]:.0f} um, "
-                f"axial deviation {deviation_um:+.1f} um")
+        return (
+            f"{state}tip x {self._tip_um[0]:.0f} um, y {self._tip_um[1]:.0f} um, axial deviation {deviation_um:+.1f} um"
+        )
 
     # -------------------------------------------------------------------------------------------------- updates
 
@@ -498,8 +545,9 @@ class TipScene:
                 for handle in self._trail_handles:
                     handle.remove()
                 self._trail_chunk_count += 1
-                self._trail_handles = [self._add_trail_handle(self._server.scene, self._trail_chunk_count,
-                                                              self._live_points())]
+                self._trail_handles = [
+                    self._add_trail_handle(self._server.scene, self._trail_chunk_count, self._live_points())
+                ]
 
     def update_from(self, telemetry_batch: Iterable[Telemetry]) -> None:
         """Apply a batch of engine telemetry samples (oldest first): trail, tip and tube, state, laser target.
@@ -549,8 +597,9 @@ class TipScene:
             self.trail.points = _segments(chunk)
         self._trail_chunk_count += 1
         if self._server is not None:
-            self._trail_handles.append(self._add_trail_handle(self._server.scene, self._trail_chunk_count,
-                                                              self._live_points()))
+            self._trail_handles.append(
+                self._add_trail_handle(self._server.scene, self._trail_chunk_count, self._live_points())
+            )
         if len(self._trail_chunks) > self._trail_max_chunks:
             self._trail_chunks.pop(0)
             if len(self._trail_handles) > 1:

@@ -104,24 +104,29 @@ class Store:
         connection = self._writer_connection
         now = time.time()
         interrupted = connection.execute(
-            f"SELECT * FROM scans WHERE status IN ({','.join('?' * len(RUNNING_STATUSES))})",
-            RUNNING_STATUSES).fetchall()
+            f"SELECT * FROM scans WHERE status IN ({','.join('?' * len(RUNNING_STATUSES))})", RUNNING_STATUSES
+        ).fetchall()
         for row in interrupted:
             ended = row["snapshot_at"] or row["started_at"] or row["created_at"]
             summary = json.loads(row["summary_json"]) if row["summary_json"] else {"scan_id": row["id"]}
             summary.update({"status": "interrupted", "partial": True, "ended_at": ended})
-            connection.execute("UPDATE scans SET status='interrupted', ended_at=?, summary_json=? WHERE id=?",
-                               (ended, json.dumps(summary), row["id"]))
+            connection.execute(
+                "UPDATE scans SET status='interrupted', ended_at=?, summary_json=? WHERE id=?",
+                (ended, json.dumps(summary), row["id"]),
+            )
         for row in connection.execute("SELECT id FROM sessions WHERE ended_at IS NULL").fetchall():
             last = connection.execute("SELECT MAX(wall_time) FROM events WHERE session_id=?", (row["id"],)).fetchone()
-            connection.execute("UPDATE sessions SET ended_at=?, end_reason='killed' WHERE id=?",
-                               (last[0] if last[0] is not None else now, row["id"]))
+            connection.execute(
+                "UPDATE sessions SET ended_at=?, end_reason='killed' WHERE id=?",
+                (last[0] if last[0] is not None else now, row["id"]),
+            )
         connection.commit()
         return interrupted
 
     def begin_session(self, host: str, port: int, pid: int) -> int:
         cursor = self._writer_connection.execute(
-            "INSERT INTO sessions (started_at, host, port, pid) VALUES (?, ?, ?, ?)", (time.time(), host, port, pid))
+            "INSERT INTO sessions (started_at, host, port, pid) VALUES (?, ?, ?, ?)", (time.time(), host, port, pid)
+        )
         self._writer_connection.commit()
         if cursor.lastrowid is None:  # sqlite3 leaves it unset only when no row was inserted
             raise StoreError(f"{self.path}: the new session was not recorded")
@@ -197,29 +202,75 @@ class Store:
         self.execute("UPDATE sessions SET ended_at=?, end_reason=? WHERE id=?", (time.time(), reason, session_id))
 
     def add_event(self, session_id: int, event: dict, wall_time: float, scan_id: int | None) -> None:
-        self.execute("INSERT INTO events (session_id, seq, t_s, wall_time, kind, code, message, details_json, "
-                     "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                     (session_id, event["seq"], event["t_s"], wall_time, event["kind"], event["code"],
-                      event["message"], json.dumps(event["details"]), scan_id))
+        self.execute(
+            "INSERT INTO events (session_id, seq, t_s, wall_time, kind, code, message, details_json, "
+            "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                session_id,
+                event["seq"],
+                event["t_s"],
+                wall_time,
+                event["kind"],
+                event["code"],
+                event["message"],
+                json.dumps(event["details"]),
+                scan_id,
+            ),
+        )
 
-    def add_audit(self, session_id: int, user: str | None, role: str | None, command: str, body: Any,
-                  outcome: str, reason: str | None, status: int, scan_id: int | None) -> None:
-        self.execute("INSERT INTO audit (session_id, time, user, role, command, body_json, outcome, reason, status, "
-                     "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                     (session_id, time.time(), user, role, command, None if body is None else json.dumps(body),
-                      outcome, reason, status, scan_id))
+    def add_audit(
+        self,
+        session_id: int,
+        user: str | None,
+        role: str | None,
+        command: str,
+        body: Any,
+        outcome: str,
+        reason: str | None,
+        status: int,
+        scan_id: int | None,
+    ) -> None:
+        self.execute(
+            "INSERT INTO audit (session_id, time, user, role, command, body_json, outcome, reason, status, "
+            "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                session_id,
+                time.time(),
+                user,
+                role,
+                command,
+                None if body is None else json.dumps(body),
+                outcome,
+                reason,
+                status,
+                scan_id,
+            ),
+        )
 
-    def add_scan(self, scan_id: int, session_id: int, status: str, plan: dict, figures: dict, created_at: float,
-                 results_dir: str) -> None:
-        self.execute("INSERT OR IGNORE INTO scans (id, session_id, status, plan_json, figures_json, created_at, "
-                     "results_dir) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                     (scan_id, session_id, status, json.dumps(plan), json.dumps(figures), created_at, results_dir))
+    def add_scan(
+        self, scan_id: int, session_id: int, status: str, plan: dict, figures: dict, created_at: float, results_dir: str
+    ) -> None:
+        self.execute(
+            "INSERT OR IGNORE INTO scans (id, session_id, status, plan_json, figures_json, created_at, "
+            "results_dir) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (scan_id, session_id, status, json.dumps(plan), json.dumps(figures), created_at, results_dir),
+        )
 
-    def update_scan(self, scan_id: int, status: str, summary: dict, started_at: float | None,
-                    ended_at: float | None, snapshot_at: float | None, final: bool) -> None:
-        self.execute("UPDATE scans SET status=?, summary_json=?, started_at=?, ended_at=?, "
-                     "snapshot_at=COALESCE(?, snapshot_at), final=? WHERE id=?",
-                     (status, json.dumps(summary), started_at, ended_at, snapshot_at, int(final), scan_id))
+    def update_scan(
+        self,
+        scan_id: int,
+        status: str,
+        summary: dict,
+        started_at: float | None,
+        ended_at: float | None,
+        snapshot_at: float | None,
+        final: bool,
+    ) -> None:
+        self.execute(
+            "UPDATE scans SET status=?, summary_json=?, started_at=?, ended_at=?, "
+            "snapshot_at=COALESCE(?, snapshot_at), final=? WHERE id=?",
+            (status, json.dumps(summary), started_at, ended_at, snapshot_at, int(final), scan_id),
+        )
 
     # --------------------------------------------------------------------------------------------------- reading
 
@@ -242,39 +293,88 @@ class Store:
         rows = self._read("SELECT * FROM sessions WHERE id=?", (session_id,))
         return dict(rows[0]) if rows else None
 
-    def events(self, session_id: int | None = None, since_seq: int | None = None, scan_id: int | None = None,
-               since_s: float | None = None, until_s: float | None = None, limit: int = 1000) -> list[dict]:
-        clauses, params = _filters(("session_id", "=", session_id), ("seq", ">", since_seq),
-                                   ("scan_id", "=", scan_id), ("wall_time", ">=", since_s),
-                                   ("wall_time", "<=", until_s))
+    def events(
+        self,
+        session_id: int | None = None,
+        since_seq: int | None = None,
+        scan_id: int | None = None,
+        since_s: float | None = None,
+        until_s: float | None = None,
+        limit: int = 1000,
+    ) -> list[dict]:
+        clauses, params = _filters(
+            ("session_id", "=", session_id),
+            ("seq", ">", since_seq),
+            ("scan_id", "=", scan_id),
+            ("wall_time", ">=", since_s),
+            ("wall_time", "<=", until_s),
+        )
         rows = self._read(f"SELECT * FROM events {clauses} ORDER BY session_id, seq LIMIT ?", (*params, limit))
-        return [{"session_id": row["session_id"], "seq": row["seq"], "t_s": row["t_s"],
-                 "wall_time": row["wall_time"], "kind": row["kind"], "code": row["code"], "message": row["message"],
-                 "details": json.loads(row["details_json"]), "scan_id": row["scan_id"]} for row in rows]
+        return [
+            {
+                "session_id": row["session_id"],
+                "seq": row["seq"],
+                "t_s": row["t_s"],
+                "wall_time": row["wall_time"],
+                "kind": row["kind"],
+                "code": row["code"],
+                "message": row["message"],
+                "details": json.loads(row["details_json"]),
+                "scan_id": row["scan_id"],
+            }
+            for row in rows
+        ]
 
-    def audit(self, since_s: float | None = None, until_s: float | None = None, scan_id: int | None = None,
-              user: str | None = None, limit: int = 1000) -> list[dict]:
-        clauses, params = _filters(("time", ">=", since_s), ("time", "<=", until_s), ("scan_id", "=", scan_id),
-                                   ("user", "=", user))
+    def audit(
+        self,
+        since_s: float | None = None,
+        until_s: float | None = None,
+        scan_id: int | None = None,
+        user: str | None = None,
+        limit: int = 1000,
+    ) -> list[dict]:
+        clauses, params = _filters(
+            ("time", ">=", since_s), ("time", "<=", until_s), ("scan_id", "=", scan_id), ("user", "=", user)
+        )
         rows = self._read(f"SELECT * FROM audit {clauses} ORDER BY id LIMIT ?", (*params, limit))
-        return [{"time": row["time"], "session_id": row["session_id"], "user": row["user"], "role": row["role"],
-                 "command": row["command"],
-                 "body": None if row["body_json"] is None else json.loads(row["body_json"]),
-                 "outcome": row["outcome"], "reason": row["reason"], "status": row["status"],
-                 "scan_id": row["scan_id"]} for row in rows]
+        return [
+            {
+                "time": row["time"],
+                "session_id": row["session_id"],
+                "user": row["user"],
+                "role": row["role"],
+                "command": row["command"],
+                "body": None if row["body_json"] is None else json.loads(row["body_json"]),
+                "outcome": row["outcome"],
+                "reason": row["reason"],
+                "status": row["status"],
+                "scan_id": row["scan_id"],
+            }
+            for row in rows
+        ]
 
 
 def _filters(*conditions: tuple[str, str, Any]) -> tuple[str, list[Any]]:
     used = [(column, operator, value) for column, operator, value in conditions if value is not None]
     if not used:
         return "", []
-    return "WHERE " + " AND ".join(f"{column} {operator} ?" for column, operator, _ in used), \
-        [value for _, _, value in used]
+    return "WHERE " + " AND ".join(f"{column} {operator} ?" for column, operator, _ in used), [
+        value for _, _, value in used
+    ]
 
 
 def _scan_row(row: sqlite3.Row) -> dict:
-    return {"scan_id": row["id"], "session_id": row["session_id"], "status": row["status"],
-            "plan": json.loads(row["plan_json"]), "figures": json.loads(row["figures_json"]),
-            "summary": None if row["summary_json"] is None else json.loads(row["summary_json"]),
-            "created_at": row["created_at"], "started_at": row["started_at"], "ended_at": row["ended_at"],
-            "snapshot_at": row["snapshot_at"], "results_dir": row["results_dir"], "final": bool(row["final"])}
+    return {
+        "scan_id": row["id"],
+        "session_id": row["session_id"],
+        "status": row["status"],
+        "plan": json.loads(row["plan_json"]),
+        "figures": json.loads(row["figures_json"]),
+        "summary": None if row["summary_json"] is None else json.loads(row["summary_json"]),
+        "created_at": row["created_at"],
+        "started_at": row["started_at"],
+        "ended_at": row["ended_at"],
+        "snapshot_at": row["snapshot_at"],
+        "results_dir": row["results_dir"],
+        "final": bool(row["final"]),
+    }

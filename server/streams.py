@@ -146,8 +146,13 @@ def _due(last_t_s: float, t_s: float, rate_hz: float | None, period_s: float) ->
 class Hub:
     """The pumps and the clients; start() and every client method run on the server's event loop."""
 
-    def __init__(self, engine: Engine, settings: ServerSettings, state_document: Callable[[], dict],
-                 wall_time_of: Callable[[float], float]) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        settings: ServerSettings,
+        state_document: Callable[[], dict],
+        wall_time_of: Callable[[float], float],
+    ) -> None:
         self._engine = engine
         self._settings = settings
         self._state_document = state_document
@@ -175,9 +180,15 @@ class Hub:
         telemetry = engine.telemetry.subscribe(maxlen=64)
         state = engine.state_updates.subscribe(maxlen=4096)
         self._subscriptions = [telemetry, state]
-        self._tasks = [asyncio.create_task(_supervised(name, pump), name=name) for name, pump in (
-            ("telemetry-pump", lambda: self._pump_telemetry(telemetry)), ("frame-pump", self._pump_frames),
-            ("tile-pump", self._pump_tiles), ("state-pump", lambda: self._pump_state(state)))]
+        self._tasks = [
+            asyncio.create_task(_supervised(name, pump), name=name)
+            for name, pump in (
+                ("telemetry-pump", lambda: self._pump_telemetry(telemetry)),
+                ("frame-pump", self._pump_frames),
+                ("tile-pump", self._pump_tiles),
+                ("state-pump", lambda: self._pump_state(state)),
+            )
+        ]
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -221,10 +232,15 @@ class Hub:
             item = delivery.item
             self.latest_telemetry = item
             if delivery.dropped_before:  # the event loop itself fell behind the engine
-                self.broadcast(Channel.telemetry, to_json({"type": "dropped", "count": delivery.dropped_before,
-                                                           "messages": delivery.dropped_before}))
-            clients = [client for client in self._clients[Channel.telemetry]
-                       if _due(client.last_telemetry_t_s, item.t_s, client.telemetry_hz, self._telemetry_period_s)]
+                self.broadcast(
+                    Channel.telemetry,
+                    to_json({"type": "dropped", "count": delivery.dropped_before, "messages": delivery.dropped_before}),
+                )
+            clients = [
+                client
+                for client in self._clients[Channel.telemetry]
+                if _due(client.last_telemetry_t_s, item.t_s, client.telemetry_hz, self._telemetry_period_s)
+            ]
             if not clients:
                 continue
             text = to_json({"type": "telemetry", **item.as_dict()})
@@ -248,13 +264,16 @@ class Hub:
         hz_max = self._settings.frame_hz_max
         while self._images_wanted.is_set():
             frame = (await subscription.get()).item
-            clients = [client for client in self._clients[Channel.images]
-                       if _due(client.last_frame_t_s, frame.t_acq_s, min(client.frame_hz, hz_max),
-                               self._frame_period_s)]
+            clients = [
+                client
+                for client in self._clients[Channel.images]
+                if _due(client.last_frame_t_s, frame.t_acq_s, min(client.frame_hz, hz_max), self._frame_period_s)
+            ]
             if not clients:
                 continue
-            message = await loop.run_in_executor(self._encoder, frame_message, frame, self._settings.jpeg_quality,
-                                                 self._engine.clock.now_s())
+            message = await loop.run_in_executor(
+                self._encoder, frame_message, frame, self._settings.jpeg_quality, self._engine.clock.now_s()
+            )
             for client in clients:
                 client.last_frame_t_s = frame.t_acq_s
                 if client in self._clients[Channel.images]:
@@ -297,8 +316,17 @@ class Hub:
             keys = sorted(mosaic.take_dirty(viewer))
             if not keys:
                 continue
-            tiles = await loop.run_in_executor(self._encoder, tile_messages, mosaic, keys, scan_id, t_acq_s,
-                                               t_first_s, t_server_s, self._settings.jpeg_quality)
+            tiles = await loop.run_in_executor(
+                self._encoder,
+                tile_messages,
+                mosaic,
+                keys,
+                scan_id,
+                t_acq_s,
+                t_first_s,
+                t_server_s,
+                self._settings.jpeg_quality,
+            )
             t_first_s = None
             if mosaic is not self._mosaic:
                 continue  # a new scan began while these were encoded: they belong to a mosaic nobody shows now

@@ -40,8 +40,7 @@ def _reply(client: StreamClient, text: str) -> str:
     if message["type"] == "ping":
         return to_json({"type": "pong"})
     if message["type"] != "subscribe":
-        return to_json({"type": "error", "reason": f"unknown message type {message['type']!r}; "
-                                                   "known: subscribe, ping"})
+        return to_json({"type": "error", "reason": f"unknown message type {message['type']!r}; known: subscribe, ping"})
     try:
         subscribe = SubscribeMessage.model_validate(message)
     except ValidationError as error:
@@ -71,8 +70,9 @@ async def _receive(websocket: WebSocket, client: StreamClient) -> None:
             return
         text = message.get("text")
         if text is None:
-            client.outbox.put(to_json({"type": "error", "reason": "binary messages are not understood: send JSON "
-                                                                  "text"}))
+            client.outbox.put(
+                to_json({"type": "error", "reason": "binary messages are not understood: send JSON text"})
+            )
         else:
             client.outbox.put(_reply(client, text))
 
@@ -85,18 +85,28 @@ def build_router(guard: CommandGuard) -> APIRouter:
         principal = guard.authenticate(websocket.headers.get("authorization"), websocket.query_params.get("token"))
         await websocket.accept()
         if principal is None:
-            await websocket.send_text(to_json({"type": "error", "error": "unauthenticated",
-                                               "reason": "a valid token is required (?token=...)"}))
+            await websocket.send_text(
+                to_json(
+                    {"type": "error", "error": "unauthenticated", "reason": "a valid token is required (?token=...)"}
+                )
+            )
             await websocket.close(code=UNAUTHENTICATED_CLOSE_CODE, reason="unauthenticated")
             return
         hub = runtime.hub
         client = new_client(principal, channel)
         if channel is Channel.state:
-            client.outbox.put(to_json({"type": "hello", "session": runtime.session_document(principal),
-                                       "state": runtime.state_document(), "lease": runtime.lease.state.as_dict()}))
+            client.outbox.put(
+                to_json(
+                    {
+                        "type": "hello",
+                        "session": runtime.session_document(principal),
+                        "state": runtime.state_document(),
+                        "lease": runtime.lease.state.as_dict(),
+                    }
+                )
+            )
         hub.add(client)
-        tasks = [asyncio.create_task(_send(websocket, client.outbox)),
-                 asyncio.create_task(_receive(websocket, client))]
+        tasks = [asyncio.create_task(_send(websocket, client.outbox)), asyncio.create_task(_receive(websocket, client))]
         try:
             done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             for task in done:

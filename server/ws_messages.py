@@ -171,6 +171,19 @@ class MosaicResetHeader(BaseModel):
 
 
 STREAM_MESSAGES: tuple[type[BaseModel], ...] = (
-    SubscribeMessage, PingMessage, HelloMessage, StateMessage, LeaseMessage, EventMessage, DroppedMessage,
-    TelemetryMessage, SubscribedMessage, PongMessage, ErrorMessage, FrameHeader, TileHeader, MosaicResetHeader)
+    SubscribeMessage,
+    PingMessage,
+    HelloMessage,
+    StateMessage,
+    LeaseMessage,
+    EventMessage,
+    DroppedMessage,
+    TelemetryMessage,
+    SubscribedMessage,
+    PongMessage,
+    ErrorMessage,
+    FrameHeader,
+    TileHeader,
+    MosaicResetHeader,
+)
 """Every WebSocket message model, for the OpenAPI schema's components."""

@@ -37,8 +37,9 @@ def browser() -> Iterator[Browser]:
         chromium.close()
 
 
-def tablet(browser: Browser, viewport: dict[str, int] = TABLET_LANDSCAPE, *, touch: bool = True,
-           mobile: bool = False) -> BrowserContext:
+def tablet(
+    browser: Browser, viewport: dict[str, int] = TABLET_LANDSCAPE, *, touch: bool = True, mobile: bool = False
+) -> BrowserContext:
     """A browser context the size of a tablet, with a touch screen (taps and touch events)."""
     return browser.new_context(viewport=viewport, has_touch=touch, is_mobile=mobile, device_scale_factor=1)
 
@@ -76,8 +77,9 @@ def wait_state(page: Page, state: str, timeout_s: float = 20.0) -> None:
     except PlaywrightTimeout:
         shown = page.get_attribute("#state-box", "data-state")
         detail = page.text_content("#transport")
-        raise AssertionError(f"the console did not show {state} within {timeout_s:g} s: it shows {shown} "
-                             f"({detail.strip()})") from None
+        raise AssertionError(
+            f"the console did not show {state} within {timeout_s:g} s: it shows {shown} ({detail.strip()})"
+        ) from None
 
 
 def shown_state(page: Page) -> str:
@@ -86,7 +88,8 @@ def shown_state(page: Page) -> str:
 
 def bright_pixel_count(page: Page, selector: str, threshold: int = 40) -> int:
     """Pixels of a canvas brighter than threshold (0-255): how much of the mosaic has been drawn."""
-    return page.evaluate("""([selector, threshold]) => {
+    return page.evaluate(
+        """([selector, threshold]) => {
         const canvas = document.querySelector(selector);
         const data = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
         let count = 0;
@@ -94,7 +97,9 @@ def bright_pixel_count(page: Page, selector: str, threshold: int = 40) -> int:
             if ((data[i] + data[i + 1] + data[i + 2]) / 3 > threshold) count += 1;
         }
         return count;
-    }""", [selector, threshold])
+    }""",
+        [selector, threshold],
+    )
 
 
 def hold(page: Page, selector: str, seconds: float) -> None:
@@ -131,7 +136,8 @@ def pinch(page: Page, selector: str, spread_px: float, steps: int = 8) -> None:
 
 def small_touch_targets(page: Page) -> list[str]:
     """Visible, enabled buttons, links and inputs smaller than MIN_TOUCH_PX in either direction."""
-    return page.evaluate("""(min) => {
+    return page.evaluate(
+        """(min) => {
         const small = [];
         for (const node of document.querySelectorAll("button, a.btn, input, [role=switch]")) {
             const rect = node.getBoundingClientRect();
@@ -144,7 +150,9 @@ def small_touch_targets(page: Page) -> list[str]:
             }
         }
         return small;
-    }""", MIN_TOUCH_PX)
+    }""",
+        MIN_TOUCH_PX,
+    )
 
 
 def estop_uncovered(page: Page) -> bool:

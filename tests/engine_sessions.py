@@ -34,8 +34,9 @@ def with_fields(config: EndoscanConfig, section: str, **fields: Any) -> Endoscan
 
 
 def spiral(diameter_um: float, servo: bool = True, speed_um_s: float = 1000.0, **fields: float) -> ScanPlan:
-    return parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s, "servo": servo,
-                       **fields})
+    return parse_plan(
+        {"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s, "servo": servo, **fields}
+    )
 
 
 @dataclass
@@ -102,8 +103,13 @@ def snapshot(session: InstrumentSession) -> tuple[InstrumentState, InstrumentSta
     """What a refused command must leave unchanged: state, desired state, the current scan, its status, scans."""
     engine = session.engine
     scan = engine.current_scan
-    return (engine.state.current, engine.state.desired, None if scan is None else scan.scan_id,
-            None if scan is None else scan.status.value, len(engine.scans))
+    return (
+        engine.state.current,
+        engine.state.desired,
+        None if scan is None else scan.scan_id,
+        None if scan is None else scan.status.value,
+        len(engine.scans),
+    )
 
 
 def assert_refused_naming_state(decision: Decision, state: InstrumentState) -> None:
@@ -167,4 +173,3 @@ def covered_diameter_um(points_um: np.ndarray) -> float:
     """Diameter of a path about its first point: twice the largest distance from it (spirals start at the centre)."""
     relative = points_um - points_um[0]
     return float(2.0 * np.max(np.hypot(relative[:, 0], relative[:, 1])))
-

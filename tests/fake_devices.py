@@ -233,8 +233,10 @@ class FakeRig:
         AssertionError naming `what` and the state when it does not within timeout_s of instrument time."""
         started_s = self.clock.now_s()
         if not self.engine.run_until(condition, timeout_s, step_s=0.001):
-            raise AssertionError(f"{what}: not within {timeout_s:g} s (state {self.engine.state.current.value}, "
-                                 f"fault {self.engine.state.state_snapshot().fault_cause})")
+            raise AssertionError(
+                f"{what}: not within {timeout_s:g} s (state {self.engine.state.current.value}, "
+                f"fault {self.engine.state.state_snapshot().fault_cause})"
+            )
         return self.clock.now_s() - started_s
 
     def bring_to_ready(self) -> None:
@@ -248,9 +250,9 @@ class FakeRig:
         (phi 0, scale 1), and show the camera a still tissue image through that bundle: the engine then tracks."""
         darkfield, tissue = bundle_images(self.camera.shape_px, seed)
         self.engine.install_pipeline(darkfield)
-        self.engine.install_calibration(ProbeCalibration(probe=self.engine.config.probe,
-                                                         created_utc=datetime.now(UTC),
-                                                         phi_deg=0.0, scale=1.0))
+        self.engine.install_calibration(
+            ProbeCalibration(probe=self.engine.config.probe, created_utc=datetime.now(UTC), phi_deg=0.0, scale=1.0)
+        )
         self.camera.show(tissue)
 
 
@@ -285,8 +287,13 @@ def bundle_images(shape_px: tuple[int, int], seed: int = 1) -> tuple[np.ndarray,
     return darkfield, tissue
 
 
-def fake_engine(config: InstrumentConfig | None = None, *, pixels: np.ndarray | None = None,
-                fps: float | None = None, settings: EngineSettings | None = None) -> FakeRig:
+def fake_engine(
+    config: InstrumentConfig | None = None,
+    *,
+    pixels: np.ndarray | None = None,
+    fps: float | None = None,
+    settings: EngineSettings | None = None,
+) -> FakeRig:
     """A real Engine (VirtualClock, nothing commanded yet) over fake devices; by default on the shipped
     configuration, the camera at the probe's frame rate showing a flat grey image of the probe's camera size."""
     config = config or load_config()

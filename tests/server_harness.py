@@ -107,9 +107,15 @@ class ServerHandle:
         port_args = ["--port", str(self.port)]
         log = open(self.log_path, "a", encoding="utf-8")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.process = subprocess.Popen([sys.executable, "-m", "endoscan.cli", "serve", *self.args, *port_args],
-                                        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=log, text=True, env=env,
-                                        start_new_session=True)
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "endoscan.cli", "serve", *self.args, *port_args],
+            cwd=REPO_ROOT,
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
         log.close()
         url = self._read_url(timeout_s)
         self.port = int(url.rsplit(":", 1)[1])
@@ -268,10 +274,16 @@ def add_tokens(data_dir: Path, tokens: Mapping[str, TokenSpec]) -> dict[str, str
 
 
 @contextlib.contextmanager
-def running_server(tmp_path: Path, tokens: Mapping[str, TokenSpec] | None = None,
-                   calibration_dir: Path | None = None, config: Path | None = None, viewer: bool = False,
-                   snapshot_interval_s: float = 1.0, data_dir: Path | None = None,
-                   extra_args: tuple[str, ...] = ()) -> Iterator[ServerHandle]:
+def running_server(
+    tmp_path: Path,
+    tokens: Mapping[str, TokenSpec] | None = None,
+    calibration_dir: Path | None = None,
+    config: Path | None = None,
+    viewer: bool = False,
+    snapshot_interval_s: float = 1.0,
+    data_dir: Path | None = None,
+    extra_args: tuple[str, ...] = (),
+) -> Iterator[ServerHandle]:
     """Start `endoscan serve` on 127.0.0.1 (any free port) with a data directory under tmp_path (or data_dir);
     stopped (killed if it hangs) when the block ends. tokens: name -> role (or (role, may_fire)); without
     tokens the server runs without authentication and every client is the surgeon "local". config: the
@@ -281,8 +293,16 @@ def running_server(tmp_path: Path, tokens: Mapping[str, TokenSpec] | None = None
     data.mkdir(parents=True, exist_ok=True)
     made = add_tokens(data, tokens or {})
     config = config or tolerant_config(tmp_path / "config")
-    args = ["--data-dir", str(data), "--host", "127.0.0.1", "--snapshot-interval-s", str(snapshot_interval_s),
-            "--config", str(config)]
+    args = [
+        "--data-dir",
+        str(data),
+        "--host",
+        "127.0.0.1",
+        "--snapshot-interval-s",
+        str(snapshot_interval_s),
+        "--config",
+        str(config),
+    ]
     args += ["--viewer-port", "0"] if viewer else ["--no-viewer"]
     if calibration_dir is not None:
         args += ["--calibration-dir", str(calibration_dir)]
@@ -333,11 +353,17 @@ def bring_to_ready(client: httpx.Client, timeout_s: float = 60.0) -> dict:
     A step that the engine refuses because it has faulted meanwhile is retried from the new state; each fault
     met on the way is recorded in ENGINE_FAILURES."""
     command(client, "/api/lease/take")
-    steps = {"fault": "/api/instrument/reset", "estop": "/api/instrument/reset",
-             "disconnected": "/api/instrument/connect", "idle": "/api/instrument/power_on",
-             "scanning": "/api/scans/current/abort", "paused": "/api/scans/current/abort",
-             "calibrating": "/api/scans/current/abort", "moving_to_target": "/api/scans/current/abort",
-             "laser_armed": "/api/laser/disarm"}
+    steps = {
+        "fault": "/api/instrument/reset",
+        "estop": "/api/instrument/reset",
+        "disconnected": "/api/instrument/connect",
+        "idle": "/api/instrument/power_on",
+        "scanning": "/api/scans/current/abort",
+        "paused": "/api/scans/current/abort",
+        "calibrating": "/api/scans/current/abort",
+        "moving_to_target": "/api/scans/current/abort",
+        "laser_armed": "/api/laser/disarm",
+    }
     deadline = time.monotonic() + timeout_s
     while True:
         current = state(client)
@@ -447,8 +473,13 @@ def server_calibration_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _SHARED["calibration"]
 
 
-ROLES: dict[str, TokenSpec] = {"alice": "surgeon", "bob": "surgeon", "bot": "automation",
-                               "robo": ("automation", True), "eve": "observer"}
+ROLES: dict[str, TokenSpec] = {
+    "alice": "surgeon",
+    "bob": "surgeon",
+    "bot": "automation",
+    "robo": ("automation", True),
+    "eve": "observer",
+}
 """The users of token_server: two surgeons, an automation token without and one with may_fire, an observer."""
 
 

@@ -33,8 +33,9 @@ def sim_config(phantom: str = "cells", seed: int = 3, deformation: bool = True, 
 
 def record_spiral(out_dir: Path, diameter_um: float = 1100.0, speed_um_s: float = 1000.0, **config_kwargs) -> Path:
     config = sim_config(**config_kwargs)
-    trajectory = build_trajectory(parse_plan({"pattern": "spiral", "diameter_um": diameter_um,
-                                              "speed_um_s": speed_um_s}), config)
+    trajectory = build_trajectory(
+        parse_plan({"pattern": "spiral", "diameter_um": diameter_um, "speed_um_s": speed_um_s}), config
+    )
     check_workspace(trajectory, config.workspace)
     record_open_loop(config, trajectory, out_dir)
     return out_dir
@@ -119,8 +120,14 @@ def read_ome_mosaic(path: Path) -> tuple[np.ndarray, float]:
     return image.astype(np.float32), size_x
 
 
-def grid_widths(image: np.ndarray, um_per_px: float, phi_deg: float, band_px: int = 16,
-                smooth_px: float = 2.0, edge_margin_px: int = 4) -> GridWidths:
+def grid_widths(
+    image: np.ndarray,
+    um_per_px: float,
+    phi_deg: float,
+    band_px: int = 16,
+    smooth_px: float = 2.0,
+    edge_margin_px: int = 4,
+) -> GridWidths:
     """Widths of a grid's lines and squares measured on its mosaic, along the tissue's axes.
 
     The grid is aligned with the tissue (drive) axes and the mosaic is rotated by phi from them, so the mosaic is
@@ -139,11 +146,11 @@ def grid_widths(image: np.ndarray, um_per_px: float, phi_deg: float, band_px: in
         through_squares = _rows_through_squares(values, inside, edge_margin_px)
         profiles = []
         for start in range(0, values.shape[0] - band_px + 1, band_px):
-            if not through_squares[start:start + band_px].all():
+            if not through_squares[start : start + band_px].all():
                 continue
-            profile = values[start:start + band_px].mean(axis=0, dtype=np.float32)
+            profile = values[start : start + band_px].mean(axis=0, dtype=np.float32)
             profile = cv2.GaussianBlur(profile[None, :], (0, 0), smooth_px)[0]
-            profiles.append((profile, inside[start:start + band_px].all(axis=0)))
+            profiles.append((profile, inside[start : start + band_px].all(axis=0)))
         if not profiles:
             continue
         threshold = _midpoint_threshold(np.concatenate([p[ok] for p, ok in profiles]))
@@ -160,8 +167,12 @@ def _rows_through_squares(values: np.ndarray, inside: np.ndarray, margin_px: int
     enough = counts >= min_px
     means = np.where(enough, sums / np.maximum(counts, 1), np.nan)
     bright = enough & (means > _midpoint_threshold(means[enough]))
-    keep = cv2.erode(bright.astype(np.uint8)[:, None], np.ones((2 * margin_px + 1, 1), np.uint8),
-                     borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    keep = cv2.erode(
+        bright.astype(np.uint8)[:, None],
+        np.ones((2 * margin_px + 1, 1), np.uint8),
+        borderType=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     return keep[:, 0].astype(bool)
 
 
@@ -175,8 +186,9 @@ def _rotated_to_tissue(image: np.ndarray, phi_deg: float) -> tuple[np.ndarray, n
     centre = np.array([(cols - 1) / 2.0, (rows - 1) / 2.0])
     warp = np.hstack([to_image, (centre - to_image @ centre)[:, None]])
     flags = cv2.WARP_INVERSE_MAP
-    values = cv2.warpAffine(np.where(has_data, image, 0).astype(np.float32), warp, (cols, rows),
-                            flags=flags | cv2.INTER_LINEAR)
+    values = cv2.warpAffine(
+        np.where(has_data, image, 0).astype(np.float32), warp, (cols, rows), flags=flags | cv2.INTER_LINEAR
+    )
     inside = cv2.warpAffine(has_data.astype(np.uint8), warp, (cols, rows), flags=flags | cv2.INTER_NEAREST)
     inside = cv2.erode(inside, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return values, inside.astype(bool)
@@ -200,15 +212,20 @@ def _complete_runs(profile: np.ndarray, ok: np.ndarray, threshold: float) -> Ite
     positions = crossings + (threshold - profile[crossings]) / (profile[crossings + 1] - profile[crossings])
     for k in range(len(crossings) - 1):
         first, last = crossings[k], crossings[k + 1]
-        if ok[first:last + 2].all():
+        if ok[first : last + 2].all():
             yield bool(above[first + 1]), float(positions[k + 1] - positions[k])
 
 
 # ------------------------------------------------------------------------------------------ corrupted frames
 
 
-def write_corrupted_copy(recording: Path, out_dir: Path, blank: Iterable[int] = (), saturated: Iterable[int] = (),
-                         displaced: Mapping[int, int] | None = None) -> Path:
+def write_corrupted_copy(
+    recording: Path,
+    out_dir: Path,
+    blank: Iterable[int] = (),
+    saturated: Iterable[int] = (),
+    displaced: Mapping[int, int] | None = None,
+) -> Path:
     """A copy of a recording with bad frames put in: what a real camera and probe deliver now and then.
 
     blank: frames replaced by the recording's darkfield (no excitation reaching the tissue: only the bundle glows).

@@ -53,8 +53,10 @@ def undeclared(value: Any, schema: dict[str, Any], components: dict[str, Any], w
     if options is not None:
         if value is None:
             return []
-        return min((undeclared(value, option, components, where) for option in options
-                    if option.get("type") != "null"), key=len)
+        return min(
+            (undeclared(value, option, components, where) for option in options if option.get("type") != "null"),
+            key=len,
+        )
     if isinstance(value, dict):
         properties = schema.get("properties")
         if properties is None:
@@ -66,8 +68,11 @@ def undeclared(value: Any, schema: dict[str, Any], components: dict[str, Any], w
         return found
     if isinstance(value, list):
         items = schema.get("prefixItems") or [schema.get("items", {})] * len(value)
-        return [path for index, (item, item_schema) in enumerate(zip(value, items))
-                for path in undeclared(item, item_schema, components, f"{where}[{index}]")]
+        return [
+            path
+            for index, (item, item_schema) in enumerate(zip(value, items))
+            for path in undeclared(item, item_schema, components, f"{where}[{index}]")
+        ]
     return []
 
 
@@ -111,8 +116,16 @@ def test_every_route_documents_its_refusals_with_their_body(schema):
 
 
 def test_instrument_commands_document_the_common_refusals(schema):
-    for path in ("/api/instrument/{action}", "/api/scans", "/api/scans/current/{action}", "/api/laser/{action}",
-                 "/api/laser/target", "/api/calibration/{routine}", "/api/sim/probe", "/api/lease/take"):
+    for path in (
+        "/api/instrument/{action}",
+        "/api/scans",
+        "/api/scans/current/{action}",
+        "/api/laser/{action}",
+        "/api/laser/target",
+        "/api/calibration/{routine}",
+        "/api/sim/probe",
+        "/api/lease/take",
+    ):
         responses = schema["paths"][path]["post"]["responses"]
         assert set(COMMAND_REFUSALS) <= set(responses), f"{path}: {sorted(responses)}"
         assert responses["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/InvalidRequest")
@@ -175,8 +188,11 @@ def test_rest_responses_errors_and_result_files_fit_their_models(token_server, a
     assert events
     for event in events:
         check(event, api.StoredEvent, components)
-    check(command(alice, "/api/laser/target", {"x_um": 0.0, "y_um": 0.0, "scan_id": scan_id}),
-          api.CommandAccepted, components)
+    check(
+        command(alice, "/api/laser/target", {"x_um": 0.0, "y_um": 0.0, "scan_id": scan_id}),
+        api.CommandAccepted,
+        components,
+    )
 
     with token_server.client("eve") as eve, token_server.client("bob") as bob, token_server.client() as nobody:
         refusals = {
@@ -207,9 +223,11 @@ def test_rest_responses_errors_and_result_files_fit_their_models(token_server, a
 def test_websocket_messages_fit_their_models(token_server, alice, schema):
     components = schema["components"]["schemas"]
     alice.post("/api/lease/release")
-    with (connect(token_server.ws_url("state", "eve")) as state_socket,
-          connect(token_server.ws_url("telemetry", "eve")) as telemetry_socket,
-          connect(token_server.ws_url("images", "eve"), max_size=None) as image_socket):
+    with (
+        connect(token_server.ws_url("state", "eve")) as state_socket,
+        connect(token_server.ws_url("telemetry", "eve")) as telemetry_socket,
+        connect(token_server.ws_url("images", "eve"), max_size=None) as image_socket,
+    ):
         hello = json.loads(state_socket.recv(timeout=10))
         check(hello, ws.HelloMessage, components)
         telemetry_socket.send(json.dumps({"type": "subscribe", "telemetry_hz": 20}))
@@ -224,16 +242,25 @@ def test_websocket_messages_fit_their_models(token_server, alice, schema):
     state_messages += [json.loads(text) for text in images if isinstance(text, str)]
 
     models: dict[str, type[BaseModel]] = {
-        "state": ws.StateMessage, "lease": ws.LeaseMessage, "event": ws.EventMessage, "dropped": ws.DroppedMessage,
-        "telemetry": ws.TelemetryMessage, "subscribed": ws.SubscribedMessage, "pong": ws.PongMessage,
-        "error": ws.ErrorMessage}
+        "state": ws.StateMessage,
+        "lease": ws.LeaseMessage,
+        "event": ws.EventMessage,
+        "dropped": ws.DroppedMessage,
+        "telemetry": ws.TelemetryMessage,
+        "subscribed": ws.SubscribedMessage,
+        "pong": ws.PongMessage,
+        "error": ws.ErrorMessage,
+    }
     for message in state_messages + telemetry_messages:
         check(message, models[message["type"]], components)
     seen = {message["type"] for message in state_messages + telemetry_messages}
     assert {"state", "lease", "event", "telemetry", "subscribed", "pong", "error"} <= seen, seen
 
-    headers: dict[str, type[BaseModel]] = {"frame": ws.FrameHeader, "tile": ws.TileHeader,
-                                           "mosaic_reset": ws.MosaicResetHeader}
+    headers: dict[str, type[BaseModel]] = {
+        "frame": ws.FrameHeader,
+        "tile": ws.TileHeader,
+        "mosaic_reset": ws.MosaicResetHeader,
+    }
     for header in image_messages:
         check(header, headers[header["kind"]], components)
     assert {"frame", "tile"} <= {header["kind"] for header in image_messages}

@@ -61,7 +61,7 @@ def _imported_names(module: Module, node: ast.Import | ast.ImportFrom) -> list[s
         return [alias.name for alias in node.names]
     if node.level:
         base = module.name.split(".") if module.is_package else module.name.split(".")[:-1]
-        base = base[:len(base) - node.level + 1]
+        base = base[: len(base) - node.level + 1]
         source = ".".join(base + ([node.module] if node.module else []))
     else:
         source = node.module or ""
@@ -100,7 +100,7 @@ def find_cycle(graph: dict[str, frozenset[str]]) -> list[str] | None:
         path.append(node)
         for target in sorted(graph[node]):
             if state.get(target) == "open":
-                return path[path.index(target):] + [target]
+                return path[path.index(target) :] + [target]
             if target not in state:
                 cycle = visit(target)
                 if cycle is not None:
@@ -119,11 +119,17 @@ def find_cycle(graph: dict[str, frozenset[str]]) -> list[str] | None:
 
 def imports_from(importer: str, imported: tuple[str, ...]) -> list[str]:
     """The imports "module -> target" from the package importer into any of the packages imported."""
+
     def within(name: str, package: str) -> bool:
         return name == package or name.startswith(package + ".")
 
-    return sorted(f"{name} -> {target}" for name, targets in module_graph().items() if within(name, importer)
-                  for target in targets if any(within(target, package) for package in imported))
+    return sorted(
+        f"{name} -> {target}"
+        for name, targets in module_graph().items()
+        if within(name, importer)
+        for target in targets
+        if any(within(target, package) for package in imported)
+    )
 
 
 def test_the_walk_sees_the_project() -> None:
@@ -133,7 +139,8 @@ def test_the_walk_sees_the_project() -> None:
     assert find_cycle({"a": frozenset({"b"}), "b": frozenset({"c"}), "c": frozenset({"a"})}) == ["a", "b", "c", "a"]
     annotation_only = ast.parse("if TYPE_CHECKING:\n    from engine.engine import Engine\n")
     assert [node.module for node in _import_nodes(annotation_only) if isinstance(node, ast.ImportFrom)] == [
-        "engine.engine"]
+        "engine.engine"
+    ]
 
 
 def test_no_import_cycle_between_modules() -> None:
@@ -152,10 +159,13 @@ def test_no_import_cycle_between_packages(granularity: str) -> None:
     assert cycle is None, f"{granularity} import cycle: " + " -> ".join(cycle or [])
 
 
-@pytest.mark.parametrize(("importer", "forbidden"), [
-    ("engine", ("drivers", "server", "endoscan")),
-    ("server", ("endoscan",)),
-    ("drivers", ("server", "endoscan")),
-])
+@pytest.mark.parametrize(
+    ("importer", "forbidden"),
+    [
+        ("engine", ("drivers", "server", "endoscan")),
+        ("server", ("endoscan",)),
+        ("drivers", ("server", "endoscan")),
+    ],
+)
 def test_layering(importer: str, forbidden: tuple[str, ...]) -> None:
     assert imports_from(importer, forbidden) == []

@@ -110,9 +110,12 @@ def wait_plan_checked(page: Page) -> None:
 
 def wait_new_mosaic(page: Page, previous_scan_id: int | None) -> None:
     """Wait until the mosaic on the page is a new scan's and has its first tiles."""
-    page.wait_for_function("([previous]) => { const m = window.endoscanConsole.mosaic; "
-                           "return m.scanId !== null && m.scanId !== previous && m.hasContent; }",
-                           arg=[previous_scan_id], timeout=20_000)
+    page.wait_for_function(
+        "([previous]) => { const m = window.endoscanConsole.mosaic; "
+        "return m.scanId !== null && m.scanId !== previous && m.hasContent; }",
+        arg=[previous_scan_id],
+        timeout=20_000,
+    )
 
 
 def scan_through_rest(rest: httpx.Client, plan: dict = SCAN_PLAN) -> dict:
@@ -121,8 +124,12 @@ def scan_through_rest(rest: httpx.Client, plan: dict = SCAN_PLAN) -> dict:
     planned = rest.post("/api/plans", json=plan)
     assert planned.status_code == 200, planned.text
     scan_id = command(rest, "/api/scans", {"plan_id": planned.json()["plan_id"]})["scan_id"]
-    wait_for(rest, lambda s: s["scan"] is not None and s["scan"]["scan_id"] == scan_id
-             and s["state"]["current"] == "ready", 60.0, f"scan {scan_id}")
+    wait_for(
+        rest,
+        lambda s: s["scan"] is not None and s["scan"]["scan_id"] == scan_id and s["state"]["current"] == "ready",
+        60.0,
+        f"scan {scan_id}",
+    )
     return rest.get(f"/api/scans/{scan_id}").json()
 
 
@@ -160,8 +167,11 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     page.wait_for_selector("#cal-phi .cal-result.ok, #cal-phi .cal-result.failed", timeout=10_000)
     # The page shows the engine's own outcome, success or refusal (a specimen moving under a loaded machine's
     # scheduling can make the fit disagree), marked as such.
-    outcome = [e for e in rest.get("/api/events").json()
-               if e["code"] in ("calibration.phi_calibrated", "calibration.phi_failed", "calibration.phi_rejected")][-1]
+    outcome = [
+        e
+        for e in rest.get("/api/events").json()
+        if e["code"] in ("calibration.phi_calibrated", "calibration.phi_failed", "calibration.phi_rejected")
+    ][-1]
     expect(page.locator("#cal-phi .cal-result")).to_contain_text(outcome["message"])
     succeeded = outcome["code"] == "calibration.phi_calibrated"
     expect(page.locator("#cal-phi .cal-result.ok" if succeeded else "#cal-phi .cal-result.failed")).to_have_count(1)
@@ -182,8 +192,9 @@ def test_plan_a_spiral_by_tapping_the_workspace_map_shows_the_estimate(page: Pag
     duration_s = float(page.text_content("#est-duration b").split()[0])
     area_mm2 = float(page.text_content("#est-area b").split()[0])
     # The server's figures for the plan the map shows (1 mm spiral at 1 mm/s, the default size and speed).
-    expected = rest.post("/api/plans", json={"pattern": "spiral", "diameter_um": 1000.0, "speed_um_s": 1000.0,
-                                             "centre_um": [x_um, y_um]}).json()["estimate"]
+    expected = rest.post(
+        "/api/plans", json={"pattern": "spiral", "diameter_um": 1000.0, "speed_um_s": 1000.0, "centre_um": [x_um, y_um]}
+    ).json()["estimate"]
     assert duration_s == pytest.approx(expected["duration_s"], abs=0.1)
     assert area_mm2 == pytest.approx(expected["area_mm2"], abs=0.01)
     assert page.text_content("#est-overlap b").strip().endswith("%")
@@ -198,8 +209,9 @@ def test_a_refused_plan_shows_the_servers_reason(page: Page, rest: httpx.Client)
     page.press("#diameter_um", "Enter")
     page.wait_for_selector("#plan-verdict.refused", timeout=10_000)
     reason = page.text_content("#plan-reason")
-    server_reason = rest.post("/api/plans", json={"pattern": "spiral", "diameter_um": 3900.0, "speed_um_s": 1000.0,
-                                                  "centre_um": [0.0, 0.0]}).json()["detail"]["reason"]
+    server_reason = rest.post(
+        "/api/plans", json={"pattern": "spiral", "diameter_um": 3900.0, "speed_um_s": 1000.0, "centre_um": [0.0, 0.0]}
+    ).json()["detail"]["reason"]
     assert reason == server_reason
     assert "workspace" in reason
     expect(page.locator("#action-start:enabled")).to_have_count(0)
@@ -297,8 +309,10 @@ def test_estop_stops_a_scan_and_the_state_changes_within_a_second(page: Page, re
 def test_laser_target_move_arm_fire_and_the_mark_in_the_rescan(page: Page, rest: httpx.Client) -> None:
     first = scan_through_rest(rest)
     take_control(page)
-    page.wait_for_function(f"window.endoscanConsole.mosaic.scanId === {first['scan_id']} "
-                           "&& window.endoscanConsole.mosaic.hasContent", timeout=10_000)
+    page.wait_for_function(
+        f"window.endoscanConsole.mosaic.scanId === {first['scan_id']} && window.endoscanConsole.mosaic.hasContent",
+        timeout=10_000,
+    )
     page.tap('#tabs button[data-tab="laser"]')
     page.wait_for_selector("#aim-hint", state="visible", timeout=5000)
     bounds = page.evaluate("window.endoscanConsole.mosaic.bounds")
@@ -320,13 +334,16 @@ def test_laser_target_move_arm_fire_and_the_mark_in_the_rescan(page: Page, rest:
     wait_state(page, "ready", 40.0)
     page.wait_for_function(f"window.endoscanConsole.mosaic.scanId > {first['scan_id']}", timeout=5000)
     page.wait_for_timeout(1500)
-    spot, around = page.evaluate("""([x, y]) => {
+    spot, around = page.evaluate(
+        """([x, y]) => {
         const m = window.endoscanConsole.mosaic;
         const spot = m.meanBrightnessAround(x, y, 35);
         const disc = m.meanBrightnessAround(x, y, 160);
         // The annulus 35-160 um around the target, from the two disc means and their areas.
         return [spot, (disc * 160 * 160 - spot * 35 * 35) / (160 * 160 - 35 * 35)];
-    }""", target)
+    }""",
+        target,
+    )
     print(f"re-scan brightness at the target {spot:.1f}, around it {around:.1f}")
     assert spot < 0.7 * around, (spot, around)
     screenshot(page, "11_laser_mark_in_rescan")
@@ -340,8 +357,11 @@ def arm(page: Page, attempts: int = 3) -> bool:
             close.tap()
         page.wait_for_selector("#laser-arm", state="visible", timeout=10_000)
         hold(page, "#laser-arm", 1.8)
-        page.wait_for_function("document.querySelector('#state-box').dataset.state === 'laser_armed' "
-                               "|| document.querySelector('.toast.refused') !== null", timeout=5000)
+        page.wait_for_function(
+            "document.querySelector('#state-box').dataset.state === 'laser_armed' "
+            "|| document.querySelector('.toast.refused') !== null",
+            timeout=5000,
+        )
         refusal = page.locator(".toast.refused .toast-text")
         if refusal.count() == 0:
             return True
@@ -390,8 +410,9 @@ def last_laser_event(rest: httpx.Client) -> str:
     return laser_events(rest)[-1]["message"]
 
 
-def test_observer_page_shows_the_scan_with_no_usable_controls(browser: Browser, server: ServerHandle,
-                                                              rest: httpx.Client) -> None:
+def test_observer_page_shows_the_scan_with_no_usable_controls(
+    browser: Browser, server: ServerHandle, rest: httpx.Client
+) -> None:
     bring_to_ready(rest)
     context = tablet(browser)
     try:
@@ -400,10 +421,13 @@ def test_observer_page_shows_the_scan_with_no_usable_controls(browser: Browser, 
         planned = rest.post("/api/plans", json=SCAN_PLAN).json()
         command(rest, "/api/scans", {"plan_id": planned["plan_id"]})
         wait_state(page, "scanning", 5.0)
-        page.wait_for_function(f"() => {{ const c = document.querySelector('#mosaic-canvas'); "
-                               "const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0; "
-                               "for (let i = 0; i < d.length; i += 4) if (d[i] > 40) n++; "
-                               f"return n > {MOSAIC_FILLED_PX}; }}", timeout=30_000)
+        page.wait_for_function(
+            f"() => {{ const c = document.querySelector('#mosaic-canvas'); "
+            "const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0; "
+            "for (let i = 0; i < d.length; i += 4) if (d[i] > 40) n++; "
+            f"return n > {MOSAIC_FILLED_PX}; }}",
+            timeout=30_000,
+        )
         expect(page.locator("#mosaic-live")).to_have_text("LIVE")
         screenshot(page, "12_observer_scanning")
         expect(page.locator("#mode-tag")).to_be_visible()
@@ -427,11 +451,12 @@ def test_observer_page_shows_the_scan_with_no_usable_controls(browser: Browser, 
         context.close()
 
 
-@pytest.mark.parametrize("name, viewport", [("portrait", TABLET_PORTRAIT), ("desktop", DESKTOP),
-                                            ("landscape", TABLET_LANDSCAPE)])
-def test_layouts_keep_the_estop_uncovered_and_targets_touch_sized(browser: Browser, server: ServerHandle,
-                                                                  rest: httpx.Client, name: str,
-                                                                  viewport: dict[str, int]) -> None:
+@pytest.mark.parametrize(
+    "name, viewport", [("portrait", TABLET_PORTRAIT), ("desktop", DESKTOP), ("landscape", TABLET_LANDSCAPE)]
+)
+def test_layouts_keep_the_estop_uncovered_and_targets_touch_sized(
+    browser: Browser, server: ServerHandle, rest: httpx.Client, name: str, viewport: dict[str, int]
+) -> None:
     bring_to_ready(rest)
     context = tablet(browser, viewport)
     try:
@@ -451,8 +476,12 @@ def test_layouts_keep_the_estop_uncovered_and_targets_touch_sized(browser: Brows
             # is replaced by a stand-in: headless Chromium draws viser's WebGL in software, on the page's own
             # renderer, which on a loaded test machine stalls the console for tens of seconds.
             url = rest.get("/api/viewer").json()["url"]
-            page.route(lambda address: address.startswith(url), lambda route: route.fulfill(
-                status=200, content_type="text/html", body="<body style='background:#222;color:#ccc'>3D view</body>"))
+            page.route(
+                lambda address: address.startswith(url),
+                lambda route: route.fulfill(
+                    status=200, content_type="text/html", body="<body style='background:#222;color:#ccc'>3D view</body>"
+                ),
+            )
             page.tap('#view-switch button[data-view="3d"]')
             page.wait_for_selector("#viewer3d-frame", state="attached", timeout=10_000)
             assert page.get_attribute("#viewer3d-frame", "src") == url
@@ -463,8 +492,9 @@ def test_layouts_keep_the_estop_uncovered_and_targets_touch_sized(browser: Brows
             page.tap('#tabs button[data-tab="history"]')
             page.wait_for_selector("#scan-list .scan-item", timeout=10_000)
             page.tap("#scan-list .scan-item .btn-primary")
-            page.wait_for_function("document.querySelector('#modal .modal-head .muted').textContent.includes('px')",
-                                   timeout=10_000)
+            page.wait_for_function(
+                "document.querySelector('#modal .modal-head .muted').textContent.includes('px')", timeout=10_000
+            )
             assert estop_uncovered(page)
             screenshot(page, "16_past_scan")
             page.tap("#history-close")
@@ -472,8 +502,9 @@ def test_layouts_keep_the_estop_uncovered_and_targets_touch_sized(browser: Brows
         context.close()
 
 
-def test_the_console_says_it_is_reconnecting_and_recovers_after_a_server_restart(page: Page, server: ServerHandle
-                                                                                ) -> None:
+def test_the_console_says_it_is_reconnecting_and_recovers_after_a_server_restart(
+    page: Page, server: ServerHandle
+) -> None:
     server.stop()
     expect(page.locator("#banner")).to_contain_text("reconnecting")
     page.wait_for_selector("#state-box.stale", timeout=3000)

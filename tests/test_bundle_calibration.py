@@ -125,9 +125,15 @@ def test_calibration_file_round_trip(tmp_path, images):
 
 def _sample_document() -> dict:
     return {
-        "format": "endoscan.bundle_calibration", "format_version": 1,
-        "center_x_px": 320.0, "center_y_px": 310.0, "radius_px": 300.0, "core_spacing_px": 3.0,
-        "image_rows": 640, "image_cols": 640, "edge_fit_rms_px": 0.4,
+        "format": "endoscan.bundle_calibration",
+        "format_version": 1,
+        "center_x_px": 320.0,
+        "center_y_px": 310.0,
+        "radius_px": 300.0,
+        "core_spacing_px": 3.0,
+        "image_rows": 640,
+        "image_cols": 640,
+        "edge_fit_rms_px": 0.4,
     }
 
 
@@ -179,8 +185,18 @@ def _run_inspect(argv: list[str]) -> int:
 def test_inspect_prints_json_and_writes_png_and_calibration(tmp_path, bundle_data_dir, capsys):
     out = tmp_path / "processed.png"
     saved = tmp_path / "bundle.json"
-    argv = [str(bundle_data_dir / "tissue_paper.tif"), "--background", str(bundle_data_dir / "tissue_paper_back.tif"),
-            "--out", str(out), "--save-calibration", str(saved), "--working-px", "160", "--json"]
+    argv = [
+        str(bundle_data_dir / "tissue_paper.tif"),
+        "--background",
+        str(bundle_data_dir / "tissue_paper_back.tif"),
+        "--out",
+        str(out),
+        "--save-calibration",
+        str(saved),
+        "--working-px",
+        "160",
+        "--json",
+    ]
     assert _run_inspect(argv) == 0
     figures = json.loads(capsys.readouterr().out)
     expected = calibrate_bundle(tifffile.imread(bundle_data_dir / "tissue_paper_back.tif"))

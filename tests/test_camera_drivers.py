@@ -234,14 +234,17 @@ def test_genicam_without_harvesters_says_how_to_install_it(tmp_path: Path) -> No
 # ---------------------------------------------------------------------------------------------------- config
 
 
-@pytest.mark.parametrize(("data", "field", "message"), [
-    ({"kind": "replay"}, None, "path is required for camera kind 'replay'"),
-    ({"kind": "opencv", "device": 0, "cti_file": "x.cti"}, None, "cti_file does not apply to camera kind 'opencv'"),
-    ({"kind": "webcam"}, "kind", "Input should be"),
-    ({"kind": "replay", "path": "f.tif", "fsp": 120}, "fsp", "Extra inputs are not permitted"),
-    ({"kind": "genicam", "cti_file": "x.cti", "fps": 0}, "fps", "greater than 0"),
-    ({"kind": "replay", "path": "f.tif", "um_per_px": -0.4}, "um_per_px", "greater than 0"),
-])
+@pytest.mark.parametrize(
+    ("data", "field", "message"),
+    [
+        ({"kind": "replay"}, None, "path is required for camera kind 'replay'"),
+        ({"kind": "opencv", "device": 0, "cti_file": "x.cti"}, None, "cti_file does not apply to camera kind 'opencv'"),
+        ({"kind": "webcam"}, "kind", "Input should be"),
+        ({"kind": "replay", "path": "f.tif", "fsp": 120}, "fsp", "Extra inputs are not permitted"),
+        ({"kind": "genicam", "cti_file": "x.cti", "fps": 0}, "fps", "greater than 0"),
+        ({"kind": "replay", "path": "f.tif", "um_per_px": -0.4}, "um_per_px", "greater than 0"),
+    ],
+)
 def test_camera_config_errors_name_the_field(data: dict, field: str | None, message: str) -> None:
     with pytest.raises(ValidationError) as error:
         CameraConfig.model_validate(data)

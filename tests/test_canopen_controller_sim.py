@@ -50,8 +50,9 @@ class Bench:
         config = InstrumentConfig()
         self.axes = ServoAxes(config.actuator, MechanicsSimConfig())
         self.drive = ServoAxesDrive(self.axes, config.actuator)
-        self.controller = FaulhaberControllerSim(NODE_ID, self.drive.channel(0), channel=channel, now_s=now_s,
-                                                 stepped=stepped)
+        self.controller = FaulhaberControllerSim(
+            NODE_ID, self.drive.channel(0), channel=channel, now_s=now_s, stepped=stepped
+        )
         self.network = canopen.Network()
         self.node = self.network.add_node(NODE_ID, build_object_dictionary(NODE_ID))
         self.node.sdo.RESPONSE_TIMEOUT = TIMEOUT_S
@@ -150,7 +151,7 @@ def test_a_stepped_controller_judges_life_guarding_in_the_time_it_is_stepped_in(
         rig.node.sdo[GUARD_TIME].raw = 20
         rig.node.sdo[LIFE_TIME_FACTOR].raw = 2
         rig.operational()  # one guard request, at instrument time 0
-        time.sleep(0.1)    # far past the 40 ms life time in wall time
+        time.sleep(0.1)  # far past the 40 ms life time in wall time
         clock.advance(0.04)
         rig.controller.tick(clock.now_s())
         assert rig.controller.drive_state is DriveState.SWITCH_ON_DISABLED
@@ -196,8 +197,12 @@ def test_the_motor_is_driven_only_when_enabled_in_analog_positioning(bench: Benc
     assert bench.controller.drive_state is DriveState.OPERATION_ENABLED
     assert not bench.axes.enabled  # enabled, but the set-value source is still digital
     limit = analog_limit_increments(ActuatorConfig())
-    for code, argument in ((FaulhaberCommand.SOR, 1), (FaulhaberCommand.LL, limit), (FaulhaberCommand.LL, -limit),
-                           (FaulhaberCommand.APCMOD, 0)):
+    for code, argument in (
+        (FaulhaberCommand.SOR, 1),
+        (FaulhaberCommand.LL, limit),
+        (FaulhaberCommand.LL, -limit),
+        (FaulhaberCommand.APCMOD, 0),
+    ):
         assert bench.command(code, argument) == (code, 0, CommandStatus.OK)
     assert bench.axes.enabled
     bench.axes.set_volts(-4.0, 0.0)

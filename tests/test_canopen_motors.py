@@ -40,8 +40,12 @@ class Rig:
         self.axes = ServoAxes(config.actuator, config.simulation.mechanics)
         self.faults: queue.Queue[tuple[float, str]] = queue.Queue()
         self.motors = SimCanopenMotors(
-            ServoAxesDrive(self.axes, config.actuator), config, config.can,
-            on_fault=lambda cause: self.faults.put((time.monotonic(), cause)), log_file=log_file)
+            ServoAxesDrive(self.axes, config.actuator),
+            config,
+            config.can,
+            on_fault=lambda cause: self.faults.put((time.monotonic(), cause)),
+            log_file=log_file,
+        )
 
     @property
     def master(self) -> FaulhaberMotors:
@@ -113,8 +117,11 @@ def test_analog_set_values_move_the_motors_only_in_operation_enabled(rig: Rig) -
     rig.run_physics(0.5)
     expected = rig.axes.measured_deg()
     assert expected == pytest.approx((2.0 * deg_per_v, -1.0 * deg_per_v), abs=1e-3)
-    wait_until(lambda: rig.master.measured_deg() == pytest.approx(expected, abs=1e-9), 1.0,
-               "the readback reporting the axes' new angles")
+    wait_until(
+        lambda: rig.master.measured_deg() == pytest.approx(expected, abs=1e-9),
+        1.0,
+        "the readback reporting the axes' new angles",
+    )
 
 
 def test_injected_fault_is_reported_and_cleared_by_fault_reset(rig: Rig) -> None:
@@ -208,17 +215,19 @@ def test_can_traffic_is_logged_and_read_back_by_python_can(tmp_path: Path, suffi
         bench.master.power_on()
         powered_on = [state.readback_count for state in bench.master.state()]
         # Two position readbacks of each drive after the enable: the status traffic of a running bus is in the log.
-        wait_until(lambda: all(state.readback_count >= count + 2
-                               for state, count in zip(bench.master.state(), powered_on)), 1.0,
-                   "two readbacks from each drive after power on")
+        wait_until(
+            lambda: all(state.readback_count >= count + 2 for state, count in zip(bench.master.state(), powered_on)),
+            1.0,
+            "two readbacks from each drive after power on",
+        )
     frames = list(can.LogReader(log_path))
     seen = {(frame.arbitration_id, frame.is_remote_frame, frame.is_rx) for frame in frames}
     for node_id in (1, 2):
         assert (0x600 + node_id, False, False) in seen  # SDO request, sent by the master
-        assert (0x580 + node_id, False, True) in seen   # SDO response
-        assert (0x700 + node_id, True, False) in seen   # node-guarding request
-        assert (0x180 + node_id, False, True) in seen   # TxPDO1 statusword
-        assert (0x280 + node_id, False, True) in seen   # TxPDO2 FAULHABER answers
+        assert (0x580 + node_id, False, True) in seen  # SDO response
+        assert (0x700 + node_id, True, False) in seen  # node-guarding request
+        assert (0x180 + node_id, False, True) in seen  # TxPDO1 statusword
+        assert (0x280 + node_id, False, True) in seen  # TxPDO2 FAULHABER answers
         assert (0x300 + node_id, False, False) in seen  # RxPDO2 FAULHABER commands
         enable = [f for f in frames if f.arbitration_id == 0x200 + node_id and bytes(f.data) == b"\x0f\x00"]
         assert enable, "RxPDO1 enable-operation controlword missing"

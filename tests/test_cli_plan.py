@@ -33,8 +33,9 @@ def test_json_figures_of_a_spiral(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_probe_and_pitch_options_reach_the_plan(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = _run(capsys, "raster", "--width-um", "2000", "--height-um", "1200", "--probe", "endocytoscope",
-                        "--json")
+    code, out, _ = _run(
+        capsys, "raster", "--width-um", "2000", "--height-um", "1200", "--probe", "endocytoscope", "--json"
+    )
     assert code == 0
     figures = json.loads(out)
     assert figures["fov_um"] == 600.0 and figures["pitch_um"] == pytest.approx(400.0)
@@ -51,14 +52,22 @@ def test_readable_table_without_json(capsys: pytest.CaptureFixture[str]) -> None
     assert rows["pitch"] == "-" and rows["overlap turn-to-turn"] == "-"
 
 
-@pytest.mark.parametrize(("argv", "message"), [
-    (("spiral",), "invalid plan: diameter_um: required for a spiral plan"),
-    (("spiral", "--diameter-um", "800", "--length-um", "300"), "invalid plan: length_um: does not apply to a spiral"),
-    (("linear", "--length-um", "1000", "--speed-um-s", "-3"), "invalid plan: speed_um_s: Input should be greater"),
-    (("linear", "--length-um", "4000"),
-     "invalid plan: point 0 (t=0.000 s, x=-2000.0 um, y=0.0 um) leaves the linear workspace: |x| <= 1850 um"),
-    (("spiral", "--diameter-um", "800", "--probe", "nonesuch"), "--probe: unknown probe 'nonesuch'"),
-])
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (("spiral",), "invalid plan: diameter_um: required for a spiral plan"),
+        (
+            ("spiral", "--diameter-um", "800", "--length-um", "300"),
+            "invalid plan: length_um: does not apply to a spiral",
+        ),
+        (("linear", "--length-um", "1000", "--speed-um-s", "-3"), "invalid plan: speed_um_s: Input should be greater"),
+        (
+            ("linear", "--length-um", "4000"),
+            "invalid plan: point 0 (t=0.000 s, x=-2000.0 um, y=0.0 um) leaves the linear workspace: |x| <= 1850 um",
+        ),
+        (("spiral", "--diameter-um", "800", "--probe", "nonesuch"), "--probe: unknown probe 'nonesuch'"),
+    ],
+)
 def test_invalid_plans_exit_2_with_one_line(capsys: pytest.CaptureFixture[str], argv, message) -> None:
     code, out, err = _run(capsys, *argv)
     assert code == 2 and out == ""
@@ -72,8 +81,13 @@ def test_a_missing_config_file_is_named(capsys: pytest.CaptureFixture[str], tmp_
 
 
 def test_the_module_entry_point_refuses_without_a_traceback() -> None:
-    result = subprocess.run([sys.executable, "-m", "endoscan.cli", "plan", "spiral", "--diameter-um", "3900"],
-                            cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "endoscan.cli", "plan", "spiral", "--diameter-um", "3900"],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     assert result.stderr.startswith("endoscan plan: invalid plan: point ")

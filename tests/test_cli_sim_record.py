@@ -17,15 +17,30 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "endoscan.cli", *args], capture_output=True, text=True, cwd=REPO,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "endoscan.cli", *args], capture_output=True, text=True, cwd=REPO, timeout=300
+    )
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("rec")
-    result = _run("sim", "record", "--pattern", "spiral", "--diameter-um", "300", "--speed-um-s", "1000",
-                  "--phantom", "fibres", "--seed", "5", "--out", str(out))
+    result = _run(
+        "sim",
+        "record",
+        "--pattern",
+        "spiral",
+        "--diameter-um",
+        "300",
+        "--speed-um-s",
+        "1000",
+        "--phantom",
+        "fibres",
+        "--seed",
+        "5",
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     return out
 
@@ -55,8 +70,22 @@ def test_the_recording_holds_frames_background_truth_and_meta(recording: Path):
 
 
 def test_the_same_seed_records_the_same_frames(recording: Path, tmp_path: Path):
-    result = _run("sim", "record", "--pattern", "spiral", "--diameter-um", "300", "--speed-um-s", "1000",
-                  "--phantom", "fibres", "--seed", "5", "--out", str(tmp_path))
+    result = _run(
+        "sim",
+        "record",
+        "--pattern",
+        "spiral",
+        "--diameter-um",
+        "300",
+        "--speed-um-s",
+        "1000",
+        "--phantom",
+        "fibres",
+        "--seed",
+        "5",
+        "--out",
+        str(tmp_path),
+    )
     assert result.returncode == 0, result.stderr
     again = tifffile.imread(tmp_path / "frames.tif", key=range(0, 20))
     first = tifffile.imread(recording / "frames.tif", key=range(0, 20))

@@ -77,7 +77,10 @@ def test_start_up_with_a_bad_file_prints_one_line_and_no_traceback(tmp_path: Pat
     path.write_text(DEFAULT_CONFIG_PATH.read_text().replace("fps = 120.0", "fps = -1", 1))
     result = subprocess.run(
         [sys.executable, "-m", "endoscan.cli", "plan", "spiral", "--diameter-um", "500", "--config", str(path)],
-        capture_output=True, text=True, cwd=REPO, timeout=60,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
     )
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()

@@ -36,8 +36,7 @@ def hardware():
 @pytest.fixture()
 def loop(hardware) -> Iterator[ControlProcess]:
     sim, clock, config = hardware
-    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP,
-                             spin_s=0.0002)
+    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP, spin_s=0.0002)
     yield process
     process.close()
 
@@ -77,9 +76,11 @@ def test_each_tick_sends_the_programs_setpoint_at_its_own_deadline_and_the_tip_g
     tip = np.array(forward.tip_um(*sim.motors.measured_deg()))
     assert np.hypot(*(tip - [300.0, -150.0])) < 5.0, tip
     snapshot = loop.stats.snapshot()
-    print(f"control process: lateness p50 {snapshot.lateness_p50_us:.0f} us, "
-          f"p99 {snapshot.lateness_p99_us:.0f} us, max {snapshot.lateness_max_us:.0f} us; "
-          f"missed {loop.stats.ticks_missed} of {ran}")
+    print(
+        f"control process: lateness p50 {snapshot.lateness_p50_us:.0f} us, "
+        f"p99 {snapshot.lateness_p99_us:.0f} us, max {snapshot.lateness_max_us:.0f} us; "
+        f"missed {loop.stats.ticks_missed} of {ran}"
+    )
 
 
 def test_hold_here_stops_the_commanded_motion_within_one_tick(hardware, loop) -> None:
@@ -127,8 +128,7 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
     config = load_config()
     clock = RealClock()
     sim = start_sim_hardware(config, config.simulation, config.can, clock, seed=4)
-    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP,
-                             spin_s=0.0002)
+    process = ControlProcess(config, sim.analog_out.hand_over(), clock, Hold(np.zeros(2)), ZERO_RAMP, spin_s=0.0002)
     try:
         _collect(process, 0.1)
         assert process.failure is None
@@ -154,7 +154,8 @@ def live_session() -> Iterator[InstrumentSession]:
 
 
 def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
-        live_session: InstrumentSession) -> None:
+    live_session: InstrumentSession,
+) -> None:
     engine = live_session.engine
     assert "in its own process" in engine.loop_scheduler
     assert engine.connect(source="test").accepted and engine.power_on(source="test").accepted

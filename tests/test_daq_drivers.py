@@ -23,8 +23,9 @@ from drivers.daq.sim import SimDaqWriteError, SimDigitalIn, SimDigitalOut
 from engine.config import ActuatorConfig
 
 # This machine has no NI driver: with the nidaqmx package absent the package is missing, with it present the driver.
-EXPECTED_UNAVAILABLE = (DRIVER_MISSING_MESSAGE if importlib.util.find_spec("nidaqmx") is not None
-                        else PACKAGE_MISSING_MESSAGE)
+EXPECTED_UNAVAILABLE = (
+    DRIVER_MISSING_MESSAGE if importlib.util.find_spec("nidaqmx") is not None else PACKAGE_MISSING_MESSAGE
+)
 
 
 def _field_error(**fields: object) -> str:
@@ -39,12 +40,15 @@ def test_default_channels_are_the_wired_pcie_6321() -> None:
     assert (config.laser_trigger_line, config.laser_enable_line) == ("Dev1/port0/line0", "Dev1/port0/line1")
 
 
-@pytest.mark.parametrize(("field", "bad_value"), [
-    ("motor1_ao", "Dev1/ai0"),
-    ("motor2_ao", "ao1"),
-    ("laser_trigger_line", "Dev1/port0"),
-    ("laser_enable_line", "Dev1/line1"),
-])
+@pytest.mark.parametrize(
+    ("field", "bad_value"),
+    [
+        ("motor1_ao", "Dev1/ai0"),
+        ("motor2_ao", "ao1"),
+        ("laser_trigger_line", "Dev1/port0"),
+        ("laser_enable_line", "Dev1/line1"),
+    ],
+)
 def test_malformed_channel_names_the_field(field: str, bad_value: str) -> None:
     message = _field_error(**{field: bad_value})
     assert field in message
@@ -83,12 +87,16 @@ def test_non_finite_setpoint_is_refused(bad_v: float) -> None:
         limit_setpoints_v(1.0, bad_v, 10.0)
 
 
-@pytest.mark.parametrize("open_device", [
-    lambda: NiAnalogOut(DaqConfig(), ActuatorConfig()),
-    lambda: NiDigitalOut("Dev1/port0/line0", 0.01),
-    lambda: NiDigitalIn("Dev1/port0/line1", True, 0.01),
-    lambda: open_laser_lines(DaqConfig()),
-], ids=["analog_out", "digital_out", "digital_in", "laser_lines"])
+@pytest.mark.parametrize(
+    "open_device",
+    [
+        lambda: NiAnalogOut(DaqConfig(), ActuatorConfig()),
+        lambda: NiDigitalOut("Dev1/port0/line0", 0.01),
+        lambda: NiDigitalIn("Dev1/port0/line1", True, 0.01),
+        lambda: open_laser_lines(DaqConfig()),
+    ],
+    ids=["analog_out", "digital_out", "digital_in", "laser_lines"],
+)
 def test_missing_ni_daqmx_is_one_clear_line(open_device) -> None:
     with pytest.raises(DaqUnavailableError) as excinfo:
         open_device()

@@ -54,12 +54,17 @@ def test_doctor_finds_every_device_of_the_simulated_instrument_working(capsys):
     assert all(report["ok"] and report["backend"] == "sim" for report in reports.values())
 
     controllers = reports["motors"]["details"]["controllers"]
-    assert [(c["node_id"], c["axis"]) for c in controllers] == [(config.can.node_ids[0], "x"),
-                                                                (config.can.node_ids[1], "y")]
+    assert [(c["node_id"], c["axis"]) for c in controllers] == [
+        (config.can.node_ids[0], "x"),
+        (config.can.node_ids[1], "y"),
+    ]
     for controller in controllers:
         assert controller["nmt_state"] == "OPERATIONAL"
-        assert controller["cia402_states"] == {"brought_up": "SWITCH ON DISABLED", "power_on": "OPERATION ENABLED",
-                                               "power_off": "SWITCH ON DISABLED"}
+        assert controller["cia402_states"] == {
+            "brought_up": "SWITCH ON DISABLED",
+            "power_on": "OPERATION ENABLED",
+            "power_off": "SWITCH ON DISABLED",
+        }
         assert controller["identity"]["vendor_id"] == f"0x{FAULHABER_VENDOR_ID:08X}"
         assert int(controller["identity"]["device_type"], 16) & 0xFFFF == 402
         assert controller["identity"]["firmware"]
@@ -88,8 +93,12 @@ def test_doctor_logs_the_motors_can_traffic_for_python_can_to_read(tmp_path, cap
     frames = list(can.LogReader(log_path))
     ids = {(frame.arbitration_id, frame.is_remote_frame) for frame in frames}
     for node_id in (1, 2):
-        assert {(0x600 + node_id, False), (0x580 + node_id, False), (0x700 + node_id, True),
-                (0x180 + node_id, False)} <= ids
+        assert {
+            (0x600 + node_id, False),
+            (0x580 + node_id, False),
+            (0x700 + node_id, True),
+            (0x180 + node_id, False),
+        } <= ids
         # The CiA 402 walk the doctor does: enable operation, then disable voltage, by RxPDO1.
         controlwords = [bytes(f.data) for f in frames if f.arbitration_id == 0x200 + node_id]
         assert b"\x0f\x00" in controlwords and controlwords[-1] == b"\x00\x00"
@@ -98,8 +107,10 @@ def test_doctor_logs_the_motors_can_traffic_for_python_can_to_read(tmp_path, cap
 def test_a_can_log_that_is_neither_asc_nor_blf_is_refused_in_one_line(tmp_path, capsys):
     status, _, errors = run_doctor(capsys, "--can-log", str(tmp_path / "doctor.log"))
     assert status == 2
-    assert errors == [f"endoscan doctor: --can-log CAN log {tmp_path / 'doctor.log'}: the file name must end in "
-                      f".asc or .blf, not '.log'"]
+    assert errors == [
+        f"endoscan doctor: --can-log CAN log {tmp_path / 'doctor.log'}: the file name must end in "
+        f".asc or .blf, not '.log'"
+    ]
     assert not (tmp_path / "doctor.log").exists()
 
 
@@ -157,14 +168,24 @@ def test_open_devices_reports_a_missing_device_as_device_unavailable():
     assert str(raised.value) == f"daq (nidaq): {PACKAGE_MISSING_MESSAGE}"
 
 
-@pytest.mark.parametrize(("data", "message"), [
-    ({"devices": {"motors": "nidaq"}}, "devices: Value error, motors: backend 'nidaq' cannot drive it; one of: sim, "
-                                       "canopen"),
-    ({"devices": {"camera": "opencv"}}, "(top level): Value error, devices.camera is 'opencv' but camera.kind is "
-                                        "'sim': they name the same camera and must agree"),
-    ({"daq": {"motor1_ao": "Dev1/ao0", "motor2_ao": "Dev1/ao0"}},
-     "daq: Value error, motor1_ao and motor2_ao are both 'Dev1/ao0': each motor needs its own channel"),
-])
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (
+            {"devices": {"motors": "nidaq"}},
+            "devices: Value error, motors: backend 'nidaq' cannot drive it; one of: sim, canopen",
+        ),
+        (
+            {"devices": {"camera": "opencv"}},
+            "(top level): Value error, devices.camera is 'opencv' but camera.kind is "
+            "'sim': they name the same camera and must agree",
+        ),
+        (
+            {"daq": {"motor1_ao": "Dev1/ao0", "motor2_ao": "Dev1/ao0"}},
+            "daq: Value error, motor1_ao and motor2_ao are both 'Dev1/ao0': each motor needs its own channel",
+        ),
+    ],
+)
 def test_device_configuration_that_cannot_work_stops_at_load(data, message):
     with pytest.raises(ConfigError) as raised:
         parse_config(data, "endoscan.toml")

@@ -50,8 +50,7 @@ def test_the_next_engine_loads_it_at_start_up_and_skips_the_phi_scans(saved: tup
         assert engine.calibration is not None and engine.calibration.phi_deg == pytest.approx(phi_deg)
         loaded = engine.events.events(codes=[EventCode.calibration_loaded])
         assert len(loaded) == 1 and loaded[0].details["phi_deg"] == pytest.approx(phi_deg)
-        phi_runs = [e for e in engine.events.events(kinds=[EventKind.command])
-                    if e.details.get("routine") == "phi"]
+        phi_runs = [e for e in engine.events.events(kinds=[EventKind.command]) if e.details.get("routine") == "phi"]
         assert phi_runs == []
         assert engine.state.current is InstrumentState.ready
     finally:
@@ -59,11 +58,27 @@ def test_the_next_engine_loads_it_at_start_up_and_skips_the_phi_scans(saved: tup
 
 
 def test_a_malformed_calibration_file_stops_a_scan_with_one_line(tmp_path: Path):
-    (tmp_path / "gastroflex_uhd_20260101T000000Z.json").write_text('{"format": "endoscan.probe_calibration", '
-                                                                     '"format_version": 1, "probe": 7}')
+    (tmp_path / "gastroflex_uhd_20260101T000000Z.json").write_text(
+        '{"format": "endoscan.probe_calibration", "format_version": 1, "probe": 7}'
+    )
     result = subprocess.run(
-        [sys.executable, "-m", "endoscan.cli", "scan", "--diameter-um", "300", "--calibration-dir", str(tmp_path),
-         "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=REPO, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "endoscan.cli",
+            "scan",
+            "--diameter-um",
+            "300",
+            "--calibration-dir",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()

@@ -67,8 +67,9 @@ def ready(session: InstrumentSession) -> InstrumentSession:
 def _run_until_fault(session: InstrumentSession, timeout_s: float) -> float:
     """Advance one control period at a time until the engine faults; the instrument time it did."""
     engine = session.engine
-    assert engine.run_until(lambda: engine.state.current is S.fault, timeout_s, step_s=0.001), \
+    assert engine.run_until(lambda: engine.state.current is S.fault, timeout_s, step_s=0.001), (
         f"no fault within {timeout_s} s (state {engine.state.current.value})"
+    )
     return engine.clock.now_s()
 
 
@@ -92,8 +93,9 @@ def test_the_drives_stay_off_and_refuse_motion_until_the_engine_powers_them_on()
         assert DriveStatus.POWER_STAGE_ON not in DriveStatus(sim.motors.master.command(0, FaulhaberCommand.GST))
 
         use_one_opencv_thread()
-        engine = Engine(config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser),
-                        VirtualClock(sim.world.t_s))
+        engine = Engine(
+            config, EngineDevices(sim.analog_out, sim.camera, sim.motors, sim.laser), VirtualClock(sim.world.t_s)
+        )
         assert engine.connect(source="test").accepted
         assert drive_states(sim) == ["SWITCH ON DISABLED"] * 2
         assert engine.power_on(source="test").accepted
@@ -166,8 +168,11 @@ def test_live_the_controllers_gate_the_simulated_hardware_process_through_its_sh
         assert sim.motors.measured_deg() == (0.0, 0.0)
         assert [controller.target_increments for controller in sim.motors.controllers] == [5_000, -2_500]
         sim.motors.power_on()
-        wait_until(lambda: sim.motors.measured_deg() == pytest.approx((deg_per_v, -0.5 * deg_per_v), abs=0.01),
-                   1.0, "the powered axes reaching their set-values")
+        wait_until(
+            lambda: sim.motors.measured_deg() == pytest.approx((deg_per_v, -0.5 * deg_per_v), abs=0.01),
+            1.0,
+            "the powered axes reaching their set-values",
+        )
         sim.motors.power_off()
         time.sleep(0.1)  # the child applies the power-off at its next loop; the readback follows a period later
         held = sim.motors.measured_deg()
@@ -258,8 +263,11 @@ def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guar
     assert stale_s < t_fault_s - t_silent_s <= stale_s + STATUS_PERIOD_S + 1e-9
     assert "node 2 (y axis): no position readback" in fault_cause(engine)
     engine.advance(0.3)
-    lost = [event for event in engine.events.events(kinds=[EventKind.fault], t_from_s=t_silent_s)
-            if "no node-guarding answer" in event.details["cause"]]
+    lost = [
+        event
+        for event in engine.events.events(kinds=[EventKind.fault], t_from_s=t_silent_s)
+        if "no node-guarding answer" in event.details["cause"]
+    ]
     assert lost and "node 2 (y axis)" in lost[0].details["cause"] and "controller lost" in lost[0].details["cause"]
     assert life_time_s - can_config.guard_time_ms / 1000.0 < lost[0].t_s - t_silent_s <= life_time_s + 0.01
     assert record.status is ScanStatus.faulted

@@ -154,14 +154,19 @@ def _break_enable_input(rig: FakeRig) -> None:
     rig.laser.enable_fails_with = "enable input unreadable"
 
 
-@pytest.mark.parametrize(("breaks", "cause", "within_ticks"), [
-    (_break_camera, "camera: camera unplugged", 1),
-    (_break_analog_out, "motion drivers: DAQ not responding", 1),
-    (_stale_readback, "motion drivers: node 2 (y axis): no position readback for 25 ms", 5),
-    (_break_enable_input, "laser: enable input unreadable", 1),
-], ids=["camera", "analog_out", "motor_readback", "laser_enable_input"])
+@pytest.mark.parametrize(
+    ("breaks", "cause", "within_ticks"),
+    [
+        (_break_camera, "camera: camera unplugged", 1),
+        (_break_analog_out, "motion drivers: DAQ not responding", 1),
+        (_stale_readback, "motion drivers: node 2 (y axis): no position readback for 25 ms", 5),
+        (_break_enable_input, "laser: enable input unreadable", 1),
+    ],
+    ids=["camera", "analog_out", "motor_readback", "laser_enable_input"],
+)
 def test_a_driver_that_raises_faults_the_engine_at_its_next_use_and_the_output_holds(
-        ready: FakeRig, breaks, cause: str, within_ticks: int) -> None:
+    ready: FakeRig, breaks, cause: str, within_ticks: int
+) -> None:
     engine = ready.engine
     engine.advance(0.1)
     t_broken_s = ready.clock.now_s()
@@ -221,8 +226,11 @@ def test_the_enable_input_opening_disarms_within_a_tick_and_leaves_laser_armed(a
     aimed.laser.enable_ok = False
     engine.advance(2 * PERIOD_S)
     assert engine.state.current is S.ready and not engine.interlock.armed
-    disarmed = [event for event in engine.events.events(codes=[EventCode.laser_disarmed], t_from_s=t_opened_s)
-                if event.details["reason"] == "hardware enable input opened"]
+    disarmed = [
+        event
+        for event in engine.events.events(codes=[EventCode.laser_disarmed], t_from_s=t_opened_s)
+        if event.details["reason"] == "hardware enable input opened"
+    ]
     assert len(disarmed) == 1 and disarmed[0].t_s - t_opened_s <= PERIOD_S + 1e-9
     assert aimed.laser.fired_at_s == []
 

@@ -132,7 +132,9 @@ def test_a_motion_command_cancels_arming(session: InstrumentSession, ablation) -
     session.require(engine.home(source="test"), "home")
     assert engine.state.current is S.homing
     assert not engine.interlock.armed
-    assert any(e.code is EventCode.laser_disarmed and "left laser_armed" in e.details["reason"]
-               for e in engine.events.events()[-10:])
+    assert any(
+        e.code is EventCode.laser_disarmed and "left laser_armed" in e.details["reason"]
+        for e in engine.events.events()[-10:]
+    )
     session.wait(session.ready, 10.0, "homing")
     assert not engine.interlock.armed

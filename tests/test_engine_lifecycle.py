@@ -67,19 +67,37 @@ def test_commands_the_table_forbids_are_refused_before_calibration() -> None:
     engine = fake_engine(sim_config(phantom="cells", seed=3)).engine  # the devices only have to answer
     session = InstrumentSession(engine, engine.clock, realtime=False)
     plan = spiral(SMALL_SCAN_UM)
-    common = [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
-              ("resume", engine.resume), ("arm", engine.arm_laser), ("fire", engine.fire_laser),
-              ("reset", engine.reset)]
+    common = [
+        ("start_scan", lambda: engine.start_scan(plan)),
+        ("pause", engine.pause),
+        ("resume", engine.resume),
+        ("arm", engine.arm_laser),
+        ("fire", engine.fire_laser),
+        ("reset", engine.reset),
+    ]
     _refusals(session, S.disconnected, common + [("power_on", engine.power_on), ("home", engine.home)])
     session.require(engine.connect(), "connect")
     _refusals(session, S.idle, common + [("connect", engine.connect), ("home", engine.home)])
     session.require(engine.power_on(), "power on")
-    _refusals(session, S.homing, common + [("disconnect", engine.disconnect), ("power_on", engine.power_on),
-                                           ("stop_scan", engine.stop_scan)])
+    _refusals(
+        session,
+        S.homing,
+        common + [("disconnect", engine.disconnect), ("power_on", engine.power_on), ("stop_scan", engine.stop_scan)],
+    )
     session.wait(session.ready, 10.0, "homing")
-    _refusals(session, S.ready, [("pause", engine.pause), ("resume", engine.resume), ("fire", engine.fire_laser),
-                                 ("disarm", engine.disarm_laser), ("connect", engine.connect),
-                                 ("reset", engine.reset), ("stop_scan", engine.stop_scan)])
+    _refusals(
+        session,
+        S.ready,
+        [
+            ("pause", engine.pause),
+            ("resume", engine.resume),
+            ("fire", engine.fire_laser),
+            ("disarm", engine.disarm_laser),
+            ("connect", engine.connect),
+            ("reset", engine.reset),
+            ("stop_scan", engine.stop_scan),
+        ],
+    )
     # ready, but not calibrated: the gate says what is missing.
     decision, record = engine.start_scan(plan)
     assert not decision.accepted and record is None and "background" in decision.reason
@@ -89,9 +107,18 @@ def test_commands_the_table_forbids_are_refused_while_calibrating(ready: Instrum
     engine = ready.engine
     ready.require(engine.calibrate_phi(source="test"), "calibrate")
     plan = spiral(SMALL_SCAN_UM)
-    _refusals(ready, S.calibrating, [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
-                                     ("arm", engine.arm_laser), ("home", engine.home),
-                                     ("move_to_target", engine.move_to_target), ("reset", engine.reset)])
+    _refusals(
+        ready,
+        S.calibrating,
+        [
+            ("start_scan", lambda: engine.start_scan(plan)),
+            ("pause", engine.pause),
+            ("arm", engine.arm_laser),
+            ("home", engine.home),
+            ("move_to_target", engine.move_to_target),
+            ("reset", engine.reset),
+        ],
+    )
     ready.wait(ready.ready, 30.0, "phi calibration")
 
 
@@ -99,9 +126,15 @@ def test_commands_the_table_forbids_are_refused_while_scanning_and_paused(ready:
     engine = ready.engine
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
     plan = spiral(SMALL_SCAN_UM)
-    in_scan = [("start_scan", lambda: engine.start_scan(plan)), ("arm", engine.arm_laser),
-               ("fire", engine.fire_laser), ("home", engine.home), ("calibrate", engine.calibrate_phi),
-               ("move_to_target", engine.move_to_target), ("reset", engine.reset)]
+    in_scan = [
+        ("start_scan", lambda: engine.start_scan(plan)),
+        ("arm", engine.arm_laser),
+        ("fire", engine.fire_laser),
+        ("home", engine.home),
+        ("calibrate", engine.calibrate_phi),
+        ("move_to_target", engine.move_to_target),
+        ("reset", engine.reset),
+    ]
     _refusals(ready, S.scanning, in_scan + [("resume", engine.resume)])
     ready.require(engine.pause(), "pause")
     _refusals(ready, S.paused, in_scan + [("pause", engine.pause)])
@@ -116,15 +149,28 @@ def test_commands_the_table_forbids_are_refused_while_moving_and_armed(ready: In
     ready.require(engine.set_target((x0 + x1) / 2.0, (y0 + y1) / 2.0), "set target")
     ready.require(engine.move_to_target(), "move to target")
     plan = spiral(SMALL_SCAN_UM)
-    forbidden = [("start_scan", lambda: engine.start_scan(plan)), ("pause", engine.pause),
-                 ("fire", engine.fire_laser), ("calibrate", engine.calibrate_phi), ("reset", engine.reset)]
+    forbidden = [
+        ("start_scan", lambda: engine.start_scan(plan)),
+        ("pause", engine.pause),
+        ("fire", engine.fire_laser),
+        ("calibrate", engine.calibrate_phi),
+        ("reset", engine.reset),
+    ]
     _refusals(ready, S.moving_to_target, forbidden + [("arm", engine.arm_laser), ("home", engine.home)])
     ready.wait(ready.ready, 20.0, "move to target")
     ready.wait(lambda: engine.interlock.arm_refusal() is None, 2.0, "settling")
     ready.require(engine.arm_laser(), "arm")
-    _refusals(ready, S.laser_armed, [("pause", engine.pause), ("resume", engine.resume),
-                                     ("arm", engine.arm_laser), ("stop_scan", engine.stop_scan),
-                                     ("reset", engine.reset)])
+    _refusals(
+        ready,
+        S.laser_armed,
+        [
+            ("pause", engine.pause),
+            ("resume", engine.resume),
+            ("arm", engine.arm_laser),
+            ("stop_scan", engine.stop_scan),
+            ("reset", engine.reset),
+        ],
+    )
     assert engine.interlock.armed
     ready.require(engine.disarm_laser(), "disarm")
 
@@ -169,8 +215,9 @@ def test_estop_during_a_scan_holds_the_output_and_keeps_the_partial_mosaic(ready
 
 
 @pytest.mark.parametrize("device", ["analog_out", "camera"])
-def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(ready: InstrumentSession,
-                                                                                device: str) -> None:
+def test_a_driver_fault_mid_scan_holds_the_motors_and_keeps_the_partial_mosaic(
+    ready: InstrumentSession, device: str
+) -> None:
     engine = ready.engine
     analog_out = engine.devices.analog_out
     record = run_until_running(ready, spiral(SMALL_SCAN_UM))
@@ -215,7 +262,7 @@ def test_pause_freezes_scan_time_and_resume_continues_where_it_stopped(ready: In
     ready.require(engine.resume(), "resume")
     paused_for_s = engine.clock.now_s() - t_paused_s
     engine.advance(0.1)
-    resumed = record.sample_array()[len(samples):]
+    resumed = record.sample_array()[len(samples) :]
     # The first planned point after resuming is one tick on from the last before pausing (1 mm/s: 1 um per tick).
     step_um = float(np.hypot(*(resumed[0, 1:3] - last_planned)))
     assert step_um < 2.0, step_um

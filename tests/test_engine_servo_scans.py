@@ -55,8 +55,9 @@ def servo_scan(cells_session: InstrumentSession, open_loop_scan) -> tuple[ScanRe
     return run_scan(cells_session, spiral(PAPER_DIAMETER_UM, servo=True))
 
 
-def test_servoed_grid_mosaic_measures_the_printed_widths(grid_session: InstrumentSession, grid_scan: ScanRecord,
-                                                         tmp_path: Path) -> None:
+def test_servoed_grid_mosaic_measures_the_printed_widths(
+    grid_session: InstrumentSession, grid_scan: ScanRecord, tmp_path: Path
+) -> None:
     assert grid_scan.status is ScanStatus.completed
     path = write_ome_tiff(tmp_path / "grid.ome.tif", grid_scan.mosaic)
     image, um_per_px = read_ome_mosaic(path)
@@ -91,8 +92,9 @@ def test_servoed_scan_on_deforming_tissue_covers_the_plan_within_three_percent(s
 @pytest.fixture(scope="module")
 def stage_session() -> InstrumentSession:
     """The specimen on a stage moving at random within +-100 um at 1.25 mm/s (still during the phi calibration)."""
-    session = open_session(sim_config(phantom="cells", seed=3, disturbance_speed_um_s=1250.0,
-                                      disturbance_range_um=100.0))
+    session = open_session(
+        sim_config(phantom="cells", seed=3, disturbance_speed_um_s=1250.0, disturbance_range_um=100.0)
+    )
     yield session
     session.close()
 

@@ -32,14 +32,25 @@ def test_append_stamps_seq_time_and_copies_details(clock: VirtualClock) -> None:
     with pytest.raises(TypeError):
         first.details["version"] = "2"  # type: ignore[index]
     assert second.kind is EventKind.scan
-    assert second.as_dict() == {"seq": 2, "t_s": 10.25, "kind": "scan", "code": "scan.started",
-                                "message": "scan started", "details": {"scan_id": "s1", "speed_um_s": 1000.0}}
+    assert second.as_dict() == {
+        "seq": 2,
+        "t_s": 10.25,
+        "kind": "scan",
+        "code": "scan.started",
+        "message": "scan started",
+        "details": {"scan_id": "s1", "speed_um_s": 1000.0},
+    }
 
 
-@pytest.mark.parametrize("details, key", [({"frame": object()}, "frame"), ({"distance_um": math.nan}, "distance_um"),
-                                          ({"ok": 1, "limit": math.inf}, "limit")])
-def test_details_that_are_not_json_are_refused_naming_the_key(clock: VirtualClock, details: dict,
-                                                              key: str) -> None:
+@pytest.mark.parametrize(
+    "details, key",
+    [
+        ({"frame": object()}, "frame"),
+        ({"distance_um": math.nan}, "distance_um"),
+        ({"ok": 1, "limit": math.inf}, "limit"),
+    ],
+)
+def test_details_that_are_not_json_are_refused_naming_the_key(clock: VirtualClock, details: dict, key: str) -> None:
     log = EventLog(clock)
     with pytest.raises(ValueError, match=f"event detail '{key}' is not JSON-able"):
         log.append(EventCode.fault_reported, "reading", **details)
@@ -135,9 +146,14 @@ def test_to_jsonl_writes_one_parseable_event_per_line(clock: VirtualClock, tmp_p
     from_stream = [json.loads(line) for line in stream.getvalue().splitlines()]
 
     assert from_path == from_stream == [event.as_dict() for event in log.events()]
-    assert from_path[1] == {"seq": 2, "t_s": 10.5, "kind": "fault", "code": "fault.entered",
-                            "message": "fault in homing: axis 1 following error",
-                            "details": {"cause": "axis 1 following error"}}
+    assert from_path[1] == {
+        "seq": 2,
+        "t_s": 10.5,
+        "kind": "fault",
+        "code": "fault.entered",
+        "message": "fault in homing: axis 1 following error",
+        "details": {"cause": "axis 1 following error"},
+    }
 
 
 def test_a_failing_listener_is_counted_and_never_reaches_the_engine(clock: VirtualClock) -> None:

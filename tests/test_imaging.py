@@ -65,11 +65,14 @@ def _spectral_losses_db(pipeline: ImagingPipeline, tissue: np.ndarray, backgroun
     processed = _square(pipeline.process(tissue), centre, side)
     assert _square(pipeline.mask, centre, side).all()
     f_c = core_frequency_cycles_per_px(calibration.core_spacing_px)
-    losses = {"core": core_peak_db(processed, calibration.core_spacing_px / scale)
-              - core_peak_db(raw, calibration.core_spacing_px)}
+    losses = {
+        "core": core_peak_db(processed, calibration.core_spacing_px / scale)
+        - core_peak_db(raw, calibration.core_spacing_px)
+    }
     for name, (low, high) in {"tissue": (0.05, 0.5), "quarter": (0.2, 0.3), "half": (0.45, 0.55)}.items():
-        losses[name] = (band_power_db(processed, low * f_c * scale, high * f_c * scale)
-                        - band_power_db(raw, low * f_c, high * f_c))
+        losses[name] = band_power_db(processed, low * f_c * scale, high * f_c * scale) - band_power_db(
+            raw, low * f_c, high * f_c
+        )
     return losses
 
 
@@ -93,8 +96,12 @@ def test_honeycomb_removed_and_detail_kept_through_one_pyramid_level(tissue, bac
 
 
 def test_explicit_core_sigma_is_honoured(tissue, background, calibration):
-    heavy = ImagingPipeline(calibration, background=background, working_px=round(calibration.diameter_px),
-                            core_sigma_px=0.47 * calibration.core_spacing_px)
+    heavy = ImagingPipeline(
+        calibration,
+        background=background,
+        working_px=round(calibration.diameter_px),
+        core_sigma_px=0.47 * calibration.core_spacing_px,
+    )
     losses = _spectral_losses_db(heavy, tissue, background)
     assert losses["core"] < -40.0
     assert losses["half"] < -10.0

@@ -38,8 +38,16 @@ ROUTE[S.firing] = [*ROUTE[S.laser_armed], C.fire_laser]
 ROUTE[S.fault] = [*ROUTE[S.ready], ("fault", "axis 2 following error")]
 ROUTE[S.estop] = [*ROUTE[S.scanning], C.estop]
 
-ABBREVIATIONS = {"disc": S.disconnected, "homng": S.homing, "calib": S.calibrating, "scan": S.scanning,
-                 "pause": S.paused, "move": S.moving_to_target, "armed": S.laser_armed, "fire": S.firing}
+ABBREVIATIONS = {
+    "disc": S.disconnected,
+    "homng": S.homing,
+    "calib": S.calibrating,
+    "scan": S.scanning,
+    "pause": S.paused,
+    "move": S.moving_to_target,
+    "armed": S.laser_armed,
+    "fire": S.firing,
+}
 
 
 @pytest.fixture
@@ -86,14 +94,16 @@ def test_the_documented_matrix_is_the_table() -> None:
             elif cell == "=":
                 assert command in row and row[command] is STAY, (command, state)
             else:
-                assert row.get(command, "refused") is (ABBREVIATIONS.get(cell) or InstrumentState(cell)), \
-                    (command, state)
+                assert row.get(command, "refused") is (ABBREVIATIONS.get(cell) or InstrumentState(cell)), (
+                    command,
+                    state,
+                )
 
 
 @pytest.mark.parametrize("state, command", ALL_PAIRS, ids=[f"{s.value}-{c.value}" for s, c in ALL_PAIRS])
-def test_every_command_in_every_state_follows_the_table(machine: InstrumentStateMachine, clock: VirtualClock,
-                                                        log: EventLog, state: InstrumentState,
-                                                        command: Command) -> None:
+def test_every_command_in_every_state_follows_the_table(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog, state: InstrumentState, command: Command
+) -> None:
     drive_to(machine, clock, state)
     clock.advance(1.0)
     before = machine.state_snapshot()
@@ -107,7 +117,8 @@ def test_every_command_in_every_state_follows_the_table(machine: InstrumentState
         assert (decision.from_state, decision.to_state) == (state, state)
         assert machine.state_snapshot() == before
         assert [(event.code, event.kind, event.details["source"]) for event in new_events] == [
-            (EventCode.command_refused, EventKind.refusal, "tablet")]
+            (EventCode.command_refused, EventKind.refusal, "tablet")
+        ]
         assert new_events[0].message == decision.reason
         return
 
@@ -123,24 +134,26 @@ def test_every_command_in_every_state_follows_the_table(machine: InstrumentState
         assert decision.to_state is target and decision.desired_state is machine.desired
         assert machine.state_snapshot().since_s == clock.now_s()
         assert [event.code for event in new_events] == [EventCode.command_accepted, EventCode.state_changed]
-        assert (new_events[1].details["from_state"], new_events[1].details["to_state"]) == (state.value,
-                                                                                             target.value)
+        assert (new_events[1].details["from_state"], new_events[1].details["to_state"]) == (state.value, target.value)
 
 
 def test_refusals_name_the_state_and_what_is_needed(machine: InstrumentStateMachine, clock: VirtualClock) -> None:
     drive_to(machine, clock, S.idle)
     assert machine.request(C.start_scan).reason == (
         "start_scan refused in idle: valid only in ready or laser_armed; first power_on, then wait for homing to "
-        "complete")
+        "complete"
+    )
     assert machine.request(C.fire_laser).reason == (
         "fire_laser refused in idle: valid only in laser_armed; first power_on, then wait for homing to complete, "
-        "then arm_laser")
-    assert machine.request(C.power_off).reason == "power_off refused in idle: already in idle (valid only in " \
-                                                  "homing, ready, calibrating, scanning, paused, " \
-                                                  "moving_to_target or laser_armed)"
+        "then arm_laser"
+    )
+    assert (
+        machine.request(C.power_off).reason == "power_off refused in idle: already in idle (valid only in "
+        "homing, ready, calibrating, scanning, paused, "
+        "moving_to_target or laser_armed)"
+    )
     machine.request(C.power_on)
-    assert machine.request(C.disconnect).reason == "disconnect refused in homing: valid only in idle; " \
-                                                   "first power_off"
+    assert machine.request(C.disconnect).reason == "disconnect refused in homing: valid only in idle; first power_off"
     assert machine.request(C.reset).reason == "reset refused in homing: valid only in fault or estop"
 
 
@@ -168,8 +181,9 @@ def test_complete_rejects_states_that_do_not_complete(machine: InstrumentStateMa
 
 
 @pytest.mark.parametrize("transitional", list(COMPLETES_TO))
-def test_every_operation_completes_to_ready(machine: InstrumentStateMachine, clock: VirtualClock,
-                                            transitional: InstrumentState) -> None:
+def test_every_operation_completes_to_ready(
+    machine: InstrumentStateMachine, clock: VirtualClock, transitional: InstrumentState
+) -> None:
     drive_to(machine, clock, transitional)
     assert machine.desired is S.ready
     assert machine.complete(transitional).accepted
@@ -184,8 +198,9 @@ def test_a_completion_after_an_estop_is_ignored(machine: InstrumentStateMachine,
 
 
 @pytest.mark.parametrize("state", list(InstrumentState))
-def test_estop_from_every_state_is_immediate(machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog,
-                                             state: InstrumentState) -> None:
+def test_estop_from_every_state_is_immediate(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog, state: InstrumentState
+) -> None:
     entered: list[Transition] = []
     machine.on_enter(S.estop, entered.append)
     drive_to(machine, clock, state)
@@ -201,8 +216,9 @@ def test_estop_from_every_state_is_immediate(machine: InstrumentStateMachine, cl
         assert log.events(kinds=[EventKind.state])[-1].details["to_state"] == "estop"
 
 
-def test_estop_cannot_be_gated_and_is_entered_even_with_bad_details(machine: InstrumentStateMachine,
-                                                                     clock: VirtualClock) -> None:
+def test_estop_cannot_be_gated_and_is_entered_even_with_bad_details(
+    machine: InstrumentStateMachine, clock: VirtualClock
+) -> None:
     with pytest.raises(ValueError, match="estop cannot be gated"):
         machine.set_gate(C.estop, lambda: "no")
     drive_to(machine, clock, S.scanning)
@@ -214,8 +230,9 @@ def test_estop_cannot_be_gated_and_is_entered_even_with_bad_details(machine: Ins
 
 
 @pytest.mark.parametrize("state", [S.fault, S.estop])
-def test_reset_leads_to_idle_with_motors_off(machine: InstrumentStateMachine, clock: VirtualClock,
-                                             state: InstrumentState) -> None:
+def test_reset_leads_to_idle_with_motors_off(
+    machine: InstrumentStateMachine, clock: VirtualClock, state: InstrumentState
+) -> None:
     drive_to(machine, clock, state)
     decision = machine.request(C.reset, source="supervisor")
     assert decision.accepted and (machine.current, machine.desired) == (S.idle, S.idle)
@@ -227,8 +244,9 @@ def test_reset_is_refused_everywhere_else() -> None:
     assert {state for state in InstrumentState if C.reset in TRANSITIONS[state]} == {S.fault, S.estop}
 
 
-def test_enter_fault_from_any_state_but_estop(machine: InstrumentStateMachine, clock: VirtualClock,
-                                              log: EventLog) -> None:
+def test_enter_fault_from_any_state_but_estop(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog
+) -> None:
     drive_to(machine, clock, S.scanning)
     clock.advance(0.3)
     decision = machine.enter_fault("registration lost for 50 frames")
@@ -237,8 +255,7 @@ def test_enter_fault_from_any_state_but_estop(machine: InstrumentStateMachine, c
     assert snapshot.fault_cause == "registration lost for 50 frames"
     assert snapshot.valid_commands == ["estop", "reset"]
     fault_event = log.events(kinds=[EventKind.fault])[-1]
-    assert fault_event.details == {"cause": "registration lost for 50 frames", "source": "engine",
-                                   "state": "scanning"}
+    assert fault_event.details == {"cause": "registration lost for 50 frames", "source": "engine", "state": "scanning"}
 
     again = machine.enter_fault("second symptom")
     repeated = machine.enter_fault("second symptom")
@@ -246,7 +263,9 @@ def test_enter_fault_from_any_state_but_estop(machine: InstrumentStateMachine, c
     assert not repeated.accepted
     assert machine.state_snapshot().fault_cause == "registration lost for 50 frames"
     assert [event.details["cause"] for event in log.events(kinds=[EventKind.fault])] == [
-        "registration lost for 50 frames", "second symptom"]
+        "registration lost for 50 frames",
+        "second symptom",
+    ]
 
     machine.request(C.estop)
     in_estop = machine.enter_fault("motor controller silent")
@@ -269,8 +288,9 @@ def test_actions_run_exit_then_change_then_enter(machine: InstrumentStateMachine
     assert calls == [("exit ready", S.ready), ("enter scanning 1", S.scanning), ("enter scanning 2", S.scanning)]
 
 
-def test_an_entry_action_exception_sends_the_machine_to_fault(machine: InstrumentStateMachine,
-                                                              clock: VirtualClock, log: EventLog) -> None:
+def test_an_entry_action_exception_sends_the_machine_to_fault(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog
+) -> None:
     calls: list[str] = []
 
     def arm_then_break(transition: Transition) -> None:
@@ -285,16 +305,16 @@ def test_an_entry_action_exception_sends_the_machine_to_fault(machine: Instrumen
 
     decision = machine.request(C.arm_laser)
     assert decision.accepted and decision.to_state is S.fault
-    assert decision.reason == "entry action of laser_armed failed: RuntimeError('laser controller did not " \
-                              "acknowledge')"
+    assert decision.reason == "entry action of laser_armed failed: RuntimeError('laser controller did not acknowledge')"
     assert machine.current is S.fault and machine.state_snapshot().fault_cause == decision.reason
     assert calls == ["enter laser_armed", "exit laser_armed -> fault", "enter fault from laser_armed"]
     states = [(event.details["from_state"], event.details["to_state"]) for event in log.events(kinds=[EventKind.state])]
     assert states[-2:] == [("ready", "laser_armed"), ("laser_armed", "fault")]
 
 
-def test_an_exit_action_exception_diverts_the_transition_to_fault(machine: InstrumentStateMachine,
-                                                                  clock: VirtualClock) -> None:
+def test_an_exit_action_exception_diverts_the_transition_to_fault(
+    machine: InstrumentStateMachine, clock: VirtualClock
+) -> None:
     entered_scanning: list[Transition] = []
     exits: list[str] = []
 
@@ -311,8 +331,9 @@ def test_an_exit_action_exception_diverts_the_transition_to_fault(machine: Instr
     assert entered_scanning == [] and exits == ["second exit action still ran"]
 
 
-def test_failing_estop_actions_are_logged_and_estop_holds(machine: InstrumentStateMachine, clock: VirtualClock,
-                                                          log: EventLog) -> None:
+def test_failing_estop_actions_are_logged_and_estop_holds(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog
+) -> None:
     def motors_off(transition: Transition) -> None:
         raise OSError("controller 2 unreachable")
 
@@ -323,7 +344,8 @@ def test_failing_estop_actions_are_logged_and_estop_holds(machine: InstrumentSta
     assert machine.current is S.estop
     assert [event.message for event in log.events(kinds=[EventKind.fault])] == [
         "exit action of scanning failed: OSError('controller 2 unreachable')",
-        "entry action of estop failed: OSError('controller 2 unreachable')"]
+        "entry action of estop failed: OSError('controller 2 unreachable')",
+    ]
     assert [event.code for event in log.events(kinds=[EventKind.fault])] == [EventCode.action_failed] * 2
 
 
@@ -335,8 +357,9 @@ def test_actions_cannot_issue_commands(machine: InstrumentStateMachine, clock: V
     assert "called during a transition" in decision.reason
 
 
-def test_gates_refuse_with_their_reason_and_change_nothing(machine: InstrumentStateMachine, clock: VirtualClock,
-                                                           log: EventLog) -> None:
+def test_gates_refuse_with_their_reason_and_change_nothing(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog
+) -> None:
     target: list[tuple[float, float]] = []
     machine.set_gate(C.move_to_target, lambda: None if target else "no target set")
     drive_to(machine, clock, S.ready)
@@ -358,14 +381,20 @@ def test_gates_refuse_with_their_reason_and_change_nothing(machine: InstrumentSt
     assert machine.current is S.moving_to_target
 
 
-def test_request_details_reach_the_command_event(machine: InstrumentStateMachine, clock: VirtualClock,
-                                                 log: EventLog) -> None:
+def test_request_details_reach_the_command_event(
+    machine: InstrumentStateMachine, clock: VirtualClock, log: EventLog
+) -> None:
     drive_to(machine, clock, S.ready)
     machine.request("start_scan", source="rest", scan_id="scan-7", plan="spiral")
     assert [event.kind for event in log.events(scan_id="scan-7")] == [EventKind.command]
     assert log.events(scan_id="scan-7")[0].details == {
-        "command": "start_scan", "source": "rest", "from_state": "ready", "to_state": "scanning",
-        "scan_id": "scan-7", "plan": "spiral"}
+        "command": "start_scan",
+        "source": "rest",
+        "from_state": "ready",
+        "to_state": "scanning",
+        "scan_id": "scan-7",
+        "plan": "spiral",
+    }
     with pytest.raises(ValueError, match="reserved"):
         machine.request(C.pause, source="rest", from_state="x")
     with pytest.raises(ValueError, match="unknown command 'launch'"):
@@ -387,6 +416,7 @@ def test_concurrent_requests_keep_a_consistent_chain_of_states(clock: VirtualClo
                 body(*args)
             except BaseException as error:  # surfaced by the assertion below
                 errors.append(error)
+
         return run
 
     @recording_errors
@@ -419,8 +449,11 @@ def test_concurrent_requests_keep_a_consistent_chain_of_states(clock: VirtualClo
     chain = [(event.details["from_state"], event.details["to_state"]) for event in changes]
     assert all(previous[1] == following[0] for previous, following in zip(chain, chain[1:]))
     for event in changes:
-        from_state, to_state, trigger = (S(event.details["from_state"]), S(event.details["to_state"]),
-                                         event.details["trigger"])
+        from_state, to_state, trigger = (
+            S(event.details["from_state"]),
+            S(event.details["to_state"]),
+            event.details["trigger"],
+        )
         if trigger == "complete":
             assert COMPLETES_TO[from_state] is to_state
         elif trigger == "fault":

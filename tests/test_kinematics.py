@@ -30,8 +30,10 @@ def _grid(half_width: float, n: int) -> np.ndarray:
 
 
 def _numerical_jacobian(kinematics: Kinematics, volts: np.ndarray, dv: float = 1e-5) -> np.ndarray:
-    columns = [(kinematics.volts_to_tip_um(volts + step) - kinematics.volts_to_tip_um(volts - step)) / (2 * dv)
-               for step in (np.array([dv, 0.0]), np.array([0.0, dv]))]
+    columns = [
+        (kinematics.volts_to_tip_um(volts + step) - kinematics.volts_to_tip_um(volts - step)) / (2 * dv)
+        for step in (np.array([dv, 0.0]), np.array([0.0, dv]))
+    ]
     return np.stack(columns, axis=-1)
 
 
@@ -78,8 +80,9 @@ def test_round_trip_holds_in_the_non_linear_margin_too(kinematics: Kinematics) -
     assert np.abs(kinematics.volts_to_tip_um(kinematics.tip_um_to_volts(tip)) - tip).max() < 1e-6
 
 
-def test_linear_workspace_departs_from_664_um_per_v_by_the_lever_arc_and_crown(kinematics: Kinematics,
-                                                                                 config: InstrumentConfig) -> None:
+def test_linear_workspace_departs_from_664_um_per_v_by_the_lever_arc_and_crown(
+    kinematics: Kinematics, config: InstrumentConfig
+) -> None:
     volts = _grid(EDGE_V, 41)
     deviation = kinematics.volts_to_tip_um(volts) - 664.0 * volts
     assert 1.0 < np.abs(deviation).max() < 6.0
@@ -98,8 +101,9 @@ def test_linear_workspace_departs_from_664_um_per_v_by_the_lever_arc_and_crown(k
 
 def test_analytic_jacobian_matches_finite_differences(kinematics: Kinematics) -> None:
     volts = np.array([[1.0, 2.0], [-2.5, 2.7], [3.0, -2.9], [-3.05, 3.15]])
-    np.testing.assert_allclose(kinematics.jacobian_um_per_v(volts),
-                               np.stack([_numerical_jacobian(kinematics, v) for v in volts]), atol=1e-3)
+    np.testing.assert_allclose(
+        kinematics.jacobian_um_per_v(volts), np.stack([_numerical_jacobian(kinematics, v) for v in volts]), atol=1e-3
+    )
 
 
 def test_right_and_upper_edges_flatten_as_the_levers_lift_off(kinematics: Kinematics) -> None:
@@ -139,12 +143,15 @@ def test_reachable_workspace_is_the_4_mm_square(kinematics: Kinematics) -> None:
     assert reachable[np.all(np.abs(tip) <= 1850.0, axis=-1)].all()
 
 
-@pytest.mark.parametrize(("target", "limit"), [
-    ((2100.0, 0.0), "lever 1 lifts off the cam: x <= 2000 um"),
-    ((0.0, -2100.0), "lever 2 lifts off the cam: y >= -2000 um"),
-    ((-2100.0, 0.0), "mechanical stop: x >= -2000 um"),
-    ((0.0, 2100.0), "mechanical stop: y <= 2000 um"),
-])
+@pytest.mark.parametrize(
+    ("target", "limit"),
+    [
+        ((2100.0, 0.0), "lever 1 lifts off the cam: x <= 2000 um"),
+        ((0.0, -2100.0), "lever 2 lifts off the cam: y >= -2000 um"),
+        ((-2100.0, 0.0), "mechanical stop: x >= -2000 um"),
+        ((0.0, 2100.0), "mechanical stop: y <= 2000 um"),
+    ],
+)
 def test_unreachable_targets_are_refused_naming_the_point_and_edge(kinematics: Kinematics, target, limit) -> None:
     with pytest.raises(UnreachableError) as raised:
         kinematics.tip_um_to_volts([(0.0, 0.0), (100.0, 100.0), target])

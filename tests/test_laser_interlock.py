@@ -66,17 +66,18 @@ def test_probe_aim_point_compensates_the_fibre_offset(clock: VirtualClock, log: 
         interlock.update_position((math.nan, 0.0), clock.now_s())
 
 
-def test_settle_is_checked_against_the_aim_point_not_the_target(interlock: LaserInterlock,
-                                                                clock: VirtualClock) -> None:
+def test_settle_is_checked_against_the_aim_point_not_the_target(interlock: LaserInterlock, clock: VirtualClock) -> None:
     hold(interlock, clock, TARGET_UM, 0.5)
-    assert interlock.arm_refusal() == ("probe tip is 1000.0 um from the aim point (-600.0, -250.0) um "
-                                       "(tolerance 5.0 um)")
+    assert interlock.arm_refusal() == (
+        "probe tip is 1000.0 um from the aim point (-600.0, -250.0) um (tolerance 5.0 um)"
+    )
     hold(interlock, clock, AIM_UM, 0.5)
     assert interlock.arm_refusal() is None
 
 
-def test_arm_is_refused_until_settled_for_the_settle_time(interlock: LaserInterlock, clock: VirtualClock,
-                                                          log: EventLog) -> None:
+def test_arm_is_refused_until_settled_for_the_settle_time(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog
+) -> None:
     assert interlock.arm().reason == "no probe tip reading yet"
     hold(interlock, clock, (AIM_UM[0] + 6.0, AIM_UM[1]), 0.5)
     assert "6.0 um from the aim point" in interlock.arm().reason
@@ -91,12 +92,14 @@ def test_arm_is_refused_until_settled_for_the_settle_time(interlock: LaserInterl
         "laser arm refused: no probe tip reading yet",
         "laser arm refused: probe tip is 6.0 um from the aim point (-600.0, -250.0) um (tolerance 5.0 um)",
         "laser arm refused: probe tip not settled: 0.095 s of the 0.200 s needed",
-        "laser armed for 20.0 s, target (400.0, -250.0) um"]
+        "laser armed for 20.0 s, target (400.0, -250.0) um",
+    ]
     assert laser_codes(log) == [EventCode.laser_arm_refused] * 3 + [EventCode.laser_armed]
 
 
 def test_arm_is_refused_while_scanning_moving_without_target_or_with_the_interlock_open(
-        interlock: LaserInterlock, clock: VirtualClock) -> None:
+    interlock: LaserInterlock, clock: VirtualClock
+) -> None:
     settled(interlock, clock)
     interlock.scanning = True
     assert interlock.arm().reason == "a scan is running"
@@ -120,8 +123,9 @@ def test_arm_is_refused_while_scanning_moving_without_target_or_with_the_interlo
     assert interlock.arm().reason == "already armed (20.0 s left)"
 
 
-def test_a_stale_tip_reading_refuses_arming_and_disarms(interlock: LaserInterlock, clock: VirtualClock,
-                                                        log: EventLog) -> None:
+def test_a_stale_tip_reading_refuses_arming_and_disarms(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog
+) -> None:
     settled(interlock, clock)
     clock.advance(0.15)
     assert interlock.arm().reason == "tip position reading is stale (0.150 s old, limit 0.100 s)"
@@ -150,8 +154,7 @@ def test_arming_expires_at_the_arm_timeout(interlock: LaserInterlock, clock: Vir
 
 
 def test_expiry_follows_the_configured_timeout(clock: VirtualClock, log: EventLog) -> None:
-    interlock = LaserInterlock(clock, LaserConfig(arm_timeout_s=2.0), log, settle_tolerance_um=1.0,
-                               settle_time_s=0.05)
+    interlock = LaserInterlock(clock, LaserConfig(arm_timeout_s=2.0), log, settle_tolerance_um=1.0, settle_time_s=0.05)
     interlock.hardware_enable_ok = True
     interlock.set_target((1000.0, 0.0))
     hold(interlock, clock, (0.0, 0.5), 0.06)
@@ -163,9 +166,9 @@ def test_expiry_follows_the_configured_timeout(clock: VirtualClock, log: EventLo
 
 
 @pytest.mark.parametrize("command", [Command.start_scan, Command.move_to_target, Command.home])
-def test_any_motion_command_cancels_arming_and_restarts_the_settle(interlock: LaserInterlock,
-                                                                   clock: VirtualClock, log: EventLog,
-                                                                   command: Command) -> None:
+def test_any_motion_command_cancels_arming_and_restarts_the_settle(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog, command: Command
+) -> None:
     settled(interlock, clock)
     assert interlock.arm().accepted
     interlock.on_motion(command.value)
@@ -176,8 +179,9 @@ def test_any_motion_command_cancels_arming_and_restarts_the_settle(interlock: La
     assert interlock.arm().reason.startswith("probe tip not settled")
 
 
-def test_armed_laser_disarms_when_conditions_break(interlock: LaserInterlock, clock: VirtualClock,
-                                                   log: EventLog) -> None:
+def test_armed_laser_disarms_when_conditions_break(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog
+) -> None:
     settled(interlock, clock)
     assert interlock.arm().accepted
     hold(interlock, clock, (AIM_UM[0], AIM_UM[1] + 7.5), TICK_S)
@@ -197,11 +201,13 @@ def test_armed_laser_disarms_when_conditions_break(interlock: LaserInterlock, cl
     assert [event.message for event in log.events(codes=[EventCode.laser_disarmed])] == [
         "laser disarmed: probe tip left the aim point (7.5 um from it, tolerance 5.0 um)",
         "laser disarmed: hardware enable input opened",
-        "laser disarmed: target changed"]
+        "laser disarmed: target changed",
+    ]
 
 
-def test_fire_permits_exactly_one_pulse_per_arming(interlock: LaserInterlock, clock: VirtualClock,
-                                                   log: EventLog) -> None:
+def test_fire_permits_exactly_one_pulse_per_arming(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog
+) -> None:
     assert interlock.fire().reason == "not armed: arm first (one pulse per arming)"
     settled(interlock, clock)
     assert interlock.arm().accepted
@@ -221,8 +227,9 @@ def test_fire_permits_exactly_one_pulse_per_arming(interlock: LaserInterlock, cl
     assert interlock.fire().accepted and interlock.pulses_permitted == 2
 
 
-def test_estop_and_fault_disarm_at_once_and_latch_until_reset(interlock: LaserInterlock, clock: VirtualClock,
-                                                              log: EventLog) -> None:
+def test_estop_and_fault_disarm_at_once_and_latch_until_reset(
+    interlock: LaserInterlock, clock: VirtualClock, log: EventLog
+) -> None:
     settled(interlock, clock)
     assert interlock.arm().accepted
     interlock.estop()
@@ -240,9 +247,14 @@ def test_estop_and_fault_disarm_at_once_and_latch_until_reset(interlock: LaserIn
         "laser armed for 20.0 s, target (400.0, -250.0) um",
         "laser disarmed: fault: motor controller silent",
         "laser interlock latched by fault: motor controller silent",
-        "laser arm refused: interlock latched by fault: motor controller silent: reset first"]
-    assert laser_codes(log)[-4:] == [EventCode.laser_armed, EventCode.laser_disarmed,
-                                     EventCode.laser_interlock_latched, EventCode.laser_arm_refused]
+        "laser arm refused: interlock latched by fault: motor controller silent: reset first",
+    ]
+    assert laser_codes(log)[-4:] == [
+        EventCode.laser_armed,
+        EventCode.laser_disarmed,
+        EventCode.laser_interlock_latched,
+        EventCode.laser_arm_refused,
+    ]
     assert all(event.kind is EventKind.laser for event in log.events())
 
 
@@ -271,8 +283,7 @@ def test_constructor_rejects_impossible_settings(clock: VirtualClock, log: Event
         LaserInterlock(clock, LaserConfig(), log, settle_time_s=math.nan)
 
 
-def test_wired_as_the_state_machines_arm_gate(interlock: LaserInterlock, clock: VirtualClock,
-                                              log: EventLog) -> None:
+def test_wired_as_the_state_machines_arm_gate(interlock: LaserInterlock, clock: VirtualClock, log: EventLog) -> None:
     machine = InstrumentStateMachine(clock, log)
     machine.set_gate(Command.arm_laser, lambda: interlock.arm().reason)
     machine.on_exit(InstrumentState.laser_armed, lambda transition: interlock.disarm(transition.trigger))

@@ -108,19 +108,20 @@ def test_grid_measurement_fails_on_a_mosaic_scaled_by_ten_percent(grid_mosaic, s
     assert abs(widths.square_um / GridPhantom.SQUARE_UM - 1.0) > WIDTH_TOLERANCE
 
 
-def test_corrupted_frames_are_rejected_and_bridged_without_a_reset(cells: Path, cells_replay,
-                                                                   tmp_path: Path) -> None:
+def test_corrupted_frames_are_rejected_and_bridged_without_a_reset(cells: Path, cells_replay, tmp_path: Path) -> None:
     clean_out, clean = cells_replay
     seqs, true_um = read_truth(cells / "truth.csv")
     assert seqs.tolist() == list(range(len(seqs)))
     fov_um = load_config().active_probe.fov_um
     assert all(np.hypot(*(true_um[seq] - true_um[source])) > fov_um for seq, source in DISPLACED.items())
-    corrupted = write_corrupted_copy(cells, tmp_path / "recording", blank=BLANK, saturated=SATURATED,
-                                     displaced=DISPLACED)
+    corrupted = write_corrupted_copy(
+        cells, tmp_path / "recording", blank=BLANK, saturated=SATURATED, displaced=DISPLACED
+    )
     summary = _replay(corrupted, tmp_path / "replay")
     positions = read_positions(tmp_path / "replay" / "positions.csv")
-    rejected = dict(zip(positions["seq"][~positions["accepted"]].tolist(),
-                        positions["reason"][~positions["accepted"]].tolist()))
+    rejected = dict(
+        zip(positions["seq"][~positions["accepted"]].tolist(), positions["reason"][~positions["accepted"]].tolist())
+    )
 
     assert set(rejected) == set(BLANK) | set(SATURATED) | set(DISPLACED)
     assert {rejected[seq] for seq in BLANK} <= FRAME_CHECK_REASONS["blank"]

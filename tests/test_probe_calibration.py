@@ -26,8 +26,15 @@ SCALE = 1.02
 T0 = datetime(2024, 5, 6, 9, 30, 0, tzinfo=UTC)
 
 
-def repeated_scans(repeats: int = 5, points: int = 120, length_um: float = 800.0, noise_um: float = 1.0,
-                   phi_wobble_deg: float = 0.1, along_y: bool = False, seed: int = 4):
+def repeated_scans(
+    repeats: int = 5,
+    points: int = 120,
+    length_um: float = 800.0,
+    noise_um: float = 1.0,
+    phi_wobble_deg: float = 0.1,
+    along_y: bool = False,
+    seed: int = 4,
+):
     """Linear scans as displacements from their start, as the mosaic would measure them: each repeat's probe sits a
     little differently (phi_wobble_deg), and the noise of the first frame offsets the whole repeat."""
     rng = np.random.default_rng(seed)
@@ -65,8 +72,9 @@ def test_fit_recovers_phi_and_scale_from_noisy_repeats():
 def test_fit_takes_x_and_y_scans_together_and_any_rotation():
     x_drive, x_image, x_repeat = repeated_scans(repeats=3, phi_wobble_deg=0.0)
     y_drive, y_image, y_repeat = repeated_scans(repeats=3, phi_wobble_deg=0.0, along_y=True, seed=5)
-    fit = fit_image_to_drive(np.concatenate([x_drive, y_drive]), np.concatenate([x_image, y_image]),
-                             np.concatenate([x_repeat, y_repeat + 3]))
+    fit = fit_image_to_drive(
+        np.concatenate([x_drive, y_drive]), np.concatenate([x_image, y_image]), np.concatenate([x_repeat, y_repeat + 3])
+    )
     assert abs(fit.phi_deg - PHI_DEG) < 0.05 and fit.scale == pytest.approx(SCALE, abs=0.001)
     upside_down = ImageToDrive(0.8, math.radians(-170.0))
     drive = np.random.default_rng(1).uniform(-300.0, 300.0, (50, 2))
@@ -113,10 +121,16 @@ def test_fit_refuses_data_it_cannot_use():
 
 def calibration(probe: str = "gastroflex_uhd", created_utc: datetime = T0) -> ProbeCalibration:
     drive, image, repeat = repeated_scans()
-    bundle = BundleCalibration(center_px=(321.5, 318.25), radius_px=300.5, core_spacing_px=7.4,
-                               image_shape=(640, 640), edge_fit_rms_px=0.3)
-    return ProbeCalibration.from_fit(probe, fit_image_to_drive(drive, image, repeat), created_utc=created_utc,
-                                     background_file="background_20240506.tif", bundle=bundle)
+    bundle = BundleCalibration(
+        center_px=(321.5, 318.25), radius_px=300.5, core_spacing_px=7.4, image_shape=(640, 640), edge_fit_rms_px=0.3
+    )
+    return ProbeCalibration.from_fit(
+        probe,
+        fit_image_to_drive(drive, image, repeat),
+        created_utc=created_utc,
+        background_file="background_20240506.tif",
+        bundle=bundle,
+    )
 
 
 def test_calibration_round_trips_through_json(tmp_path: Path):
@@ -127,8 +141,9 @@ def test_calibration_round_trips_through_json(tmp_path: Path):
     assert load_probe_calibration(written) == original
     bare = ProbeCalibration(probe="endocytoscope", created_utc=T0, phi_deg=-3.5, scale=1.0)
     assert load_probe_calibration(save_probe_calibration(bare, tmp_path / "bare.json")) == bare
-    np.testing.assert_allclose(original.image_to_drive().to_drive([1.0, 0.0]),
-                               original.fit.image_to_drive().to_drive([1.0, 0.0]))
+    np.testing.assert_allclose(
+        original.image_to_drive().to_drive([1.0, 0.0]), original.fit.image_to_drive().to_drive([1.0, 0.0])
+    )
 
 
 def test_calibration_times_are_kept_in_utc():
@@ -142,18 +157,21 @@ def test_calibration_times_are_kept_in_utc():
         ProbeCalibration(probe="p", created_utc=T0, phi_deg=0.0, scale=0.0)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda d: d.update(format="endoscan.bundle_calibration"), "format: expected 'endoscan.probe_calibration'"),
-    (lambda d: d.update(format_version=2), "format_version: expected 1, got 2"),
-    (lambda d: d.update(phi_deg_typo=1.0), "phi_deg_typo: unknown key"),
-    (lambda d: d.pop("scale"), "scale: Field required"),
-    (lambda d: d.update(scale=-1.0), "scale: Input should be greater than 0"),
-    (lambda d: d.update(phi_deg="12"), "phi_deg: Input should be a valid number"),
-    (lambda d: d.update(created_utc="2024-05-06T09:30:00"), "created_utc: Input should have timezone info"),
-    (lambda d: d["bundle"].update(radius_px=0.0), "bundle.radius_px: Input should be greater than 0"),
-    (lambda d: d["bundle"].update(core_spacing_px=1.0), "bundle: core_spacing_px must be within"),
-    (lambda d: d["fit"].pop("repeats"), "fit.repeats: Field required"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.update(format="endoscan.bundle_calibration"), "format: expected 'endoscan.probe_calibration'"),
+        (lambda d: d.update(format_version=2), "format_version: expected 1, got 2"),
+        (lambda d: d.update(phi_deg_typo=1.0), "phi_deg_typo: unknown key"),
+        (lambda d: d.pop("scale"), "scale: Field required"),
+        (lambda d: d.update(scale=-1.0), "scale: Input should be greater than 0"),
+        (lambda d: d.update(phi_deg="12"), "phi_deg: Input should be a valid number"),
+        (lambda d: d.update(created_utc="2024-05-06T09:30:00"), "created_utc: Input should have timezone info"),
+        (lambda d: d["bundle"].update(radius_px=0.0), "bundle.radius_px: Input should be greater than 0"),
+        (lambda d: d["bundle"].update(core_spacing_px=1.0), "bundle: core_spacing_px must be within"),
+        (lambda d: d["fit"].pop("repeats"), "fit.repeats: Field required"),
+    ],
+)
 def test_malformed_files_name_the_problem(tmp_path: Path, edit, message):
     path = save_probe_calibration(calibration(), tmp_path / "c.json")
     document = json.loads(path.read_text())
@@ -166,7 +184,7 @@ def test_malformed_files_name_the_problem(tmp_path: Path, edit, message):
 def test_unreadable_files_name_the_problem(tmp_path: Path):
     with pytest.raises(ProbeCalibrationError, match="file not found"):
         load_probe_calibration(tmp_path / "missing.json")
-    (tmp_path / "broken.json").write_text("{\"format\": ")
+    (tmp_path / "broken.json").write_text('{"format": ')
     with pytest.raises(ProbeCalibrationError, match="broken.json: not valid JSON"):
         load_probe_calibration(tmp_path / "broken.json")
     (tmp_path / "list.json").write_text("[1, 2]")

@@ -170,8 +170,10 @@ def test_registers_against_the_last_accepted_frame_across_a_gap(registrar, rng):
     [
         (lambda frame: frame * np.float32(0.02), RejectReason.dark),
         (lambda frame: np.minimum(frame * np.float32(4.0), np.float32(1.0)), RejectReason.saturated),
-        (lambda frame: masked(np.full(frame.shape, 0.5) + np.random.default_rng(3).normal(0, 0.004, frame.shape)),
-         RejectReason.featureless),
+        (
+            lambda frame: masked(np.full(frame.shape, 0.5) + np.random.default_rng(3).normal(0, 0.004, frame.shape)),
+            RejectReason.featureless,
+        ),
     ],
     ids=["dark", "saturated", "featureless"],
 )

@@ -24,8 +24,13 @@ WORKING_UM_PER_PX = 1.2
 
 
 def run_replay(*args: str | Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "endoscan.cli", "replay", *map(str, args)], cwd=REPO_ROOT,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "endoscan.cli", "replay", *map(str, args)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +79,9 @@ def test_folder_of_pngs_replays_to_the_same_positions(recording: Path, tiff_repl
     folder.mkdir()
     for seq, pixels in enumerate(tifffile.imread(recording / "frames.tif")):
         cv2.imwrite(str(folder / f"frame_{seq:05d}.png"), pixels)
-    result = run_replay(folder, "--background", recording / "background.tif", "--um-per-px", "0.4",
-                        "--out", tmp_path / "out")
+    result = run_replay(
+        folder, "--background", recording / "background.tif", "--um-per-px", "0.4", "--out", tmp_path / "out"
+    )
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "out" / "positions.csv").read_text() == (tiff_replay[0] / "positions.csv").read_text()
 
@@ -108,4 +114,3 @@ def test_a_missing_path_is_one_line_and_exit_code_2(recording: Path, tmp_path: P
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("endoscan replay: ") and str(absent) in lines[0]
     assert not (tmp_path / "out").exists()
-

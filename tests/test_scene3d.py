@@ -41,15 +41,42 @@ CATCH_UP_TIMEOUT_S = 3.0
 
 def telemetry(state: str, scan_id: int | None, measured_um: tuple[float, float]) -> Telemetry:
     """A telemetry sample of a still instrument with no laser target: what a standalone scene is fed."""
-    laser = InterlockStatus(armed=False, remaining_arm_s=0.0, arm_timeout_s=20.0, arm_refusal="no target",
-                            target_um=None, aim_um=None, measured_tip_um=measured_um, distance_um=None,
-                            settle_tolerance_um=5.0, settled_for_s=0.0, settle_time_s=0.25, position_age_s=0.0,
-                            hardware_enable_ok=True, scanning=state == "scanning", moving=False, latched_by=None,
-                            pulses_permitted=0)
-    return Telemetry(t_s=0.0, state=state, desired=state, planned_um=measured_um, commanded_um=measured_um,
-                     measured_um=measured_um, estimated_um=None, servo_error_um=(0.0, 0.0),
-                     servo_correction_um=(0.0, 0.0), registration_quality=None, registration_accepted=None,
-                     frame_rate_hz=0.0, loop=LoopCounters(ticks_run=0, ticks_missed=0), scan_id=scan_id, laser=laser)
+    laser = InterlockStatus(
+        armed=False,
+        remaining_arm_s=0.0,
+        arm_timeout_s=20.0,
+        arm_refusal="no target",
+        target_um=None,
+        aim_um=None,
+        measured_tip_um=measured_um,
+        distance_um=None,
+        settle_tolerance_um=5.0,
+        settled_for_s=0.0,
+        settle_time_s=0.25,
+        position_age_s=0.0,
+        hardware_enable_ok=True,
+        scanning=state == "scanning",
+        moving=False,
+        latched_by=None,
+        pulses_permitted=0,
+    )
+    return Telemetry(
+        t_s=0.0,
+        state=state,
+        desired=state,
+        planned_um=measured_um,
+        commanded_um=measured_um,
+        measured_um=measured_um,
+        estimated_um=None,
+        servo_error_um=(0.0, 0.0),
+        servo_correction_um=(0.0, 0.0),
+        registration_quality=None,
+        registration_accepted=None,
+        frame_rate_hz=0.0,
+        loop=LoopCounters(ticks_run=0, ticks_missed=0),
+        scan_id=scan_id,
+        laser=laser,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +87,12 @@ def config() -> EndoscanConfig:
 @pytest.fixture(scope="module")
 def session(config: EndoscanConfig, tmp_path_factory: pytest.TempPathFactory) -> Iterator[InstrumentSession]:
     directory: Path = tmp_path_factory.mktemp("calibration")
-    save_probe_calibration(ProbeCalibration(probe=config.probe, created_utc=datetime.now(UTC),
-                                            phi_deg=config.simulation.phi_deg, scale=1.0), directory)
+    save_probe_calibration(
+        ProbeCalibration(
+            probe=config.probe, created_utc=datetime.now(UTC), phi_deg=config.simulation.phi_deg, scale=1.0
+        ),
+        directory,
+    )
     session = open_session(config, calibration_dir=directory)
     yield session
     session.close()
@@ -88,8 +119,10 @@ def _scene_shows(scene: TipScene, measured_um: tuple[float, float]) -> bool:
     """The scene's handles show the tip at measured_um: the label is moved last of the tube, tip and label, so once it
     is there the others are too (the scene's thread updates them after taking the sample)."""
     label_mm = np.asarray(scene.tip_label.position, dtype=float)
-    return bool(np.allclose(scene.tip_um, measured_um, atol=1e-9)
-                and np.allclose(label_mm[:2], np.asarray(measured_um) / 1000.0, atol=1e-6))
+    return bool(
+        np.allclose(scene.tip_um, measured_um, atol=1e-9)
+        and np.allclose(label_mm[:2], np.asarray(measured_um) / 1000.0, atol=1e-6)
+    )
 
 
 def _step(session: InstrumentSession, scene: TipScene, newest: Subscription[Telemetry]) -> Telemetry:
@@ -98,8 +131,11 @@ def _step(session: InstrumentSession, scene: TipScene, newest: Subscription[Tele
     delivery = newest.get_nowait()
     assert delivery is not None, "the engine published no telemetry"
     sample = delivery.item
-    wait_until(lambda: _scene_shows(scene, sample.measured_um), CATCH_UP_TIMEOUT_S,
-               f"scene catching up with t = {sample.t_s:.2f} s")
+    wait_until(
+        lambda: _scene_shows(scene, sample.measured_um),
+        CATCH_UP_TIMEOUT_S,
+        f"scene catching up with t = {sample.t_s:.2f} s",
+    )
     return sample
 
 
@@ -132,18 +168,29 @@ def test_linear_workspace_square_has_the_configured_size(config: EndoscanConfig)
         # Drawn on the surface the tip sweeps: the far corner (-x, +y, away from the unloaded axis) pulls back most.
         kinematics = Kinematics(narrow)
         corner = np.array([-1700.0, 1400.0])
-        expected_z_mm = (kinematics.tip_axial_shortening_um(np.zeros(2))
-                         - kinematics.tip_axial_shortening_um(corner)) / 1000.0
+        expected_z_mm = (
+            kinematics.tip_axial_shortening_um(np.zeros(2)) - kinematics.tip_axial_shortening_um(corner)
+        ) / 1000.0
         points = scene.linear_workspace.points.reshape(-1, 3)
         at_corner = np.argmin(np.hypot(points[:, 0] + 1.7, points[:, 1] - 1.4))
         assert points[at_corner, 2] == pytest.approx(expected_z_mm, abs=1e-6)
         assert expected_z_mm < -0.1
 
 
-def test_handles_follow_a_live_scan(config: EndoscanConfig, session: InstrumentSession, scene: TipScene,
-                                    newest_telemetry: Subscription[Telemetry]) -> None:
-    for handle in (scene.tube, scene.tip, scene.tip_label, scene.linear_workspace, scene.reachable_workspace,
-                   scene.plan, scene.trail, scene.target, scene.marks):
+def test_handles_follow_a_live_scan(
+    config: EndoscanConfig, session: InstrumentSession, scene: TipScene, newest_telemetry: Subscription[Telemetry]
+) -> None:
+    for handle in (
+        scene.tube,
+        scene.tip,
+        scene.tip_label,
+        scene.linear_workspace,
+        scene.reachable_workspace,
+        scene.plan,
+        scene.trail,
+        scene.target,
+        scene.marks,
+    ):
         assert handle is not None
     engine = session.engine
     plan = spiral(SCAN_DIAMETER_UM, speed_um_s=SCAN_SPEED_UM_S)
@@ -183,15 +230,16 @@ def test_handles_follow_a_live_scan(config: EndoscanConfig, session: InstrumentS
     live = scene.trail.points
     assert live.shape[1:] == (2, 3) and np.allclose(live[1:, 0], live[:-1, 1])
     # Measured points lie on the swept surface too.
-    expected_z_mm = (kinematics.tip_axial_shortening_um(np.zeros(2))
-                     - kinematics.tip_axial_shortening_um(trail[:, :2] * 1000.0)) / 1000.0
+    expected_z_mm = (
+        kinematics.tip_axial_shortening_um(np.zeros(2)) - kinematics.tip_axial_shortening_um(trail[:, :2] * 1000.0)
+    ) / 1000.0
     assert trail[:, 2] == pytest.approx(expected_z_mm, abs=1e-6)
     assert scene.telemetry_dropped == 0
 
 
-def test_laser_target_and_ablation_mark_follow_the_engine(config: EndoscanConfig, session: InstrumentSession,
-                                                          scene: TipScene,
-                                                          newest_telemetry: Subscription[Telemetry]) -> None:
+def test_laser_target_and_ablation_mark_follow_the_engine(
+    config: EndoscanConfig, session: InstrumentSession, scene: TipScene, newest_telemetry: Subscription[Telemetry]
+) -> None:
     engine = session.engine
     if engine.scans and engine.scans[-1].finished:
         record = engine.scans[-1]
@@ -220,12 +268,14 @@ def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: Endoscan
     with TipScene(config, port=0) as scene:
         scene.set_plan(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0]]))
         assert scene.plan.points.shape == (2, 2, 3)
-        scene.update_from([
-            telemetry("ready", None, (10.0, 20.0)),
-            telemetry("scanning", 901, (30.0, 40.0)),
-            telemetry("scanning", 901, (50.0, 60.0)),
-            telemetry("scanning", 901, (math.nan, math.nan)),
-        ])
+        scene.update_from(
+            [
+                telemetry("ready", None, (10.0, 20.0)),
+                telemetry("scanning", 901, (30.0, 40.0)),
+                telemetry("scanning", 901, (50.0, 60.0)),
+                telemetry("scanning", 901, (math.nan, math.nan)),
+            ]
+        )
         assert scene.tip_um == (50.0, 60.0)
         assert scene.plan.points.shape == (2, 2, 3)  # not attached: the plan is the caller's, a new scan keeps it
         assert scene.trail_points_mm()[:, :2] == pytest.approx(np.array([[0.03, 0.04], [0.05, 0.06]]))

@@ -44,8 +44,7 @@ def test_a_harness_plans_starts_and_completes_a_scan_and_downloads_its_results(a
     # How many frames a live scan gets is the engine's business (on a loaded machine it loses many); the server
     # must report and export what there is.
     assert scan["frames"] > 0 and scan["coverage_mm2"] > 0
-    assert set(scan["results"]) == {"mosaic.png", "mosaic.ome.tif", "trajectory.csv", "events.jsonl",
-                                    "summary.json"}
+    assert set(scan["results"]) == {"mosaic.png", "mosaic.ome.tif", "trajectory.csv", "events.jsonl", "summary.json"}
 
     png = alice.get(f"/api/scans/{scan_id}/mosaic.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
@@ -129,8 +128,10 @@ def test_commands_without_the_lease_are_refused_naming_its_holder(token_server, 
         assert detail["error"] == "no_lease" and "alice" in detail["reason"]
         assert detail["lease"]["holder"] == "alice"
     audit = alice.get(f"/api/audit?user=bot&since_s={since}").json()
-    assert [(entry["command"], entry["outcome"]) for entry in audit] == [("lease/take", "refused"),
-                                                                              ("scans", "forbidden")]
+    assert [(entry["command"], entry["outcome"]) for entry in audit] == [
+        ("lease/take", "refused"),
+        ("scans", "forbidden"),
+    ]
 
 
 def test_a_surgeon_may_take_the_lease_over(token_server, alice):
@@ -166,26 +167,35 @@ def test_requests_without_a_valid_token_are_401(token_server):
         assert response.status_code == 401 and response.json()["detail"]["reason"] == "unknown token"
 
 
-@pytest.mark.parametrize(("body", "field"), [
-    ({"pattern": "spiral", "diameter_um": "wide"}, "diameter_um"),
-    ({"pattern": "spiral", "diametre_um": 400}, "diametre_um"),
-    ({"pattern": "helix", "diameter_um": 400}, "pattern"),
-    ({"pattern": "spiral", "diameter_um": 400, "centre_um": [0]}, "centre_um"),
-])
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"pattern": "spiral", "diameter_um": "wide"}, "diameter_um"),
+        ({"pattern": "spiral", "diametre_um": 400}, "diametre_um"),
+        ({"pattern": "helix", "diameter_um": 400}, "pattern"),
+        ({"pattern": "spiral", "diameter_um": 400, "centre_um": [0]}, "centre_um"),
+    ],
+)
 def test_malformed_plan_bodies_get_422_naming_the_field(alice, body, field):
     response = alice.post("/api/plans", json=body)
     assert response.status_code == 422
     assert any(field in error["loc"] for error in response.json()["detail"]), response.json()
 
 
-@pytest.mark.parametrize(("body", "field", "limit"), [
-    ({"pattern": "spiral", "diameter_um": -5}, "diameter_um", "greater than 0"),
-    ({"pattern": "spiral"}, "diameter_um", "required"),
-    ({"pattern": "spiral", "diameter_um": 400, "speed_um_s": 9000}, "speed_um_s", "5000"),
-    ({"pattern": "spiral", "diameter_um": 3000, "centre_um": [800, 0]}, "diameter_um", "|x| <= 1850 um"),
-    ({"pattern": "raster", "width_um": 600, "height_um": 600, "centre_um": [0, 1700]}, "height_um",
-     "|y| <= 1850 um"),
-])
+@pytest.mark.parametrize(
+    ("body", "field", "limit"),
+    [
+        ({"pattern": "spiral", "diameter_um": -5}, "diameter_um", "greater than 0"),
+        ({"pattern": "spiral"}, "diameter_um", "required"),
+        ({"pattern": "spiral", "diameter_um": 400, "speed_um_s": 9000}, "speed_um_s", "5000"),
+        ({"pattern": "spiral", "diameter_um": 3000, "centre_um": [800, 0]}, "diameter_um", "|x| <= 1850 um"),
+        (
+            {"pattern": "raster", "width_um": 600, "height_um": 600, "centre_um": [0, 1700]},
+            "height_um",
+            "|y| <= 1850 um",
+        ),
+    ],
+)
 def test_plans_beyond_the_instruments_limits_get_422_naming_field_and_limit(alice, body, field, limit):
     response = alice.post("/api/plans", json=body)
     assert response.status_code == 422
@@ -193,11 +203,14 @@ def test_plans_beyond_the_instruments_limits_get_422_naming_field_and_limit(alic
     assert detail["error"] == "invalid_plan" and detail["field"] == field and limit in detail["reason"]
 
 
-@pytest.mark.parametrize(("path", "body", "field"), [
-    ("/api/laser/target", {"x_um": "left", "y_um": 0}, "x_um"),
-    ("/api/sim/probe", {"lifted": "maybe"}, "lifted"),
-    ("/api/scans", {"plan_id": 12}, "plan_id"),
-])
+@pytest.mark.parametrize(
+    ("path", "body", "field"),
+    [
+        ("/api/laser/target", {"x_um": "left", "y_um": 0}, "x_um"),
+        ("/api/sim/probe", {"lifted": "maybe"}, "lifted"),
+        ("/api/scans", {"plan_id": 12}, "plan_id"),
+    ],
+)
 def test_other_bad_bodies_get_422_naming_the_field(alice, path, body, field):
     since = time.time()
     response = alice.post(path, json=body)
@@ -205,7 +218,8 @@ def test_other_bad_bodies_get_422_naming_the_field(alice, path, body, field):
     assert any(field in error["loc"] for error in response.json()["detail"]), response.json()
     audit = alice.get(f"/api/audit?since_s={since}").json()
     assert [(entry["command"], entry["outcome"], entry["body"]) for entry in audit] == [
-        (path.removeprefix("/api/"), "invalid", body)]
+        (path.removeprefix("/api/"), "invalid", body)
+    ]
 
 
 def test_engine_refusals_are_409_with_the_engines_reason(alice):
@@ -220,8 +234,16 @@ def test_engine_refusals_are_409_with_the_engines_reason(alice):
 def test_the_openapi_schema_documents_the_api(token_server):
     with token_server.client("eve") as eve:
         paths = eve.get("/openapi.json").json()["paths"]
-    for path in ("/api/plans", "/api/scans", "/api/scans/{scan_id}/mosaic.png", "/api/laser/{action}",
-                 "/api/lease/take", "/api/sim/probe", "/api/events", "/api/audit"):
+    for path in (
+        "/api/plans",
+        "/api/scans",
+        "/api/scans/{scan_id}/mosaic.png",
+        "/api/laser/{action}",
+        "/api/lease/take",
+        "/api/sim/probe",
+        "/api/events",
+        "/api/audit",
+    ):
         assert path in paths
 
 

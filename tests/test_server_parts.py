@@ -43,9 +43,14 @@ def test_a_second_store_on_the_file_sees_added_and_removed_tokens(tmp_path):
     assert server_side.authenticate(token) is None and not server_side.configured
 
 
-@pytest.mark.parametrize(("name", "role", "may_fire", "message"), [
-    ("al ice", "surgeon", False, "user name"), ("alice", "admin", False, "role"),
-    ("alice", "observer", True, "automation tokens only")])
+@pytest.mark.parametrize(
+    ("name", "role", "may_fire", "message"),
+    [
+        ("al ice", "surgeon", False, "user name"),
+        ("alice", "admin", False, "role"),
+        ("alice", "observer", True, "automation tokens only"),
+    ],
+)
 def test_bad_token_requests_name_what_is_wrong(tmp_path, name, role, may_fire, message):
     with pytest.raises(TokenError, match=message):
         TokenStore(tmp_path / "tokens.json").add(name, role, may_fire=may_fire)
@@ -122,8 +127,10 @@ def test_a_mosaic_reset_discards_pending_tiles_and_goes_first():
 def test_binary_messages_round_trip_and_json_has_no_nan():
     header, payload = unpack(pack({"kind": "frame", "seq": 3}, b"\xff\xd8jpeg"))
     assert header == {"kind": "frame", "seq": 3} and payload == b"\xff\xd8jpeg"
-    assert json.loads(to_json({"quality": float("nan"), "xy": (1.0, float("inf"))})) == {"quality": None,
-                                                                                       "xy": [1.0, None]}
+    assert json.loads(to_json({"quality": float("nan"), "xy": (1.0, float("inf"))})) == {
+        "quality": None,
+        "xy": [1.0, None],
+    }
 
 
 def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted(tmp_path):
@@ -132,8 +139,19 @@ def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted
     session = store.begin_session("127.0.0.1", 8000, 1)
     store.start()
     store.add_scan(7, session, "running", {"pattern": "spiral"}, {"duration_s": 1.0}, time.time(), str(tmp_path))
-    store.add_event(session, {"seq": 1, "t_s": 0.5, "kind": "scan", "code": "scan.started",
-                              "message": "scan 7 started", "details": {"scan_id": 7}}, time.time(), 7)
+    store.add_event(
+        session,
+        {
+            "seq": 1,
+            "t_s": 0.5,
+            "kind": "scan",
+            "code": "scan.started",
+            "message": "scan 7 started",
+            "details": {"scan_id": 7},
+        },
+        time.time(),
+        7,
+    )
     store.add_audit(session, "alice", "surgeon", "scans", {"plan_id": "p1"}, "accepted", None, 200, 7)
     store.flush()
     # Another connection sees every write, committed, while the writer is still open: as after a SIGKILL.
@@ -153,7 +171,8 @@ def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted
     assert restarted.session(session)["end_reason"] == "killed"
     assert restarted.max_scan_id() == 7
     assert [(event["code"], event["message"]) for event in restarted.events(scan_id=7)] == [
-        ("scan.started", "scan 7 started")]
+        ("scan.started", "scan 7 started")
+    ]
     assert restarted.events(session_id=session, since_seq=1) == []
     restarted.stop()
 
@@ -170,10 +189,23 @@ def test_a_database_of_schema_1_gains_event_codes_and_keeps_its_events(tmp_path)
         PRAGMA user_version=1;""")
     old.close()
     store = Store(path)
-    store.add_event(1, {"seq": 2, "t_s": 0.6, "kind": "scan", "code": "scan.completed", "message": "scan 3 completed",
-                        "details": {"scan_id": 3}}, 2.0, 3)
+    store.add_event(
+        1,
+        {
+            "seq": 2,
+            "t_s": 0.6,
+            "kind": "scan",
+            "code": "scan.completed",
+            "message": "scan 3 completed",
+            "details": {"scan_id": 3},
+        },
+        2.0,
+        3,
+    )
     store.start()
     assert [(event["code"], event["message"]) for event in store.events(scan_id=3)] == [
-        ("", "scan 3 started"), ("scan.completed", "scan 3 completed")]
+        ("", "scan 3 started"),
+        ("scan.completed", "scan 3 completed"),
+    ]
     store.stop()
     assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone() == (2,)

@@ -36,8 +36,7 @@ def _cli(capsys, *args: str) -> tuple[int, str, str]:
     return code, captured.out, captured.err
 
 
-def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_path, server_calibration_dir,
-                                                                             capsys):
+def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_path, server_calibration_dir, capsys):
     """Also: a second server on the same data directory is refused, and a graceful stop aborts a running scan."""
     with running_server(tmp_path, calibration_dir=server_calibration_dir, snapshot_interval_s=0.5) as server:
         with server.client() as client:
@@ -63,8 +62,12 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
                     return 0, 0
                 return json.loads(summary.read_text())["frames"], summary.stat().st_mtime_ns
 
-            written_ns = wait_until(lambda: (newest := snapshot())[0] >= 100 and newest[1], 30.0,
-                                    "a snapshot of the running scan with 100 frames", poll_s=0.05)
+            written_ns = wait_until(
+                lambda: (newest := snapshot())[0] >= 100 and newest[1],
+                30.0,
+                "a snapshot of the running scan with 100 frames",
+                poll_s=0.05,
+            )
             # One snapshot more: the one before it is then in the database too, whenever the kill comes.
             wait_until(lambda: snapshot()[1] > written_ns, 10.0, "the next snapshot", poll_s=0.05)
         server.kill()
@@ -81,8 +84,13 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             interrupted = scans[killed_id]
             assert interrupted["status"] == "interrupted" and interrupted["partial"]
             assert interrupted["ended_at"] is not None and interrupted["frames"] >= 100
-            assert set(interrupted["results"]) == {"mosaic.png", "mosaic.ome.tif", "trajectory.csv",
-                                                   "events.jsonl", "summary.json"}
+            assert set(interrupted["results"]) == {
+                "mosaic.png",
+                "mosaic.ome.tif",
+                "trajectory.csv",
+                "events.jsonl",
+                "summary.json",
+            }
             partial = client.get(f"/api/scans/{killed_id}/mosaic.png")
             assert partial.status_code == 200 and partial.content == partial_png
             mosaic = cv2.imdecode(np.frombuffer(partial.content, np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -98,8 +106,12 @@ def test_a_restart_keeps_finished_scans_and_marks_a_killed_scan_interrupted(tmp_
             planned = client.post("/api/plans", json=LONG_SPIRAL).json()
             next_id = command(client, "/api/scans", {"plan_id": planned["plan_id"]})["scan_id"]
             assert next_id == killed_id + 1
-            wait_until(lambda: client.get(f"/api/scans/{next_id}").json()["frames"] >= 50, 20.0,
-                       f"scan {next_id} recording 50 frames", poll_s=0.2)
+            wait_until(
+                lambda: client.get(f"/api/scans/{next_id}").json()["frames"] >= 50,
+                20.0,
+                f"scan {next_id} recording 50 frames",
+                poll_s=0.2,
+            )
 
         # A service stop (SIGTERM, as systemd sends it; Ctrl-C is how every other test stops its server) is graceful:
         # the running scan ends as aborted, with final results.

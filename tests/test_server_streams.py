@@ -55,13 +55,22 @@ def test_state_channel_says_hello_then_streams_lease_changes_events_and_state(to
         command(alice, "/api/instrument/home")
         messages = json_messages(receive_for(websocket, 3.0))
     kinds = [message["type"] for message in messages]
-    assert {"type": "lease", "lease": {"holder": "alice", "role": "surgeon",
-                                      "since_s": messages[kinds.index("lease")]["lease"]["since_s"]}} in messages
+    assert {
+        "type": "lease",
+        "lease": {"holder": "alice", "role": "surgeon", "since_s": messages[kinds.index("lease")]["lease"]["since_s"]},
+    } in messages
     events = [message["event"] for message in messages if message["type"] == "event"]
-    assert any(event["code"] == "command.accepted" and event["details"]["command"] == "home"
-               and event["details"]["source"] == "alice (surgeon)" for event in events)
-    assert any(event["code"] == "state.changed" and (event["details"]["from_state"], event["details"]["to_state"])
-               == ("ready", "homing") for event in events)
+    assert any(
+        event["code"] == "command.accepted"
+        and event["details"]["command"] == "home"
+        and event["details"]["source"] == "alice (surgeon)"
+        for event in events
+    )
+    assert any(
+        event["code"] == "state.changed"
+        and (event["details"]["from_state"], event["details"]["to_state"]) == ("ready", "homing")
+        for event in events
+    )
     states = [message["state"] for message in messages if message["type"] == "state"]
     assert states and states[-1]["timing"]["ticks_run"] > 0
 
@@ -72,15 +81,30 @@ def test_telemetry_streams_at_30_hz_or_more(token_server):
     span_s = samples[-1]["t_s"] - samples[0]["t_s"]
     assert (len(samples) - 1) / span_s >= 30.0
     sample = samples[-1]
-    assert {"planned_um", "commanded_um", "measured_um", "estimated_um", "servo_error_um", "registration_quality",
-            "frame_rate_hz", "loop", "state", "laser"} <= set(sample)
+    assert {
+        "planned_um",
+        "commanded_um",
+        "measured_um",
+        "estimated_um",
+        "servo_error_um",
+        "registration_quality",
+        "frame_rate_hz",
+        "loop",
+        "state",
+        "laser",
+    } <= set(sample)
 
 
 @pytest.mark.parametrize("channel", ["telemetry", "images", "state"])
 def test_malformed_client_messages_are_answered_and_the_stream_goes_on(token_server, channel):
     with connect(token_server.ws_url(channel, "eve")) as websocket:
-        for bad in ("not json", json.dumps(["a list"]), json.dumps({"type": "bogus"}),
-                    json.dumps({"type": "subscribe", "frame_hz": "fast"}), b"\x00binary"):
+        for bad in (
+            "not json",
+            json.dumps(["a list"]),
+            json.dumps({"type": "bogus"}),
+            json.dumps({"type": "subscribe", "frame_hz": "fast"}),
+            b"\x00binary",
+        ):
             websocket.send(bad)
         websocket.send(json.dumps({"type": "ping"}))
         messages = receive_for(websocket, 3.0)
@@ -91,9 +115,11 @@ def test_malformed_client_messages_are_answered_and_the_stream_goes_on(token_ser
         assert {"type": "pong"} in json_messages(messages)
         # The stream carries on after the errors (the state channel sends its snapshot once a second when idle).
         after = receive_for(websocket, 2.5)
-    wanted = {"telemetry": lambda m: isinstance(m, str) and '"telemetry"' in m,
-              "images": lambda m: isinstance(m, bytes),
-              "state": lambda m: isinstance(m, str) and '"state"' in m}[channel]
+    wanted = {
+        "telemetry": lambda m: isinstance(m, str) and '"telemetry"' in m,
+        "images": lambda m: isinstance(m, bytes),
+        "state": lambda m: isinstance(m, str) and '"state"' in m,
+    }[channel]
     assert any(wanted(message) for message in after)
 
 
@@ -112,8 +138,9 @@ def test_live_frames_come_as_jpeg_no_closer_than_the_client_asked_for(token_serv
     with connect(token_server.ws_url("images", "eve")) as websocket:
         websocket.send(json.dumps({"type": "subscribe", "frame_hz": 5, "tiles": False}))
         receive_for(websocket, 0.5)
-        frames = [(header, jpeg) for header, jpeg in binary_messages(receive_for(websocket, 3.0))
-                  if header["kind"] == "frame"]
+        frames = [
+            (header, jpeg) for header, jpeg in binary_messages(receive_for(websocket, 3.0)) if header["kind"] == "frame"
+        ]
         websocket.send(json.dumps({"type": "subscribe", "frame_hz": 0}))
         receive_for(websocket, 0.5)
         after_off = [header for header, _ in binary_messages(receive_for(websocket, 1.0)) if header["kind"] == "frame"]
@@ -127,8 +154,9 @@ def test_live_frames_come_as_jpeg_no_closer_than_the_client_asked_for(token_serv
     assert image.shape == (header["height"], header["width"]) == (640, 640)
 
 
-def _mosaic_from_tiles(tiles: list[tuple[dict, bytes]], origin_um: tuple[float, float],
-                       shape: tuple[int, int]) -> np.ndarray:
+def _mosaic_from_tiles(
+    tiles: list[tuple[dict, bytes]], origin_um: tuple[float, float], shape: tuple[int, int]
+) -> np.ndarray:
     """The region of the canvas that the exported mosaic covers, painted from the newest version of each tile."""
     newest = {(header["tx"], header["ty"]): (header, jpeg) for header, jpeg in tiles}
     header = next(iter(newest.values()))[0]
@@ -140,7 +168,7 @@ def _mosaic_from_tiles(tiles: list[tuple[dict, bytes]], origin_um: tuple[float, 
         x0, y0 = tx * tile_px - gx0, ty * tile_px - gy0
         xs, ys = slice(max(x0, 0), min(x0 + tile_px, shape[1])), slice(max(y0, 0), min(y0 + tile_px, shape[0]))
         if xs.start < xs.stop and ys.start < ys.stop:
-            canvas[ys, xs] = tile[ys.start - y0:ys.stop - y0, xs.start - x0:xs.stop - x0]
+            canvas[ys, xs] = tile[ys.start - y0 : ys.stop - y0, xs.start - x0 : xs.stop - x0]
     return canvas
 
 
@@ -154,8 +182,9 @@ def test_tiles_stream_the_mosaic_and_a_client_joining_late_gets_all_of_it(token_
     tiff = tifffile.TiffFile(io.BytesIO(alice.get(f"/api/scans/{scan_id}/mosaic.ome.tif").content))
     plane = tiff.ome_metadata.split("<Plane ", 1)[1]
     origin_um = tuple(float(plane.split(f'Position{axis}="', 1)[1].split('"', 1)[0]) for axis in "XY")
-    exported = cv2.imdecode(np.frombuffer(alice.get(f"/api/scans/{scan_id}/mosaic.png").content, np.uint8),
-                            cv2.IMREAD_GRAYSCALE)
+    exported = cv2.imdecode(
+        np.frombuffer(alice.get(f"/api/scans/{scan_id}/mosaic.png").content, np.uint8), cv2.IMREAD_GRAYSCALE
+    )
 
     with connect(token_server.ws_url("images", "bot"), max_queue=None) as late:
         late.send(json.dumps({"type": "subscribe", "frame_hz": 0}))
@@ -164,8 +193,9 @@ def test_tiles_stream_the_mosaic_and_a_client_joining_late_gets_all_of_it(token_
     for received in (received_live, received_late):
         resets = [header for header, _ in received if header["kind"] == "mosaic_reset"]
         assert resets and resets[-1]["scan_id"] == scan_id
-        tiles = [(header, jpeg) for header, jpeg in received if header["kind"] == "tile"
-                 and header["scan_id"] == scan_id]
+        tiles = [
+            (header, jpeg) for header, jpeg in received if header["kind"] == "tile" and header["scan_id"] == scan_id
+        ]
         painted = _mosaic_from_tiles(tiles, origin_um, exported.shape)
         imaged = exported > 0
         difference = np.abs(painted.astype(int) - exported.astype(int))[imaged]
@@ -201,8 +231,12 @@ def _stalled_websocket(port: int, path: str) -> socket.socket:
     sock = socket.create_connection(("127.0.0.1", port))
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    sock.sendall(
+        (
+            f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        ).encode()
+    )
     response = b""
     while b"\r\n\r\n" not in response:
         response += sock.recv(1)
@@ -229,8 +263,10 @@ def test_a_stalled_client_does_not_change_the_control_loop_timing(token_server):
             start = _lateness_window(eve)
             time.sleep(window_s)  # a whole statistics window without the stalled clients, for comparison
             before = _lateness_window(eve, start)
-            stalled = [_stalled_websocket(token_server.port, f"/ws/{channel}?token={token}")
-                       for channel in ("images", "telemetry", "state")]
+            stalled = [
+                _stalled_websocket(token_server.port, f"/ws/{channel}?token={token}")
+                for channel in ("images", "telemetry", "state")
+            ]
             try:
                 receive_for(watcher, 0.2)
                 started = time.monotonic()

@@ -53,15 +53,17 @@ class PlantRun:
 
     def diameter_ratio(self) -> float:
         """Size of the path over the tissue (mean of its x and y extents) relative to the plan's."""
+
         def extent(xy: np.ndarray) -> float:
             return float(np.mean(xy.max(axis=0) - xy.min(axis=0)))
+
         return extent(self.relative_um) / extent(self.planned_um)
 
 
 def _axes_step(bandwidth_hz: float, damping: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact one-tick update of a second-order position loop, state (position, velocity), command held."""
     omega = 2.0 * math.pi * bandwidth_hz
-    continuous = np.array([[0.0, 1.0, 0.0], [-omega**2, -2.0 * damping * omega, omega**2], [0.0, 0.0, 0.0]])
+    continuous = np.array([[0.0, 1.0, 0.0], [-(omega**2), -2.0 * damping * omega, omega**2], [0.0, 0.0, 0.0]])
     discrete = scipy.linalg.expm(continuous * TICK_S)
     return discrete[:2, :2], discrete[:2, 2]
 
@@ -73,14 +75,26 @@ class Plant:
     to that box, as the engine does, and reports the clamp to the servo.
     """
 
-    def __init__(self, *, drag_gain: float = 0.145, stage: bool = False, delay_s: float = 0.008,
-                 noise_um: float = 0.2, axes_bandwidth_hz: float | None = 40.0,
-                 workspace_half_width_um: float | None = None, phi_error_deg: float = 0.0, seed: int = 7) -> None:
+    def __init__(
+        self,
+        *,
+        drag_gain: float = 0.145,
+        stage: bool = False,
+        delay_s: float = 0.008,
+        noise_um: float = 0.2,
+        axes_bandwidth_hz: float | None = 40.0,
+        workspace_half_width_um: float | None = None,
+        phi_error_deg: float = 0.0,
+        seed: int = 7,
+    ) -> None:
         self.clock = VirtualClock()
         self._rng = np.random.default_rng(seed)
-        tissue = TissueSimConfig(drag_gain=drag_gain, deformation=drag_gain > 0,
-                                 disturbance_speed_um_s=1250.0 if stage else 0.0,
-                                 disturbance_range_um=100.0 if stage else 0.0)
+        tissue = TissueSimConfig(
+            drag_gain=drag_gain,
+            deformation=drag_gain > 0,
+            disturbance_speed_um_s=1250.0 if stage else 0.0,
+            disturbance_range_um=100.0 if stage else 0.0,
+        )
         self._drag, self._stage = TissueDrag(tissue), StageMotion(tissue, self._rng)
         self._drag.reset_contact(np.zeros(2))
         self._axes = _axes_step(axes_bandwidth_hz, 0.9) if axes_bandwidth_hz is not None else None
@@ -91,8 +105,13 @@ class Plant:
         self._frames = 0
         self._ticks = 0
 
-    def run(self, servo: VisualServo | None, duration_s: float, trajectory: Trajectory | None = None,
-            tissue_offset_um: Callable[[np.ndarray], np.ndarray] | None = None) -> PlantRun:
+    def run(
+        self,
+        servo: VisualServo | None,
+        duration_s: float,
+        trajectory: Trajectory | None = None,
+        tissue_offset_um: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> PlantRun:
         """Run duration_s more; servo None is open loop.
 
         The trajectory (without one the plan holds the origin) and tissue_offset_um(t_s (N,)) -> (N, 2), a tissue
@@ -138,19 +157,30 @@ class Plant:
             a, b = self._axes
             self._tip_um, self._velocity_um_s = (
                 a[0, 0] * self._tip_um + a[0, 1] * self._velocity_um_s + b[0] * command_um,
-                a[1, 0] * self._tip_um + a[1, 1] * self._velocity_um_s + b[1] * command_um)
+                a[1, 0] * self._tip_um + a[1, 1] * self._velocity_um_s + b[1] * command_um,
+            )
         self._drag.step(self._tip_um, TICK_S)
         self._stage.step(TICK_S)
 
-    def _expose(self, servo: VisualServo | None, before_um: np.ndarray, after_um: np.ndarray, run_start_s: float,
-                trajectory: Trajectory | None) -> None:
+    def _expose(
+        self,
+        servo: VisualServo | None,
+        before_um: np.ndarray,
+        after_um: np.ndarray,
+        run_start_s: float,
+        trajectory: Trajectory | None,
+    ) -> None:
         """Frames exposed during this tick see the relative position interpolated to their exposure time."""
         while (t_frame_s := self._frames * FRAME_PERIOD_S) < (self._ticks + 1) * TICK_S:
             f = t_frame_s / TICK_S - self._ticks
             seen_um = self._miscalibration.to_drive(
-                (1.0 - f) * before_um + f * after_um + self._rng.normal(0.0, self._noise_um, 2))
-            planned_um = (trajectory.xy_um[trajectory.nearest_index(t_frame_s - run_start_s)]
-                          if trajectory is not None else np.zeros(2))
+                (1.0 - f) * before_um + f * after_um + self._rng.normal(0.0, self._noise_um, 2)
+            )
+            planned_um = (
+                trajectory.xy_um[trajectory.nearest_index(t_frame_s - run_start_s)]
+                if trajectory is not None
+                else np.zeros(2)
+            )
             if servo is not None:
                 self._pending.append((t_frame_s + self._delay_s, t_frame_s, seen_um, planned_um))
             self._frames += 1
@@ -169,8 +199,10 @@ def closed_loop(config: ServoConfig | None = None, **plant_options) -> tuple[Vis
 
 def step_at(t0_s: float, offset_um: tuple[float, float]) -> Callable[[np.ndarray], np.ndarray]:
     """A tissue displacement of offset_um from t0_s on."""
+
     def offset(t_s: np.ndarray) -> np.ndarray:
         return (t_s >= t0_s)[:, None] * np.array(offset_um)
+
     return offset
 
 
@@ -191,8 +223,9 @@ def test_image_to_drive_round_trips_arrays_of_any_shape():
     assert mapping.to_drive(points).shape == (4, 6, 2)
     np.testing.assert_allclose(mapping.to_image(mapping.to_drive(points)), points, atol=1e-10)
     np.testing.assert_allclose(mapping.to_drive(mapping.to_image(points)), points, atol=1e-10)
-    np.testing.assert_allclose(np.linalg.norm(mapping.to_drive(points), axis=-1),
-                               0.97 * np.linalg.norm(points, axis=-1))
+    np.testing.assert_allclose(
+        np.linalg.norm(mapping.to_drive(points), axis=-1), 0.97 * np.linalg.norm(points, axis=-1)
+    )
 
 
 def test_image_to_drive_refuses_bad_input():

@@ -71,7 +71,7 @@ def bright_spot_px(image: np.ndarray) -> np.ndarray:
     """(column, row) centroid of the brightest blob."""
     smooth = cv2.GaussianBlur(image, (0, 0), 3.0)
     row, col = np.unravel_index(np.argmax(smooth), smooth.shape)
-    window = smooth[row - 15:row + 16, col - 15:col + 16]
+    window = smooth[row - 15 : row + 16, col - 15 : col + 16]
     weights = np.clip(window - 0.3 * window.max(), 0.0, None)
     rows, cols = np.indices(window.shape)
     total = weights.sum()
@@ -97,18 +97,18 @@ def radial_spectrum(region: np.ndarray) -> np.ndarray:
 def measured_core_spacing_px(frame: np.ndarray, centre_px: float, half_px: int = 192) -> float:
     """Hexagonal lattice pitch from the first spectral ring: pitch = 2 / (sqrt(3) f), f in cycles/px."""
     c = int(round(centre_px))
-    region = frame[c - half_px:c + half_px, c - half_px:c + half_px].astype(np.float64)
+    region = frame[c - half_px : c + half_px, c - half_px : c + half_px].astype(np.float64)
     profile = radial_spectrum(region)
     size = 2 * half_px
     low = int(0.25 * size)  # above 0.25 cycles/px the optical blur has removed the tissue's own texture
-    ring = low + int(np.argmax(profile[low:size // 2]))
+    ring = low + int(np.argmax(profile[low : size // 2]))
     return 2.0 / (math.sqrt(3.0) * ring / size)
 
 
 def lit_diameter_px(frame: np.ndarray) -> float:
     smooth = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), 3.0)
     centre = frame.shape[0] // 2
-    inside = np.median(smooth[centre - 100:centre + 100, centre - 100:centre + 100])
+    inside = np.median(smooth[centre - 100 : centre + 100, centre - 100 : centre + 100])
     outside = np.median(smooth[:10, :10])
     area = np.count_nonzero(smooth > (inside + outside) / 2.0)
     return 2.0 * math.sqrt(area / math.pi)
@@ -172,8 +172,11 @@ def test_same_seed_same_frames_and_different_seed_different(probe, sim):
 
     def sequence(seed: int) -> list[np.ndarray]:
         camera = BundleCameraRenderer(probe, sim, seed=seed)
-        return [camera.render(tissue, (10.0, 5.0), (13.0, 6.0), 0.2), camera.render_darkfield(),
-                camera.render(tissue, (13.0, 6.0), (16.0, 7.0), 0.2)]
+        return [
+            camera.render(tissue, (10.0, 5.0), (13.0, 6.0), 0.2),
+            camera.render_darkfield(),
+            camera.render(tissue, (13.0, 6.0), (16.0, 7.0), 0.2),
+        ]
 
     first, again, other = sequence(11), sequence(11), sequence(12)
     for a, b in zip(first, again):
@@ -264,16 +267,26 @@ def fitted_edge_px(profile: np.ndarray) -> tuple[float, float]:
 
     The equivalent width is the standard deviation of the edge's blur, sqrt(sigma^2 + length^2 / 12).
     """
+
     def smeared_edge(x, amplitude, centre, length, sigma, base):
         length = max(length, 1e-3)
+
         def integral(z):
             return z * ndtr(z) + np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
-        return base + amplitude * sigma / length * (integral((centre - x + length / 2.0) / sigma)
-                                                    - integral((centre - x - length / 2.0) / sigma))
+
+        return base + amplitude * sigma / length * (
+            integral((centre - x + length / 2.0) / sigma) - integral((centre - x - length / 2.0) / sigma)
+        )
+
     x = np.arange(len(profile), dtype=float)[180:460]
     y = profile[180:460]
-    (_, _, length, sigma, _), _ = curve_fit(smeared_edge, x, y, p0=[y.max() - y.min(), 319.5, 5.0, 3.0, y.min()],
-                                            bounds=([0, 250, 0, 0.5, -np.inf], [np.inf, 390, 120, 20, np.inf]))
+    (_, _, length, sigma, _), _ = curve_fit(
+        smeared_edge,
+        x,
+        y,
+        p0=[y.max() - y.min(), 319.5, 5.0, 3.0, y.min()],
+        bounds=([0, 250, 0, 0.5, -np.inf], [np.inf, 390, 120, 20, np.inf]),
+    )
     return length, math.sqrt(sigma**2 + length**2 / 12.0)
 
 
@@ -312,7 +325,8 @@ def test_real_bundle_image_supplies_the_core_pattern(probe, sim, bundle_data_dir
     uniform = image_tissue(np.full((1201, 1201), 0.8, dtype=np.float32))
     frame = camera.render(uniform, (0.0, 0.0), (0.0, 0.0), 0.0)
     assert measured_core_spacing_px(frame, camera.optics.centre_px) == pytest.approx(
-        probe.camera_core_spacing_px, rel=0.05)
+        probe.camera_core_spacing_px, rel=0.05
+    )
     assert lit_diameter_px(frame) == pytest.approx(probe.bundle_diameter_px, rel=0.02)
 
 
@@ -350,7 +364,7 @@ def test_frames_closer_than_the_bank_slots_share_no_noise():
     bank = _NoiseBank(seed=3, shape=(64, 64))
     windows = [bank.standard_normal(n) for n in range(20, 20 + NOISE_BANK_SLOTS)]
     for i, a in enumerate(windows):
-        for b in windows[i + 1:]:
+        for b in windows[i + 1 :]:
             assert not np.shares_memory(a, b)
 
 

@@ -51,11 +51,17 @@ def test_setpoints_move_the_axes_and_the_encoders_report_it(hardware):
     sim, clock, config = hardware
     deg_per_v = config.actuator.deg_per_v
     sim.analog_out.write_v(1.0, -0.5, clock.now_s())
-    wait_until(lambda: sim.motors.measured_deg() == pytest.approx((1.0 * deg_per_v, -0.5 * deg_per_v), abs=0.01),
-               2.0, "the encoders reporting the axes at 1 V and -0.5 V")
+    wait_until(
+        lambda: sim.motors.measured_deg() == pytest.approx((1.0 * deg_per_v, -0.5 * deg_per_v), abs=0.01),
+        2.0,
+        "the encoders reporting the axes at 1 V and -0.5 V",
+    )
     sim.analog_out.write_v(0.0, 0.0, clock.now_s())
-    wait_until(lambda: np.allclose(sim.motors.measured_deg(), (0.0, 0.0), atol=0.01), 2.0,
-               "the encoders reporting the axes back at 0 V")
+    wait_until(
+        lambda: np.allclose(sim.motors.measured_deg(), (0.0, 0.0), atol=0.01),
+        2.0,
+        "the encoders reporting the axes back at 0 V",
+    )
     with pytest.raises(ValueError, match="non-finite"):
         sim.analog_out.write_v(float("nan"), 0.0, clock.now_s())
 

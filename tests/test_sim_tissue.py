@@ -129,7 +129,7 @@ def write_rectangle_image(path: Path, shape: tuple[int, int], box: tuple[int, in
     """A dark image with a bright rectangle: box = (first column, first row, width, height) in pixels."""
     image = np.full(shape, 20, dtype=np.uint8)
     c0, r0, w, h = box
-    image[r0:r0 + h, c0:c0 + w] = 230
+    image[r0 : r0 + h, c0 : c0 + w] = 230
     if path.suffix == ".tif":
         tifffile.imwrite(path, image)
     else:

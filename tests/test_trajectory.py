@@ -54,20 +54,28 @@ def _covered_area_mm2(xy: np.ndarray, fov_um: float, grid_um: float = 2.0) -> fl
 # --- plans ------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("data", "message"), [
-    ({"pattern": "spiral"}, "diameter_um: required for a spiral plan"),
-    ({"pattern": "raster", "width_um": 1000}, "height_um: required for a raster plan"),
-    ({"pattern": "linear"}, "length_um: required for a linear plan"),
-    ({"pattern": "spiral", "diameter_um": 1000, "width_um": 500}, "width_um: does not apply to a spiral plan"),
-    ({"pattern": "linear", "length_um": 1000, "pitch_um": 100}, "pitch_um: does not apply to a linear plan"),
-    ({"pattern": "raster", "width_um": 1000, "height_um": 1000, "angle_deg": 30},
-     "angle_deg: does not apply to a raster plan"),
-    ({"pattern": "spiral", "diameter_um": -5}, "diameter_um: Input should be greater than 0"),
-    ({"pattern": "spiral", "diameter_um": 1000, "speed_um_s": 6000}, "speed_um_s: Input should be less than or equal"),
-    ({"pattern": "spiral", "diameter_um": 1000, "speed_um_s": 0}, "speed_um_s: Input should be greater than 0"),
-    ({"pattern": "spiral", "diameter_um": 1000, "sped_um_s": 10}, "sped_um_s: unknown field"),
-    ({"pattern": "circle", "diameter_um": 1000}, "pattern: Input should be 'spiral', 'raster' or 'linear'"),
-])
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"pattern": "spiral"}, "diameter_um: required for a spiral plan"),
+        ({"pattern": "raster", "width_um": 1000}, "height_um: required for a raster plan"),
+        ({"pattern": "linear"}, "length_um: required for a linear plan"),
+        ({"pattern": "spiral", "diameter_um": 1000, "width_um": 500}, "width_um: does not apply to a spiral plan"),
+        ({"pattern": "linear", "length_um": 1000, "pitch_um": 100}, "pitch_um: does not apply to a linear plan"),
+        (
+            {"pattern": "raster", "width_um": 1000, "height_um": 1000, "angle_deg": 30},
+            "angle_deg: does not apply to a raster plan",
+        ),
+        ({"pattern": "spiral", "diameter_um": -5}, "diameter_um: Input should be greater than 0"),
+        (
+            {"pattern": "spiral", "diameter_um": 1000, "speed_um_s": 6000},
+            "speed_um_s: Input should be less than or equal",
+        ),
+        ({"pattern": "spiral", "diameter_um": 1000, "speed_um_s": 0}, "speed_um_s: Input should be greater than 0"),
+        ({"pattern": "spiral", "diameter_um": 1000, "sped_um_s": 10}, "sped_um_s: unknown field"),
+        ({"pattern": "circle", "diameter_um": 1000}, "pattern: Input should be 'spiral', 'raster' or 'linear'"),
+    ],
+)
 def test_invalid_plans_are_refused_naming_the_field(data, message) -> None:
     with pytest.raises(PlanError) as raised:
         parse_plan(data)
@@ -94,8 +102,9 @@ def test_defaults_are_resolved_into_the_trajectory_plan(config: InstrumentConfig
 
 
 def test_linear_scan_is_the_papers_formula_centred_on_the_centre(config: InstrumentConfig) -> None:
-    plan = ScanPlan(pattern=Pattern.LINEAR, length_um=1200, speed_um_s=800, centre_x_um=100, centre_y_um=-50,
-                    point_rate_hz=500)
+    plan = ScanPlan(
+        pattern=Pattern.LINEAR, length_um=1200, speed_um_s=800, centre_x_um=100, centre_y_um=-50, point_rate_hz=500
+    )
     trajectory = build_trajectory(plan, config)
     i = np.arange(len(trajectory.t_s))
     x_start = 100 - 1200 / 2
@@ -137,8 +146,9 @@ def test_spiral_points_are_equally_spaced_along_the_arc_from_the_first_turn(conf
 
 
 def test_spiral_radius_grows_by_one_pitch_per_turn(config: InstrumentConfig) -> None:
-    trajectory = build_trajectory(ScanPlan(pattern=Pattern.SPIRAL, diameter_um=1100, centre_x_um=200,
-                                           centre_y_um=-100), config)
+    trajectory = build_trajectory(
+        ScanPlan(pattern=Pattern.SPIRAL, diameter_um=1100, centre_x_um=200, centre_y_um=-100), config
+    )
     offset = trajectory.xy_um - [200.0, -100.0]
     radius = np.hypot(offset[:, 0], offset[:, 1])
     angle = np.unwrap(np.arctan2(offset[:, 1], offset[:, 0]))
@@ -176,8 +186,9 @@ def test_raster_has_constant_speed_and_no_sharp_turns(config: InstrumentConfig) 
 
 
 def test_raster_lines_are_a_pitch_apart_and_fit_the_rectangle(config: InstrumentConfig) -> None:
-    trajectory = build_trajectory(ScanPlan(pattern=Pattern.RASTER, width_um=1000, height_um=800, centre_x_um=-300),
-                                  config)
+    trajectory = build_trajectory(
+        ScanPlan(pattern=Pattern.RASTER, width_um=1000, height_um=800, centre_x_um=-300), config
+    )
     xy = trajectory.xy_um
     assert xy[:, 0].min() == pytest.approx(-800, abs=1e-3) and xy[:, 0].max() == pytest.approx(200, abs=1e-3)
     # 800 um holds five pitches of 160 um: six lines from y = -400 to +400, the first running left to right.
@@ -203,8 +214,9 @@ def test_plans_needing_absurdly_many_points_are_refused(config: InstrumentConfig
 
 
 def test_position_at_interpolates_and_holds_the_ends(config: InstrumentConfig) -> None:
-    trajectory = build_trajectory(ScanPlan(pattern=Pattern.LINEAR, length_um=100, speed_um_s=100,
-                                           point_rate_hz=10), config)
+    trajectory = build_trajectory(
+        ScanPlan(pattern=Pattern.LINEAR, length_um=100, speed_um_s=100, point_rate_hz=10), config
+    )
     np.testing.assert_allclose(trajectory.position_at(0.55), [5.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(trajectory.position_at([-1.0, 0.25, 5.0]), [[-50, 0], [-25, 0], [50, 0]], atol=1e-9)
     assert trajectory.nearest_index(0.26) == 3 and trajectory.nearest_index(0.24) == 2
@@ -221,8 +233,9 @@ def test_leaving_the_workspace_is_refused_naming_the_point_and_limit(config: Ins
     trajectory = build_trajectory(ScanPlan(pattern=Pattern.LINEAR, length_um=4000), config)
     with pytest.raises(WorkspaceViolation) as raised:
         check_workspace(trajectory, config.workspace)
-    assert str(raised.value) == ("point 0 (t=0.000 s, x=-2000.0 um, y=0.0 um) leaves the linear workspace: "
-                                 "|x| <= 1850 um")
+    assert str(raised.value) == (
+        "point 0 (t=0.000 s, x=-2000.0 um, y=0.0 um) leaves the linear workspace: |x| <= 1850 um"
+    )
 
 
 def test_the_first_offending_point_is_named(config: InstrumentConfig) -> None:
@@ -232,8 +245,10 @@ def test_the_first_offending_point_is_named(config: InstrumentConfig) -> None:
     index = int(np.argmax(trajectory.xy_um[:, 1] > 1850.0))
     x, y = trajectory.xy_um[index]
     assert index > 0 and np.all(np.abs(trajectory.xy_um[:index]) <= 1850.0)
-    assert str(raised.value) == (f"point {index} (t={trajectory.t_s[index]:.3f} s, x={x:.1f} um, y={y:.1f} um) "
-                                 f"leaves the linear workspace: |y| <= 1850 um")
+    assert str(raised.value) == (
+        f"point {index} (t={trajectory.t_s[index]:.3f} s, x={x:.1f} um, y={y:.1f} um) "
+        f"leaves the linear workspace: |y| <= 1850 um"
+    )
 
 
 def test_the_full_linear_workspace_raster_passes(config: InstrumentConfig) -> None:

@@ -20,12 +20,16 @@ CHECK_TIMEOUT_S = 300
 
 def test_the_checked_in_declarations_are_generated_from_the_schema():
     assert OUTPUT_PATH.read_text(encoding="utf-8") == typescript(openapi_schema()), (
-        f"{OUTPUT_PATH.name} is out of date: run python -m endoscan.openapi_types")
+        f"{OUTPUT_PATH.name} is out of date: run python -m endoscan.openapi_types"
+    )
 
 
 def test_every_script_of_the_console_is_type_checked():
-    unchecked = [path.name for path in sorted((WEB_DIR / "js").glob("*.js"))
-                 if not path.read_text(encoding="utf-8").startswith("// @ts-check\n")]
+    unchecked = [
+        path.name
+        for path in sorted((WEB_DIR / "js").glob("*.js"))
+        if not path.read_text(encoding="utf-8").startswith("// @ts-check\n")
+    ]
     assert not unchecked, f"without // @ts-check on their first line: {unchecked}"
 
 
@@ -35,8 +39,12 @@ def _typescript_installed() -> Path:
         npm = shutil.which("npm")
         if npm is None:
             pytest.fail("npm is needed to install TypeScript (web/package.json) for the console's type check")
-        done = subprocess.run([npm, "ci", "--prefix", str(WEB_DIR), "--no-audit", "--no-fund"], capture_output=True,
-                              text=True, timeout=INSTALL_TIMEOUT_S)
+        done = subprocess.run(
+            [npm, "ci", "--prefix", str(WEB_DIR), "--no-audit", "--no-fund"],
+            capture_output=True,
+            text=True,
+            timeout=INSTALL_TIMEOUT_S,
+        )
         assert done.returncode == 0, f"npm ci --prefix web failed:\n{done.stdout}\n{done.stderr}"
     return TSC
 

@@ -26,7 +26,8 @@ def _harvester_class() -> Any:
         from harvesters.core import Harvester
     except ImportError:
         raise CameraUnavailableError(
-            "GenICam camera: the harvesters package is not installed (pip install 'endoscan[genicam]')") from None
+            "GenICam camera: the harvesters package is not installed (pip install 'endoscan[genicam]')"
+        ) from None
     return Harvester
 
 

@@ -87,11 +87,16 @@ class ReplayCamera:
         pixels, index = self._read_up_to(newest_index)
         if pixels is None:
             self.finished = True
-            log.info("replay of %s finished after %d frames (%d dropped)", self._recording.path, self._next_index,
-                     self.dropped)
+            log.info(
+                "replay of %s finished after %d frames (%d dropped)",
+                self._recording.path,
+                self._next_index,
+                self.dropped,
+            )
             return None
-        return Frame(seq=index, t_acq_s=self._origin_s + (index + 0.5) / self._fps, pixels=pixels,
-                     um_per_px=self._um_per_px)
+        return Frame(
+            seq=index, t_acq_s=self._origin_s + (index + 0.5) / self._fps, pixels=pixels, um_per_px=self._um_per_px
+        )
 
     def _read_up_to(self, newest_index: int) -> tuple[np.ndarray | None, int]:
         """Read on to frame newest_index (or the recording's last), counting the frames passed over as dropped."""

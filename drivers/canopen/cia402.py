@@ -37,8 +37,9 @@ class ControlCommand(Enum):
 
 
 #: States in which the power stage is energised (statusword bit 4, voltage enabled).
-_ENERGISED = frozenset({DriveState.READY_TO_SWITCH_ON, DriveState.SWITCHED_ON, DriveState.OPERATION_ENABLED,
-                        DriveState.QUICK_STOP_ACTIVE})
+_ENERGISED = frozenset(
+    {DriveState.READY_TO_SWITCH_ON, DriveState.SWITCHED_ON, DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE}
+)
 
 
 def state_from_statusword(statusword: int) -> DriveState:

@@ -209,8 +209,15 @@ class _Controller:
 class FaulhaberMotors:
     """The two controllers (node_ids[0] = x axis, analog channel 1; node_ids[1] = y) as engine.ports.MotorAxes."""
 
-    def __init__(self, config: InstrumentConfig, can: CanConfig, on_fault: FaultHandler | None = None,
-                 log_file: Path | str | None = None, clock: TimeSource | None = None, stepped: bool = False) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        can: CanConfig,
+        on_fault: FaultHandler | None = None,
+        log_file: Path | str | None = None,
+        clock: TimeSource | None = None,
+        stepped: bool = False,
+    ) -> None:
         self.on_fault = on_fault
         self._now_s = (clock or RealClock()).now_s
         self._stepped = stepped
@@ -226,7 +233,8 @@ class FaulhaberMotors:
             log_writer_for(self._log_path)
         self._network = new_network()
         self._controllers = tuple(
-            self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids))
+            self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids)
+        )
         self._poll_tasks: list[canopen.network.PeriodicMessageTask] = []
         self._supervising = threading.Event()
         self._supervisor: threading.Thread | None = None
@@ -266,8 +274,11 @@ class FaulhaberMotors:
             raise
 
     def _connect(self) -> None:
-        bus_args: dict[str, object] = {"interface": self._can.interface, "channel": self._can.channel,
-                                       "bitrate": self._can.bitrate}
+        bus_args: dict[str, object] = {
+            "interface": self._can.interface,
+            "channel": self._can.channel,
+            "bitrate": self._can.bitrate,
+        }
         writer = None
         if self._log_path is not None:
             try:
@@ -283,8 +294,9 @@ class FaulhaberMotors:
         except (can.CanError, OSError, ValueError) as error:
             if writer is not None:
                 writer.stop()
-            raise CanopenFault(f"cannot open CAN interface {self._can.interface!r} channel {self._can.channel!r}: "
-                               f"{error}") from None
+            raise CanopenFault(
+                f"cannot open CAN interface {self._can.interface!r} channel {self._can.channel!r}: {error}"
+            ) from None
 
     def close(self) -> None:
         """Power the motors off, stop supervision and guarding (disabling life guarding first), close the bus."""
@@ -341,7 +353,8 @@ class FaulhaberMotors:
             raise BringUpError(
                 f"{controller.name}: no boot-up message within {self._can.bootup_timeout_s} s of NMT reset "
                 f"communication: is the controller powered, at node id {controller.node_id} "
-                f"and at {self._can.bitrate} bit/s?")
+                f"and at {self._can.bitrate} bit/s?"
+            )
         controller.identity = self._read_identity(controller)
         with self._step(controller, "configuring node guarding (0x100C / 0x100D)"):
             node.sdo[GUARD_TIME].raw = self._can.guard_time_ms
@@ -366,8 +379,13 @@ class FaulhaberMotors:
         else:
             node.nmt.start_node_guarding(self._guard_s)
             node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
-        self._wait(controller, lambda waited: waited.guard_state_code == _OPERATIONAL_CODE,
-                   self._can.response_timeout_s + 2 * self._guard_s, BringUpError, "NMT operational")
+        self._wait(
+            controller,
+            lambda waited: waited.guard_state_code == _OPERATIONAL_CODE,
+            self._can.response_timeout_s + 2 * self._guard_s,
+            BringUpError,
+            "NMT operational",
+        )
         controller.expect_operational = True
 
         with self._step(controller, "reading the statusword 0x6041"):
@@ -380,22 +398,37 @@ class FaulhaberMotors:
         self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
         self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, BringUpError)
         limit = analog_limit_increments(self._actuator)
-        for command, argument in ((FaulhaberCommand.SOR, SetValueSource.ANALOG), (FaulhaberCommand.LL, limit),
-                                  (FaulhaberCommand.LL, -limit), (FaulhaberCommand.APCMOD, 0)):
+        for command, argument in (
+            (FaulhaberCommand.SOR, SetValueSource.ANALOG),
+            (FaulhaberCommand.LL, limit),
+            (FaulhaberCommand.LL, -limit),
+            (FaulhaberCommand.APCMOD, 0),
+        ):
             self._command(controller, command, int(argument), BringUpError)
-        logger.info("%s up: %s, firmware %s", controller.name, controller.identity.device_name,
-                    controller.identity.software_version)
+        logger.info(
+            "%s up: %s, firmware %s",
+            controller.name,
+            controller.identity.device_name,
+            controller.identity.software_version,
+        )
 
     def _read_identity(self, controller: _Controller) -> ControllerIdentity:
         sdo = controller.node.sdo
         with self._step(controller, "reading the identity (0x1000, 0x1018, 0x1008, 0x100A)"):
             identity = ControllerIdentity(
-                device_type=sdo[DEVICE_TYPE].raw, vendor_id=sdo[IDENTITY][1].raw, product_code=sdo[IDENTITY][2].raw,
-                revision=sdo[IDENTITY][3].raw, serial_number=sdo[IDENTITY][4].raw, device_name=sdo[DEVICE_NAME].raw,
-                software_version=sdo[SOFTWARE_VERSION].raw)
+                device_type=sdo[DEVICE_TYPE].raw,
+                vendor_id=sdo[IDENTITY][1].raw,
+                product_code=sdo[IDENTITY][2].raw,
+                revision=sdo[IDENTITY][3].raw,
+                serial_number=sdo[IDENTITY][4].raw,
+                device_name=sdo[DEVICE_NAME].raw,
+                software_version=sdo[SOFTWARE_VERSION].raw,
+            )
         if identity.device_type & 0xFFFF != CIA402_PROFILE:
-            raise BringUpError(f"{controller.name}: device type 0x{identity.device_type:08X} is not a CiA 402 drive: "
-                               f"is this node a motor controller?")
+            raise BringUpError(
+                f"{controller.name}: device type 0x{identity.device_type:08X} is not a CiA 402 drive: "
+                f"is this node a motor controller?"
+            )
         return identity
 
     def _check_pdo_maps(self, controller: _Controller) -> None:
@@ -410,7 +443,8 @@ class FaulhaberMotors:
                 raise BringUpError(
                     f"{controller.name}: {pdo.name} is {'enabled' if pdo.enabled else 'disabled'} at COB-ID "
                     f"0x{pdo.cob_id:X} mapping {mapped}; a CF controller has 0x{layout.cob_id(controller.node_id):X} "
-                    f"mapping {layout.entries}")
+                    f"mapping {layout.entries}"
+                )
 
     def _start_polling(self) -> None:
         now_s = self._now_s()
@@ -425,11 +459,17 @@ class FaulhaberMotors:
                 self._network.send_message(rpdo.cob_id, controller.query)
             else:
                 self._poll_tasks.append(
-                    self._network.send_periodic(rpdo.cob_id, controller.query, self._status_period_s))
+                    self._network.send_periodic(rpdo.cob_id, controller.query, self._status_period_s)
+                )
         # The first readback is there when start() returns, so a reader never sees "no readback yet".
         for controller in self._controllers:
-            self._wait(controller, lambda waited: waited.readback_count > 0, self._can.response_timeout_s,
-                       BringUpError, "answer to the position query (POS)")
+            self._wait(
+                controller,
+                lambda waited: waited.readback_count > 0,
+                self._can.response_timeout_s,
+                BringUpError,
+                "answer to the position query (POS)",
+            )
         self._next_query_s = now_s + self._status_period_s
         self._next_guard_s = now_s + self._guard_s
 
@@ -475,8 +515,12 @@ class FaulhaberMotors:
         deadline_s = time.monotonic() + self._can.response_timeout_s
         for controller, readbacks, guard_answers in awaited:
             if not self._await_answers(controller, readbacks, guard_answers, max(0.0, deadline_s - time.monotonic())):
-                logger.warning("%s: no answer within %.3g s of wall time at instrument time %.3f s", controller.name,
-                               self._can.response_timeout_s, t_s)
+                logger.warning(
+                    "%s: no answer within %.3g s of wall time at instrument time %.3f s",
+                    controller.name,
+                    self._can.response_timeout_s,
+                    t_s,
+                )
         for controller in self._controllers:
             self._check_guarding(controller, t_s)
             self._check_readback(controller, t_s)
@@ -486,7 +530,8 @@ class FaulhaberMotors:
         """Whether the controller's readback and guard-answer counts reach these within timeout_s of wall time."""
         with controller.changed:
             return controller.changed.wait_for(
-                lambda: controller.readback_count >= readbacks and controller.guard_count >= guard_answers, timeout_s)
+                lambda: controller.readback_count >= readbacks and controller.guard_count >= guard_answers, timeout_s
+            )
 
     # ------------------------------------------------------------------------------------------ motor commands
 
@@ -501,9 +546,11 @@ class FaulhaberMotors:
                 controller.expect_enabled = False
                 if controller.drive_state is DriveState.QUICK_STOP_ACTIVE:
                     self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
-                for controlword, state in ((State402.CW_SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
-                                           (State402.CW_SWITCH_ON, DriveState.SWITCHED_ON),
-                                           (State402.CW_OPERATION_ENABLED, DriveState.OPERATION_ENABLED)):
+                for controlword, state in (
+                    (State402.CW_SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
+                    (State402.CW_SWITCH_ON, DriveState.SWITCHED_ON),
+                    (State402.CW_OPERATION_ENABLED, DriveState.OPERATION_ENABLED),
+                ):
                     self._controlword(controller, controlword)
                     self._wait_drive(controller, state, CanopenFault)
             controller.expect_enabled = True
@@ -545,7 +592,8 @@ class FaulhaberMotors:
         for controller in self._controllers:
             if controller.drive_state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE):
                 raise CanopenFault(
-                    f"{controller.name}: power off before homing (drive is {controller.drive_state.value})")
+                    f"{controller.name}: power off before homing (drive is {controller.drive_state.value})"
+                )
         for controller in self._controllers:
             self._command(controller, FaulhaberCommand.HO, 0, CanopenFault)
 
@@ -571,8 +619,9 @@ class FaulhaberMotors:
         self._controlword(controller, State402.CW_SWITCH_ON_DISABLED)  # bit 7 rising: fault reset
         self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, error)
 
-    def _command(self, controller: _Controller, command: FaulhaberCommand, argument: int,
-                 error: type[CanopenFault]) -> CommandResult:
+    def _command(
+        self, controller: _Controller, command: FaulhaberCommand, argument: int, error: type[CanopenFault]
+    ) -> CommandResult:
         rpdo = controller.node.rpdo[2]
         with controller.command_lock:
             with controller.changed:
@@ -581,16 +630,27 @@ class FaulhaberMotors:
             rpdo[0].raw = command
             rpdo[1].raw = argument
             rpdo.transmit()
-            answer = self._wait(controller, lambda waited: waited.answer, self._can.response_timeout_s, error,
-                                f"an answer to {command.name} {argument}")
+            answer = self._wait(
+                controller,
+                lambda waited: waited.answer,
+                self._can.response_timeout_s,
+                error,
+                f"an answer to {command.name} {argument}",
+            )
             with controller.changed:
                 controller.pending_command = None
         if not answer.ok:
             raise error(f"{controller.name}: {command.name} {argument} refused: {answer.describe_status()}")
         return answer
 
-    def _wait(self, controller: _Controller, predicate: Callable[[_Controller], T | None], timeout_s: float,
-              error: type[CanopenFault], what: str) -> T:
+    def _wait(
+        self,
+        controller: _Controller,
+        predicate: Callable[[_Controller], T | None],
+        timeout_s: float,
+        error: type[CanopenFault],
+        what: str,
+    ) -> T:
         """predicate(controller)'s first true value, waited for up to timeout_s; error naming what otherwise."""
         with controller.changed:
             result = controller.changed.wait_for(lambda: predicate(controller), timeout_s)
@@ -605,8 +665,10 @@ class FaulhaberMotors:
             statusword = controller.statusword
         if not reached:
             seen = controller.drive_state.value if controller.drive_state else "an undefined state"
-            raise error(f"{controller.name}: drive did not reach {state.value} within {timeout_s:.3g} s "
-                        f"(statusword 0x{statusword or 0:04X}: {seen})")
+            raise error(
+                f"{controller.name}: drive did not reach {state.value} within {timeout_s:.3g} s "
+                f"(statusword 0x{statusword or 0:04X}: {seen})"
+            )
 
     # -------------------------------------------------------------------------------------------------- readback
 
@@ -637,13 +699,21 @@ class FaulhaberMotors:
             with controller.changed:
                 sample = controller.position
                 drive_state = controller.drive_state
-                snapshots.append(ControllerState(
-                    node_id=controller.node_id, axis="xy"[controller.axis], nmt_state=controller.node.nmt.state,
-                    drive_state=drive_state.value if drive_state else "UNKNOWN", statusword=controller.statusword,
-                    position_increments=sample[0] if sample else None,
-                    readback_age_s=now_s - sample[1] if sample else None, readback_count=controller.readback_count,
-                    power_requested=controller.expect_enabled, identity=controller.identity,
-                    faults=tuple(controller.faults)))
+                snapshots.append(
+                    ControllerState(
+                        node_id=controller.node_id,
+                        axis="xy"[controller.axis],
+                        nmt_state=controller.node.nmt.state,
+                        drive_state=drive_state.value if drive_state else "UNKNOWN",
+                        statusword=controller.statusword,
+                        position_increments=sample[0] if sample else None,
+                        readback_age_s=now_s - sample[1] if sample else None,
+                        readback_count=controller.readback_count,
+                        power_requested=controller.expect_enabled,
+                        identity=controller.identity,
+                        faults=tuple(controller.faults),
+                    )
+                )
         return snapshots[0], snapshots[1]
 
     # ------------------------------------------------------------------------------- notifier-thread callbacks
@@ -668,8 +738,11 @@ class FaulhaberMotors:
         if state_code == _BOOTUP_CODE:
             controller.booted.set()
             if controller.expect_operational:
-                self._report(controller, "bootup", f"{controller.name}: the controller restarted (boot-up message) "
-                                                   f"and lost its configuration")
+                self._report(
+                    controller,
+                    "bootup",
+                    f"{controller.name}: the controller restarted (boot-up message) and lost its configuration",
+                )
             return
         with controller.changed:
             controller.last_guard_answer_s = self._now_s()
@@ -679,8 +752,11 @@ class FaulhaberMotors:
             controller.expected_toggle = toggle ^ 1
             controller.changed.notify_all()
         if not toggle_ok:
-            self._report(controller, "toggle", f"{controller.name}: node-guarding toggle bit did not alternate "
-                                               f"(an answer was lost or repeated)")
+            self._report(
+                controller,
+                "toggle",
+                f"{controller.name}: node-guarding toggle bit did not alternate (an answer was lost or repeated)",
+            )
         if controller.expect_operational and state_code != _OPERATIONAL_CODE:
             state = NMT_STATES.get(state_code, f"state {state_code}")
             self._report(controller, "nmt", f"{controller.name}: controller reports NMT {state}, expected OPERATIONAL")
@@ -695,8 +771,7 @@ class FaulhaberMotors:
             self._report(controller, "drive", f"{controller.name}: drive left Operation Enabled ({seen})")
 
     def _on_result(self, controller: _Controller, pdo: PdoMap) -> None:
-        result = CommandResult(command=integer_value(pdo[0]), value=integer_value(pdo[1]),
-                               status=integer_value(pdo[2]))
+        result = CommandResult(command=integer_value(pdo[0]), value=integer_value(pdo[1]), status=integer_value(pdo[2]))
         with controller.changed:
             if result.command == FaulhaberCommand.POS and result.ok:
                 controller.position = (result.value, self._now_s())
@@ -713,8 +788,11 @@ class FaulhaberMotors:
             logger.info("%s: EMCY error reset", controller.name)
             return
         meaning = EMCY_MEANINGS.get(emcy.code, emcy.get_desc() or "unknown error")
-        self._report(controller, f"emcy {emcy.code:04X}",
-                     f"{controller.name}: EMCY 0x{emcy.code:04X} {meaning} (error register 0x{emcy.register:02X})")
+        self._report(
+            controller,
+            f"emcy {emcy.code:04X}",
+            f"{controller.name}: EMCY 0x{emcy.code:04X} {meaning} (error register 0x{emcy.register:02X})",
+        )
 
     # ------------------------------------------------------------------------------------------------ supervisor
 
@@ -738,15 +816,21 @@ class FaulhaberMotors:
             since_s = controller.guarding_since_s
         if since_s is None or now_s - since_s <= self._life_time_s + _SCHEDULE_EPS_S:
             return
-        self._report(controller, _GUARDING_KEY,
-                     f"{controller.name}: no node-guarding answer for {(now_s - since_s) * 1e3:.0f} ms (life time "
-                     f"{self._can.guard_time_ms} ms x {self._can.life_time_factor}): controller lost")
+        self._report(
+            controller,
+            _GUARDING_KEY,
+            f"{controller.name}: no node-guarding answer for {(now_s - since_s) * 1e3:.0f} ms (life time "
+            f"{self._can.guard_time_ms} ms x {self._can.life_time_factor}): controller lost",
+        )
 
     def _check_readback(self, controller: _Controller, now_s: float) -> None:
         sample = controller.position
         since_s = sample[1] if sample else controller.polling_since_s
         if since_s is None or now_s - since_s <= self._stale_s + _SCHEDULE_EPS_S:
             return
-        self._report(controller, _STALE_KEY,
-                     f"{controller.name}: no position readback for {(now_s - since_s) * 1e3:.0f} ms "
-                     f"(more than {self._can.stale_periods} status periods)")
+        self._report(
+            controller,
+            _STALE_KEY,
+            f"{controller.name}: no position readback for {(now_s - since_s) * 1e3:.0f} ms "
+            f"(more than {self._can.stale_periods} status periods)",
+        )

@@ -23,22 +23,22 @@ ANALOG_FULL_SCALE_V = 10.0
 
 
 class FaulhaberCommand(IntEnum):
-    DI = 0x08       # disable the drive: power stage off
-    EN = 0x0F       # enable the drive
-    SOR = 0x8E      # set-value source, argument a SetValueSource
-    APCMOD = 0x02   # analog positioning: the analog input sets a target position within the LL range
+    DI = 0x08  # disable the drive: power stage off
+    EN = 0x0F  # enable the drive
+    SOR = 0x8E  # set-value source, argument a SetValueSource
+    APCMOD = 0x02  # analog positioning: the analog input sets a target position within the LL range
     CONTMOD = 0x06  # leave analog positioning (continuous, digitally commanded mode)
-    LL = 0xB5       # position range limit: positive argument sets the upper limit, negative the lower
-    HO = 0xB8       # home: the actual position becomes the argument (0 = here is the centre)
-    POS = 0x40      # query: actual position, increments
-    GN = 0x43       # query: actual velocity, motor rpm
-    GST = 0x46      # query: DriveStatus bits
+    LL = 0xB5  # position range limit: positive argument sets the upper limit, negative the lower
+    HO = 0xB8  # home: the actual position becomes the argument (0 = here is the centre)
+    POS = 0x40  # query: actual position, increments
+    GN = 0x43  # query: actual velocity, motor rpm
+    GST = 0x46  # query: DriveStatus bits
 
 
 class SetValueSource(IntEnum):
     DIGITAL = 0  # set-values by CAN / RS232 commands
-    ANALOG = 1   # set-value from the analog input voltage
-    PWM = 2      # set-value from a PWM signal on the analog input
+    ANALOG = 1  # set-value from the analog input voltage
+    PWM = 2  # set-value from a PWM signal on the analog input
 
 
 class CommandStatus(IntEnum):

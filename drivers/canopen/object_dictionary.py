@@ -83,12 +83,18 @@ class PdoLayout:
 
 RXPDO_CONTROLWORD = PdoLayout(1, False, ((CONTROLWORD, 0, 16),))
 RXPDO_COMMAND = PdoLayout(
-    2, False, ((FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, 8), (FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, 32)))
+    2, False, ((FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, 8), (FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, 32))
+)
 TXPDO_STATUSWORD = PdoLayout(1, True, ((STATUSWORD, 0, 16),))
 TXPDO_RESULT = PdoLayout(
-    2, True,
-    ((FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, 8), (FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, 32),
-     (FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, 8)))
+    2,
+    True,
+    (
+        (FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, 8),
+        (FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, 32),
+        (FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, 8),
+    ),
+)
 FIXED_PDOS = (RXPDO_CONTROLWORD, RXPDO_COMMAND, TXPDO_STATUSWORD, TXPDO_RESULT)
 
 
@@ -125,8 +131,15 @@ def _as_integer(value: object, od: ODVariable) -> int:
     return value
 
 
-def _variable(name: str, index: int, subindex: int, data_type: int, access: str,
-              default: int | None = None, mappable: bool = False) -> ODVariable:
+def _variable(
+    name: str,
+    index: int,
+    subindex: int,
+    data_type: int,
+    access: str,
+    default: int | None = None,
+    mappable: bool = False,
+) -> ODVariable:
     variable = ODVariable(name, index, subindex)
     variable.data_type = data_type
     variable.access_type = access
@@ -146,15 +159,23 @@ def _record(name: str, index: int, members: list[ODVariable]) -> ODRecord:
 def _pdo_objects(layout: PdoLayout, node_id: int) -> tuple[ODRecord, ODRecord]:
     direction = "TxPDO" if layout.transmit else "RxPDO"
     com_index = layout.communication_index
-    communication = _record(f"{direction}{layout.number} communication parameter", com_index, [
-        _variable("COB-ID", com_index, 1, UNSIGNED32, "ro", layout.cob_id(node_id)),
-        _variable("Transmission type", com_index, 2, UNSIGNED8, "ro", _ASYNCHRONOUS),
-    ])
+    communication = _record(
+        f"{direction}{layout.number} communication parameter",
+        com_index,
+        [
+            _variable("COB-ID", com_index, 1, UNSIGNED32, "ro", layout.cob_id(node_id)),
+            _variable("Transmission type", com_index, 2, UNSIGNED8, "ro", _ASYNCHRONOUS),
+        ],
+    )
     map_index = layout.mapping_index
-    mapping = _record(f"{direction}{layout.number} mapping parameter", map_index, [
-        _variable(f"Mapped object {k}", map_index, k, UNSIGNED32, "const", (index << 16) | (subindex << 8) | bits)
-        for k, (index, subindex, bits) in enumerate(layout.entries, start=1)
-    ])
+    mapping = _record(
+        f"{direction}{layout.number} mapping parameter",
+        map_index,
+        [
+            _variable(f"Mapped object {k}", map_index, k, UNSIGNED32, "const", (index << 16) | (subindex << 8) | bits)
+            for k, (index, subindex, bits) in enumerate(layout.entries, start=1)
+        ],
+    )
     return communication, mapping
 
 
@@ -170,21 +191,39 @@ def build_object_dictionary(node_id: int) -> ObjectDictionary:
     od.add_object(_variable("Manufacturer software version", SOFTWARE_VERSION, 0, VISIBLE_STRING, "const"))
     od.add_object(_variable("Guard time", GUARD_TIME, 0, UNSIGNED16, "rw", 0))
     od.add_object(_variable("Life time factor", LIFE_TIME_FACTOR, 0, UNSIGNED8, "rw", 0))
-    od.add_object(_record("Identity object", IDENTITY, [
-        _variable("Vendor-ID", IDENTITY, 1, UNSIGNED32, "ro"),
-        _variable("Product code", IDENTITY, 2, UNSIGNED32, "ro"),
-        _variable("Revision number", IDENTITY, 3, UNSIGNED32, "ro"),
-        _variable("Serial number", IDENTITY, 4, UNSIGNED32, "ro"),
-    ]))
-    od.add_object(_record("FAULHABER command", FAULHABER_COMMAND, [
-        _variable("Command", FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, UNSIGNED8, "rw", 0, mappable=True),
-        _variable("Argument", FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "rw", 0, mappable=True),
-    ]))
-    od.add_object(_record("FAULHABER result", FAULHABER_RESULT, [
-        _variable("Command", FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, UNSIGNED8, "ro", mappable=True),
-        _variable("Value", FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "ro", mappable=True),
-        _variable("Status", FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, INTEGER8, "ro", mappable=True),
-    ]))
+    od.add_object(
+        _record(
+            "Identity object",
+            IDENTITY,
+            [
+                _variable("Vendor-ID", IDENTITY, 1, UNSIGNED32, "ro"),
+                _variable("Product code", IDENTITY, 2, UNSIGNED32, "ro"),
+                _variable("Revision number", IDENTITY, 3, UNSIGNED32, "ro"),
+                _variable("Serial number", IDENTITY, 4, UNSIGNED32, "ro"),
+            ],
+        )
+    )
+    od.add_object(
+        _record(
+            "FAULHABER command",
+            FAULHABER_COMMAND,
+            [
+                _variable("Command", FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, UNSIGNED8, "rw", 0, mappable=True),
+                _variable("Argument", FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "rw", 0, mappable=True),
+            ],
+        )
+    )
+    od.add_object(
+        _record(
+            "FAULHABER result",
+            FAULHABER_RESULT,
+            [
+                _variable("Command", FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, UNSIGNED8, "ro", mappable=True),
+                _variable("Value", FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "ro", mappable=True),
+                _variable("Status", FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, INTEGER8, "ro", mappable=True),
+            ],
+        )
+    )
     for layout in FIXED_PDOS:
         for obj in _pdo_objects(layout, node_id):
             od.add_object(obj)

@@ -16,23 +16,30 @@ _NI_DIGITAL_LINE = rf"^{_NI_DEVICE}/port[0-9]+/line[0-9]+$"
 class DaqConfig(Strict):
     """The DAQ's channel wiring (defaults: the instrument's PCIe-6321 as Dev1)."""
 
-    motor1_ao: str = Field("Dev1/ao0", pattern=_NI_AO_CHANNEL,
-                           description="analog set value of motor controller 1")
-    motor2_ao: str = Field("Dev1/ao1", pattern=_NI_AO_CHANNEL,
-                           description="analog set value of motor controller 2")
-    laser_trigger_line: str = Field("Dev1/port0/line0", pattern=_NI_DIGITAL_LINE,
-                                    description="digital output to the laser's trigger input (high = emit)")
-    laser_enable_line: str = Field("Dev1/port0/line1", pattern=_NI_DIGITAL_LINE,
-                                   description="digital input from the laser's hardware enable (interlock)")
+    motor1_ao: str = Field("Dev1/ao0", pattern=_NI_AO_CHANNEL, description="analog set value of motor controller 1")
+    motor2_ao: str = Field("Dev1/ao1", pattern=_NI_AO_CHANNEL, description="analog set value of motor controller 2")
+    laser_trigger_line: str = Field(
+        "Dev1/port0/line0",
+        pattern=_NI_DIGITAL_LINE,
+        description="digital output to the laser's trigger input (high = emit)",
+    )
+    laser_enable_line: str = Field(
+        "Dev1/port0/line1",
+        pattern=_NI_DIGITAL_LINE,
+        description="digital input from the laser's hardware enable (interlock)",
+    )
     laser_enable_active_high: bool = Field(True, description="False when the enable input is wired active-low")
-    io_timeout_s: float = Field(0.01, gt=0, le=10,
-                                   description="longest an on-demand write or read may block before it is an error")
+    io_timeout_s: float = Field(
+        0.01, gt=0, le=10, description="longest an on-demand write or read may block before it is an error"
+    )
 
     @model_validator(mode="after")
     def _distinct_channels(self) -> DaqConfig:
         if self.motor1_ao == self.motor2_ao:
             raise ValueError(f"motor1_ao and motor2_ao are both {self.motor1_ao!r}: each motor needs its own channel")
         if self.laser_trigger_line == self.laser_enable_line:
-            raise ValueError(f"laser_trigger_line and laser_enable_line are both {self.laser_trigger_line!r}: "
-                             "a line cannot be both the trigger output and the enable input")
+            raise ValueError(
+                f"laser_trigger_line and laser_enable_line are both {self.laser_trigger_line!r}: "
+                "a line cannot be both the trigger output and the enable input"
+            )
         return self

@@ -24,8 +24,9 @@ from drivers.daq.setpoint_limits import limit_setpoints_v, output_limit_v
 from engine.config import ActuatorConfig
 
 PACKAGE_MISSING_MESSAGE = "NI-DAQmx not installed: pip install endoscan[ni] and install NI-DAQmx"
-DRIVER_MISSING_MESSAGE = ("NI-DAQmx driver not found (the nidaqmx Python package is installed): "
-                          "install NI-DAQmx from ni.com")
+DRIVER_MISSING_MESSAGE = (
+    "NI-DAQmx driver not found (the nidaqmx Python package is installed): install NI-DAQmx from ni.com"
+)
 
 
 class DaqUnavailableError(RuntimeError):
@@ -68,8 +69,10 @@ class NiAnalogOut:
         # The channel range is the clamp itself, so NI-DAQmx also refuses anything beyond it.
         self._limit_v = output_limit_v(actuator)
         channels = f"{daq.motor1_ao},{daq.motor2_ao}"
-        self._task = _open_task(f"analog outputs {channels}", lambda task: task.ao_channels.add_ao_voltage_chan(
-            channels, min_val=-self._limit_v, max_val=self._limit_v))
+        self._task = _open_task(
+            f"analog outputs {channels}",
+            lambda task: task.ao_channels.add_ao_voltage_chan(channels, min_val=-self._limit_v, max_val=self._limit_v),
+        )
         from nidaqmx.stream_writers import AnalogMultiChannelWriter
 
         self._writer = AnalogMultiChannelWriter(self._task.out_stream)

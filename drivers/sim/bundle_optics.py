@@ -53,8 +53,15 @@ class BundleOptics:
         falls on a pixel centre), 0 where no core.
     """
 
-    def __init__(self, camera_px: int, core_offsets_px: np.ndarray, coupling: scipy.sparse.csr_matrix,
-                 autofluorescence: np.ndarray, core_of_pixel: np.ndarray, mode_weight: np.ndarray) -> None:
+    def __init__(
+        self,
+        camera_px: int,
+        core_offsets_px: np.ndarray,
+        coupling: scipy.sparse.csr_matrix,
+        autofluorescence: np.ndarray,
+        core_of_pixel: np.ndarray,
+        mode_weight: np.ndarray,
+    ) -> None:
         self.camera_px = camera_px
         self.core_offsets_px = core_offsets_px
         self.coupling = coupling
@@ -77,7 +84,7 @@ class BundleOptics:
 
     def spread(self, core_values: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Camera image (float32, into out) of cores glowing with core_values (N,): each core's value on its spot."""
-        self._gather_source.ravel()[:self.cores] = core_values
+        self._gather_source.ravel()[: self.cores] = core_values
         cv2.remap(self._gather_source, self._gather_map, None, cv2.INTER_NEAREST, dst=out)
         return cv2.multiply(out, self.mode_weight, dst=out)
 
@@ -174,7 +181,7 @@ def _lattice_spacing(gray: np.ndarray, centre: np.ndarray, disc_radius: float) -
     """Core pitch (px) from the first ring of the spectrum of the disc's central square: pitch = 2 / (sqrt(3) f)."""
     half = int(disc_radius / math.sqrt(2.0)) // 2 * 2
     cx, cy = int(round(centre[0])), int(round(centre[1]))
-    region = gray[cy - half:cy + half, cx - half:cx + half]
+    region = gray[cy - half : cy + half, cx - half : cx + half]
     region = (region - region.mean()) * np.outer(np.hanning(region.shape[0]), np.hanning(region.shape[1]))
     magnitude = np.abs(np.fft.fftshift(np.fft.fft2(region)))
     size = region.shape[0]
@@ -193,8 +200,9 @@ def _lattice_spacing(gray: np.ndarray, centre: np.ndarray, disc_radius: float) -
     return 2.0 / (math.sqrt(3.0) * peak / size)
 
 
-def _repeat_square(positions: np.ndarray, transmission: np.ndarray, pattern_radius: float, radius_px: float,
-                   spacing_px: float) -> tuple[np.ndarray, np.ndarray]:
+def _repeat_square(
+    positions: np.ndarray, transmission: np.ndarray, pattern_radius: float, radius_px: float, spacing_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     half = pattern_radius / math.sqrt(2.0)
     in_square = (np.abs(positions[:, 0]) < half) & (np.abs(positions[:, 1]) < half)
     tile_points, tile_transmission = positions[in_square], transmission[in_square]
@@ -232,8 +240,9 @@ def _coupling_matrix(offsets: np.ndarray, transmission: np.ndarray, spacing_px: 
     cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
     adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     neighbours = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
-    mixing = (1.0 - CROSSTALK) * scipy.sparse.identity(n, format="csr") + \
-        scipy.sparse.diags(CROSSTALK / neighbours) @ adjacency
+    mixing = (1.0 - CROSSTALK) * scipy.sparse.identity(n, format="csr") + scipy.sparse.diags(
+        CROSSTALK / neighbours
+    ) @ adjacency
     return (scipy.sparse.diags(transmission) @ mixing).tocsr().astype(np.float32)
 
 
@@ -248,5 +257,5 @@ def _camera_spots(offsets: np.ndarray, spacing_px: float, camera_px: int) -> tup
     sigma_px = MODE_FWHM_PER_SPACING * spacing_px / _FWHM_PER_SIGMA
     # A pixel integrates the spot over its area: for a Gaussian that adds the pixel's variance (1/12) to the spot's.
     variance = sigma_px**2 + 1.0 / 12.0
-    weight = np.where(covered, np.exp(-np.where(covered, distance, 0.0) ** 2 / (2.0 * variance)), 0.0)
+    weight = np.where(covered, np.exp(-(np.where(covered, distance, 0.0) ** 2) / (2.0 * variance)), 0.0)
     return core_of_pixel, weight.astype(np.float32).reshape(camera_px, camera_px)

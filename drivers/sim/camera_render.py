@@ -46,8 +46,9 @@ _CORE_MAP_ROW = 256
 class BundleCameraRenderer:
     """Renders raw frames for one probe and bundle; the bundle's pattern is fixed by the seed (or core_pattern)."""
 
-    def __init__(self, probe: ProbeProfile, sim: SimulationConfig, seed: int,
-                 core_pattern: np.ndarray | None = None) -> None:
+    def __init__(
+        self, probe: ProbeProfile, sim: SimulationConfig, seed: int, core_pattern: np.ndarray | None = None
+    ) -> None:
         self._probe = probe
         self._optics: BundleOptics = build_bundle_optics(probe, seed, core_pattern)
         full_scale = float(2**sim.bit_depth - 1)
@@ -73,7 +74,7 @@ class BundleCameraRenderer:
         # cores at the centre whose samples are dropped.
         rows = self._optics.cores // _CORE_MAP_ROW + 1
         offsets = np.zeros((rows * _CORE_MAP_ROW, 2), dtype=np.float32)
-        offsets[:self._optics.cores] = self._optics.core_offsets_px
+        offsets[: self._optics.cores] = self._optics.core_offsets_px
         self._core_offsets = offsets.reshape(rows, _CORE_MAP_ROW, 2)
         self._core_map = np.empty_like(self._core_offsets)
         self._frame_index = 0
@@ -87,8 +88,9 @@ class BundleCameraRenderer:
     def frames_rendered(self) -> int:
         return self._frame_index
 
-    def render(self, tissue: TissueMap, start_um: tuple[float, float], end_um: tuple[float, float],
-               phi_rad: float) -> np.ndarray:
+    def render(
+        self, tissue: TissueMap, start_um: tuple[float, float], end_um: tuple[float, float], phi_rad: float
+    ) -> np.ndarray:
         """The raw frame of a probe whose centre moved from start_um to end_um (material frame) while exposed."""
         start = _finite_xy("start_um", start_um)
         end = _finite_xy("end_um", end_um)
@@ -96,8 +98,10 @@ class BundleCameraRenderer:
             raise ValueError(f"phi_rad must be finite, got {phi_rad!r}")
         path_um = float(np.hypot(*(end - start)))
         if path_um > self._probe.fov_um:
-            raise ValueError(f"exposure path of {path_um:.1f} um exceeds the {self._probe.fov_um:g} um field of view: "
-                             "start_um and end_um must bracket one exposure")
+            raise ValueError(
+                f"exposure path of {path_um:.1f} um exceeds the {self._probe.fov_um:g} um field of view: "
+                "start_um and end_um must bracket one exposure"
+            )
         tissue_at_cores = self._sample_cores(tissue, start, end, phi_rad)
         self._ask_for_tissue_ahead(tissue, start, end, path_um)
         return self._expose(self._coupling_dn @ tissue_at_cores + self._glow_dn)
@@ -147,11 +151,12 @@ class BundleCameraRenderer:
         camera_to_work = np.hstack([to_work, work_centre.reshape(2, 1)])
         cv2.transform(self._core_offsets, camera_to_work, dst=self._core_map)
         sampled = cv2.remap(blurred, self._core_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return sampled.reshape(-1)[:self._optics.cores]
+        return sampled.reshape(-1)[: self._optics.cores]
 
     @staticmethod
-    def _motion_aligned_patch(tissue: TissueMap, centre_px: np.ndarray, along: np.ndarray, across: np.ndarray,
-                              half_u: int, half_v: int) -> tuple[np.ndarray, np.ndarray]:
+    def _motion_aligned_patch(
+        tissue: TissueMap, centre_px: np.ndarray, along: np.ndarray, across: np.ndarray, half_u: int, half_v: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The map resampled on a grid whose columns run along the motion, centred on centre_px."""
         extent = np.abs(along) * half_u + np.abs(across) * half_v
         ix0, iy0 = math.floor(centre_px[0] - extent[0]) - 1, math.floor(centre_px[1] - extent[1]) - 1
@@ -161,15 +166,21 @@ class BundleCameraRenderer:
         work_centre = np.array([half_u, half_v], dtype=np.float64)
         origin = centre_px - (ix0, iy0) - along * half_u - across * half_v
         work_to_source = np.array([[along[0], across[0], origin[0]], [along[1], across[1], origin[1]]])
-        work = cv2.warpAffine(source, work_to_source, (2 * half_u + 1, 2 * half_v + 1),
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        work = cv2.warpAffine(
+            source,
+            work_to_source,
+            (2 * half_u + 1, 2 * half_v + 1),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         return work, work_centre
 
     def _expose(self, core_dn: np.ndarray) -> np.ndarray:
         """Camera frame of cores emitting core_dn (DN above black): spots, shot and read noise, black level, ADC."""
         signal = self._optics.spread(core_dn, self._signal)
-        variance = cv2.addWeighted(signal, self._shot_variance_per_dn, signal, 0.0, self._read_variance_dn2,
-                                   dst=self._sigma)
+        variance = cv2.addWeighted(
+            signal, self._shot_variance_per_dn, signal, 0.0, self._read_variance_dn2, dst=self._sigma
+        )
         sigma = cv2.sqrt(variance, dst=self._sigma)
         normal = self._noise.standard_normal(self._frame_index)
         noise = cv2.multiply(sigma, normal, dst=self._sigma)
@@ -198,8 +209,12 @@ class _NoiseBank:
         self._seed = seed
         self._shape = shape
         self._pixels = shape[0] * shape[1]
-        self._slots = [np.random.default_rng([seed, _NOISE_STREAM, _NOISE_SLOT_STREAM, index])
-                       .standard_normal(2 * self._pixels, dtype=np.float32) for index in range(NOISE_BANK_SLOTS)]
+        self._slots = [
+            np.random.default_rng([seed, _NOISE_STREAM, _NOISE_SLOT_STREAM, index]).standard_normal(
+                2 * self._pixels, dtype=np.float32
+            )
+            for index in range(NOISE_BANK_SLOTS)
+        ]
         for slot in self._slots:
             slot.setflags(write=False)
 
@@ -207,7 +222,7 @@ class _NoiseBank:
         """Frame frame_index's standard normals, shape as the frame: a read-only view into the bank."""
         slot = self._slots[frame_index % NOISE_BANK_SLOTS]
         offset = int(np.random.SFC64([self._seed, _NOISE_STREAM, frame_index]).random_raw()) % (self._pixels + 1)
-        return slot[offset:offset + self._pixels].reshape(self._shape)
+        return slot[offset : offset + self._pixels].reshape(self._shape)
 
 
 def _smeared_gaussian(length_px: float, sigma_px: float) -> np.ndarray:

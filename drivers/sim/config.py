@@ -46,7 +46,8 @@ class SimulationConfig(Strict):
     read_noise: float = Field(0.01, ge=0, le=1, description="camera read noise, fraction of full scale")
     dark_offset: float = Field(0.02, ge=0, le=0.5, description="camera black level, fraction of full scale")
     signal_level: float = Field(
-        0.75, gt=0, le=2, description="signal of unit fluorescence on an average core, fraction of full scale")
+        0.75, gt=0, le=2, description="signal of unit fluorescence on an average core, fraction of full scale"
+    )
     photons_full_scale: float = Field(800.0, gt=1, description="photo-electrons at full scale (shot noise)")
     exposure_s: float = Field(0.0015, gt=0, le=1, description="effective exposure of a line (motion blur)")
     bit_depth: int = Field(8, ge=8, le=16)

@@ -73,8 +73,12 @@ class SimCamera:
         else:
             start_um = self._world.probe_on_tissue_at(end_s - self._exposure_s)
             end_um = self._world.probe_on_tissue_at(end_s)
-            pixels = self._renderer.render(self._world.tissue, (float(start_um[0]), float(start_um[1])),
-                                           (float(end_um[0]), float(end_um[1])), self._phi_rad)
+            pixels = self._renderer.render(
+                self._world.tissue,
+                (float(start_um[0]), float(start_um[1])),
+                (float(end_um[0]), float(end_um[1])),
+                self._phi_rad,
+            )
         frame = Frame(
             seq=self._next_seq, t_acq_s=end_s - self._exposure_s / 2.0, pixels=pixels, um_per_px=self._um_per_px
         )

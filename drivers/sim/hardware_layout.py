@@ -39,8 +39,9 @@ class Layout:
     shots_name: str
 
 
-def shared_block(name: str | None, shape: tuple[int, ...], dtype: str,
-                 create: bool) -> tuple[shared_memory.SharedMemory, np.ndarray]:
+def shared_block(
+    name: str | None, shape: tuple[int, ...], dtype: str, create: bool
+) -> tuple[shared_memory.SharedMemory, np.ndarray]:
     """A shared-memory block as an array: created (zeroed) by the parent, attached by name in the child."""
     size = int(np.prod(shape)) * np.dtype(dtype).itemsize
     memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)

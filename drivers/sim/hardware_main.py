@@ -46,8 +46,14 @@ PREFETCH_HALF_WIDTH_UM = 1300.0
 """Tissue made before the hardware starts: a 1.1 mm scan anywhere near the centre, with drag and stage motion."""
 
 
-def run_hardware(instrument_data: dict[str, Any], simulation_data: dict[str, Any], seed: int | None,
-                 epoch_perf_s: float, layout: Layout, commands: mp.Queue[HardwareCommand]) -> None:
+def run_hardware(
+    instrument_data: dict[str, Any],
+    simulation_data: dict[str, Any],
+    seed: int | None,
+    epoch_perf_s: float,
+    layout: Layout,
+    commands: mp.Queue[HardwareCommand],
+) -> None:
     """The simulated hardware's loop: physics at the DAQ rate, a frame at each exposure end, commands as they come.
 
     The configuration arrives as JSON data (InstrumentConfig.instrument_data and the simulation's section), parsed

@@ -57,8 +57,9 @@ from engine.ports import Frame
 class SimHardwareProcess:
     """Starts, feeds and stops the child process; the proxies below read and write its shared state."""
 
-    def __init__(self, config: InstrumentConfig, simulation: SimulationConfig, clock: RealClock,
-                 seed: int | None = None) -> None:
+    def __init__(
+        self, config: InstrumentConfig, simulation: SimulationConfig, clock: RealClock, seed: int | None = None
+    ) -> None:
         probe = config.active_probe
         dtype = "uint8" if simulation.bit_depth == 8 else "uint16"
         shape = (probe.camera_px, probe.camera_px)
@@ -70,15 +71,31 @@ class SimHardwareProcess:
         truth_mem, self.truth = self._create(None, (TRUTH_SLOTS + 1, 3), "float64")
         shots_mem, self.shots = self._create(None, (MAX_SHOTS + 1, 5), "float64")
         self.frame_meta[:FRAME_SLOTS, 0] = -1
-        layout = Layout(shape, dtype, frames_mem.name, meta_mem.name, state_mem.name, setpoint_mem.name,
-                         truth_mem.name, shots_mem.name)
+        layout = Layout(
+            shape,
+            dtype,
+            frames_mem.name,
+            meta_mem.name,
+            state_mem.name,
+            setpoint_mem.name,
+            truth_mem.name,
+            shots_mem.name,
+        )
         self.layout = layout
         context = mp.get_context("spawn")
         self.commands: mp.Queue[HardwareCommand] = context.Queue()
         self._process = context.Process(
-            target=run_hardware, name="endoscan-sim-hardware", daemon=True,
-            args=(config.instrument_data(), simulation.model_dump(mode="json"), seed, clock.epoch_perf_s, layout,
-                  self.commands),
+            target=run_hardware,
+            name="endoscan-sim-hardware",
+            daemon=True,
+            args=(
+                config.instrument_data(),
+                simulation.model_dump(mode="json"),
+                seed,
+                clock.epoch_perf_s,
+                layout,
+                self.commands,
+            ),
         )
         self._process.start()
         deadline = time.monotonic() + 30.0
@@ -128,8 +145,11 @@ class _SetpointRing:
         if not self._alive():
             raise RuntimeError("the simulated instrument stopped responding")
         ring = self._ring
-        ring[self._written % SETPOINT_SLOTS] = (t_s, min(max(v1_v, -self._limit_v), self._limit_v),
-                                                min(max(v2_v, -self._limit_v), self._limit_v))
+        ring[self._written % SETPOINT_SLOTS] = (
+            t_s,
+            min(max(v1_v, -self._limit_v), self._limit_v),
+            min(max(v2_v, -self._limit_v), self._limit_v),
+        )
         self._written += 1
         ring[SETPOINT_SLOTS, 0] = self._written  # published after the sample: the child never reads a torn one
 
@@ -170,8 +190,9 @@ class SetpointRingOut:
     """The set-value ring as seen from another process; it is then the ring's only writer."""
 
     def __init__(self, opener: SetpointRingOpener) -> None:
-        self._setpoint_memory, setpoint = shared_block(opener.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64",
-                                                       create=False)
+        self._setpoint_memory, setpoint = shared_block(
+            opener.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64", create=False
+        )
         self._state_memory, state = shared_block(opener.state_name, (STATE_FIELDS,), "float64", create=False)
         self._ring = _SetpointRing(setpoint, opener.v_limit_v, lambda: state[STATE_ALIVE] == 1.0)
 
@@ -301,5 +322,7 @@ class ProcessTruth:
     def laser_shots(self) -> list[LaserShot]:
         shots = self._hardware.shots
         count = int(shots[MAX_SHOTS, 0])
-        return [LaserShot(float(r[0]), (float(r[1]), float(r[2])), (float(r[3]), float(r[4])))
-                for r in shots[:min(count, MAX_SHOTS)]]
+        return [
+            LaserShot(float(r[0]), (float(r[1]), float(r[2])), (float(r[3]), float(r[4])))
+            for r in shots[: min(count, MAX_SHOTS)]
+        ]

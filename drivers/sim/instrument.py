@@ -115,8 +115,9 @@ class WorldClock:
         return self._world.t_s
 
 
-def build_sim_instrument(config: InstrumentConfig, simulation: SimulationConfig, can: CanConfig,
-                         seed: int | None = None) -> SimInstrument:
+def build_sim_instrument(
+    config: InstrumentConfig, simulation: SimulationConfig, can: CanConfig, seed: int | None = None
+) -> SimInstrument:
     """Build the simulated instrument in this process; seed defaults to the simulation's, so runs are reproducible.
 
     The motor controllers (node ids and timing from can, always on a virtual bus) are brought up (power stages off)
@@ -124,18 +125,25 @@ def build_sim_instrument(config: InstrumentConfig, simulation: SimulationConfig,
     """
     physics = build_sim_physics(config, simulation, seed)
     world = physics.world
-    motors = SimCanopenMotors(ServoAxesDrive(world.axes, config.actuator), config, can, clock=WorldClock(world),
-                              stepped=True)
+    motors = SimCanopenMotors(
+        ServoAxesDrive(world.axes, config.actuator), config, can, clock=WorldClock(world), stepped=True
+    )
     world.step_listeners.append(motors.on_time)
     motors.start()
     return SimInstrument(
-        analog_out=physics.analog_out, motors=motors, camera=physics.camera, laser=physics.laser,
-        truth=physics.truth, operator=physics.operator, physics=physics,
+        analog_out=physics.analog_out,
+        motors=motors,
+        camera=physics.camera,
+        laser=physics.laser,
+        truth=physics.truth,
+        operator=physics.operator,
+        physics=physics,
     )
 
 
-def start_sim_hardware(config: InstrumentConfig, simulation: SimulationConfig, can: CanConfig, clock: RealClock,
-                       seed: int | None = None) -> SimInstrument:
+def start_sim_hardware(
+    config: InstrumentConfig, simulation: SimulationConfig, can: CanConfig, clock: RealClock, seed: int | None = None
+) -> SimInstrument:
     """The simulated instrument as separate hardware (drivers.sim.hardware_process), on the engine's real clock,
     with its motor controllers brought up (power stages off) in this process."""
     hardware = SimHardwareProcess(config, simulation, clock, seed)
@@ -148,7 +156,11 @@ def start_sim_hardware(config: InstrumentConfig, simulation: SimulationConfig, c
         raise
     probe = config.active_probe
     return SimInstrument(
-        analog_out=ProcessAnalogOut(hardware, config.actuator.v_limit_v), motors=motors,
-        camera=ProcessCamera(hardware, probe.fps, probe.um_per_camera_px), laser=ProcessLaser(hardware),
-        truth=ProcessTruth(hardware), operator=ProcessOperator(hardware), hardware=hardware,
+        analog_out=ProcessAnalogOut(hardware, config.actuator.v_limit_v),
+        motors=motors,
+        camera=ProcessCamera(hardware, probe.fps, probe.um_per_camera_px),
+        laser=ProcessLaser(hardware),
+        truth=ProcessTruth(hardware),
+        operator=ProcessOperator(hardware),
+        hardware=hardware,
     )

@@ -79,8 +79,10 @@ class MechanicalError:
         directions = rng.uniform(0.0, 2.0 * math.pi, self._WAVES)
         self._k = np.stack([np.cos(directions), np.sin(directions)], axis=1) * (2.0 * math.pi / wavelengths_um)[:, None]
         self._phase = rng.uniform(0.0, 2.0 * math.pi, (2, self._WAVES))
-        self._waves = [(float(kx), float(ky), float(px), float(py))
-                       for (kx, ky), px, py in zip(self._k, self._phase[0], self._phase[1])]
+        self._waves = [
+            (float(kx), float(ky), float(px), float(py))
+            for (kx, ky), px, py in zip(self._k, self._phase[0], self._phase[1])
+        ]
         self._scale = 1.0
         if mech.error_median_um > 0:
             hx, hy = config.workspace.half_width_x_um, config.workspace.half_width_y_um
@@ -108,7 +110,6 @@ class MechanicalError:
         limited = self._max_um * np.tanh(magnitude / self._max_um)
         return np.where(magnitude > 0, error * limited / np.maximum(magnitude, 1e-12), 0.0)
 
-
     def _error_at(self, x_um: float, y_um: float) -> tuple[float, float]:
         """error_um() of one point in plain floats: the physics asks for one at every step, where numpy's per-call
         overhead would cost some 60 us."""
@@ -135,8 +136,9 @@ class TipMechanism:
     every step: the exact model's numpy calls made it about 30 % of a core at 1 kHz.
     """
 
-    def __init__(self, config: InstrumentConfig, mechanics: MechanicsSimConfig, kinematics: Kinematics,
-                 rng: np.random.Generator) -> None:
+    def __init__(
+        self, config: InstrumentConfig, mechanics: MechanicsSimConfig, kinematics: Kinematics, rng: np.random.Generator
+    ) -> None:
         self._kinematics = kinematics
         self._forward = kinematics_tables(config)[1]
         self._error = MechanicalError(config, mechanics, rng)

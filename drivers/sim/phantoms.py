@@ -85,10 +85,16 @@ def value_noise(ix0: int, iy0: int, w_px: int, h_px: int, cell_x_px: float, cell
     nx = math.floor((ix0 + w_px - 1) / cell_x_px) - mx0 + 3
     ny = math.floor((iy0 + h_px - 1) / cell_y_px) - my0 + 3
     lattice = lattice_uniform((mx0 + np.arange(nx))[None, :], (my0 + np.arange(ny))[:, None], key)
-    block_to_lattice = np.array([[1.0 / cell_x_px, 0.0, ix0 / cell_x_px - mx0],
-                                 [0.0, 1.0 / cell_y_px, iy0 / cell_y_px - my0]])
-    return cv2.warpAffine(lattice, block_to_lattice, (w_px, h_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
+    block_to_lattice = np.array(
+        [[1.0 / cell_x_px, 0.0, ix0 / cell_x_px - mx0], [0.0, 1.0 / cell_y_px, iy0 / cell_y_px - my0]]
+    )
+    return cv2.warpAffine(
+        lattice,
+        block_to_lattice,
+        (w_px, h_px),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
 
 
 def fractal_noise(ix0: int, iy0: int, w_px: int, h_px: int, cells_px: tuple[float, ...], key: int) -> np.ndarray:
@@ -174,8 +180,8 @@ class GridPhantom:
         dist_y = np.abs(np.mod(y_um, self.PERIOD_UM) - half_period).astype(np.float32)
         ragged_cell = self._px(6.0)
         key = self._seed * 1000
-        ragged_x = (value_noise(bx0, by0, bw, bh, ragged_cell, ragged_cell, key + _STREAM_GRID_EDGE_X) - 0.5)
-        ragged_y = (value_noise(bx0, by0, bw, bh, ragged_cell, ragged_cell, key + _STREAM_GRID_EDGE_Y) - 0.5)
+        ragged_x = value_noise(bx0, by0, bw, bh, ragged_cell, ragged_cell, key + _STREAM_GRID_EDGE_X) - 0.5
+        ragged_y = value_noise(bx0, by0, bw, bh, ragged_cell, ragged_cell, key + _STREAM_GRID_EDGE_Y) - 0.5
         half_line_px = self._px(self.LINE_UM / 2.0)
         ragged_px = self._px(2.0 * self.EDGE_RAGGEDNESS_UM)
         # Coverage ramps over one pixel across the (ragged) edge: anti-aliased before the print softening.
@@ -192,15 +198,21 @@ class GridPhantom:
         residual = self.TONER_RESIDUAL * (1.0 + 1.2 * grain)
         values = marker * (1.0 - toner * (1.0 - residual))
         values = _soften(values.astype(np.float32), self.EDGE_SOFTNESS_UM, self._um_per_px)
-        return _to_uint8(values[pad:pad + h_px, pad:pad + w_px])
+        return _to_uint8(values[pad : pad + h_px, pad : pad + w_px])
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Fibres: lens tissue paper stained with acriflavine.
 
 
-def _curved_path_um(rng: np.random.Generator, centre_um: np.ndarray, length_um: float, step_um: float,
-                    turn_rad_per_step: float, curvature_per_um: float) -> np.ndarray:
+def _curved_path_um(
+    rng: np.random.Generator,
+    centre_um: np.ndarray,
+    length_um: float,
+    step_um: float,
+    turn_rad_per_step: float,
+    curvature_per_um: float,
+) -> np.ndarray:
     """A smooth random curve of the given length centred on centre_um: a heading random walk plus a steady bend."""
     steps = max(2, int(math.ceil(length_um / step_um)))
     heading = rng.uniform(0.0, 2.0 * math.pi)
@@ -212,9 +224,17 @@ def _curved_path_um(rng: np.random.Generator, centre_um: np.ndarray, length_um: 
 
 
 @functools.lru_cache(maxsize=256)
-def _fibre_cell(seed: int, stream: int, cx: int, cy: int, cell_um: float, mean_count: float,
-                length_range_um: tuple[float, float], width_range_um: tuple[float, float],
-                brightness_range: tuple[float, float]) -> tuple[tuple[np.ndarray, float, float], ...]:
+def _fibre_cell(
+    seed: int,
+    stream: int,
+    cx: int,
+    cy: int,
+    cell_um: float,
+    mean_count: float,
+    length_range_um: tuple[float, float],
+    width_range_um: tuple[float, float],
+    brightness_range: tuple[float, float],
+) -> tuple[tuple[np.ndarray, float, float], ...]:
     """The fibres owned by one feature cell: (path um, width um, brightness) each. Cached: neighbouring blocks share."""
     rng = feature_cell_rng(seed, stream, cx, cy)
     fibres = []
@@ -224,8 +244,9 @@ def _fibre_cell(seed: int, stream: int, cx: int, cy: int, cell_um: float, mean_c
         # Widths skew thin (log-uniform): in lens tissue fine fibrils outnumber thick fibres.
         width = math.exp(rng.uniform(math.log(width_range_um[0]), math.log(width_range_um[1])))
         brightness = rng.uniform(*brightness_range)
-        path = _curved_path_um(rng, centre, length, step_um=6.0, turn_rad_per_step=0.05,
-                               curvature_per_um=rng.normal(0.0, 1.0 / 400.0))
+        path = _curved_path_um(
+            rng, centre, length, step_um=6.0, turn_rad_per_step=0.05, curvature_per_um=rng.normal(0.0, 1.0 / 400.0)
+        )
         path = path.astype(np.float32)
         path.setflags(write=False)
         fibres.append((path, width, brightness))
@@ -244,9 +265,16 @@ class _FibreLayer:
     LAYERS = 4
     _SUBPIXEL_BITS = 4
 
-    def __init__(self, seed: int, stream: int, cell_um: float, mean_count: float,
-                 length_range_um: tuple[float, float], width_range_um: tuple[float, float],
-                 brightness_range: tuple[float, float]) -> None:
+    def __init__(
+        self,
+        seed: int,
+        stream: int,
+        cell_um: float,
+        mean_count: float,
+        length_range_um: tuple[float, float],
+        width_range_um: tuple[float, float],
+        brightness_range: tuple[float, float],
+    ) -> None:
         self._args = (seed, stream)
         self._cell_args = (cell_um, mean_count, length_range_um, width_range_um, brightness_range)
         self._cell_um = cell_um
@@ -256,10 +284,14 @@ class _FibreLayer:
         """Summed fibre fluorescence (float32, unit = one fibre of brightness 1) over the block."""
         x0_um, y0_um = bx0 * um_per_px, by0 * um_per_px
         x1_um, y1_um = (bx0 + bw) * um_per_px, (by0 + bh) * um_per_px
-        cx_range = range(math.floor((x0_um - self._reach_um) / self._cell_um),
-                         math.floor((x1_um + self._reach_um) / self._cell_um) + 1)
-        cy_range = range(math.floor((y0_um - self._reach_um) / self._cell_um),
-                         math.floor((y1_um + self._reach_um) / self._cell_um) + 1)
+        cx_range = range(
+            math.floor((x0_um - self._reach_um) / self._cell_um),
+            math.floor((x1_um + self._reach_um) / self._cell_um) + 1,
+        )
+        cy_range = range(
+            math.floor((y0_um - self._reach_um) / self._cell_um),
+            math.floor((y1_um + self._reach_um) / self._cell_um) + 1,
+        )
         layers = np.zeros((self.LAYERS, bh, bw), dtype=np.uint8)
         scale = (1 << self._SUBPIXEL_BITS) / um_per_px
         origin = np.array([x0_um, y0_um])
@@ -274,10 +306,12 @@ class _FibreLayer:
                     layer = layers[(index + 3 * cx + 5 * cy) % self.LAYERS]
                     outer_px = max(1, round(width / um_per_px))
                     inner_px = max(1, round(0.45 * width / um_per_px))
-                    cv2.polylines(layer, [points], False, round(150 * brightness), outer_px, cv2.LINE_8,
-                                  self._SUBPIXEL_BITS)
-                    cv2.polylines(layer, [points], False, round(255 * brightness), inner_px, cv2.LINE_8,
-                                  self._SUBPIXEL_BITS)
+                    cv2.polylines(
+                        layer, [points], False, round(150 * brightness), outer_px, cv2.LINE_8, self._SUBPIXEL_BITS
+                    )
+                    cv2.polylines(
+                        layer, [points], False, round(255 * brightness), inner_px, cv2.LINE_8, self._SUBPIXEL_BITS
+                    )
         return layers.sum(axis=0, dtype=np.float32) * np.float32(1.0 / 255.0)
 
 
@@ -296,9 +330,15 @@ class FibrePhantom:
     def __init__(self, seed: int, um_per_px: float = MAP_UM_PER_PX) -> None:
         self._seed = seed
         self._um_per_px = um_per_px
-        self._fibres = _FibreLayer(seed, _STREAM_FIBRES, self.CELL_UM, self.FIBRES_PER_CELL,
-                                   length_range_um=(80.0, 420.0), width_range_um=(3.0, 15.0),
-                                   brightness_range=(0.2, 0.6))
+        self._fibres = _FibreLayer(
+            seed,
+            _STREAM_FIBRES,
+            self.CELL_UM,
+            self.FIBRES_PER_CELL,
+            length_range_um=(80.0, 420.0),
+            width_range_um=(3.0, 15.0),
+            brightness_range=(0.2, 0.6),
+        )
 
     @property
     def um_per_px(self) -> float:
@@ -311,11 +351,12 @@ class FibrePhantom:
         key = self._seed * 1000
         fibres = self._fibres.draw(bx0, by0, bw, bh, s)
         stain = fractal_noise(bx0, by0, bw, bh, (8.0 / s, 30.0 / s, 90.0 / s), key + _STREAM_FIBRE_STAIN)
-        background = self.BACKGROUND * (1.0 + 1.5 * fractal_noise(bx0, by0, bw, bh, (3.0 / s, 20.0 / s),
-                                                                    key + _STREAM_FIBRE_BACKGROUND))
+        background = self.BACKGROUND * (
+            1.0 + 1.5 * fractal_noise(bx0, by0, bw, bh, (3.0 / s, 20.0 / s), key + _STREAM_FIBRE_BACKGROUND)
+        )
         values = background + fibres * (1.0 + 0.6 * stain)
         values = _soften(values, self.EDGE_SOFTNESS_UM, s)
-        return _to_uint8(values[pad:pad + h_px, pad:pad + w_px])
+        return _to_uint8(values[pad : pad + h_px, pad : pad + w_px])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -342,8 +383,15 @@ class CellPhantom:
     def __init__(self, seed: int, um_per_px: float = MAP_UM_PER_PX) -> None:
         self._seed = seed
         self._um_per_px = um_per_px
-        self._collagen = _FibreLayer(seed, _STREAM_COLLAGEN, 300.0, 6.0, length_range_um=(100.0, 400.0),
-                                     width_range_um=(2.0, 6.0), brightness_range=(0.2, 0.45))
+        self._collagen = _FibreLayer(
+            seed,
+            _STREAM_COLLAGEN,
+            300.0,
+            6.0,
+            length_range_um=(100.0, 400.0),
+            width_range_um=(2.0, 6.0),
+            brightness_range=(0.2, 0.45),
+        )
 
     @property
     def um_per_px(self) -> float:
@@ -353,8 +401,11 @@ class CellPhantom:
         s = self._um_per_px
         # A pixel's nearest site is at most (0.5 + SITE_JITTER) * sqrt(2) spacings away: sites that far outside the
         # block decide the Voronoi cells near its edge.
-        pad = int(math.ceil((0.5 + self.SITE_JITTER) * math.sqrt(2.0) * self.CELL_SPACING_UM / s)) + 2 + \
-            _blur_pad_px(self.EDGE_SOFTNESS_UM, s)
+        pad = (
+            int(math.ceil((0.5 + self.SITE_JITTER) * math.sqrt(2.0) * self.CELL_SPACING_UM / s))
+            + 2
+            + _blur_pad_px(self.EDGE_SOFTNESS_UM, s)
+        )
         bx0, by0, bw, bh = ix0 - pad, iy0 - pad, w_px + 2 * pad, h_px + 2 * pad
         key = self._seed * 1000
         values = self._cells(bx0, by0, bw, bh, key)
@@ -363,7 +414,7 @@ class CellPhantom:
         self._apply_lumens(values, bx0, by0, bw, bh)
         values += self._collagen.draw(bx0, by0, bw, bh, s)
         values = _soften(values, self.EDGE_SOFTNESS_UM, s)
-        return _to_uint8(values[pad:pad + h_px, pad:pad + w_px])
+        return _to_uint8(values[pad : pad + h_px, pad : pad + w_px])
 
     def _cells(self, bx0: int, by0: int, bw: int, bh: int, key: int) -> np.ndarray:
         s = self._um_per_px
@@ -387,8 +438,9 @@ class CellPhantom:
         nucleus_radius_um, nucleus_level = nucleus_radius_um[inside], nucleus_level[inside]
         not_site = np.ones((bh, bw), dtype=np.uint8)
         not_site[row, col] = 0
-        dist_px, labels = cv2.distanceTransformWithLabels(not_site, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
-                                                          labelType=cv2.DIST_LABEL_PIXEL)
+        dist_px, labels = cv2.distanceTransformWithLabels(
+            not_site, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, labelType=cv2.DIST_LABEL_PIXEL
+        )
         # Every site pixel has its own label; per-cell attributes are re-indexed by label, then looked up per pixel.
         cell_of_label = np.zeros(labels.max() + 1, dtype=np.intp)
         cell_of_label[labels[row, col]] = np.arange(len(col))
@@ -490,10 +542,15 @@ class ImagePhantom:
         sx, sy = self._image_um_per_px
         # Map pixel (ix, iy) -> material (ix s, iy s) -> image pixel (ix s / sx + (cols-1)/2, ...).
         kx, ky = self._um_per_px / sx, self._um_per_px / sy
-        to_image = np.array([[kx, 0.0, ix0 * kx + (cols - 1) / 2.0],
-                             [0.0, ky, iy0 * ky + (rows - 1) / 2.0]])
-        return cv2.warpAffine(self._image, to_image, (w_px, h_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=round(255 * self.OUTSIDE_LEVEL))
+        to_image = np.array([[kx, 0.0, ix0 * kx + (cols - 1) / 2.0], [0.0, ky, iy0 * ky + (rows - 1) / 2.0]])
+        return cv2.warpAffine(
+            self._image,
+            to_image,
+            (w_px, h_px),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=round(255 * self.OUTSIDE_LEVEL),
+        )
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -533,5 +590,7 @@ def _full_scale(array: np.ndarray) -> float:
 
 
 PROCEDURAL_PHANTOMS: dict[str, Callable[[int], TileSource]] = {
-    "grid": GridPhantom, "fibres": FibrePhantom, "cells": CellPhantom,
+    "grid": GridPhantom,
+    "fibres": FibrePhantom,
+    "cells": CellPhantom,
 }

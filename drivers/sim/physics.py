@@ -38,5 +38,11 @@ def build_sim_physics(config: InstrumentConfig, simulation: SimulationConfig, se
     probe = config.active_probe
     renderer = BundleCameraRenderer(probe, simulation, seed=run_seed + 1)
     camera = SimCamera(world, renderer, fps=probe.fps, um_per_px=probe.um_per_camera_px)
-    return SimPhysics(world=world, analog_out=SimAnalogOut(world), camera=camera, laser=SimLaser(world),
-                      truth=SimTruth(world), operator=SimOperator(world))
+    return SimPhysics(
+        world=world,
+        analog_out=SimAnalogOut(world),
+        camera=camera,
+        laser=SimLaser(world),
+        truth=SimTruth(world),
+        operator=SimOperator(world),
+    )

@@ -60,8 +60,9 @@ class AblationMark:
 class TissueMap:
     """Lazily tiled fluorescence map with laser marks. See the module docstring for the frame and pixel convention."""
 
-    def __init__(self, source: TileSource, seed: int, tile_px: int = TILE_PX,
-                 max_cached_tiles: int = DEFAULT_MAX_CACHED_TILES) -> None:
+    def __init__(
+        self, source: TileSource, seed: int, tile_px: int = TILE_PX, max_cached_tiles: int = DEFAULT_MAX_CACHED_TILES
+    ) -> None:
         if tile_px < 16:
             raise ValueError(f"tile_px must be at least 16, got {tile_px}")
         if max_cached_tiles < 4:
@@ -113,7 +114,9 @@ class TissueMap:
             for tx in range(math.floor(ix0 / t), math.floor((ix0 + w_px - 1) / t) + 1):
                 c0, c1 = max(ix0, tx * t), min(ix0 + w_px, (tx + 1) * t)
                 tile = self._tile(tx, ty)
-                out[r0 - iy0:r1 - iy0, c0 - ix0:c1 - ix0] = tile[r0 - ty * t:r1 - ty * t, c0 - tx * t:c1 - tx * t]
+                out[r0 - iy0 : r1 - iy0, c0 - ix0 : c1 - ix0] = tile[
+                    r0 - ty * t : r1 - ty * t, c0 - tx * t : c1 - tx * t
+                ]
         return out
 
     def patch(self, x0_um: float, y0_um: float, w_px: int, h_px: int, um_per_px: float | None = None) -> np.ndarray:
@@ -136,13 +139,22 @@ class TissueMap:
         if ratio > 1.0:
             source = cv2.GaussianBlur(source, (0, 0), 0.5 * ratio)
         to_source = np.array([[ratio, 0.0, fx0 - ix0], [0.0, ratio, fy0 - iy0]])
-        return cv2.warpAffine(source, to_source, (w_px, h_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            source,
+            to_source,
+            (w_px, h_px),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
 
     def mark_ablation(self, x_um: float, y_um: float, diameter_um: float, thermal_spread_um: float) -> None:
         """Burn a laser mark centred on (x_um, y_um): a charred spot and a partially bleached thermal ring."""
-        for name, value in (("x_um", x_um), ("y_um", y_um), ("diameter_um", diameter_um),
-                            ("thermal_spread_um", thermal_spread_um)):
+        for name, value in (
+            ("x_um", x_um),
+            ("y_um", y_um),
+            ("diameter_um", diameter_um),
+            ("thermal_spread_um", thermal_spread_um),
+        ):
             if not math.isfinite(value):
                 raise ValueError(f"mark_ablation: {name} must be finite, got {value!r}")
         if diameter_um <= 0:
@@ -163,8 +175,10 @@ class TissueMap:
         last = math.ceil(half_width_um / t_um)
         keys = [(tx, ty) for ty in range(-last, last) for tx in range(-last, last)]
         if len(keys) > self._max_cached_tiles:
-            raise ValueError(f"prefetching +-{half_width_um} um needs {len(keys)} tiles, more than the cache holds "
-                             f"({self._max_cached_tiles})")
+            raise ValueError(
+                f"prefetching +-{half_width_um} um needs {len(keys)} tiles, more than the cache holds "
+                f"({self._max_cached_tiles})"
+            )
         for tx, ty in keys:
             self._tile(tx, ty)
         return len(keys)
@@ -181,8 +195,11 @@ class TissueMap:
         if not self._in_background:
             return
         t_um = self._tile_px * self.um_per_px
-        keys = [(tx, ty) for ty in range(math.floor((y_um - reach_um) / t_um), math.floor((y_um + reach_um) / t_um) + 1)
-                for tx in range(math.floor((x_um - reach_um) / t_um), math.floor((x_um + reach_um) / t_um) + 1)]
+        keys = [
+            (tx, ty)
+            for ty in range(math.floor((y_um - reach_um) / t_um), math.floor((y_um + reach_um) / t_um) + 1)
+            for tx in range(math.floor((x_um - reach_um) / t_um), math.floor((x_um + reach_um) / t_um) + 1)
+        ]
         keys.sort(key=lambda key: math.hypot((key[0] + 0.5) * t_um - x_um, (key[1] + 0.5) * t_um - y_um))
         with self._lock:
             self._wanted.clear()
@@ -259,15 +276,16 @@ class TissueMap:
         if c0 >= c1 or r0 >= r1:
             return
         residual = _ablation_residual(mark, c0, r0, c1 - c0, r1 - r0, s, self._char_key(index))
-        region = tile[r0 - ty * t:r1 - ty * t, c0 - tx * t:c1 - tx * t]
+        region = tile[r0 - ty * t : r1 - ty * t, c0 - tx * t : c1 - tx * t]
         region[...] = np.clip(region * residual + 0.5, 0.0, 255.0).astype(np.uint8)
 
     def _char_key(self, index: int) -> int:
         return self._seed * 7919 + 104729 * (index + 1)
 
 
-def _ablation_residual(mark: AblationMark, ix0: int, iy0: int, w_px: int, h_px: int, um_per_px: float,
-                       char_key: int) -> np.ndarray:
+def _ablation_residual(
+    mark: AblationMark, ix0: int, iy0: int, w_px: int, h_px: int, um_per_px: float, char_key: int
+) -> np.ndarray:
     """Fraction of fluorescence left at each map pixel of a block: radially symmetric about the mark's centre.
 
     Inside the spot only char remains (CHAR_RESIDUAL_RANGE, textured in material coordinates so it does not depend
@@ -280,10 +298,11 @@ def _ablation_residual(mark: AblationMark, ix0: int, iy0: int, w_px: int, h_px: 
     spot_radius = mark.diameter_um / 2.0
     char_cell_px = CHAR_TEXTURE_UM / um_per_px
     char = CHAR_RESIDUAL_RANGE[0] + (CHAR_RESIDUAL_RANGE[1] - CHAR_RESIDUAL_RANGE[0]) * value_noise(
-        ix0, iy0, w_px, h_px, char_cell_px, char_cell_px, char_key)
+        ix0, iy0, w_px, h_px, char_cell_px, char_cell_px, char_key
+    )
     if mark.thermal_spread_um > 0:
         into_ring = np.clip((radius - spot_radius) / mark.thermal_spread_um, 0.0, 1.0)
-        ring = RING_RESIDUAL_AT_SPOT_EDGE + (1.0 - RING_RESIDUAL_AT_SPOT_EDGE) * into_ring ** 1.5
+        ring = RING_RESIDUAL_AT_SPOT_EDGE + (1.0 - RING_RESIDUAL_AT_SPOT_EDGE) * into_ring**1.5
     else:
         ring = np.ones_like(radius)
     step = np.clip((radius - spot_radius) / SPOT_EDGE_SOFTNESS_UM + 0.5, 0.0, 1.0)

@@ -37,16 +37,23 @@ class SimWorld:
 
     HISTORY_S = 0.25
 
-    def __init__(self, config: InstrumentConfig, simulation: SimulationConfig, tissue: TissueMap, seed: int,
-                 physics_hz: float | None = None) -> None:
+    def __init__(
+        self,
+        config: InstrumentConfig,
+        simulation: SimulationConfig,
+        tissue: TissueMap,
+        seed: int,
+        physics_hz: float | None = None,
+    ) -> None:
         self.config = config
         self.simulation = simulation
         self.tissue = tissue
         rng = np.random.default_rng(seed)
         self.kinematics = Kinematics(config)
         self.axes = ServoAxes(config.actuator, simulation.mechanics)
-        self._mechanism = TipMechanism(config, simulation.mechanics, self.kinematics,
-                                       np.random.default_rng(rng.integers(2**63)))
+        self._mechanism = TipMechanism(
+            config, simulation.mechanics, self.kinematics, np.random.default_rng(rng.integers(2**63))
+        )
         self._drag = TissueDrag(simulation.tissue)
         self._stage = StageMotion(simulation.tissue, np.random.default_rng(rng.integers(2**63)))
         self._dt_s = 1.0 / (physics_hz or config.rates.daq_hz)

@@ -24,14 +24,20 @@ _STRETCH_PERCENTILES = (0.5, 99.5)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("bundle", help="fibre-bundle calibration and imaging",
-                                   description="Fibre-bundle calibration and imaging.")
+    parser = subparsers.add_parser(
+        "bundle", help="fibre-bundle calibration and imaging", description="Fibre-bundle calibration and imaging."
+    )
     actions = parser.add_subparsers(dest="bundle_command", metavar="ACTION", required=True)
-    inspect = actions.add_parser("inspect", help="measure a bundle and process an image of it",
-                                 description=__doc__.splitlines()[0])
+    inspect = actions.add_parser(
+        "inspect", help="measure a bundle and process an image of it", description=__doc__.splitlines()[0]
+    )
     inspect.add_argument("image", type=Path, metavar="IMAGE", help="raw camera image (TIFF, PNG; 8 or 16 bit grey)")
-    inspect.add_argument("--background", type=Path, metavar="BG",
-                         help="darkfield/background frame: subtracted from IMAGE and used for the calibration")
+    inspect.add_argument(
+        "--background",
+        type=Path,
+        metavar="BG",
+        help="darkfield/background frame: subtracted from IMAGE and used for the calibration",
+    )
     inspect.add_argument("--out", type=Path, metavar="PROCESSED.png", help="write the processed image (8-bit PNG)")
     inspect.add_argument("--save-calibration", type=Path, metavar="FILE", help="write the calibration (JSON)")
     inspect.add_argument("--working-px", type=int, default=200, metavar="N", help="side of the processed image (200)")

@@ -58,8 +58,9 @@ class DeviceReport:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("doctor", help="open each configured device and report what it finds")
     parser.add_argument("--config", help="instrument configuration (TOML); default: the shipped one")
-    parser.add_argument("--device", action="append", choices=DEVICES,
-                        help="check only this device (repeatable); default: all four")
+    parser.add_argument(
+        "--device", action="append", choices=DEVICES, help="check only this device (repeatable); default: all four"
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--can-log", type=Path, help="write the motors' CAN traffic to this .asc or .blf file")
     parser.set_defaults(handler=_doctor)
@@ -89,8 +90,10 @@ def _doctor(args: argparse.Namespace) -> int:
         print(json.dumps([report.to_dict() for report in reports], indent=2))
     else:
         for report in reports:
-            print(f"{report.device:<7} {report.backend:<12} "
-                  f"{'ok  ' + json.dumps(report.details) if report.ok else 'FAILED'}")
+            print(
+                f"{report.device:<7} {report.backend:<12} "
+                f"{'ok  ' + json.dumps(report.details) if report.ok else 'FAILED'}"
+            )
     failed = [report for report in reports if not report.ok]
     for report in failed:
         print(f"endoscan doctor: {report.device} ({report.backend}): {report.error}", file=sys.stderr)
@@ -126,21 +129,31 @@ def _exercise_drives(master: FaulhaberMotors) -> list[dict[str, Any]]:
     return [_controller_report(*states) for states in zip(brought_up, enabled, powered_off)]
 
 
-def _controller_report(brought_up: ControllerState, enabled: ControllerState,
-                       powered_off: ControllerState) -> dict[str, Any]:
+def _controller_report(
+    brought_up: ControllerState, enabled: ControllerState, powered_off: ControllerState
+) -> dict[str, Any]:
     identity = powered_off.identity
     return {
         "node_id": powered_off.node_id,
         "axis": powered_off.axis,
         "nmt_state": powered_off.nmt_state,
-        "cia402_states": {"brought_up": brought_up.drive_state, "power_on": enabled.drive_state,
-                          "power_off": powered_off.drive_state},
+        "cia402_states": {
+            "brought_up": brought_up.drive_state,
+            "power_on": enabled.drive_state,
+            "power_off": powered_off.drive_state,
+        },
         "statusword": f"0x{powered_off.statusword:04X}" if powered_off.statusword is not None else None,
-        "identity": None if identity is None else {
-            "device_type": f"0x{identity.device_type:08X}", "vendor_id": f"0x{identity.vendor_id:08X}",
-            "product_code": f"0x{identity.product_code:08X}", "revision": f"0x{identity.revision:08X}",
-            "serial_number": identity.serial_number, "device_name": identity.device_name,
-            "firmware": identity.software_version},
+        "identity": None
+        if identity is None
+        else {
+            "device_type": f"0x{identity.device_type:08X}",
+            "vendor_id": f"0x{identity.vendor_id:08X}",
+            "product_code": f"0x{identity.product_code:08X}",
+            "revision": f"0x{identity.revision:08X}",
+            "serial_number": identity.serial_number,
+            "device_name": identity.device_name,
+            "firmware": identity.software_version,
+        },
         "position_increments": powered_off.position_increments,
         "position_readbacks": powered_off.readback_count,
     }
@@ -153,8 +166,10 @@ def _check_daq(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
     simulated = config.devices.daq is Backend.SIM
     return {
         "output_range_v": [-limit_v, limit_v],
-        "channels": {"motor1": "simulated" if simulated else config.daq.motor1_ao,
-                     "motor2": "simulated" if simulated else config.daq.motor2_ao},
+        "channels": {
+            "motor1": "simulated" if simulated else config.daq.motor1_ao,
+            "motor2": "simulated" if simulated else config.daq.motor2_ao,
+        },
     }
 
 
@@ -193,11 +208,17 @@ def _check_laser(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
     laser = builder.laser()
     details: dict[str, Any] = {"interlock_closed": laser.interlock_ok(), "pulse_ms": config.laser.pulse_ms}
     if config.devices.laser is Backend.DAQ_TRIGGER:
-        details.update(trigger_line=config.daq.laser_trigger_line, enable_line=config.daq.laser_enable_line,
-                       enable_active_high=config.daq.laser_enable_active_high)
+        details.update(
+            trigger_line=config.daq.laser_trigger_line,
+            enable_line=config.daq.laser_enable_line,
+            enable_active_high=config.daq.laser_enable_active_high,
+        )
     return details
 
 
 _CHECKS: dict[str, Callable[[DeviceBuilder, ExitStack], dict[str, Any]]] = {
-    "motors": _check_motors, "daq": _check_daq, "camera": _check_camera, "laser": _check_laser,
+    "motors": _check_motors,
+    "daq": _check_daq,
+    "camera": _check_camera,
+    "laser": _check_laser,
 }

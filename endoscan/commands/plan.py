@@ -16,8 +16,9 @@ from engine.trajectory import PlanFigures, plan_figures
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("plan", help="validate a scan plan and print its figures (nothing moves)",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "plan", help="validate a scan plan and print its figures (nothing moves)", description=__doc__.splitlines()[0]
+    )
     add_plan_arguments(parser, pattern_positional=True)
     parser.add_argument("--probe", help="probe profile key in the configuration (default: the configured one)")
     parser.add_argument("--config", help="instrument configuration (TOML); default: the shipped one")

@@ -8,8 +8,17 @@ from endoscan.cli import CommandError
 from engine.config import InstrumentConfig
 from engine.trajectory import Pattern, PlanError, ScanPlan, Trajectory, build_trajectory, check_workspace, parse_plan
 
-_PLAN_FIELDS = ("diameter_um", "width_um", "height_um", "length_um", "angle_deg", "centre_x_um", "centre_y_um",
-                "speed_um_s", "pitch_um")
+_PLAN_FIELDS = (
+    "diameter_um",
+    "width_um",
+    "height_um",
+    "length_um",
+    "angle_deg",
+    "centre_x_um",
+    "centre_y_um",
+    "speed_um_s",
+    "pitch_um",
+)
 
 
 def add_plan_arguments(parser: argparse.ArgumentParser, *, pattern_positional: bool) -> None:

@@ -33,8 +33,13 @@ def _replay(args: argparse.Namespace) -> int:
     if args.um_per_px is not None and not args.um_per_px > 0:
         raise CommandError(f"--um-per-px must be positive, got {args.um_per_px}")
     try:
-        summary = replay(args.frames, args.out, config.probes[probe_key], background_path=args.background,
-                         um_per_camera_px=args.um_per_px)
+        summary = replay(
+            args.frames,
+            args.out,
+            config.probes[probe_key],
+            background_path=args.background,
+            um_per_camera_px=args.um_per_px,
+        )
     except (RecordingError, BundleCalibrationError, ImagingError) as error:
         raise CommandError(str(error)) from None
     print(json.dumps(summary.to_dict()))

@@ -39,9 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _add_common(parser: argparse.ArgumentParser) -> None:
     add_sim_arguments(parser)
     parser.add_argument("--realtime", action="store_true", help="run live on the real clock")
-    parser.add_argument("--calibration-dir", type=Path,
-                        help="load the probe's phi calibration from here if present (skipping the phi scans); "
-                             "save new ones here")
+    parser.add_argument(
+        "--calibration-dir",
+        type=Path,
+        help="load the probe's phi calibration from here if present (skipping the phi scans); save new ones here",
+    )
     parser.add_argument("--out", required=True, type=Path, help="output directory")
 
 
@@ -59,8 +61,16 @@ def _scan(args: argparse.Namespace) -> int:
     except (SessionError, PhantomError, ProbeCalibrationError) as error:
         raise CommandError(str(error)) from None
     write_summary(args.out, summary)
-    print(json.dumps({"scan_id": summary["scan_id"], "status": summary["status"], "frames": summary["frames"],
-                      "out": str(args.out)}))
+    print(
+        json.dumps(
+            {
+                "scan_id": summary["scan_id"],
+                "status": summary["status"],
+                "frames": summary["frames"],
+                "out": str(args.out),
+            }
+        )
+    )
     return 0
 
 
@@ -76,8 +86,15 @@ def _ablate(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     target = _parse_target(args.target_um)
     try:
-        summary = ablate(config, target, args.diameter_um, args.speed_um_s, args.out, realtime=args.realtime,
-                         calibration_dir=args.calibration_dir)
+        summary = ablate(
+            config,
+            target,
+            args.diameter_um,
+            args.speed_um_s,
+            args.out,
+            realtime=args.realtime,
+            calibration_dir=args.calibration_dir,
+        )
     except (SessionError, PhantomError, ProbeCalibrationError) as error:
         raise CommandError(str(error)) from None
     print(json.dumps({"out": str(args.out), "laser": summary["laser"]}))

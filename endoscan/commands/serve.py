@@ -26,22 +26,38 @@ DEFAULT_DATA_DIR = Path("endoscan-data")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    serve = subparsers.add_parser("serve", help="run the console server (REST, WebSockets, web UI) on the live "
-                                                "instrument (simulated by default)")
+    serve = subparsers.add_parser(
+        "serve", help="run the console server (REST, WebSockets, web UI) on the live instrument (simulated by default)"
+    )
     serve.add_argument("--config", help="instrument configuration (TOML); default: the shipped one")
-    serve.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
-                       help=f"database, tokens, calibrations and scan results (default: ./{DEFAULT_DATA_DIR})")
-    serve.add_argument("--host", default="127.0.0.1",
-                       help="address to bind (default 127.0.0.1; others need tokens: endoscan token add)")
+    serve.add_argument(
+        "--data-dir",
+        type=Path,
+        default=DEFAULT_DATA_DIR,
+        help=f"database, tokens, calibrations and scan results (default: ./{DEFAULT_DATA_DIR})",
+    )
+    serve.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1; others need tokens: endoscan token add)",
+    )
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any free port)")
-    serve.add_argument("--calibration-dir", type=Path,
-                       help="probe calibrations, loaded at start and saved there (default: DATA_DIR/calibration)")
+    serve.add_argument(
+        "--calibration-dir",
+        type=Path,
+        help="probe calibrations, loaded at start and saved there (default: DATA_DIR/calibration)",
+    )
     viewer = serve.add_mutually_exclusive_group()
-    viewer.add_argument("--viewer-port", type=int, default=8080,
-                        help="port of the 3D view (viser; default 8080, 0: any free port)")
+    viewer.add_argument(
+        "--viewer-port", type=int, default=8080, help="port of the 3D view (viser; default 8080, 0: any free port)"
+    )
     viewer.add_argument("--no-viewer", action="store_true", help="do not serve the 3D view")
-    serve.add_argument("--snapshot-interval-s", type=float, default=3.0,
-                       help="how often a running scan's results are written to disk (default 3 s)")
+    serve.add_argument(
+        "--snapshot-interval-s",
+        type=float,
+        default=3.0,
+        help="how often a running scan's results are written to disk (default 3 s)",
+    )
     serve.set_defaults(handler=_serve)
 
     token = subparsers.add_parser("token", help="manage the console server's bearer tokens")
@@ -54,8 +70,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     remove = actions.add_parser("remove", help="revoke a user's token")
     remove.add_argument("name")
     for parser in (add, listing, remove):
-        parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR,
-                            help=f"the server's data directory (default: ./{DEFAULT_DATA_DIR})")
+        parser.add_argument(
+            "--data-dir",
+            type=Path,
+            default=DEFAULT_DATA_DIR,
+            help=f"the server's data directory (default: ./{DEFAULT_DATA_DIR})",
+        )
     token.set_defaults(handler=_token)
 
 
@@ -74,8 +94,10 @@ def _token(args: argparse.Namespace) -> int:
             print(f"token of {args.name} removed")
         else:
             for user in store.users():
-                print(f"{user['name']:<24} {user['role']:<11} {'may fire' if user['may_fire'] else '':<9} "
-                      f"{user['created_utc']}")
+                print(
+                    f"{user['name']:<24} {user['role']:<11} {'may fire' if user['may_fire'] else '':<9} "
+                    f"{user['created_utc']}"
+                )
     except TokenError as error:
         raise CommandError(str(error)) from None
     return 0
@@ -119,17 +141,26 @@ def _serve(args: argparse.Namespace) -> int:
     except TokenError as error:
         raise CommandError(str(error)) from None
     if not is_loopback(args.host) and not tokens_configured:
-        raise CommandError(f"refusing to listen on {args.host}: without authentication only loopback addresses "
-                           f"(127.0.0.1, ::1, localhost) are allowed; add a token first: endoscan token add NAME "
-                           f"--role surgeon --data-dir {args.data_dir}")
+        raise CommandError(
+            f"refusing to listen on {args.host}: without authentication only loopback addresses "
+            f"(127.0.0.1, ::1, localhost) are allowed; add a token first: endoscan token add NAME "
+            f"--role surgeon --data-dir {args.data_dir}"
+        )
     sock = _bind(args.host, args.port)
     port = sock.getsockname()[1]
-    settings = ServerSettings(data_dir=args.data_dir, host=args.host, port=port,
-                              calibration_dir=args.calibration_dir,
-                              viewer_port=None if args.no_viewer else args.viewer_port,
-                              snapshot_interval_s=args.snapshot_interval_s)
-    runtime = ServerRuntime(settings, config, functools.partial(build_session, config, realtime=True,
-                                                                 calibration_dir=settings.effective_calibration_dir))
+    settings = ServerSettings(
+        data_dir=args.data_dir,
+        host=args.host,
+        port=port,
+        calibration_dir=args.calibration_dir,
+        viewer_port=None if args.no_viewer else args.viewer_port,
+        snapshot_interval_s=args.snapshot_interval_s,
+    )
+    runtime = ServerRuntime(
+        settings,
+        config,
+        functools.partial(build_session, config, realtime=True, calibration_dir=settings.effective_calibration_dir),
+    )
     try:
         try:
             runtime.start()
@@ -137,9 +168,16 @@ def _serve(args: argparse.Namespace) -> int:
             raise CommandError(str(error)) from None
         app = create_app(runtime)
         # No permessage-deflate: it would compress every JPEG once per client on the event loop, for nothing.
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws_max_size=1 << 20,
-                                               ws_per_message_deflate=False, lifespan="on",
-                                               timeout_graceful_shutdown=5))
+        server = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                log_level="warning",
+                ws_max_size=1 << 20,
+                ws_per_message_deflate=False,
+                lifespan="on",
+                timeout_graceful_shutdown=5,
+            )
+        )
         host = f"[{args.host}]" if ":" in args.host else args.host
         auth = "token authentication" if tokens_configured else "no authentication (local loopback)"
         print(f"endoscan console: http://{host}:{port}/ ({auth}; data in {args.data_dir})", flush=True)

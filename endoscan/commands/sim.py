@@ -31,6 +31,7 @@ def _record(args: argparse.Namespace) -> int:
         summary = record_open_loop(config, trajectory, args.out)
     except PhantomError as error:
         raise CommandError(str(error)) from None
-    print(json.dumps({"frames": summary.frames, "duration_s": round(summary.duration_s, 3),
-                      "out": str(summary.out_dir)}))
+    print(
+        json.dumps({"frames": summary.frames, "duration_s": round(summary.duration_s, 3), "out": str(summary.out_dir)})
+    )
     return 0

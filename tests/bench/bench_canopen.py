@@ -56,8 +56,7 @@ def bring_up(config: EndoscanConfig, repeats: int) -> None:
         motors.start()
         free.append(time.perf_counter() - started)
         motors.close()
-        stepped_motors = SimCanopenMotors(_drive(config), config, config.can,
-                                          clock=VirtualClock(), stepped=True)
+        stepped_motors = SimCanopenMotors(_drive(config), config, config.can, clock=VirtualClock(), stepped=True)
         started = time.perf_counter()
         stepped_motors.start()
         stepped.append(time.perf_counter() - started)
@@ -70,8 +69,12 @@ def silent_free_running(config: EndoscanConfig, repeats: int) -> None:
     stale, lost = [], []
     for _ in range(repeats):
         reports: queue.Queue[tuple[float, str]] = queue.Queue()
-        motors = SimCanopenMotors(_drive(config), config, config.can,
-                                  on_fault=lambda cause, reports=reports: reports.put((time.perf_counter(), cause)))
+        motors = SimCanopenMotors(
+            _drive(config),
+            config,
+            config.can,
+            on_fault=lambda cause, reports=reports: reports.put((time.perf_counter(), cause)),
+        )
         motors.start()
         motors.power_on()
         silent_at = time.perf_counter()
@@ -110,10 +113,14 @@ def silent_stepped(config: EndoscanConfig) -> None:
         while not any("no node-guarding answer" in cause for _, cause in reports):
             step()
         wall_s = time.perf_counter() - started
-        first = {text: next(t for t, cause in reports if text in cause) - silent_at
-                 for text in ("no position readback", "no node-guarding answer")}
-        print(f"silent controller, stepped (instrument time): stale readback {first['no position readback'] * 1e3:.1f}"
-              f" ms, guarding lost {first['no node-guarding answer'] * 1e3:.1f} ms ({wall_s:.2f} s of wall time)")
+        first = {
+            text: next(t for t, cause in reports if text in cause) - silent_at
+            for text in ("no position readback", "no node-guarding answer")
+        }
+        print(
+            f"silent controller, stepped (instrument time): stale readback {first['no position readback'] * 1e3:.1f}"
+            f" ms, guarding lost {first['no node-guarding answer'] * 1e3:.1f} ms ({wall_s:.2f} s of wall time)"
+        )
     finally:
         sim.close()
 
@@ -149,10 +156,12 @@ def headless_scan(config: EndoscanConfig) -> None:
     finally:
         session.close()
     print(f"headless session set-up: {session_s:.2f} s wall for {session_instrument_s:.2f} s of instrument time")
-    print(f"1.1 mm servo spiral ({record.status.value}): {scan_s:.2f} s wall for {scan_instrument_s:.2f} s of "
-          f"instrument time; CAN stepping {timed.total_s:.2f} s of it "
-          f"({timed.total_s / scan_instrument_s * 1e3:.0f} ms per instrument second, "
-          f"{timed.total_s / scan_s * 100:.0f} % of the wall time)")
+    print(
+        f"1.1 mm servo spiral ({record.status.value}): {scan_s:.2f} s wall for {scan_instrument_s:.2f} s of "
+        f"instrument time; CAN stepping {timed.total_s:.2f} s of it "
+        f"({timed.total_s / scan_instrument_s * 1e3:.0f} ms per instrument second, "
+        f"{timed.total_s / scan_s * 100:.0f} % of the wall time)"
+    )
 
 
 def main() -> None:

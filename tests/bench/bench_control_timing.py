@@ -71,15 +71,23 @@ def spin_gaps(seconds: float, gap_s: float) -> tuple[int, float, float]:
     return len(gaps), max(gaps, default=0.0), sum(gaps)
 
 
-def measure(seconds: float, fifo_priority: int | None, switch_interval_s: float, with_pipeline: bool,
-            spin_s: float) -> dict:
+def measure(
+    seconds: float, fifo_priority: int | None, switch_interval_s: float, with_pipeline: bool, spin_s: float
+) -> dict:
     state = {"sum": 0.0}
 
     def tick(k: int, deadline_s: float) -> None:
         state["sum"] += deadline_s
 
-    loop = DeadlineLoop(0.001, RealClock(), tick, stats_window_ticks=int(seconds * 1000) + 10, spin_s=spin_s,
-                        fifo_priority=fifo_priority, switch_interval_s=switch_interval_s)
+    loop = DeadlineLoop(
+        0.001,
+        RealClock(),
+        tick,
+        stats_window_ticks=int(seconds * 1000) + 10,
+        spin_s=spin_s,
+        fifo_priority=fifo_priority,
+        switch_interval_s=switch_interval_s,
+    )
     pipeline = Pipeline()
     with pipeline if with_pipeline else contextlib.nullcontext():
         loop.run_in_thread()
@@ -98,8 +106,10 @@ def main() -> int:
     args = parser.parse_args()
     cv2.setNumThreads(1)
     count, longest_s, total_s = spin_gaps(args.seconds, 0.001)
-    print(f"machine: a spinning thread lost {count} gaps > 1 ms in {args.seconds:g} s "
-          f"(longest {longest_s * 1e3:.1f} ms, {total_s / args.seconds * 100:.1f} % of the time)")
+    print(
+        f"machine: a spinning thread lost {count} gaps > 1 ms in {args.seconds:g} s "
+        f"(longest {longest_s * 1e3:.1f} ms, {total_s / args.seconds * 100:.1f} % of the time)"
+    )
     default_switch_s = sys.getswitchinterval()
     scenarios = [
         ("alone", 50, 0.0005, False),
@@ -108,12 +118,16 @@ def main() -> int:
         (f"with pipeline, normal priority, switch {default_switch_s * 1e3:g} ms", None, default_switch_s, True),
     ]
     print(f"1 kHz loop, trivial tick, spin {args.spin_us:g} us, {args.seconds:g} s per scenario")
-    print(f"{'scenario':<48} {'scheduler':<38} {'p50 us':>7} {'p99 us':>7} {'max us':>8} {'missed':>6} "
-          f"{'ticks':>6} {'pipeline fps':>12}")
+    print(
+        f"{'scenario':<48} {'scheduler':<38} {'p50 us':>7} {'p99 us':>7} {'max us':>8} {'missed':>6} "
+        f"{'ticks':>6} {'pipeline fps':>12}"
+    )
     for label, priority, switch_s, with_pipeline in scenarios:
         f = measure(args.seconds, priority, switch_s, with_pipeline, args.spin_us * 1e-6)
-        print(f"{label:<48} {f['scheduler']:<38} {f['lateness_p50_us']:7.1f} {f['lateness_p99_us']:7.1f} "
-              f"{f['lateness_max_us']:8.1f} {f['ticks_missed']:6d} {f['ticks_run']:6d} {f['pipeline_fps']:12.1f}")
+        print(
+            f"{label:<48} {f['scheduler']:<38} {f['lateness_p50_us']:7.1f} {f['lateness_p99_us']:7.1f} "
+            f"{f['lateness_max_us']:8.1f} {f['ticks_missed']:6d} {f['ticks_run']:6d} {f['pipeline_fps']:12.1f}"
+        )
     return 0
 
 

@@ -99,16 +99,23 @@ def measure(base_url: str, diameter_um: float, speed_um_s: float, view: str) -> 
     oldest = [m["delay_oldest_ms"] for m in marks["mosaic"] if m["delay_oldest_ms"] is not None]
     frame_delays = [m["delay_ms"] for m in marks["frames"] if m["delay_ms"] is not None]
     return {
-        "scan_s": elapsed_s, "scan_status": scan["status"], "frames_registered": scan.get("frames"),
-        "camera_hz": camera_hz, "mosaic_repaints": len(marks["mosaic"]),
+        "scan_s": elapsed_s,
+        "scan_status": scan["status"],
+        "frames_registered": scan.get("frames"),
+        "camera_hz": camera_hz,
+        "mosaic_repaints": len(marks["mosaic"]),
         "mosaic_repaints_per_s": len(marks["mosaic"]) / elapsed_s,
-        "delay_newest_p50_ms": percentile(newest, 50), "delay_newest_p95_ms": percentile(newest, 95),
+        "delay_newest_p50_ms": percentile(newest, 50),
+        "delay_newest_p95_ms": percentile(newest, 95),
         "delay_newest_max_ms": max(newest, default=math.nan),
-        "delay_oldest_p50_ms": percentile(oldest, 50), "delay_oldest_p95_ms": percentile(oldest, 95),
+        "delay_oldest_p50_ms": percentile(oldest, 50),
+        "delay_oldest_p95_ms": percentile(oldest, 95),
         "live_view_fps": len(marks["frames"]) / elapsed_s,
-        "frame_delay_p50_ms": percentile(frame_delays, 50), "frame_delay_p95_ms": percentile(frame_delays, 95),
+        "frame_delay_p50_ms": percentile(frame_delays, 50),
+        "frame_delay_p95_ms": percentile(frame_delays, 95),
         "page_raf_per_s": marks["raf"] / elapsed_s,
-        "chromium_cpu_percent": 100.0 * chromium_cpu, "load_average": machine_load,
+        "chromium_cpu_percent": 100.0 * chromium_cpu,
+        "load_average": machine_load,
     }
 
 
@@ -128,20 +135,30 @@ def main() -> int:
                 calibrate(client)
         with running_server(base, calibration_dir=calibration_dir) as server:
             figures = measure(server.url, args.diameter_um, args.speed_um_s, args.view)
-    print(f"spiral {args.diameter_um:g} um at {args.speed_um_s:g} um/s, view {args.view}: {figures['scan_s']:.1f} s "
-          f"scanning ({figures['scan_status']}), camera {figures['camera_hz'] or 0:.0f} fps, "
-          f"{figures['frames_registered']} frames registered")
-    print(f"mosaic on screen behind the engine (newest frame shown): p50 {figures['delay_newest_p50_ms']:.0f} ms, "
-          f"p95 {figures['delay_newest_p95_ms']:.0f} ms, max {figures['delay_newest_max_ms']:.0f} ms  "
-          "(aim: p95 < 150 ms)")
-    print("mosaic on screen behind the engine (oldest frame of each batch): "
-          f"p50 {figures['delay_oldest_p50_ms']:.0f} ms, p95 {figures['delay_oldest_p95_ms']:.0f} ms")
+    print(
+        f"spiral {args.diameter_um:g} um at {args.speed_um_s:g} um/s, view {args.view}: {figures['scan_s']:.1f} s "
+        f"scanning ({figures['scan_status']}), camera {figures['camera_hz'] or 0:.0f} fps, "
+        f"{figures['frames_registered']} frames registered"
+    )
+    print(
+        f"mosaic on screen behind the engine (newest frame shown): p50 {figures['delay_newest_p50_ms']:.0f} ms, "
+        f"p95 {figures['delay_newest_p95_ms']:.0f} ms, max {figures['delay_newest_max_ms']:.0f} ms  "
+        "(aim: p95 < 150 ms)"
+    )
+    print(
+        "mosaic on screen behind the engine (oldest frame of each batch): "
+        f"p50 {figures['delay_oldest_p50_ms']:.0f} ms, p95 {figures['delay_oldest_p95_ms']:.0f} ms"
+    )
     print(f"mosaic repaints: {figures['mosaic_repaints_per_s']:.1f} /s ({figures['mosaic_repaints']} in the scan)")
-    print(f"live probe view: {figures['live_view_fps']:.1f} fps shown (aim: >= 30), delay p50 "
-          f"{figures['frame_delay_p50_ms']:.0f} ms, p95 {figures['frame_delay_p95_ms']:.0f} ms")
-    print(f"page animation frames: {figures['page_raf_per_s']:.1f} /s; Chromium used "
-          f"{figures['chromium_cpu_percent']:.0f} % of a core; machine load average {figures['load_average']:.1f} "
-          f"on {os.cpu_count()} cores")
+    print(
+        f"live probe view: {figures['live_view_fps']:.1f} fps shown (aim: >= 30), delay p50 "
+        f"{figures['frame_delay_p50_ms']:.0f} ms, p95 {figures['frame_delay_p95_ms']:.0f} ms"
+    )
+    print(
+        f"page animation frames: {figures['page_raf_per_s']:.1f} /s; Chromium used "
+        f"{figures['chromium_cpu_percent']:.0f} % of a core; machine load average {figures['load_average']:.1f} "
+        f"on {os.cpu_count()} cores"
+    )
     return 0
 
 

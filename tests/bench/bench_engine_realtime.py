@@ -32,8 +32,9 @@ def main() -> None:
     try:
         engine = session.engine
         before = engine.loop_stats.snapshot()
-        record, truth = run_scan(session, parse_plan({"pattern": "spiral", "diameter_um": args.diameter_um,
-                                                      "speed_um_s": args.speed_um_s}))
+        record, truth = run_scan(
+            session, parse_plan({"pattern": "spiral", "diameter_um": args.diameter_um, "speed_um_s": args.speed_um_s})
+        )
         timing = engine.loop_stats.snapshot()
         delays_ms = np.array(engine.acquisition_delays_s) * 1e3
         pipeline_ms = np.array(engine.pipeline_delays_s) * 1e3
@@ -43,19 +44,27 @@ def main() -> None:
     duration_s = (record.t_ended_s or 0.0) - (record.t_started_s or 0.0)
     expected = duration_s * config.active_probe.fps
     period_ms = 1e3 / config.rates.daq_hz
-    print(f"scan: {record.status.value}, {duration_s:.2f} s, frames {len(record.estimates)} of {expected:.0f} "
-          f"expected, rejected {sum(not e.accepted for e in record.estimates)}")
-    print(f"control loop: lateness p50 {timing.lateness_p50_us:.0f} us, p99 {timing.lateness_p99_us:.0f} us, "
-          f"max {timing.lateness_max_us:.0f} us; missed ticks {timing.ticks_missed - before.ticks_missed} "
-          f"of {timing.ticks_run - before.ticks_run}; tick duration p50 {timing.duration_p50_us:.0f} us, "
-          f"p99 {timing.duration_p99_us:.0f} us; scheduler {engine.loop_scheduler}")
+    print(
+        f"scan: {record.status.value}, {duration_s:.2f} s, frames {len(record.estimates)} of {expected:.0f} "
+        f"expected, rejected {sum(not e.accepted for e in record.estimates)}"
+    )
+    print(
+        f"control loop: lateness p50 {timing.lateness_p50_us:.0f} us, p99 {timing.lateness_p99_us:.0f} us, "
+        f"max {timing.lateness_max_us:.0f} us; missed ticks {timing.ticks_missed - before.ticks_missed} "
+        f"of {timing.ticks_run - before.ticks_run}; tick duration p50 {timing.duration_p50_us:.0f} us, "
+        f"p99 {timing.duration_p99_us:.0f} us; scheduler {engine.loop_scheduler}"
+    )
     if delays_ms.size:
-        print(f"frame to servo correction: p50 {np.percentile(delays_ms, 50):.1f} ms, "
-              f"p95 {np.percentile(delays_ms, 95):.1f} ms (+ up to {period_ms:.0f} ms to the next tick); "
-              f"frame period {1e3 / config.active_probe.fps:.1f} ms")
-        print(f"  of which the console's share (camera delivering the frame to the correction): "
-              f"p50 {np.percentile(pipeline_ms, 50):.1f} ms, p95 {np.percentile(pipeline_ms, 95):.1f} ms; the rest is "
-              f"the simulated camera's delivery (rendering, its process's loop, waiting for a core)")
+        print(
+            f"frame to servo correction: p50 {np.percentile(delays_ms, 50):.1f} ms, "
+            f"p95 {np.percentile(delays_ms, 95):.1f} ms (+ up to {period_ms:.0f} ms to the next tick); "
+            f"frame period {1e3 / config.active_probe.fps:.1f} ms"
+        )
+        print(
+            f"  of which the console's share (camera delivering the frame to the correction): "
+            f"p50 {np.percentile(pipeline_ms, 50):.1f} ms, p95 {np.percentile(pipeline_ms, 95):.1f} ms; the rest is "
+            f"the simulated camera's delivery (rendering, its process's loop, waiting for a core)"
+        )
     print("scan figures:", json.dumps({k: (round(v, 1) if isinstance(v, float) else v) for k, v in metrics.items()}))
 
 

@@ -81,9 +81,11 @@ def pybundle_crop_filter_mask(calibration: BundleCalibration, sigma_px: float) -
 def report(name: str, frame: np.ndarray, background: np.ndarray | None, frames: int) -> None:
     calibration = calibrate_bundle(background if background is not None else frame)
     pipeline = ImagingPipeline(calibration, background=background, working_px=WORKING_PX)
-    print(f"{name}: {frame.shape[1]} x {frame.shape[0]} {frame.dtype}, bundle {calibration.diameter_px:.0f} px, "
-          f"core spacing {calibration.core_spacing_px:.2f} px, sigma {pipeline.core_sigma_px:.2f} px, "
-          f"{pipeline.camera_px_per_working_px:.2f} camera px per working px")
+    print(
+        f"{name}: {frame.shape[1]} x {frame.shape[0]} {frame.dtype}, bundle {calibration.diameter_px:.0f} px, "
+        f"core spacing {calibration.core_spacing_px:.2f} px, sigma {pipeline.core_sigma_px:.2f} px, "
+        f"{pipeline.camera_px_per_working_px:.2f} camera px per working px"
+    )
     ours = ms_per_call(lambda: pipeline.process(frame), frames)
     print(f"  ImagingPipeline.process          {ours:7.3f} ms/frame  ({1e3 / ours:6.0f} frames/s)")
     plain = full_resolution_gaussian(calibration, pipeline.core_sigma_px)

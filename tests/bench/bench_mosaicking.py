@@ -90,13 +90,23 @@ def run_endoscan(frames: list[np.ndarray], background: np.ndarray, um_per_camera
         estimates.append(mosaicker.add(frame))
         seconds[seq] = time.perf_counter() - started
     accepted = [e for e in estimates if e.accepted]
-    return Track("endoscan", mosaicker.um_per_px, seconds, np.array([e.seq for e in accepted]),
-                 np.array([e.position_um for e in accepted]))
+    return Track(
+        "endoscan",
+        mosaicker.um_per_px,
+        seconds,
+        np.array([e.seq for e in accepted]),
+        np.array([e.position_um for e in accepted]),
+    )
 
 
 def new_pybundle_mosaic(size_px: int) -> pybundle.Mosaic:
-    return pybundle.Mosaic(size_px, resize=PYBUNDLE_RESIZE_PX, templateSize=PYBUNDLE_TEMPLATE_HALF_PX, blend=False,
-                           boundaryMethod=pybundle.Mosaic.EXPAND)
+    return pybundle.Mosaic(
+        size_px,
+        resize=PYBUNDLE_RESIZE_PX,
+        templateSize=PYBUNDLE_TEMPLATE_HALF_PX,
+        blend=False,
+        boundaryMethod=pybundle.Mosaic.EXPAND,
+    )
 
 
 def pybundle_axes() -> np.ndarray:
@@ -113,9 +123,9 @@ def pybundle_axes() -> np.ndarray:
     responses = np.empty((2, 2))
     for column, (dx, dy) in enumerate(content_moves.T.astype(int)):
         mosaic = new_pybundle_mosaic(4 * side)
-        first = texture[side // 2:side // 2 + side, side // 2:side // 2 + side]
+        first = texture[side // 2 : side // 2 + side, side // 2 : side // 2 + side]
         # Content at (column c, row r) of the first frame is at (c + dx, r + dy) in the second.
-        second = texture[side // 2 - dy:side // 2 - dy + side, side // 2 - dx:side // 2 - dx + side]
+        second = texture[side // 2 - dy : side // 2 - dy + side, side // 2 - dx : side // 2 - dx + side]
         mosaic.add(first)
         before = (mosaic.currentX, mosaic.currentY)
         mosaic.add(second)
@@ -127,12 +137,25 @@ def pybundle_axes() -> np.ndarray:
     return np.round(to_probe) + 0.0  # + 0.0: no negative zeros in the printout
 
 
-def run_pybundle(frames: list[np.ndarray], background: np.ndarray, core_spacing_px: float, um_per_camera_px: float,
-                 mosaic_um: float, to_probe: np.ndarray) -> Track:
+def run_pybundle(
+    frames: list[np.ndarray],
+    background: np.ndarray,
+    core_spacing_px: float,
+    um_per_camera_px: float,
+    mosaic_um: float,
+    to_probe: np.ndarray,
+) -> Track:
     """PyFibreBundle's run; to_probe from pybundle_axes."""
-    bundle = pybundle.PyBundle(coreMethod=pybundle.PyBundle.FILTER,
-                               filterSize=PAPER_SIGMA_PER_SPACING * core_spacing_px, backgroundImage=background,
-                               calibImage=background, autoLoc=True, crop=True, applyMask=True, outputType="float32")
+    bundle = pybundle.PyBundle(
+        coreMethod=pybundle.PyBundle.FILTER,
+        filterSize=PAPER_SIGMA_PER_SPACING * core_spacing_px,
+        backgroundImage=background,
+        calibImage=background,
+        autoLoc=True,
+        crop=True,
+        applyMask=True,
+        outputType="float32",
+    )
     bundle.calibrate()
     crop_px = bundle.process(frames[0]).shape[1]
     um_per_px = crop_px * um_per_camera_px / PYBUNDLE_RESIZE_PX
@@ -173,20 +196,28 @@ def main() -> None:
         runs: tuple[list[Track], list[Track]] = ([], [])
         for _ in range(args.runs):
             runs[0].append(run_endoscan(frames, background, um_per_camera_px, float(meta["fps"])))
-            runs[1].append(run_pybundle(frames, background, spacing_px, um_per_camera_px,
-                                        2.0 * SPIRAL_DIAMETER_UM + 600.0, to_probe))
+            runs[1].append(
+                run_pybundle(
+                    frames, background, spacing_px, um_per_camera_px, 2.0 * SPIRAL_DIAMETER_UM + 600.0, to_probe
+                )
+            )
         tracks = [max(pipeline_runs, key=lambda track: track.warm_fps(args.warmup)) for pipeline_runs in runs]
         drifts = [drift_of_estimates(folder, t.seqs, t.xy_um) for t in tracks]
 
-    print(f"\n{len(frames)} frames of {frames[0].shape[1]} x {frames[0].shape[0]} px, {meta['phantom']} phantom, "
-          f"{meta['pattern']} at {meta['speed_um_s']:.0f} um/s; one thread (cv2 threads "
-          f"{cv2.getNumThreads()}); timing warm from frame {args.warmup}, fastest of {args.runs} runs")
-    print(f"PyFibreBundle: filterSize {PAPER_SIGMA_PER_SPACING * spacing_px:.2f} px "
-          f"(core spacing {spacing_px:.2f} px)")
-    print(f"PyFibreBundle position, measured on a shifted texture: probe (x, y) = {to_probe.tolist()} "
-          "(dcurrentX, dcurrentY)\n")
-    header = f"{'pipeline':<15}{'frames/s':>10}{'ms/frame':>10}{'positioned':>12}{'um/px':>8}{'median err':>12}" \
-             f"{'max err':>9}{'max err':>9}{'% of path':>11}{'end err':>9}"
+    print(
+        f"\n{len(frames)} frames of {frames[0].shape[1]} x {frames[0].shape[0]} px, {meta['phantom']} phantom, "
+        f"{meta['pattern']} at {meta['speed_um_s']:.0f} um/s; one thread (cv2 threads "
+        f"{cv2.getNumThreads()}); timing warm from frame {args.warmup}, fastest of {args.runs} runs"
+    )
+    print(f"PyFibreBundle: filterSize {PAPER_SIGMA_PER_SPACING * spacing_px:.2f} px (core spacing {spacing_px:.2f} px)")
+    print(
+        f"PyFibreBundle position, measured on a shifted texture: probe (x, y) = {to_probe.tolist()} "
+        "(dcurrentX, dcurrentY)\n"
+    )
+    header = (
+        f"{'pipeline':<15}{'frames/s':>10}{'ms/frame':>10}{'positioned':>12}{'um/px':>8}{'median err':>12}"
+        f"{'max err':>9}{'max err':>9}{'% of path':>11}{'end err':>9}"
+    )
     units = f"{'':<15}{'':>10}{'':>10}{'':>12}{'':>8}{'um (px)':>12}{'um':>9}{'px':>9}{'':>11}{'um':>9}"
     print(header)
     print(units)
@@ -194,9 +225,11 @@ def main() -> None:
     for track, drift in zip(tracks, drifts):
         fps = track.warm_fps(args.warmup)
         median = f"{drift['median_error_um']:.2f} ({drift['median_error_um'] / track.um_per_px:.2f})"
-        print(f"{track.name:<15}{fps:>10.0f}{1000.0 / fps:>10.3f}{len(track.seqs):>12d}{track.um_per_px:>8.3f}"
-              f"{median:>12}{drift['max_error_um']:>9.2f}{drift['max_error_um'] / track.um_per_px:>9.2f}"
-              f"{100.0 * drift['max_drift_fraction']:>11.3f}{drift['end_error_um']:>9.2f}")
+        print(
+            f"{track.name:<15}{fps:>10.0f}{1000.0 / fps:>10.3f}{len(track.seqs):>12d}{track.um_per_px:>8.3f}"
+            f"{median:>12}{drift['max_error_um']:>9.2f}{drift['max_error_um'] / track.um_per_px:>9.2f}"
+            f"{100.0 * drift['max_drift_fraction']:>11.3f}{drift['end_error_um']:>9.2f}"
+        )
     ratio = tracks[0].warm_fps(args.warmup) / tracks[1].warm_fps(args.warmup)
     print(f"\nendoscan / PyFibreBundle: {ratio:.2f}x frames/s; true path {drifts[0]['path_length_um']:.0f} um")
     print("aims: endoscan >= 2x PyFibreBundle, >= 1000 frames/s whole pipeline on one core, sub-pixel accuracy")

@@ -44,11 +44,13 @@ SCAN_SPEED_UM_S = 2000.0
 
 def spiral_positions_um(frames: int, fps: float, exposure_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """(start, end) of each frame's exposure along an Archimedean spiral at constant tangential speed."""
+
     def at(t_s: float) -> np.ndarray:
         # Arc length of r = b theta is about b theta^2 / 2 for theta >> 1; invert for constant speed.
         b = SPIRAL_PITCH_UM / (2.0 * math.pi)
         theta = math.sqrt(2.0 * (SCAN_SPEED_UM_S * t_s + 2000.0) / b)
         return np.array([b * theta * math.cos(theta), b * theta * math.sin(theta)])
+
     return [(at((k + 1) / fps - exposure_s), at((k + 1) / fps)) for k in range(frames)]
 
 
@@ -70,10 +72,14 @@ def main() -> int:
     t2 = time.perf_counter()
     renderer.render(tissue, tuple(path[0][0]), tuple(path[0][1]), phi_rad)
     t3 = time.perf_counter()
-    print(f"probe {probe.label}: {probe.camera_px} x {probe.camera_px} px, {renderer.optics.cores} cores, "
-          f"{probe.fps:g} fps; phantom {args.phantom}")
-    print(f"start-up: phantom {1e3 * (t1 - t0):.1f} ms, renderer {1e3 * (t2 - t1):.1f} ms, "
-          f"first frame {1e3 * (t3 - t2):.1f} ms, total {1e3 * (t3 - t0):.1f} ms")
+    print(
+        f"probe {probe.label}: {probe.camera_px} x {probe.camera_px} px, {renderer.optics.cores} cores, "
+        f"{probe.fps:g} fps; phantom {args.phantom}"
+    )
+    print(
+        f"start-up: phantom {1e3 * (t1 - t0):.1f} ms, renderer {1e3 * (t2 - t1):.1f} ms, "
+        f"first frame {1e3 * (t3 - t2):.1f} ms, total {1e3 * (t3 - t0):.1f} ms"
+    )
 
     gc.freeze()
 
@@ -97,20 +103,28 @@ def main() -> int:
     ahead = make_phantom(args.phantom, seed=sim.seed)
     ahead.render_in_background()
     # The instrument starts with the tissue under the probe made (its start-up prefetch): so does this pass.
-    ahead.patch_px(*(np.floor(path[0][0] / ahead.um_per_px).astype(int) - ahead.tile_px // 2), ahead.tile_px,
-                   ahead.tile_px)
+    ahead.patch_px(
+        *(np.floor(path[0][0] / ahead.um_per_px).astype(int) - ahead.tile_px // 2), ahead.tile_px, ahead.tile_px
+    )
     in_background = timed_pass(ahead, paced=True)
     cached = timed_pass(tissue, paced=False)
-    for label, (wall_ms, cpu_ms, process_ms) in (("tiles made on demand", on_demand),
-                                                 ("tiles made ahead, paced", in_background), ("tiles cached", cached)):
+    for label, (wall_ms, cpu_ms, process_ms) in (
+        ("tiles made on demand", on_demand),
+        ("tiles made ahead, paced", in_background),
+        ("tiles cached", cached),
+    ):
         cpu_mean_ms = float(cpu_ms.mean())
-        print(f"{label}: {args.frames} frames, wall {wall_ms.mean():.2f} ms/frame (median {np.median(wall_ms):.2f}, "
-              f"p99 {np.percentile(wall_ms, 99):.2f}, max {wall_ms.max():.1f}), CPU {cpu_mean_ms:.2f} ms/frame "
-              f"(median {np.median(cpu_ms):.2f}); a {probe.fps:g} fps stream uses {cpu_mean_ms * probe.fps / 10:.0f} % "
-              f"of one core (wall: {wall_ms.mean() * probe.fps / 10:.0f} %, whole process with any tile thread: "
-              f"{process_ms * probe.fps / 10:.0f} %)")
-    print(f"tiles touched: {tiles} ({tiles * tissue.tile_px**2 / 2**20:.0f} MiB) on demand, {ahead.cached_tiles} "
-          f"made ahead; path {np.hypot(*(path[-1][1] - path[0][0])):.0f} um from start")
+        print(
+            f"{label}: {args.frames} frames, wall {wall_ms.mean():.2f} ms/frame (median {np.median(wall_ms):.2f}, "
+            f"p99 {np.percentile(wall_ms, 99):.2f}, max {wall_ms.max():.1f}), CPU {cpu_mean_ms:.2f} ms/frame "
+            f"(median {np.median(cpu_ms):.2f}); a {probe.fps:g} fps stream uses {cpu_mean_ms * probe.fps / 10:.0f} % "
+            f"of one core (wall: {wall_ms.mean() * probe.fps / 10:.0f} %, whole process with any tile thread: "
+            f"{process_ms * probe.fps / 10:.0f} %)"
+        )
+    print(
+        f"tiles touched: {tiles} ({tiles * tissue.tile_px**2 / 2**20:.0f} MiB) on demand, {ahead.cached_tiles} "
+        f"made ahead; path {np.hypot(*(path[-1][1] - path[0][0])):.0f} um from start"
+    )
     for name in ("grid", "fibres", "cells"):
         fresh = make_phantom(name, seed=sim.seed)
         t = time.perf_counter()

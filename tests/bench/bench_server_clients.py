@@ -109,9 +109,11 @@ async def _scan_with_clients(server, plan: dict, observers: int, epoch_perf_s: f
     stop = asyncio.Event()
     tasks = []
     for name in names:
-        tasks += [asyncio.create_task(_state(server.ws_url("state", name), stop)),
-                  asyncio.create_task(_telemetry(server.ws_url("telemetry", name), figures[name], stop)),
-                  asyncio.create_task(_images(server.ws_url("images", name), figures[name], epoch_perf_s, stop))]
+        tasks += [
+            asyncio.create_task(_state(server.ws_url("state", name), stop)),
+            asyncio.create_task(_telemetry(server.ws_url("telemetry", name), figures[name], stop)),
+            asyncio.create_task(_images(server.ws_url("images", name), figures[name], epoch_perf_s, stop)),
+        ]
     await asyncio.sleep(2.0)
     for each in figures.values():
         each.telemetry = each.frames = each.tiles = each.dropped = 0
@@ -141,15 +143,21 @@ class CpuMeter:
 
     def _sample(self) -> tuple[float, float, float, float]:
         group = [pid for pid in _group_members(self._server_pid) if pid != self._server_pid]
-        return (time.monotonic(), _cpu_s(self._server_pid), sum(_cpu_s(pid) for pid in group if _alive(pid)),
-                _cpu_s(os.getpid()))
+        return (
+            time.monotonic(),
+            _cpu_s(self._server_pid),
+            sum(_cpu_s(pid) for pid in group if _alive(pid)),
+            _cpu_s(os.getpid()),
+        )
 
     def report(self) -> str:
         end = self._sample()
         elapsed_s = end[0] - self._start[0]
         server, children, clients = ((end[i] - self._start[i]) / elapsed_s * 100.0 for i in (1, 2, 3))
-        return (f"CPU: server process {server:.0f} %, its simulator and image worker {children:.0f} %, "
-                f"clients {clients:.0f} % of a core")
+        return (
+            f"CPU: server process {server:.0f} %, its simulator and image worker {children:.0f} %, "
+            f"clients {clients:.0f} % of a core"
+        )
 
 
 def _percentiles_ms(values: list[float]) -> str:
@@ -160,9 +168,11 @@ def _percentiles_ms(values: list[float]) -> str:
 
 
 def _timing_line(label: str, timing: dict) -> str:
-    return (f"{label}: lateness p50 {timing['lateness_p50_us']:.0f} us, p99 {timing['lateness_p99_us']:.0f} us, "
-            f"max {timing['lateness_max_us']:.0f} us; missed {timing['ticks_missed']} of {timing['ticks_run']} "
-            f"ticks so far; {timing['scheduler']}")
+    return (
+        f"{label}: lateness p50 {timing['lateness_p50_us']:.0f} us, p99 {timing['lateness_p99_us']:.0f} us, "
+        f"max {timing['lateness_max_us']:.0f} us; missed {timing['ticks_missed']} of {timing['ticks_run']} "
+        f"ticks so far; {timing['scheduler']}"
+    )
 
 
 def main() -> None:
@@ -189,30 +199,41 @@ def main() -> None:
                 alone_cpu = meter.report()
             meter = CpuMeter(server.process.pid)
             with_clients, figures, elapsed_s = asyncio.run(
-                _scan_with_clients(server, plan, args.observers, epoch_perf_s))
+                _scan_with_clients(server, plan, args.observers, epoch_perf_s)
+            )
             clients_cpu = meter.report()
     duration_s = with_clients["scan"]["duration_s"] or elapsed_s
-    print(f"scan: {plan['diameter_um']:.0f} um spiral at {plan['speed_um_s']:.0f} um/s, {duration_s:.1f} s; "
-          f"frames {alone['frames']} without clients, {with_clients['scan']['frames']} with")
+    print(
+        f"scan: {plan['diameter_um']:.0f} um spiral at {plan['speed_um_s']:.0f} um/s, {duration_s:.1f} s; "
+        f"frames {alone['frames']} without clients, {with_clients['scan']['frames']} with"
+    )
     print(_timing_line("control loop, no client", alone_timing))
     print(f"  {alone_cpu}")
     print(_timing_line(f"control loop, 1 + {args.observers} clients", with_clients["timing"]))
     print(f"  {clients_cpu}")
     print(f"per client over {elapsed_s:.1f} s (scan command to its end):")
     for each in figures:
-        print(f"  {each.name:<11} telemetry {each.telemetry / elapsed_s:5.1f} Hz, frames {each.frames / elapsed_s:5.1f}"
-              f" Hz, tiles {each.tiles / elapsed_s:6.1f} /s, dropped {each.dropped}")
+        print(
+            f"  {each.name:<11} telemetry {each.telemetry / elapsed_s:5.1f} Hz, frames {each.frames / elapsed_s:5.1f}"
+            f" Hz, tiles {each.tiles / elapsed_s:6.1f} /s, dropped {each.dropped}"
+        )
     newest = [delay for each in figures for delay in each.tile_delay_s]
     worst = [delay for each in figures for delay in each.tile_worst_delay_s]
     print(f"frame acquisition to tile at the client, newest frame shown: {_percentiles_ms(newest)}")
     print(f"frame acquisition to tile at the client, oldest frame since the previous batch: {_percentiles_ms(worst)}")
-    print("  of which acquisition to the mosaic update reaching the server (engine): "
-          f"{_percentiles_ms([d for each in figures for d in each.engine_part_s])}")
-    print("  and from there to the tile at the client (server, encoding, network): "
-          f"{_percentiles_ms([d for each in figures for d in each.server_part_s])}")
+    print(
+        "  of which acquisition to the mosaic update reaching the server (engine): "
+        f"{_percentiles_ms([d for each in figures for d in each.engine_part_s])}"
+    )
+    print(
+        "  and from there to the tile at the client (server, encoding, network): "
+        f"{_percentiles_ms([d for each in figures for d in each.server_part_s])}"
+    )
     for label, timing in (("no client", alone_timing), ("with clients", with_clients["timing"])):
-        print(f"engine frame to servo correction, {label}: p50 {timing['frame_to_correction_p50_ms']:.1f} ms, "
-              f"p95 {timing['frame_to_correction_p95_ms']:.1f} ms")
+        print(
+            f"engine frame to servo correction, {label}: p50 {timing['frame_to_correction_p50_ms']:.1f} ms, "
+            f"p95 {timing['frame_to_correction_p95_ms']:.1f} ms"
+        )
     rates = [each.telemetry / elapsed_s for each in figures]
     print(f"telemetry rate over clients: min {min(rates):.1f} Hz, median {statistics.median(rates):.1f} Hz")
     if ENGINE_FAILURES:

@@ -93,8 +93,13 @@ _DEFAULT_LIMIT_INCREMENTS = 1_800_000_000
 
 def default_identity(node_id: int) -> ControllerIdentity:
     return ControllerIdentity(
-        device_type=DEVICE_TYPE_SERVO_DRIVE, vendor_id=FAULHABER_VENDOR_ID, product_code=3002, revision=0x0001_0005,
-        serial_number=0x0005_0000 + node_id, device_name="MCBL 3002 S CF", software_version="3150.01K (simulated)",
+        device_type=DEVICE_TYPE_SERVO_DRIVE,
+        vendor_id=FAULHABER_VENDOR_ID,
+        product_code=3002,
+        revision=0x0001_0005,
+        serial_number=0x0005_0000 + node_id,
+        device_name="MCBL 3002 S CF",
+        software_version="3150.01K (simulated)",
     )
 
 
@@ -147,10 +152,19 @@ class _GuardRequestListener(can.Listener):
 class FaulhaberControllerSim:
     """One simulated controller; start() is its power switch."""
 
-    def __init__(self, node_id: int, motor: MotorChannel, channel: str, interface: str = "virtual",
-                 bitrate: int = 1_000_000, tick_hz: float = 200.0, identity: ControllerIdentity | None = None,
-                 target_window_increments: int = 20, now_s: Callable[[], float] | None = None,
-                 stepped: bool = False) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        motor: MotorChannel,
+        channel: str,
+        interface: str = "virtual",
+        bitrate: int = 1_000_000,
+        tick_hz: float = 200.0,
+        identity: ControllerIdentity | None = None,
+        target_window_increments: int = 20,
+        now_s: Callable[[], float] | None = None,
+        stepped: bool = False,
+    ) -> None:
         self.node_id = node_id
         self.identity = identity or default_identity(node_id)
         self._motor = motor
@@ -191,8 +205,7 @@ class FaulhaberControllerSim:
         with self._lock:
             self._boot()
         if not self._stepped:
-            self._timer = threading.Thread(target=self._run_timer, name=f"faulhaber-sim-{self.node_id}",
-                                           daemon=True)
+            self._timer = threading.Thread(target=self._run_timer, name=f"faulhaber-sim-{self.node_id}", daemon=True)
             self._timer.start()
 
     def tick(self, t_s: float) -> None:
@@ -326,8 +339,12 @@ class FaulhaberControllerSim:
         return statusword_for(self._drive_state, target_reached=reached)
 
     def _motor_driven(self) -> bool:
-        return (self._drive_state is DriveState.OPERATION_ENABLED and self._mode == FAULHABER_MODE
-                and self._set_value_source is SetValueSource.ANALOG and self._analog_positioning)
+        return (
+            self._drive_state is DriveState.OPERATION_ENABLED
+            and self._mode == FAULHABER_MODE
+            and self._set_value_source is SetValueSource.ANALOG
+            and self._analog_positioning
+        )
 
     def _set_drive_state(self, state: DriveState) -> None:
         self._drive_state = state
@@ -346,9 +363,14 @@ class FaulhaberControllerSim:
         mechanics_limit = self._motor.increments_per_v * ANALOG_FULL_SCALE_V
         for limit in (self._upper_limit, -self._lower_limit):
             if abs(limit - mechanics_limit) > 1.0:
-                logger.warning("node %d: LL range %d does not match the simulated mechanics' %.0f increments at "
-                               "%.0f V; the simulated motor follows the mechanics", self.node_id, limit,
-                               mechanics_limit, ANALOG_FULL_SCALE_V)
+                logger.warning(
+                    "node %d: LL range %d does not match the simulated mechanics' %.0f increments at "
+                    "%.0f V; the simulated motor follows the mechanics",
+                    self.node_id,
+                    limit,
+                    mechanics_limit,
+                    ANALOG_FULL_SCALE_V,
+                )
 
     def _apply_controlword(self, controlword: int) -> None:
         rising_reset = bool(controlword & FAULT_RESET_BIT) and not self._last_controlword & FAULT_RESET_BIT

@@ -57,9 +57,16 @@ _SCHEDULE_EPS_S = 1e-9
 class SimCanopenMotors:
     """engine.ports.MotorAxes of the simulated instrument, over a simulated CANopen bus."""
 
-    def __init__(self, drive: AxesDrive, config: InstrumentConfig, can: CanConfig,
-                 on_fault: FaultHandler | None = None, log_file: Path | str | None = None,
-                 clock: TimeSource | None = None, stepped: bool = False) -> None:
+    def __init__(
+        self,
+        drive: AxesDrive,
+        config: InstrumentConfig,
+        can: CanConfig,
+        on_fault: FaultHandler | None = None,
+        log_file: Path | str | None = None,
+        clock: TimeSource | None = None,
+        stepped: bool = False,
+    ) -> None:
         # Prefixed, so that a configured name like "can0" still gives the logs their channel number.
         channel = f"sim-{uuid.uuid4().hex[:12]}-{can.channel}"
         can_config = can.model_copy(update={"interface": "virtual", "channel": channel})
@@ -70,12 +77,20 @@ class SimCanopenMotors:
         self._stop_stepping = threading.Event()
         self._stepping: threading.Thread | None = None
         self.controllers = tuple(
-            FaulhaberControllerSim(node_id, drive.channel(axis), channel=channel, bitrate=can_config.bitrate,
-                                   tick_hz=config.rates.can_status_hz,
-                                   now_s=None if clock is None else clock.now_s, stepped=stepped)
-            for axis, node_id in enumerate(can_config.node_ids))
-        self.master = FaulhaberMotors(config, can_config, on_fault=on_fault, log_file=log_file, clock=clock,
-                                      stepped=stepped)
+            FaulhaberControllerSim(
+                node_id,
+                drive.channel(axis),
+                channel=channel,
+                bitrate=can_config.bitrate,
+                tick_hz=config.rates.can_status_hz,
+                now_s=None if clock is None else clock.now_s,
+                stepped=stepped,
+            )
+            for axis, node_id in enumerate(can_config.node_ids)
+        )
+        self.master = FaulhaberMotors(
+            config, can_config, on_fault=on_fault, log_file=log_file, clock=clock, stepped=stepped
+        )
 
     def start(self) -> None:
         """Switch the controllers on and bring them up from the master."""
@@ -101,8 +116,9 @@ class SimCanopenMotors:
         """Stepped on a real clock: call on_time from a thread of its own at each status period (after start())."""
         if not self._stepped or self._clock is None:
             raise RuntimeError("start_stepping() needs stepped motors and the clock to step them on")
-        self._stepping = threading.Thread(target=self._step_on_clock, args=(self._clock,), name="sim-can-stepper",
-                                          daemon=True)
+        self._stepping = threading.Thread(
+            target=self._step_on_clock, args=(self._clock,), name="sim-can-stepper", daemon=True
+        )
         self._stepping.start()
 
     def _step_on_clock(self, clock: TimeSource) -> None:

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import tifffile
 
+from engine.json_types import JsonDict
 from engine.mosaic import Mosaic
 
 _UM = "\N{MICRO SIGN}m"
@@ -47,7 +48,7 @@ def write_ome_tiff(
             raise ValueError(f"um_per_px must be a positive number for an image source, got {um_per_px!r}")
         image = _check_image(source)
     out = Path(path)
-    metadata: dict = {
+    metadata: JsonDict = {  # OME-XML metadata, as tifffile takes it
         "axes": "YX",
         "Name": out.name,
         "Description": "endoscan mosaic; Plane PositionX/Y: mosaic-frame position of the centre of pixel (0, 0)",

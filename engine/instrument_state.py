@@ -69,6 +69,9 @@ that must be atomic with acceptance, such as arming the laser interlock. estop c
 Threads: requests, completions and faults may come from any thread (the control loop, the server); transitions are
 serialised by an RLock. current, desired and state_snapshot() read an immutable snapshot without taking the lock,
 so readers (and event listeners) never wait for a transition.
+
+Over 400 lines because the transition table, the gates, desired and current state and the event log entries are one
+safety contract; keeping them in one module means no command path can be added beside it.
 """
 
 from __future__ import annotations

@@ -75,6 +75,9 @@ Axial deviation
     evaluates to u = 9/8 r_p^2 (S_l - 7a/15) / a^2. The tissue contact is set against the plane that best fits the tip
     over the linear workspace, so tip_axial_deviation_um() reports the distance from that least-squares plane:
     43.5 um at the corners of the linear workspace (the paper: < 50 um at the extremes).
+
+Over 400 lines because the chain is one model: each stage's forward and inverse map and its derivation stay beside
+each other, so the inversion the control loop relies on is read and changed in one place.
 """
 
 from __future__ import annotations

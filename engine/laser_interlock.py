@@ -24,6 +24,9 @@ Threads: the control loop calls update_position() (1 kHz or the CAN status rate)
 fires; every method takes one RLock. The interlock never calls into the state machine, so the state machine may call
 it under its own lock (as the arm_laser gate, or from its laser_armed exit action); the engine reconciles the state
 machine when the interlock disarms itself (armed turns False while the machine is in laser_armed).
+
+Over 400 lines because every condition for arming and firing lives in one class under one lock on purpose: a safety
+decision must be readable, and testable, in one place.
 """
 
 from __future__ import annotations

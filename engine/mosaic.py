@@ -33,6 +33,9 @@ at different times match. When the range changes every tile is marked dirty for 
 
 The mosaic is shared between the engine (insert) and its consumers (viewers, exporters), possibly on other threads;
 every method takes an internal lock, held for well under a millisecond except by render().
+
+Over 400 lines because the tile store, blending, per-viewer dirty tracking and the region read-outs share one lock
+and one tile layout; splitting them would expose the layout to every part.
 """
 
 from __future__ import annotations

@@ -29,6 +29,9 @@ to the right sees the tissue move to the left in the image, and reports a positi
 Speed: with a predicted shift and the default search radius, one registration of 200 px frames takes about 0.2 ms on
 one core, 0.6 ms without a prediction (tests/bench/bench_registration.py, cv2.setNumThreads(1): at these sizes
 OpenCV's worker threads add synchronisation and take cores from the rest of the pipeline).
+
+Over 400 lines because every rejection rule is part of one decision (is this shift trustworthy?) and reads the same
+correlation surface; split apart they would each recompute it or pass it around.
 """
 
 from __future__ import annotations

@@ -69,6 +69,9 @@ What turns the law into a controller:
 
 Threads: update(), reset() and set_enabled() are called by the pipeline (one thread); correction_at(),
 notify_clamped() and status may be used from the control thread or the UI at any time.
+
+Over 400 lines because the control law, its delay compensation, limits, the correction ramp handed to the control
+loop and the image-to-drive mapping are one feedback loop whose parts are tuned against each other.
 """
 
 from __future__ import annotations

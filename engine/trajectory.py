@@ -24,6 +24,10 @@ overlap by a third of the FoV (80 um, 40 um each side), more than the instrument
 the paper's tracking), so tissue drag and positioning error do not open gaps between turns, and the mosaic keeps a
 band shared by neighbouring turns. It also reproduces the paper's scan times: a 1.1 mm spiral at 1 mm/s takes 6 s
 (the paper: about 1 mm in about 7 s).
+
+Over 400 lines because the three patterns, their exact arc-length sampling, the workspace check and the dry-run
+figures are one contract (a plan is valid exactly when its trajectory is), kept together so a change to a pattern
+cannot skip its check.
 """
 
 from __future__ import annotations

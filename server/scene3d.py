@@ -29,6 +29,9 @@ the same bandwidth per update as a short one.
 Binding: loopback by default, like the console server; any other address is refused unless the caller says
 authentication is configured for the deployment (the view itself still has none: it is read-only by construction).
 viser's own "share" tunnel, which any connected browser could ask for, is switched off (_refuse_share_requests).
+
+Over 400 lines because the scene is one viser document: geometry, the handles fed from telemetry and events, and the
+bind check share the scene's handles and its update thread.
 """
 
 from __future__ import annotations

@@ -47,6 +47,10 @@ caller of step_to()) checks guarding and staleness. on_fault may be called on an
 must not call back into this driver (the driver waits on the notifier thread for answers, so a blocking handler
 would stall it). No callback makes an SDO call. The public methods are meant for one caller thread (the engine's);
 measured_deg() and state() may be called from any thread.
+
+Over 400 lines because bring-up, supervision (guarding, EMCY), the power and fault commands and the readback act on
+the same per-controller state and share its lock; the protocol tables and the object dictionary are already in
+modules of their own.
 """
 
 from __future__ import annotations

@@ -9,6 +9,9 @@ cell, a lumen) belong to one feature cell and are drawn by every block they reac
 Map pixel convention: pixel (ix, iy), integers of either sign, has its centre at material point
 (ix * um_per_px, iy * um_per_px); x right, y down; (0, 0) is the material origin. Values are uint8, 255 = unit
 fluorescence.
+
+Over 400 lines because each phantom is a short tile source and they share the seeding and lattice helpers that make
+blocks agree; one module keeps that shared rule in one place.
 """
 
 from __future__ import annotations

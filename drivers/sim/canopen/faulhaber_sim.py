@@ -26,6 +26,9 @@ now_s() (the world's time), so life guarding is judged in instrument time like e
 Threads: canopen delivers NMT commands, SDO requests, RxPDOs and guard requests on the network's notifier thread; the
 timer thread (or the caller of tick()) watches life guarding and the statusword. One lock serialises them and the
 test-facing methods. The simulation makes no SDO call of its own, so nothing waits on the notifier thread it runs on.
+
+Over 400 lines because it is one device: NMT, SDO, PDOs, guarding, CiA 402 and the Faulhaber command channel of a
+single controller, as its manual describes them together.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ const HISTORY_REFRESH_MS = 3000;
 const FRAME_ADAPT_MS = 1000;
 const SILENT_TELEMETRY_MS = 3000;
 const SILENT_STATE_MS = 4000;
-const SCAN_END_CODES = new Set(["scan.completed", "scan.stopped", "scan.aborted", "scan.faulted"]);
+const SCAN_END_CODES = new Set(["scan.completed", "scan.stopped", "scan.aborted", "scan.faulted", "scan.interrupted"]);
 const TIP_STATES = new Set(["scanning", "paused", "moving_to_target", "laser_armed", "firing", "ready", "calibrating"]);
 const TONES = {
   ready: "ok", scanning: "busy", homing: "busy", calibrating: "busy", moving_to_target: "busy", paused: "warn",
@@ -61,6 +61,7 @@ export class ConsoleApp {
     this.activeTab = this.store.observerPage ? "status" : "scan";
     this.sessionId = null;
     this.stateRefresh = null;
+    this.stateRefreshAgain = false;
     /** When the e-stop was last pressed and when the page first showed the instrument in estop after that. */
     this.lastEstop = null;
     this.lastTickMs = null;
@@ -152,12 +153,23 @@ export class ConsoleApp {
     if (lease) this.store.setLease(lease);
   }
 
-  /** Fetch the whole state document now (after a command), at most one request in flight. */
+  /** Fetch the whole state document now (after a command), at most one request in flight. A refresh asked for
+      while one is in flight is run again when it ends: the answer in flight may predate the command that asked
+      (a probe lowered after the state was read), and a stale document must not be the last one shown. */
   refreshState() {
-    if (this.stateRefresh) return this.stateRefresh;
+    if (this.stateRefresh) {
+      this.stateRefreshAgain = true;
+      return this.stateRefresh;
+    }
     this.stateRefresh = this.api.get("/api/state").then((/** @type {StateDocument} */ doc) => this.acceptStateDocument(doc))
       .catch(() => {})
-      .finally(() => { this.stateRefresh = null; });
+      .finally(() => {
+        this.stateRefresh = null;
+        if (this.stateRefreshAgain) {
+          this.stateRefreshAgain = false;
+          this.refreshState();
+        }
+      });
     return this.stateRefresh;
   }
 

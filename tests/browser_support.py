@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from playwright.sync_api import Browser, BrowserContext, Page, Playwright, sync_playwright
+from playwright.sync_api import Browser, BrowserContext, Page, Playwright, expect, sync_playwright
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -19,6 +19,10 @@ TABLET_LANDSCAPE = {"width": 1180, "height": 820}
 TABLET_PORTRAIT = {"width": 820, "height": 1180}
 DESKTOP = {"width": 1920, "height": 1080}
 MIN_TOUCH_PX = 44
+# How long a browser test waits for something the console must show: generous, because these machines are shared and
+# a loaded 2-core host can hold a page's rendering back for seconds; a wait that ends early costs nothing.
+UI_WAIT_MS = 15_000
+expect.set_options(timeout=UI_WAIT_MS)
 
 
 def launch_chromium(playwright: Playwright) -> Browser:
@@ -41,7 +45,9 @@ def tablet(
     browser: Browser, viewport: dict[str, int] = TABLET_LANDSCAPE, *, touch: bool = True, mobile: bool = False
 ) -> BrowserContext:
     """A browser context the size of a tablet, with a touch screen (taps and touch events)."""
-    return browser.new_context(viewport=viewport, has_touch=touch, is_mobile=mobile, device_scale_factor=1)
+    context = browser.new_context(viewport=viewport, has_touch=touch, is_mobile=mobile, device_scale_factor=1)
+    context.set_default_timeout(UI_WAIT_MS)
+    return context
 
 
 def screenshot(page: Page, name: str) -> Path:

@@ -86,7 +86,7 @@ def take_control(page: Page) -> None:
     """Tap "Take control" in the top bar unless this console already holds the lease."""
     if page.locator("#lease-box.mine").count() == 0:
         page.tap("#lease-action")
-        page.wait_for_selector("#lease-box.mine", timeout=5000)
+        page.wait_for_selector("#lease-box.mine")
 
 
 def tap_map(page: Page, x_um: float, y_um: float) -> None:
@@ -152,7 +152,7 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     take_control(page)
     page.tap('#tabs button[data-tab="calibrate"]')
     page.tap("#sim-lift")
-    page.wait_for_selector("#sim-lower:enabled", timeout=5000)
+    page.wait_for_selector("#sim-lower:enabled")
     screenshot(page, "02_calibration_probe_lifted")
     page.tap("#cal-background")
     page.wait_for_selector("#cal-darkfield .cal-result.ok, #cal-darkfield .cal-result.failed", timeout=20_000)
@@ -160,7 +160,7 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     result = page.text_content("#cal-darkfield .cal-result")
     assert "darkfield background captured" in result, result
     page.tap("#sim-lower")
-    page.wait_for_selector("#cal-phi-run:enabled", timeout=5000)
+    page.wait_for_selector("#cal-phi-run:enabled")
     page.tap("#cal-phi-run")
     wait_state(page, "calibrating", 5.0)
     wait_state(page, "ready", 60.0)
@@ -198,7 +198,7 @@ def test_plan_a_spiral_by_tapping_the_workspace_map_shows_the_estimate(page: Pag
     assert duration_s == pytest.approx(expected["duration_s"], abs=0.1)
     assert area_mm2 == pytest.approx(expected["area_mm2"], abs=0.01)
     assert page.text_content("#est-overlap b").strip().endswith("%")
-    page.wait_for_selector("#action-start:enabled", timeout=5000)
+    page.wait_for_selector("#action-start:enabled")
     screenshot(page, "04_planned_spiral")
 
 
@@ -225,7 +225,7 @@ def test_a_started_scan_fills_the_mosaic_while_the_state_reads_scanning(page: Pa
     page.fill("#diameter_um", "1200")
     page.press("#diameter_um", "Enter")
     wait_plan_checked(page)
-    page.wait_for_selector("#action-start:enabled", timeout=5000)
+    page.wait_for_selector("#action-start:enabled")
     previous = page.evaluate("window.endoscanConsole.mosaic.scanId")
     page.tap("#action-start")
     wait_state(page, "scanning", 5.0)
@@ -290,7 +290,7 @@ def test_estop_stops_a_scan_and_the_state_changes_within_a_second(page: Page, re
     wait_state(page, "scanning", 5.0)
     page.wait_for_timeout(800)
     page.tap("#estop")
-    page.wait_for_selector('#state-box[data-state="estop"]', timeout=5000)
+    page.wait_for_selector('#state-box[data-state="estop"]')
     # Measured in the page: from the finger landing on the e-stop to the top bar showing the new state.
     timing = page.evaluate("window.endoscanConsole.lastEstop")
     shown_ms = timing["shown_ms"] - timing["pressed_ms"]
@@ -314,11 +314,11 @@ def test_laser_target_move_arm_fire_and_the_mark_in_the_rescan(page: Page, rest:
         timeout=10_000,
     )
     page.tap('#tabs button[data-tab="laser"]')
-    page.wait_for_selector("#aim-hint", state="visible", timeout=5000)
+    page.wait_for_selector("#aim-hint", state="visible")
     bounds = page.evaluate("window.endoscanConsole.mosaic.bounds")
     target = [(bounds["x0"] + bounds["x1"]) / 2 + 80.0, (bounds["y0"] + bounds["y1"]) / 2 - 60.0]
     tap_mosaic(page, *target)
-    page.wait_for_function("document.querySelector('#laser-target').textContent.includes('µm')", timeout=5000)
+    page.wait_for_function("document.querySelector('#laser-target').textContent.includes('µm')")
     screenshot(page, "09_laser_target")
     page.tap("#laser-move")
     wait_state(page, "moving_to_target", 5.0)
@@ -328,11 +328,11 @@ def test_laser_target_move_arm_fire_and_the_mark_in_the_rescan(page: Page, rest:
     assert shown_state(page) == "ready", "a short press must not arm the laser"
     arm_and_fire(page, rest)
     assert not page.is_visible("#armed-banner")
-    page.wait_for_selector("#laser-rescan", timeout=5000)
+    page.wait_for_selector("#laser-rescan")
     page.tap("#laser-rescan")
     wait_state(page, "scanning", 5.0)
     wait_state(page, "ready", 40.0)
-    page.wait_for_function(f"window.endoscanConsole.mosaic.scanId > {first['scan_id']}", timeout=5000)
+    page.wait_for_function(f"window.endoscanConsole.mosaic.scanId > {first['scan_id']}")
     page.wait_for_timeout(1500)
     spot, around = page.evaluate(
         """([x, y]) => {
@@ -507,9 +507,9 @@ def test_the_console_says_it_is_reconnecting_and_recovers_after_a_server_restart
 ) -> None:
     server.stop()
     expect(page.locator("#banner")).to_contain_text("reconnecting")
-    page.wait_for_selector("#state-box.stale", timeout=3000)
+    page.wait_for_selector("#state-box.stale")
     expect(page.locator("#state-desired")).to_contain_text("not live")
-    page.wait_for_function("document.querySelector('#probe-live').textContent.startsWith('NOT LIVE')", timeout=3000)
+    page.wait_for_function("document.querySelector('#probe-live').textContent.startsWith('NOT LIVE')")
     expect(page.locator("#probe-pane.stale")).to_have_count(1)
     screenshot(page, "17_reconnecting")
     server.start()

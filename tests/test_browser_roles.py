@@ -45,7 +45,7 @@ def open_as(browser: Browser, server: ServerHandle) -> Iterator:
 
 def test_an_observer_token_gets_the_view_only_console(open_as) -> None:
     page = open_as("olga")
-    page.wait_for_selector("#observer-note", timeout=5000)
+    page.wait_for_selector("#observer-note")
     expect(page.locator("#mode-tag")).to_have_text("VIEW ONLY")
     expect(page.locator('#tabs button[data-tab="laser"]')).to_be_hidden()
     expect(page.locator('#tabs button[data-tab="calibrate"]')).to_be_hidden()
@@ -56,16 +56,16 @@ def test_an_observer_token_gets_the_view_only_console(open_as) -> None:
 
 def test_automation_without_fire_may_control_but_is_offered_no_laser(open_as, server: ServerHandle) -> None:
     page = open_as("otto")
-    page.wait_for_selector("#lease-action", state="visible", timeout=5000)
+    page.wait_for_selector("#lease-action", state="visible")
     expect(page.locator('#tabs button[data-tab="laser"]')).to_be_hidden()
     expect(page.locator('#tabs button[data-tab="calibrate"]')).to_be_visible()
     page.tap("#lease-action")
-    page.wait_for_selector("#lease-box.mine", timeout=5000)
+    page.wait_for_selector("#lease-box.mine")
     expect(page.locator("#lease-holder")).to_contain_text("otto")
-    page.wait_for_selector("#action-connect:enabled", timeout=5000)
+    page.wait_for_selector("#action-connect:enabled")
     screenshot(page, "21_role_automation")
     page.tap("#lease-action")
-    page.wait_for_selector("#lease-box:not(.mine)", timeout=5000)
+    page.wait_for_selector("#lease-box:not(.mine)")
 
 
 def test_a_surgeon_sees_who_else_holds_control_and_cannot_command_meanwhile(open_as, server: ServerHandle) -> None:
@@ -83,9 +83,9 @@ def test_a_surgeon_sees_who_else_holds_control_and_cannot_command_meanwhile(open
             screenshot(page, "22_role_surgeon_lease_elsewhere")
         finally:
             assert otto.post("/api/lease/release").status_code == 200
-    page.wait_for_selector("#lease-action", state="visible", timeout=5000)
+    page.wait_for_selector("#lease-action", state="visible")
     page.tap("#lease-action")
-    page.wait_for_selector("#lease-box.mine", timeout=5000)
+    page.wait_for_selector("#lease-box.mine")
     page.tap("#lease-action")
 
 

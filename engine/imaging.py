@@ -168,10 +168,16 @@ class ImagingPipeline:
         self._mask = mask
         self._mask.setflags(write=False)
         self._gain_w = gain
+        self._has_flat = flat_w is not None
 
     @property
     def calibration(self) -> BundleCalibration:
         return self._calibration
+
+    @property
+    def has_flat(self) -> bool:
+        """Whether frames are divided by a flat field (which also removes the bundle's fixed pattern)."""
+        return self._has_flat
 
     @property
     def working_px(self) -> int:

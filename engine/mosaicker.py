@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from engine.fixed_pattern import FixedPatternEstimator
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
 from engine.ports import Frame
@@ -72,6 +73,13 @@ class MosaickerConfig(BaseModel):
     )
     relocalise_radius_px: int = Field(60, ge=4, le=500, description="search radius in the mosaic after a gap")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
+    fixed_pattern_min_views: int | None = Field(
+        8,
+        ge=2,
+        le=10_000,
+        description="views of different tissue averaged before the bundle's fixed pattern, estimated from the frames, "
+        "is divided out (engine/fixed_pattern.py); None: never (a flat field, when the pipeline has one, does it)",
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,6 +126,12 @@ class Mosaicker:
         self._pipeline = pipeline
         self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
         self._registrar: Registrar | None = None
+        min_views = self.config.fixed_pattern_min_views
+        self.fixed_pattern: FixedPatternEstimator | None = (
+            FixedPatternEstimator(pipeline.mask, min_views=min_views)
+            if min_views is not None and not pipeline.has_flat
+            else None
+        )
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
@@ -203,6 +217,9 @@ class Mosaicker:
 
     def _register(self, frame: Frame, commanded_shift_um: tuple[float, float] | None, insert: bool) -> FrameEstimate:
         image = self._pipeline.process(frame.pixels)
+        if self.fixed_pattern is not None:
+            self.fixed_pattern.update(image)
+            image = self.fixed_pattern.correct(image)
         self.last_processed = image
         mask = self._pipeline.mask
         if self._registrar is None:

@@ -61,6 +61,9 @@ _QUADRATIC_FIT = np.linalg.pinv(
 )
 # Correlation values below this fraction of the peak are clamped before the logarithm of the Gaussian fit.
 _LOG_FLOOR_FRACTION = 1e-3
+# Working pixels per coarse pixel (each side) of the fixed-pattern check's coarse registration: above the core scale,
+# where the bundle's pattern is weak and the tissue's larger structure carries the motion.
+_COARSE_FACTOR = 4
 # The 3 x 3 neighbourhood in which a correlation score must be the highest to be a local maximum.
 _PEAK_NEIGHBOURHOOD = np.ones((3, 3), np.uint8)
 
@@ -77,6 +80,28 @@ class RejectReason(str, Enum):
     elongated_peak = "elongated_peak"
     ambiguous_peak = "ambiguous_peak"
     disagrees_with_command = "disagrees_with_command"
+    fixed_pattern = "fixed_pattern"
+    no_texture = "no_texture"
+
+    @property
+    def description(self) -> str:
+        """What the reason means, in words for the console's users."""
+        return _REASON_TEXT[self]
+
+
+_REASON_TEXT = {
+    RejectReason.dark: "too dark to see the tissue",
+    RejectReason.saturated: "too bright: the camera is saturated",
+    RejectReason.featureless: "nothing visible to track (blank image)",
+    RejectReason.no_overlap: "no overlap with the previous image",
+    RejectReason.peak_at_search_edge: "the image moved further than expected",
+    RejectReason.weak_peak: "the image does not match the previous one",
+    RejectReason.elongated_peak: "only a straight edge or line to track: the motion along it is unknown",
+    RejectReason.ambiguous_peak: "the image matches the previous one in more than one place",
+    RejectReason.disagrees_with_command: "the measured motion disagrees with the commanded motion",
+    RejectReason.fixed_pattern: "the probe's own fibre pattern hides the tissue's motion",
+    RejectReason.no_texture: "the tissue has too little fine detail to track",
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +157,8 @@ class _MaskGeometry:
     template_origin: tuple[int, int]  # (x, y) of the template's top-left pixel in the previous frame
     valid_x: tuple[int, int]  # inclusive range of template x positions with at least one valid window
     valid_y: tuple[int, int]
+    coarse_invalid: np.ndarray  # the same over coarse template positions (coarse frames: _COARSE_FACTOR smaller)
+    coarse_template: tuple[int, int, int]  # (x, y, side) of the coarse template in the coarse previous frame
 
 
 def _require(condition: bool, message: str) -> None:
@@ -167,6 +194,8 @@ class Registrar:
         saturation_level: float | np.ndarray | None = None,
         max_saturated_fraction: float = 0.05,
         min_contrast: float = 0.03,
+        fixed_pattern_radius_px: float = 1.0,
+        fixed_pattern_motion_px: float = 3.0,
     ) -> None:
         _require(
             isinstance(working_px, int) and working_px >= 16, f"working_px must be an int >= 16, got {working_px!r}"
@@ -209,6 +238,11 @@ class Registrar:
             0 < max_saturated_fraction < 1, f"max_saturated_fraction must be in (0, 1), got {max_saturated_fraction!r}"
         )
         _require(min_contrast >= 0, f"min_contrast must be >= 0, got {min_contrast!r}")
+        _require(
+            0 <= fixed_pattern_radius_px < fixed_pattern_motion_px,
+            f"fixed_pattern_radius_px must be >= 0 and below fixed_pattern_motion_px = {fixed_pattern_motion_px!r}, "
+            f"got {fixed_pattern_radius_px!r}",
+        )
         self.template_px = template_px
         self.working_px = working_px
         self.search_radius_px = search_radius_px
@@ -221,6 +255,8 @@ class Registrar:
         self.saturation_level = saturation_level
         self.max_saturated_fraction = float(max_saturated_fraction)
         self.min_contrast = float(min_contrast)
+        self.fixed_pattern_radius_px = float(fixed_pattern_radius_px)
+        self.fixed_pattern_motion_px = float(fixed_pattern_motion_px)
         self._geometry: _MaskGeometry | None = None
 
     # ----------------------------------------------------------------------------------------------------- public
@@ -278,6 +314,10 @@ class Registrar:
         shift = (float(tx - (x0 + px + fx)), float(ty - (y0 + py + fy)))
         commanded = predicted_shift_px if check_prediction else None
         reason = self._peak_reason(quality, roundness, ambiguity, shift, commanded)
+        if math.hypot(*shift) <= self.fixed_pattern_radius_px and self._fixed_pattern_peak(
+            previous, current, geometry, commanded
+        ):
+            reason = RejectReason.fixed_pattern
         return RegistrationResult(shift, quality, ambiguity, roundness, reason, windowed, stats)
 
     def check_frame(self, image: np.ndarray, mask: np.ndarray) -> RejectReason | None:
@@ -320,6 +360,17 @@ class Registrar:
             )
         valid_rows = np.flatnonzero(~invalid.all(axis=1))
         valid_cols = np.flatnonzero(~invalid.all(axis=0))
+        coarse_side = self.working_px // _COARSE_FACTOR
+        coarse_cover = cv2.resize(mask.astype(np.float32), (coarse_side, coarse_side), interpolation=cv2.INTER_AREA)
+        coarse_t = max(4, t // _COARSE_FACTOR)
+        coarse_outside = cv2.integral((coarse_cover < 1.0).astype(np.uint8))
+        coarse_invalid = (
+            coarse_outside[coarse_t:, coarse_t:]
+            - coarse_outside[:-coarse_t, coarse_t:]
+            - coarse_outside[coarse_t:, :-coarse_t]
+            + coarse_outside[:-coarse_t, :-coarse_t]
+        ) > 0
+        coarse_origin = (coarse_side - coarse_t) // 2
         self._geometry = _MaskGeometry(
             mask=mask.copy(),
             mask_u8=mask.astype(np.uint8),
@@ -327,6 +378,8 @@ class Registrar:
             template_origin=origin,
             valid_x=(int(valid_cols[0]), int(valid_cols[-1])),
             valid_y=(int(valid_rows[0]), int(valid_rows[-1])),
+            coarse_invalid=coarse_invalid,
+            coarse_template=(coarse_origin, coarse_origin, coarse_t),
         )
         return self._geometry
 
@@ -375,6 +428,50 @@ class Registrar:
         if stats.contrast < self.min_contrast:
             return RejectReason.featureless
         return None
+
+    def _fixed_pattern_peak(
+        self,
+        previous: np.ndarray,
+        current: np.ndarray,
+        geometry: _MaskGeometry,
+        commanded_px: tuple[float, float] | None,
+    ) -> bool:
+        """Whether a peak at zero shift is the bundle's own pattern rather than a probe that stayed put.
+
+        The pattern is fixed in the bundle, so it always correlates best at zero shift; the probe has moved if it was
+        commanded to move further than the command tolerance, or if the frames' coarse content (4 x 4 px averages,
+        where the core-scale pattern is weak) registers at least fixed_pattern_motion_px away from zero.
+        """
+        if commanded_px is not None and math.hypot(*commanded_px) > self.command_tolerance_px:
+            return True
+        coarse_shift = self._coarse_shift(previous, current, geometry)
+        return coarse_shift is not None and math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px
+
+    def _coarse_shift(
+        self, previous: np.ndarray, current: np.ndarray, geometry: _MaskGeometry
+    ) -> tuple[float, float] | None:
+        """The probe's shift (working px) measured on 4 x 4 px averages of the frames; None without a clear peak."""
+        side = self.working_px // _COARSE_FACTOR
+        coarse_previous = cv2.resize(previous, (side, side), interpolation=cv2.INTER_AREA)
+        coarse_current = cv2.resize(current, (side, side), interpolation=cv2.INTER_AREA)
+        tx, ty, t = geometry.coarse_template
+        template = coarse_previous[ty : ty + t, tx : tx + t]
+        if float(template.std()) <= 0.0:
+            return None
+        scores = cv2.matchTemplate(coarse_current, template, cv2.TM_CCOEFF_NORMED)
+        invalid = geometry.coarse_invalid
+        scores[invalid] = -1.0
+        _, peak, _, (px, py) = cv2.minMaxLoc(scores)
+        rows, cols = scores.shape
+        if peak < self.min_quality or not (0 < px < cols - 1 and 0 < py < rows - 1):
+            return None
+        if invalid[py - 1 : py + 2, px - 1 : px + 2].any():
+            return None
+        (fx, fy), roundness = _gaussian_peak(scores[py - 1 : py + 2, px - 1 : px + 2])
+        if roundness < self.min_peak_roundness:
+            return None
+        scale = self.working_px / side
+        return (scale * (tx - (px + fx)), scale * (ty - (py + fy)))
 
     def _ambiguity(self, scores: np.ndarray, px: int, py: int, quality: float) -> float:
         """Highest local maximum outside the exclusion radius around (px, py), relative to the main peak."""

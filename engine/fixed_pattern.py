@@ -121,20 +121,32 @@ class FixedPatternEstimator:
         view.setflags(write=False)
         return view
 
-    def update(self, image: np.ndarray) -> None:
-        """Add one working frame (float32, the mask's shape, before correction) to the estimate."""
+    def update(self, image: np.ndarray) -> np.ndarray | None:
+        """Add one working frame (float32, the mask's shape, before correction) to the estimate.
+
+        Returns, when this frame changed the applied correction, what frames corrected before must be multiplied by
+        to be corrected as from now on (new gain over old gain inside the mask, 0 outside): a frame kept as a
+        registration reference must carry the same correction as the frames registered against it, or the part of
+        the pattern removed from one and not the other would still pull the peak to zero shift. None otherwise.
+        """
         if not isinstance(image, np.ndarray) or image.dtype != np.float32 or image.shape != self._mask.shape:
             raise ValueError(f"image must be a float32 array of shape {self._mask.shape}")
         self.frames += 1
         coarse = cv2.resize(image, self._coarse_inside.shape[::-1], interpolation=cv2.INTER_AREA)[self._coarse_inside]
         coarse -= coarse.mean()
+        regain = None
         if self._view_anchor is None:
             self._view_anchor = coarse
         elif self._view_frames > 0 and _ncc(coarse, self._view_anchor) < self.view_decorrelation:
+            previous_gain = self._gain
             self._close_view()
             self._view_anchor = coarse
+            if self._gain is not previous_gain:
+                regain = np.zeros_like(self._gain)
+                np.divide(self._gain, previous_gain, out=regain, where=previous_gain > 0)
         cv2.accumulate(image, self._view_sum, mask=self._mask_u8)
         self._view_frames += 1
+        return regain
 
     def correct(self, image: np.ndarray) -> np.ndarray:
         """The frame with the applied pattern divided out (a new array; the frame itself when nothing is applied)."""

@@ -135,6 +135,7 @@ class Mosaicker:
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
+        self._previous_image: np.ndarray | None = None  # the frame just before, accepted or not: the texture check
         self.last_processed: np.ndarray | None = None
         """The working image of the frame added last (what was inserted, when it was)."""
         self._key_position_um = np.zeros(2)
@@ -218,9 +219,12 @@ class Mosaicker:
     def _register(self, frame: Frame, commanded_shift_um: tuple[float, float] | None, insert: bool) -> FrameEstimate:
         image = self._pipeline.process(frame.pixels)
         if self.fixed_pattern is not None:
-            self.fixed_pattern.update(image)
+            regain = self.fixed_pattern.update(image)
+            if regain is not None:
+                self._recorrect_references(regain)
             image = self.fixed_pattern.correct(image)
         self.last_processed = image
+        previous_image, self._previous_image = self._previous_image, image
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)
@@ -255,10 +259,14 @@ class Mosaicker:
                 surprise_um = float(
                     np.hypot(*(reference_um + np.asarray(result.shift_px) * self.um_per_px - predicted_um))
                 )
-                if surprise_um > self.config.max_surprise_um_s * since_s:
+                if self._pattern_lock(reference_um + np.asarray(result.shift_px) * self.um_per_px, predicted_um):
+                    result = replace(result, reason=RejectReason.fixed_pattern)
+                elif surprise_um > self.config.max_surprise_um_s * since_s:
                     result = replace(result, reason=RejectReason.disagrees_with_command)
         if not result.accepted and result.reason in self._WINDOW_MISSES:
             relocated = self._relocalise(image, predicted_um)
+            if relocated is not None and self._pattern_lock(relocated[0], predicted_um):
+                relocated, result = None, replace(result, reason=RejectReason.fixed_pattern)
             if relocated is not None:
                 return self._accept_relocated(frame, image, mask, relocated, insert)
             if commanded and self._beyond_reach(predicted_um):
@@ -266,6 +274,12 @@ class Mosaicker:
                 # reference frame can overlap, onto tissue the mosaic does not hold yet: nothing can be registered,
                 # so the known commanded motion places the frame, and the track goes on from it.
                 return self._anchor(registrar, frame, image, mask, predicted_um, insert)
+        if result.reason is RejectReason.weak_peak and previous_image is not None:
+            # Matching nothing near the prediction nor anywhere in the reference: is there texture at all? The frame
+            # just before overlaps this one almost wholly (8 um apart at 1 mm/s); if even it does not match, the
+            # tissue has no detail above the noise at the probe's scale.
+            if registrar.register(previous_image, image, mask, None).reason is RejectReason.weak_peak:
+                result = replace(result, reason=RejectReason.no_texture)
         if not result.accepted:
             return self._reject(frame, predicted_um, result.reason, result.quality)
 
@@ -304,6 +318,26 @@ class Mosaicker:
         """Whether the predicted position is too far from the last accepted frame for a whole-frame registration."""
         reach_um = (self._pipeline.working_px - self.config.template_px) / 2.0 * self.um_per_px
         return float(np.hypot(*(predicted_um - self._measured_um))) > reach_um
+
+    def _recorrect_references(self, regain: np.ndarray) -> None:
+        """Bring the frames registered against to the fixed-pattern correction now applied to new frames."""
+        if self._keyframe is not None:
+            self._keyframe = self._keyframe * regain
+        if self._last_image is not None:
+            self._last_image = self._last_image * regain
+        if self._previous_image is not None:
+            self._previous_image = self._previous_image * regain
+
+    def _pattern_lock(self, relocated_um: np.ndarray, predicted_um: np.ndarray) -> bool:
+        """Whether a relocalisation landed where the last accepted frame lies though the probe was predicted away
+        from it: the bundle's fixed pattern in the mosaic matching the same pattern in the frame."""
+        radius_um = self._registrar_radius_px() * self.um_per_px
+        at_last = float(np.hypot(*(relocated_um - self._measured_um))) <= radius_um
+        moved = float(np.hypot(*(predicted_um - self._measured_um))) > self.config.command_tolerance_px * self.um_per_px
+        return at_last and moved
+
+    def _registrar_radius_px(self) -> float:
+        return 1.0 if self._registrar is None else self._registrar.fixed_pattern_radius_px
 
     def _relocalise(self, image: np.ndarray, predicted_um: np.ndarray) -> tuple[np.ndarray, float] | None:
         """Find the frame in the mosaic around the prediction: after a gap (dropped frames, a stall) the last frames

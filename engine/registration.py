@@ -438,14 +438,16 @@ class Registrar:
     ) -> bool:
         """Whether a peak at zero shift is the bundle's own pattern rather than a probe that stayed put.
 
-        The pattern is fixed in the bundle, so it always correlates best at zero shift; the probe has moved if it was
-        commanded to move further than the command tolerance, or if the frames' coarse content (4 x 4 px averages,
-        where the core-scale pattern is weak) registers at least fixed_pattern_motion_px away from zero.
+        The pattern is fixed in the bundle, so it always correlates best at zero shift, whether or not the frames
+        share any tissue. The frames' coarse content (4 x 4 px averages, where the core-scale pattern is weak) says
+        whether the probe moved: when it registers, the peak is the pattern if the coarse shift is at least
+        fixed_pattern_motion_px. When it does not (the frames share no coarse structure: most often they no longer
+        overlap), only a command that kept the probe within that distance confirms the zero shift.
         """
-        if commanded_px is not None and math.hypot(*commanded_px) > self.command_tolerance_px:
-            return True
         coarse_shift = self._coarse_shift(previous, current, geometry)
-        return coarse_shift is not None and math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px
+        if coarse_shift is not None:
+            return math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px
+        return commanded_px is None or math.hypot(*commanded_px) >= self.fixed_pattern_motion_px
 
     def _coarse_shift(
         self, previous: np.ndarray, current: np.ndarray, geometry: _MaskGeometry

@@ -16,7 +16,9 @@ the gap as the prediction, so a run of bad frames never resets anything. A gap a
 reference frame's reach, onto tissue the mosaic does not hold yet, is bridged by the commanded motion: the frame is
 placed at the prediction and the track goes on from it.
 After max_bridge_frames consecutive rejections the track is declared lost (the engine faults on that); if frames
-become usable again, the next good one is re-anchored at the bridged position.
+become usable again, the next good one is re-anchored at the bridged position when the commanded motion bridged the
+gap. With no command (an offline replay) the bridged position is only a guess, so the track stays lost, and its
+frames rejected, until one relocates on the mosaic.
 
 Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
 """
@@ -239,7 +241,7 @@ class Mosaicker:
             + self._commanded_since_um
             + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s)
         )
-        if self._keyframe is None or self.tracking_lost:
+        if self._keyframe is None or (self.tracking_lost and commanded):
             return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
         predicted_px = (predicted_um - self._key_position_um) / self.um_per_px

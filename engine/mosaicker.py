@@ -35,7 +35,7 @@ from engine.fixed_pattern import FixedPatternEstimator
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
 from engine.ports import Frame
-from engine.registration import Registrar, RejectReason, locate_template
+from engine.registration import Registrar, RegistrationResult, RejectReason, locate_template
 
 log = logging.getLogger(__name__)
 
@@ -244,16 +244,25 @@ class Mosaicker:
         if self._keyframe is None or (self.tracking_lost and commanded):
             return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
-        predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
-        result = registrar.register(
-            self._keyframe, image, mask, (float(predicted_px[0]), float(predicted_px[1])), check_prediction=commanded
-        )
-        reference, reference_um = self._keyframe, self._key_position_um
-        if result.reason in self._WINDOW_MISSES:
+        reference_um = self._key_position_um
+        result: RegistrationResult | None = None
+        if not self._travelled_beyond_reach(since_s):
+            # (Beyond it, a registration against the keyframe or the last accepted frame could only find a look-alike,
+            # a repetitive texture's next crypt or brick, never the frame's own tissue.)
+            predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
+            result = registrar.register(
+                self._keyframe,
+                image,
+                mask,
+                (float(predicted_px[0]), float(predicted_px[1])),
+                check_prediction=commanded,
+            )
+        if result is not None and result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
             # moved in a way the recent motion did not foretell. Search the whole frame, against the last accepted
             # frame (the nearest: most overlap); with a command, accept the result only if the motion it implies is
             # one the tissue can make.
+            reference = self._keyframe
             if self._last_image is not None:
                 reference, reference_um = self._last_image, self._measured_um
             result = registrar.register(reference, image, mask, None)
@@ -265,10 +274,10 @@ class Mosaicker:
                     result = replace(result, reason=RejectReason.fixed_pattern)
                 elif surprise_um > self.config.max_surprise_um_s * since_s:
                     result = replace(result, reason=RejectReason.disagrees_with_command)
-        if not result.accepted and result.reason in self._WINDOW_MISSES:
+        if result is None or (not result.accepted and result.reason in self._WINDOW_MISSES):
             relocated = self._relocalise(image, predicted_um)
             if relocated is not None and self._pattern_lock(relocated[0], predicted_um):
-                relocated, result = None, replace(result, reason=RejectReason.fixed_pattern)
+                relocated, result = None, None if result is None else replace(result, reason=RejectReason.fixed_pattern)
             if relocated is not None:
                 return self._accept_relocated(frame, image, mask, relocated, insert)
             if commanded and self._beyond_reach(predicted_um):
@@ -276,14 +285,15 @@ class Mosaicker:
                 # reference frame can overlap, onto tissue the mosaic does not hold yet: nothing can be registered,
                 # so the known commanded motion places the frame, and the track goes on from it.
                 return self._anchor(registrar, frame, image, mask, predicted_um, insert)
-        if result.reason is RejectReason.weak_peak and previous_image is not None:
-            # Matching nothing near the prediction nor anywhere in the reference: is there texture at all? The frame
-            # just before overlaps this one almost wholly (8 um apart at 1 mm/s); if even it does not match, the
-            # tissue has no detail above the noise at the probe's scale.
+        reason = RejectReason.no_overlap if result is None else result.reason
+        if reason in (RejectReason.weak_peak, RejectReason.no_overlap) and previous_image is not None:
+            # Matching nothing near the prediction nor anywhere in the reference, or nothing left to match: is there
+            # texture at all? The frame just before overlaps this one almost wholly (8 um apart at 1 mm/s); if even
+            # it does not match, the tissue has no detail above the noise at the probe's scale.
             if registrar.register(previous_image, image, mask, None).reason is RejectReason.weak_peak:
-                result = replace(result, reason=RejectReason.no_texture)
-        if not result.accepted:
-            return self._reject(frame, predicted_um, result.reason, result.quality)
+                reason = RejectReason.no_texture
+        if result is None or not result.accepted:
+            return self._reject(frame, predicted_um, reason, None if result is None else result.quality)
 
         shift_um = np.asarray(result.shift_px) * self.um_per_px
         measured = reference_um + shift_um
@@ -316,10 +326,20 @@ class Mosaicker:
             False,
         )
 
+    def _travelled_beyond_reach(self, since_s: float) -> bool:
+        """Whether, at its recent speed, the probe has gone beyond the last accepted frame's reach since it was taken:
+        a whole-frame search against it could then only find a look-alike (a repetitive texture's next crypt or
+        brick), never the frame's own tissue. The prediction stops extrapolating after max_extrapolation_s; the
+        distance travelled does not."""
+        travelled_um = float(np.hypot(*self._commanded_since_um)) + float(np.hypot(*self._unexplained_um_s)) * since_s
+        return travelled_um > self._reach_um()
+
+    def _reach_um(self) -> float:
+        return (self._pipeline.working_px - self.config.template_px) / 2.0 * self.um_per_px
+
     def _beyond_reach(self, predicted_um: np.ndarray) -> bool:
         """Whether the predicted position is too far from the last accepted frame for a whole-frame registration."""
-        reach_um = (self._pipeline.working_px - self.config.template_px) / 2.0 * self.um_per_px
-        return float(np.hypot(*(predicted_um - self._measured_um))) > reach_um
+        return float(np.hypot(*(predicted_um - self._measured_um))) > self._reach_um()
 
     def _recorrect_references(self, regain: np.ndarray) -> None:
         """Bring the frames registered against to the fixed-pattern correction now applied to new frames."""

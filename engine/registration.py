@@ -155,6 +155,7 @@ class _MaskGeometry:
     mask_u8: np.ndarray  # the same as 0 / 1 uint8 for OpenCV
     invalid: np.ndarray  # bool over template positions: the template window would leave the mask
     template_origin: tuple[int, int]  # (x, y) of the template's top-left pixel in the previous frame
+    alternative_origins: tuple[tuple[int, int], ...]  # off-centre templates inside the mask, tried on a ridge
     valid_x: tuple[int, int]  # inclusive range of template x positions with at least one valid window
     valid_y: tuple[int, int]
     coarse_invalid: np.ndarray  # the same over coarse template positions (coarse frames: _COARSE_FACTOR smaller)
@@ -281,7 +282,31 @@ class Registrar:
         self._check_image("previous", previous)
         self._check_image("current", current)
         geometry = self._geometry_for(mask)
-        x_range, y_range = self._search_ranges(geometry, predicted_shift_px)
+        result = self._register_template(
+            previous, current, geometry, geometry.template_origin, predicted_shift_px, check_prediction
+        )
+        if result.reason is not RejectReason.elongated_peak:
+            return result
+        # The central template holds only a straight edge or line (a brick's mortar, a fibre): the shift along it is
+        # undetermined there, but another part of the previous frame may hold a corner or a crossing line.
+        retries = (
+            self._register_template(previous, current, geometry, origin, predicted_shift_px, check_prediction)
+            for origin in geometry.alternative_origins
+        )
+        accepted = [retry for retry in retries if retry.accepted]
+        return max(accepted, key=lambda retry: retry.quality or 0.0) if accepted else result
+
+    def _register_template(
+        self,
+        previous: np.ndarray,
+        current: np.ndarray,
+        geometry: _MaskGeometry,
+        origin: tuple[int, int],
+        predicted_shift_px: tuple[float, float] | None,
+        check_prediction: bool,
+    ) -> RegistrationResult:
+        """register() with the template taken at origin (x, y) of the previous frame."""
+        x_range, y_range = self._search_ranges(geometry, origin, predicted_shift_px)
         windowed = predicted_shift_px is not None
         if x_range is None or y_range is None:
             stats = self._statistics(current, geometry.mask_u8, (slice(None), slice(None)))
@@ -295,7 +320,7 @@ class Registrar:
         if frame_reason is not None:
             return RegistrationResult(None, None, None, None, frame_reason, windowed, stats)
 
-        tx, ty = geometry.template_origin
+        tx, ty = origin
         template = previous[ty : ty + t, tx : tx + t]
         scores = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
         invalid = geometry.invalid[y0 : y1 + 1, x0 : x1 + 1]
@@ -314,6 +339,8 @@ class Registrar:
         shift = (float(tx - (x0 + px + fx)), float(ty - (y0 + py + fy)))
         commanded = predicted_shift_px if check_prediction else None
         reason = self._peak_reason(quality, roundness, ambiguity, shift, commanded)
+        if reason is None and predicted_shift_px is None and ambiguity > 0.85:
+            reason = RejectReason.ambiguous_peak
         if math.hypot(*shift) <= self.fixed_pattern_radius_px and self._fixed_pattern_peak(
             previous, current, geometry, commanded
         ):
@@ -358,6 +385,12 @@ class Registrar:
                 f"template_px = {t} does not fit inside the bundle mask: the mask must cover the central "
                 f"{t + 2} x {t + 2} pixels"
             )
+        step = (self.working_px - t) // 4
+        alternative_origins = tuple(
+            (origin[0] + dx, origin[1] + dy)
+            for dx, dy in ((step, 0), (-step, 0), (0, step), (0, -step))
+            if not invalid[origin[1] + dy - 1 : origin[1] + dy + 2, origin[0] + dx - 1 : origin[0] + dx + 2].any()
+        )
         valid_rows = np.flatnonzero(~invalid.all(axis=1))
         valid_cols = np.flatnonzero(~invalid.all(axis=0))
         coarse_side = self.working_px // _COARSE_FACTOR
@@ -376,6 +409,7 @@ class Registrar:
             mask_u8=mask.astype(np.uint8),
             invalid=invalid,
             template_origin=origin,
+            alternative_origins=alternative_origins,
             valid_x=(int(valid_cols[0]), int(valid_cols[-1])),
             valid_y=(int(valid_rows[0]), int(valid_rows[-1])),
             coarse_invalid=coarse_invalid,
@@ -384,7 +418,7 @@ class Registrar:
         return self._geometry
 
     def _search_ranges(
-        self, geometry: _MaskGeometry, predicted_shift_px: tuple[float, float] | None
+        self, geometry: _MaskGeometry, origin: tuple[int, int], predicted_shift_px: tuple[float, float] | None
     ) -> tuple[tuple[int, int] | None, tuple[int, int] | None]:
         """Inclusive ranges of template positions (x, y) to try; None for an axis with none left."""
         if predicted_shift_px is None:
@@ -392,7 +426,7 @@ class Registrar:
         px, py = predicted_shift_px
         if not (math.isfinite(px) and math.isfinite(py)):
             raise ValueError(f"predicted_shift_px must be finite, got {predicted_shift_px!r}")
-        tx, ty = geometry.template_origin
+        tx, ty = origin
         r = self.search_radius_px
         # The content moves opposite to the probe, so the template is expected at origin - predicted shift.
         centre_x, centre_y = round(tx - px), round(ty - py)

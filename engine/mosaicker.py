@@ -246,9 +246,10 @@ class Mosaicker:
 
         reference_um = self._key_position_um
         result: RegistrationResult | None = None
-        if not self._travelled_beyond_reach(since_s):
-            # (Beyond it, a registration against the keyframe or the last accepted frame could only find a look-alike,
-            # a repetitive texture's next crypt or brick, never the frame's own tissue.)
+        if not (self.tracking_lost or self._travelled_beyond_reach(since_s)):
+            # Once the track is lost or the probe has travelled beyond the last accepted frame's reach, registering
+            # against it or the keyframe could only find a look-alike (a repetitive texture's next crypt or brick),
+            # never the frame's own tissue: only the mosaic can place the frame then.
             predicted_px = (predicted_um - self._key_position_um) / self.um_per_px
             result = registrar.register(
                 self._keyframe,

@@ -38,9 +38,8 @@ import cv2
 import numpy as np
 
 _COARSE_FACTOR = 4
+_STATISTICS_EVERY_VIEWS = 4
 """Working pixels per coarse pixel (each side) for the view test: 4.8 um on the default probe, above the core scale."""
-_SMOOTH_SIGMA_PX = 3.0
-"""Gaussian (working px) whose blur of a view is its smooth part: what remains above it is the core-scale pattern."""
 
 
 class FixedPatternEstimator:
@@ -72,7 +71,8 @@ class FixedPatternEstimator:
         if not 0 < view_decorrelation < 1:
             raise ValueError(f"view_decorrelation must be in (0, 1), got {view_decorrelation!r}")
         self._mask = mask.copy()
-        self._mask_u8 = mask.astype(np.uint8)
+        self._mask_f = mask.astype(np.float32)
+        self._outside_f = np.float32(1.0) - self._mask_f
         self._inside = int(mask.sum())
         if self._inside == 0:
             raise ValueError("mask is empty")
@@ -88,7 +88,7 @@ class FixedPatternEstimator:
         self._view_sum = np.zeros(mask.shape, np.float32)
         self._view_frames = 0
         self._view_anchor: np.ndarray | None = None  # the coarse content of the view's first frame, zero-mean
-        self._pattern_sum = np.zeros(mask.shape, np.float64)
+        self._pattern_sum = np.zeros(mask.shape, np.float32)  # the sum of the views' normalised means
         self._pattern_weight = 0.0
         self._previous_view: np.ndarray | None = None  # the last view's normalised deviation from 1, inside the mask
         self._shared_sum = 0.0  # sums of the covariance of consecutive views and of each view's variance
@@ -96,6 +96,7 @@ class FixedPatternEstimator:
         self._pairs = 0
         self.views = 0
         self.frames = 0
+        self._applied_views = 0
         self._gain = mask.astype(np.float32)
         self._weight = 0.0
 
@@ -122,7 +123,7 @@ class FixedPatternEstimator:
         return view
 
     def update(self, image: np.ndarray) -> np.ndarray | None:
-        """Add one working frame (float32, the mask's shape, before correction) to the estimate.
+        """Add one working frame (float32, the mask's shape, 0 outside the mask, before correction) to the estimate.
 
         Returns, when this frame changed the applied correction, what frames corrected before must be multiplied by
         to be corrected as from now on (new gain over old gain inside the mask, 0 outside): a frame kept as a
@@ -144,7 +145,7 @@ class FixedPatternEstimator:
             if self._gain is not previous_gain:
                 regain = np.zeros_like(self._gain)
                 np.divide(self._gain, previous_gain, out=regain, where=previous_gain > 0)
-        cv2.accumulate(image, self._view_sum, mask=self._mask_u8)
+        cv2.accumulate(image, self._view_sum)
         self._view_frames += 1
         return regain
 
@@ -155,43 +156,62 @@ class FixedPatternEstimator:
         return cv2.multiply(image, self._gain)
 
     def _close_view(self) -> None:
-        view_mean = self._view_sum / self._view_frames
-        self._view_sum[:] = 0.0
-        self._view_frames = 0
-        level = float(view_mean[self._mask].mean())
+        frames, self._view_frames = self._view_frames, 0
+        level = float(np.vdot(self._view_sum, self._mask_f)) / (self._inside * frames)
         if not (math.isfinite(level) and level > 0.0):
+            self._view_sum[:] = 0.0
             return  # a dark view (off the tissue) says nothing about the pattern
-        normalised = view_mean / level
-        normalised[~self._mask] = 1.0
-        smooth = cv2.GaussianBlur(normalised, (0, 0), _SMOOTH_SIGMA_PX)
-        fine = np.ones_like(normalised)
-        np.divide(normalised, smooth, out=fine, where=self._mask & (smooth > 0.05))
-        deviation = fine[self._mask] - 1.0
-        if self._previous_view is not None:
-            self._shared_sum += float(np.dot(deviation, self._previous_view)) / self._inside
-            self._own_sum += float(np.dot(deviation, deviation)) / self._inside
-            self._pairs += 1
-        self._previous_view = deviation
+        # The view's mean normalised to 1 inside the mask (the frames are 0 outside it), and 1 outside.
+        normalised = self._view_sum * np.float32(1.0 / (level * frames))
+        normalised += self._outside_f
+        self._view_sum[:] = 0.0
         self.views += 1
         # A plain mean over the first max_views views, then an exponential one with the same weight per view.
-        decay = 1.0 - 1.0 / self.max_views if self._pattern_weight >= self.max_views else 1.0
-        self._pattern_sum *= decay
-        self._pattern_sum += fine
-        self._pattern_weight = self._pattern_weight * decay + 1.0
-        if self.views >= self.min_views:
+        if self._pattern_weight >= self.max_views:
+            decay = 1.0 - 1.0 / self.max_views
+            self._pattern_sum *= np.float32(decay)
+            self._pattern_weight *= decay
+        self._pattern_sum += normalised
+        self._pattern_weight += 1.0
+        if self.views % _STATISTICS_EVERY_VIEWS == 0:
+            # The pattern's and the tissue's variances from every few views only: that is plenty for the weight,
+            # keeps the cost off most views, and views further apart share even less tissue.
+            deviation = self._fine_deviation(normalised)
+            if self._previous_view is not None:
+                self._shared_sum += float(np.vdot(deviation, self._previous_view)) / self._inside
+                self._own_sum += float(np.vdot(deviation, deviation)) / self._inside
+                self._pairs += 1
+            self._previous_view = deviation
+        # The correction is recomputed as the estimate improves: at min_views, then each time a quarter more views
+        # have been averaged (every max_views / 4 views beyond max_views), so that its cost, and that of bringing
+        # the registration references to it, stays off most frames.
+        due = max(1, min(self._applied_views, self.max_views) // 4)
+        if self.views >= self.min_views and self._pairs > 0 and self.views - self._applied_views >= due:
             self._apply()
 
+    def _fine_deviation(self, normalised: np.ndarray) -> np.ndarray:
+        """The core-scale part of a normalised image (1 outside the mask) as a deviation from 1, 0 outside the mask.
+
+        The smooth part is the image averaged over 4 x 4 px and interpolated back (much cheaper than a Gaussian of
+        similar width); what stands above it is the core-scale pattern plus whatever fine tissue was not averaged.
+        """
+        side = self._coarse_inside.shape[0]
+        coarse = cv2.resize(normalised, (side, side), interpolation=cv2.INTER_AREA)
+        smooth = cv2.resize(coarse, normalised.shape[::-1], interpolation=cv2.INTER_LINEAR)
+        fine = normalised / np.maximum(smooth, np.float32(0.05))
+        fine -= np.float32(1.0)
+        fine *= self._mask_f
+        return fine
+
     def _apply(self) -> None:
+        self._applied_views = self.views
         pattern_var = max(self._shared_sum / self._pairs, 0.0)
         tissue_var = max(self._own_sum / self._pairs - pattern_var, 0.0)
         views = min(self._pattern_weight, float(self.max_views))
         weight = pattern_var / (pattern_var + tissue_var / views) if pattern_var > 0.0 else 0.0
-        pattern = self._pattern_sum / self._pattern_weight
-        pattern /= pattern[self._mask].mean()
-        applied = 1.0 + weight * (pattern - 1.0)
-        gain = np.zeros(self._mask.shape, np.float32)
-        np.divide(1.0, applied, out=gain, where=self._mask & (applied > 0.05), casting="unsafe")
-        self._gain = gain
+        deviation = self._fine_deviation(self._pattern_sum * np.float32(1.0 / self._pattern_weight))
+        applied = deviation * np.float32(weight) + np.float32(1.0)
+        self._gain = cv2.divide(self._mask_f, np.maximum(applied, np.float32(0.05)))
         self._weight = weight
 
 

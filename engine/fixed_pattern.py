@@ -39,6 +39,7 @@ import numpy as np
 
 _COARSE_FACTOR = 4
 _STATISTICS_EVERY_VIEWS = 4
+_SAMPLE_EVERY_FRAMES = 3
 """Working pixels per coarse pixel (each side) for the view test: 4.8 um on the default probe, above the core scale."""
 
 
@@ -88,7 +89,7 @@ class FixedPatternEstimator:
         self._view_sum = np.zeros(mask.shape, np.float32)
         self._view_frames = 0
         self._view_anchor: np.ndarray | None = None  # the coarse content of the view's first frame, zero-mean
-        self._pattern_sum = np.zeros(mask.shape, np.float32)  # the sum of the views' normalised means
+        self._pattern_sum = np.zeros(mask.shape, np.float32)  # the sum of the views' normalised means (0 outside)
         self._pattern_weight = 0.0
         self._previous_view: np.ndarray | None = None  # the last view's normalised deviation from 1, inside the mask
         self._shared_sum = 0.0  # sums of the covariance of consecutive views and of each view's variance
@@ -133,15 +134,20 @@ class FixedPatternEstimator:
         if not isinstance(image, np.ndarray) or image.dtype != np.float32 or image.shape != self._mask.shape:
             raise ValueError(f"image must be a float32 array of shape {self._mask.shape}")
         self.frames += 1
-        coarse = cv2.resize(image, self._coarse_inside.shape[::-1], interpolation=cv2.INTER_AREA)[self._coarse_inside]
-        coarse -= coarse.mean()
         regain = None
+        # Every third frame only: consecutive frames hold nearly the same tissue, so a view's mean over a third of
+        # its frames is as good, for a third of the cost (a view may end two frames late).
+        if self._view_anchor is not None and self.frames % _SAMPLE_EVERY_FRAMES:
+            return None
+        coarse = cv2.resize(image, self._coarse_inside.shape[::-1], interpolation=cv2.INTER_AREA)
+        content = coarse[self._coarse_inside]
+        content -= content.mean()
         if self._view_anchor is None:
-            self._view_anchor = coarse
-        elif self._view_frames > 0 and _ncc(coarse, self._view_anchor) < self.view_decorrelation:
+            self._view_anchor = content
+        elif self._view_frames > 0 and _ncc(content, self._view_anchor) < self.view_decorrelation:
             previous_gain = self._gain
             self._close_view()
-            self._view_anchor = coarse
+            self._view_anchor = content
             if self._gain is not previous_gain:
                 regain = np.zeros_like(self._gain)
                 np.divide(self._gain, previous_gain, out=regain, where=previous_gain > 0)
@@ -161,27 +167,28 @@ class FixedPatternEstimator:
         if not (math.isfinite(level) and level > 0.0):
             self._view_sum[:] = 0.0
             return  # a dark view (off the tissue) says nothing about the pattern
-        # The view's mean normalised to 1 inside the mask (the frames are 0 outside it), and 1 outside.
-        normalised = self._view_sum * np.float32(1.0 / (level * frames))
-        normalised += self._outside_f
-        self._view_sum[:] = 0.0
-        self.views += 1
-        # A plain mean over the first max_views views, then an exponential one with the same weight per view.
+        # The view's mean normalised to 1 inside the mask (the frames are 0 outside it) goes into the sum of views.
+        scale = 1.0 / (level * frames)
         if self._pattern_weight >= self.max_views:
+            # Beyond max_views an exponential mean, with the same weight per view.
             decay = 1.0 - 1.0 / self.max_views
             self._pattern_sum *= np.float32(decay)
             self._pattern_weight *= decay
-        self._pattern_sum += normalised
+        cv2.scaleAdd(self._view_sum, scale, self._pattern_sum, dst=self._pattern_sum)
         self._pattern_weight += 1.0
+        self.views += 1
         if self.views % _STATISTICS_EVERY_VIEWS == 0:
             # The pattern's and the tissue's variances from every few views only: that is plenty for the weight,
             # keeps the cost off most views, and views further apart share even less tissue.
+            normalised = self._view_sum * np.float32(scale)
+            normalised += self._outside_f
             deviation = self._fine_deviation(normalised)
             if self._previous_view is not None:
                 self._shared_sum += float(np.vdot(deviation, self._previous_view)) / self._inside
                 self._own_sum += float(np.vdot(deviation, deviation)) / self._inside
                 self._pairs += 1
             self._previous_view = deviation
+        self._view_sum[:] = 0.0
         # The correction is recomputed as the estimate improves: at min_views, then each time a quarter more views
         # have been averaged (every max_views / 4 views beyond max_views), so that its cost, and that of bringing
         # the registration references to it, stays off most frames.
@@ -209,7 +216,9 @@ class FixedPatternEstimator:
         tissue_var = max(self._own_sum / self._pairs - pattern_var, 0.0)
         views = min(self._pattern_weight, float(self.max_views))
         weight = pattern_var / (pattern_var + tissue_var / views) if pattern_var > 0.0 else 0.0
-        deviation = self._fine_deviation(self._pattern_sum * np.float32(1.0 / self._pattern_weight))
+        mean = self._pattern_sum * np.float32(1.0 / self._pattern_weight)
+        mean += self._outside_f
+        deviation = self._fine_deviation(mean)
         applied = deviation * np.float32(weight) + np.float32(1.0)
         self._gain = cv2.divide(self._mask_f, np.maximum(applied, np.float32(0.05)))
         self._weight = weight

@@ -58,7 +58,7 @@ class FixedPatternEstimator:
         *,
         min_views: int = 8,
         max_views: int = 200,
-        view_decorrelation: float = 0.5,
+        view_decorrelation: float = 0.8,
     ) -> None:
         if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.ndim != 2:
             raise ValueError("mask must be a 2-D bool numpy array")
@@ -115,6 +115,13 @@ class FixedPatternEstimator:
     def pattern_rms(self) -> float:
         """The pattern's estimated rms relative deviation from its mean (0 until two views are complete)."""
         return math.sqrt(max(self._shared_sum / self._pairs, 0.0)) if self._pairs else 0.0
+
+    @property
+    def pattern(self) -> np.ndarray:
+        """The pattern divided out of the frames, relative to 1 (1 outside the mask and before anything is applied)."""
+        pattern = np.ones(self._mask.shape, np.float32)
+        np.divide(1.0, self._gain, out=pattern, where=self._gain > 0)
+        return pattern
 
     @property
     def gain(self) -> np.ndarray:

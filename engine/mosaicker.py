@@ -115,6 +115,10 @@ class Mosaicker:
         }
     )
 
+    _NO_TEXTURE_EVIDENCE = frozenset({RejectReason.weak_peak, RejectReason.fixed_pattern})
+    """How a frame matches the one just before when the tissue shows nothing above the noise (weak) or above the
+    bundle's own pattern (only the pattern matches)."""
+
     RELOCALISE_MIN_COVERAGE = 0.8
     """Fraction of the searched mosaic region that must hold data for a relocalisation to be tried."""
 
@@ -290,8 +294,9 @@ class Mosaicker:
         if reason in (RejectReason.weak_peak, RejectReason.no_overlap) and previous_image is not None:
             # Matching nothing near the prediction nor anywhere in the reference, or nothing left to match: is there
             # texture at all? The frame just before overlaps this one almost wholly (8 um apart at 1 mm/s); if even
-            # it does not match, the tissue has no detail above the noise at the probe's scale.
-            if registrar.register(previous_image, image, mask, None).reason is RejectReason.weak_peak:
+            # it does not match, or only through the bundle's pattern, the tissue has no detail above the noise or the
+            # pattern at the probe's scale.
+            if registrar.register(previous_image, image, mask, None).reason in self._NO_TEXTURE_EVIDENCE:
                 reason = RejectReason.no_texture
         if result is None or not result.accepted:
             return self._reject(frame, predicted_um, reason, None if result is None else result.quality)

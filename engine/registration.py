@@ -37,7 +37,7 @@ correlation surface; split apart they would each recompute it or pass it around.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import cv2
@@ -63,7 +63,7 @@ _QUADRATIC_FIT = np.linalg.pinv(
 _LOG_FLOOR_FRACTION = 1e-3
 # Working pixels per coarse pixel (each side) of the fixed-pattern check's coarse registration: above the core scale,
 # where the bundle's pattern is weak and the tissue's larger structure carries the motion.
-_COARSE_FACTOR = 4
+_COARSE_FACTOR = 6
 # The 3 x 3 neighbourhood in which a correlation score must be the highest to be a local maximum.
 _PEAK_NEIGHBOURHOOD = np.ones((3, 3), np.uint8)
 
@@ -189,6 +189,7 @@ class Registrar:
         command_tolerance_px: float = 8.0,
         min_quality: float = 0.5,
         max_ambiguity: float = 0.85,
+        max_ambiguity_unwindowed: float = 0.85,
         min_peak_roundness: float = 0.05,
         exclusion_radius_px: float = 4.0,
         dark_level: float | None = None,
@@ -216,6 +217,10 @@ class Registrar:
         )
         _require(0 < min_quality < 1, f"min_quality must be in (0, 1), got {min_quality!r}")
         _require(0 < max_ambiguity <= 1, f"max_ambiguity must be in (0, 1], got {max_ambiguity!r}")
+        _require(
+            0 < max_ambiguity_unwindowed <= 1,
+            f"max_ambiguity_unwindowed must be in (0, 1], got {max_ambiguity_unwindowed!r}",
+        )
         _require(0 <= min_peak_roundness < 1, f"min_peak_roundness must be in [0, 1), got {min_peak_roundness!r}")
         _require(
             1 <= exclusion_radius_px < search_radius_px,
@@ -250,6 +255,7 @@ class Registrar:
         self.command_tolerance_px = float(command_tolerance_px)
         self.min_quality = float(min_quality)
         self.max_ambiguity = float(max_ambiguity)
+        self.max_ambiguity_unwindowed = float(max_ambiguity_unwindowed)
         self.min_peak_roundness = float(min_peak_roundness)
         self.exclusion_radius_px = float(exclusion_radius_px)
         self.dark_level = dark_level
@@ -325,10 +331,40 @@ class Registrar:
         scores = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
         invalid = geometry.invalid[y0 : y1 + 1, x0 : x1 + 1]
         scores[invalid] = -1.0
+        commanded = predicted_shift_px if check_prediction else None
+        result = self._evaluate_peak(scores, invalid, (x0, y0), origin, windowed, stats, commanded)
+        if result.shift_px is None or math.hypot(*result.shift_px) > self.fixed_pattern_radius_px:
+            return result
+        is_pattern, coarse_shift = self._fixed_pattern_peak(previous, current, geometry, commanded)
+        if not is_pattern:
+            return result
+        # The peak is the bundle's own pattern. The tissue's motion is the best peak away from zero shift, near the
+        # coarse content's shift when that registered, if one there passes every check.
+        rows, cols = np.ogrid[: scores.shape[0], : scores.shape[1]]
+        excluded = (cols - (tx - x0)) ** 2 + (rows - (ty - y0)) ** 2 <= (self.fixed_pattern_radius_px + 2.0) ** 2
+        if coarse_shift is not None:
+            centre_x, centre_y = tx - x0 - coarse_shift[0], ty - y0 - coarse_shift[1]
+            reach_px = 1.5 * self.working_px / _coarse_side(self)  # the coarse shift's uncertainty, with margin
+            excluded |= (cols - centre_x) ** 2 + (rows - centre_y) ** 2 > reach_px**2
+        scores[excluded] = -1.0
+        beyond = self._evaluate_peak(scores, invalid | excluded, (x0, y0), origin, windowed, stats, commanded)
+        return beyond if beyond.accepted else replace(result, reason=RejectReason.fixed_pattern)
+
+    def _evaluate_peak(
+        self,
+        scores: np.ndarray,
+        invalid: np.ndarray,
+        corner: tuple[int, int],
+        origin: tuple[int, int],
+        windowed: bool,
+        stats: FrameStatistics,
+        commanded: tuple[float, float] | None,
+    ) -> RegistrationResult:
+        """The shift at the highest score and whether it can be trusted (every check but the fixed pattern's)."""
+        (x0, y0), (tx, ty) = corner, origin
         _, peak, _, (px, py) = cv2.minMaxLoc(scores)
         quality = max(0.0, float(peak))
-        ambiguity = self._ambiguity(scores, px, py, quality)
-
+        ambiguity, rival = self._ambiguity(scores, px, py, quality)
         rows, cols = scores.shape
         if not (0 < px < cols - 1 and 0 < py < rows - 1) or invalid[py - 1 : py + 2, px - 1 : px + 2].any():
             shift = (float(tx - (x0 + px)), float(ty - (y0 + py)))
@@ -337,14 +373,14 @@ class Registrar:
             )
         (fx, fy), roundness = _gaussian_peak(scores[py - 1 : py + 2, px - 1 : px + 2])
         shift = (float(tx - (x0 + px + fx)), float(ty - (y0 + py + fy)))
-        commanded = predicted_shift_px if check_prediction else None
         reason = self._peak_reason(quality, roundness, ambiguity, shift, commanded)
-        if reason is None and predicted_shift_px is None and ambiguity > 0.85:
+        if reason is None and not windowed and ambiguity > self.max_ambiguity_unwindowed:
             reason = RejectReason.ambiguous_peak
-        if math.hypot(*shift) <= self.fixed_pattern_radius_px and self._fixed_pattern_peak(
-            previous, current, geometry, commanded
-        ):
-            reason = RejectReason.fixed_pattern
+        if reason is RejectReason.ambiguous_peak and rival is not None:
+            # The rival that makes the peak ambiguous sits at zero shift: the bundle's pattern competing with the
+            # tissue's motion.
+            if math.hypot(tx - (x0 + rival[0]), ty - (y0 + rival[1])) <= self.fixed_pattern_radius_px:
+                reason = RejectReason.fixed_pattern
         return RegistrationResult(shift, quality, ambiguity, roundness, reason, windowed, stats)
 
     def check_frame(self, image: np.ndarray, mask: np.ndarray) -> RejectReason | None:
@@ -469,25 +505,26 @@ class Registrar:
         current: np.ndarray,
         geometry: _MaskGeometry,
         commanded_px: tuple[float, float] | None,
-    ) -> bool:
-        """Whether a peak at zero shift is the bundle's own pattern rather than a probe that stayed put.
+    ) -> tuple[bool, tuple[float, float] | None]:
+        """Whether a peak at zero shift is the bundle's own pattern rather than a probe that stayed put, and the
+        coarse content's shift when it registered.
 
         The pattern is fixed in the bundle, so it always correlates best at zero shift, whether or not the frames
-        share any tissue. The frames' coarse content (4 x 4 px averages, where the core-scale pattern is weak) says
+        share any tissue. The frames' coarse content (6 x 6 px averages, where the core-scale pattern is weak) says
         whether the probe moved: when it registers, the peak is the pattern if the coarse shift is at least
         fixed_pattern_motion_px. When it does not (the frames share no coarse structure: most often they no longer
         overlap), only a command that kept the probe within that distance confirms the zero shift.
         """
         coarse_shift = self._coarse_shift(previous, current, geometry)
         if coarse_shift is not None:
-            return math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px
-        return commanded_px is None or math.hypot(*commanded_px) >= self.fixed_pattern_motion_px
+            return math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px, coarse_shift
+        return commanded_px is None or math.hypot(*commanded_px) >= self.fixed_pattern_motion_px, None
 
     def _coarse_shift(
         self, previous: np.ndarray, current: np.ndarray, geometry: _MaskGeometry
     ) -> tuple[float, float] | None:
-        """The probe's shift (working px) measured on 4 x 4 px averages of the frames; None without a clear peak."""
-        side = self.working_px // _COARSE_FACTOR
+        """The probe's shift (working px) measured on 6 x 6 px averages of the frames; None without a clear peak."""
+        side = _coarse_side(self)
         coarse_previous = cv2.resize(previous, (side, side), interpolation=cv2.INTER_AREA)
         coarse_current = cv2.resize(current, (side, side), interpolation=cv2.INTER_AREA)
         tx, ty, t = geometry.coarse_template
@@ -509,17 +546,19 @@ class Registrar:
         scale = self.working_px / side
         return (scale * (tx - (px + fx)), scale * (ty - (py + fy)))
 
-    def _ambiguity(self, scores: np.ndarray, px: int, py: int, quality: float) -> float:
-        """Highest local maximum outside the exclusion radius around (px, py), relative to the main peak."""
+    def _ambiguity(self, scores: np.ndarray, px: int, py: int, quality: float) -> tuple[float, tuple[int, int] | None]:
+        """Highest local maximum outside the exclusion radius around (px, py), relative to the main peak, and where
+        it lies (column, row of scores; None when there is none)."""
         if quality <= 0:
-            return 1.0
+            return 1.0, None
         local_max = scores >= cv2.dilate(scores, _PEAK_NEIGHBOURHOOD)
         ys, xs = np.nonzero(local_max)
         far = (xs - px) ** 2 + (ys - py) ** 2 > self.exclusion_radius_px**2
         if not far.any():
-            return 0.0
-        rival = float(scores[ys[far], xs[far]].max())
-        return min(1.0, max(0.0, rival) / quality)
+            return 0.0, None
+        best = int(np.argmax(scores[ys[far], xs[far]]))
+        rival = float(scores[ys[far][best], xs[far][best]])
+        return min(1.0, max(0.0, rival) / quality), (int(xs[far][best]), int(ys[far][best]))
 
     def _peak_reason(
         self,
@@ -540,6 +579,11 @@ class Registrar:
             if error > self.command_tolerance_px:
                 return RejectReason.disagrees_with_command
         return None
+
+
+def _coarse_side(registrar: Registrar) -> int:
+    """Side of the coarse frames of the fixed-pattern check."""
+    return registrar.working_px // _COARSE_FACTOR
 
 
 def _clip_range(low: int, high: int, limits: tuple[int, int]) -> tuple[int, int] | None:

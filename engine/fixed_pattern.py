@@ -39,7 +39,7 @@ import numpy as np
 
 _COARSE_FACTOR = 4
 _STATISTICS_EVERY_VIEWS = 4
-_SAMPLE_EVERY_FRAMES = 3
+_SAMPLE_EVERY_FRAMES = 4
 """Working pixels per coarse pixel (each side) for the view test: 4.8 um on the default probe, above the core scale."""
 
 
@@ -142,8 +142,9 @@ class FixedPatternEstimator:
             raise ValueError(f"image must be a float32 array of shape {self._mask.shape}")
         self.frames += 1
         regain = None
-        # Every third frame only: consecutive frames hold nearly the same tissue, so a view's mean over a third of
-        # its frames is as good, for a third of the cost (a view may end two frames late).
+        # Every fourth frame only: consecutive frames hold nearly the same tissue (8 um apart at 1 mm/s), so a
+        # view's mean over a quarter of its frames is as good, for a quarter of the cost (a view may end three
+        # frames late).
         if self._view_anchor is not None and self.frames % _SAMPLE_EVERY_FRAMES:
             return None
         coarse = cv2.resize(image, self._coarse_inside.shape[::-1], interpolation=cv2.INTER_AREA)
@@ -163,10 +164,10 @@ class FixedPatternEstimator:
         return regain
 
     def correct(self, image: np.ndarray) -> np.ndarray:
-        """The frame with the applied pattern divided out (a new array; the frame itself when nothing is applied)."""
-        if not self.active:
-            return image
-        return cv2.multiply(image, self._gain)
+        """The frame with the applied pattern divided out, in place (the frame is returned)."""
+        if self.active:
+            cv2.multiply(image, self._gain, dst=image)
+        return image
 
     def _close_view(self) -> None:
         frames, self._view_frames = self._view_frames, 0

@@ -142,6 +142,7 @@ class Mosaicker:
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
         self._previous_image: np.ndarray | None = None  # the frame just before, accepted or not: the texture check
+        self._previous_rejected = False
         self.last_processed: np.ndarray | None = None
         """The working image of the frame added last (what was inserted, when it was)."""
         self._key_position_um = np.zeros(2)
@@ -209,6 +210,7 @@ class Mosaicker:
         """
         self.finish_insert()
         estimate = self._register(frame, commanded_shift_um, insert)
+        self._previous_rejected = not estimate.accepted
         if not defer_insert:
             self.finish_insert()
         return estimate
@@ -231,6 +233,7 @@ class Mosaicker:
             image = self.fixed_pattern.correct(image)
         self.last_processed = image
         previous_image, self._previous_image = self._previous_image, image
+        previous_rejected = self._previous_rejected
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)
@@ -291,11 +294,17 @@ class Mosaicker:
                 # so the known commanded motion places the frame, and the track goes on from it.
                 return self._anchor(registrar, frame, image, mask, predicted_um, insert)
         reason = RejectReason.no_overlap if result is None else result.reason
-        if reason in (RejectReason.weak_peak, RejectReason.no_overlap) and previous_image is not None:
-            # Matching nothing near the prediction nor anywhere in the reference, or nothing left to match: is there
-            # texture at all? The frame just before overlaps this one almost wholly (8 um apart at 1 mm/s); if even
-            # it does not match, or only through the bundle's pattern, the tissue has no detail above the noise or the
-            # pattern at the probe's scale.
+        if (
+            reason in (RejectReason.weak_peak, RejectReason.no_overlap)
+            and previous_image is not None
+            and previous_rejected
+        ):
+            # Matching nothing near the prediction nor anywhere in the reference, or nothing left to match, after a
+            # frame that was rejected too: is there texture at all? The frame just before overlaps this one almost
+            # wholly (8 um apart at 1 mm/s); if even it does not match, or only through the bundle's pattern, the
+            # tissue has no detail above the noise or the pattern at the probe's scale. (After an accepted frame, a
+            # frame that matches nothing is more likely a bad one, displaced or corrupted, than the tissue's sudden
+            # lack of texture.)
             if registrar.register(previous_image, image, mask, None).reason in self._NO_TEXTURE_EVIDENCE:
                 reason = RejectReason.no_texture
         if result is None or not result.accepted:

@@ -9,25 +9,33 @@ zero shift. A flat field from a uniform target removes it exactly (ImagingPipeli
 all frames share while the tissue moves under the probe.
 
 Estimate. The frames of a scan are grouped into views: a view ends when the frame's coarse content (the image
-averaged over 4 x 4 working pixels, where the pattern is weak and the tissue's large structure dominates) no longer
-correlates with the view's first frame (NCC below view_decorrelation), i.e. the probe has moved on to other tissue.
-Each view's mean frame, normalised by its own mean inside the mask, is one sample of the pattern times that view's
-tissue; the pattern is the mean over views. Views rather than frames: a probe resting on one spot for a second adds
-one view, not 120 frames of the same tissue that would then be taken for the pattern. The last max_views views count
-(an exponential average beyond): the estimate follows a slow change of the bundle's transmission.
+averaged over 4 x 4 working pixels, where the pattern is weak and the tissue's larger structure dominates) no longer
+correlates with the view's first frame (NCC below view_decorrelation, 0.8: some 30-100 um of travel on the corpus
+textures, over which the tissue's core-scale detail has long decorrelated), i.e. the probe has moved on to other
+tissue. Each view's mean frame, normalised by its own mean inside the mask, is one sample of the pattern times that
+view's tissue; the pattern is the core-scale part (above the view's 4 x 4 px average) of the mean over views. Views
+rather than frames: a probe resting on one spot for a second adds one view, not 120 frames of the same tissue that
+would then be taken for the pattern. The last max_views views count (an exponential average beyond): the estimate
+follows a slow change of the bundle's transmission. Only the core-scale part is removed: a smooth shading (the
+bundle's vignetting) barely moves a correlation peak, and removing it would need far more views to keep the
+tissue's own large structure out of the estimate.
 
-Not removing tissue. The mean over n views of different tissue still holds 1/sqrt(n) of the tissue's contrast, and
-over the first view it holds all of it: dividing a frame by the mean of the views it belongs to would flatten the
-tissue. So nothing is removed until min_views views of different tissue have been averaged (the tissue left in the
-estimate is then at most 1/sqrt(min_views) of its own contrast and, being the average of other tissue, not the
-current frame's), and the estimate is shrunk towards no correction by w = p / (p + t / n), the weight that
-minimises the error of the corrected frame: p is the pattern's variance (the covariance between consecutive views'
-normalised means: their tissue differs, their pattern does not), t the variance of the tissue in one view (each
+Not removing tissue. The mean over n views of different tissue still holds 1/sqrt(n) of the tissue's core-scale
+contrast, and over the first view it holds all of it: dividing a frame by the mean of the views it belongs to would
+flatten the tissue. So nothing is removed until min_views views of different tissue have been averaged (the tissue
+left in the estimate is then at most 1/sqrt(min_views) of its own contrast and, being the average of other tissue,
+not the current frame's), and the estimate is shrunk towards no correction by w = p / (p + t / n), the weight that
+minimises the error of the corrected frame: p is the pattern's variance (the covariance between the normalised means
+of views four apart: their tissue differs, their pattern does not), t the variance of the tissue in one view (each
 view's own variance less p). A probe that never moves never completes a second view: no correction, and its frames
-are left as they are, which is right (the registration of a static probe should find zero shift).
+are left as they are, which is right (the registration of a static probe should find zero shift). Before the
+estimate is applied, registration itself rejects a peak at the pattern's zero shift (engine/registration.py).
 
-Cost: per frame one accumulation and one 4 x 4 reduction at working size, and a 50 x 50 correlation (about 25 us
-at 200 px on one core); per view (every 10-40 frames at 1 mm/s) a few working-size array operations.
+Cost (tests/test_fixed_pattern.py's frames, one core, a loaded 2-core machine): 44-50 us per frame on average; the
+view test and the accumulation run on every fourth frame only (4 x 4 reduction, 50 x 50 correlation, one
+accumulation), the division on every frame (one multiplication at working size, about 9 us), the rest once per view.
+The registration references are brought to a new correction when it changes (each time a quarter more views have
+been averaged).
 """
 
 from __future__ import annotations
@@ -98,7 +106,7 @@ class FixedPatternEstimator:
         self.views = 0
         self.frames = 0
         self._applied_views = 0
-        self._gain = mask.astype(np.float32)
+        self._gain: np.ndarray = mask.astype(np.float32)
         self._weight = 0.0
 
     @property

@@ -20,6 +20,14 @@ become usable again, the next good one is re-anchored at the bridged position wh
 gap. With no command (an offline replay) the bridged position is only a guess, so the track stays lost, and its
 frames rejected, until one relocates on the mosaic.
 
+Before registration, each working frame is divided by the bundle's fixed pattern as estimated from the scan so far
+(engine/fixed_pattern.py; not when the pipeline has a flat field, which removes it already); the frames kept as
+registration references are brought to each new estimate, so a frame and its reference always carry the same
+correction. A frame that matches nothing, after a frame that was rejected too, and does not even match the frame
+just before (or only through the pattern) is rejected as no_texture: the tissue shows no detail at the probe's scale.
+Once the probe has travelled beyond the last accepted frame's reach at its recent speed, or the track is lost, a
+frame is only looked for in the mosaic: registering against an old reference could only find a look-alike.
+
 Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
 """
 

@@ -18,9 +18,20 @@ by the integrated shifts and one bad shift corrupts every position after it:
 * Rejection with a reason: a current frame that is featureless, or dark or saturated (when the Registrar is given
   levels in the working frame's units), is not correlated at all; a correlation whose peak is weak, has a rival
   nearly as high, is elongated (a single straight edge or line: the shift along it is not determined), lies on the
-  edge of the searched area, or disagrees with the prediction is reported as measured but not accepted. Composing
-  registrations over a sequence (bridging rejected frames, registering against the last accepted frame) belongs to
-  the mosaicker.
+  edge of the searched area, or disagrees with the prediction is reported as measured but not accepted. Without a
+  prediction (a whole-frame search) a rival above max_ambiguity_unwindowed (0.85) is not tolerated: nothing else
+  tells a repetitive texture's look-alike (the next brick) from the frame's own tissue. Composing registrations over
+  a sequence (bridging rejected frames, registering against the last accepted frame) belongs to the mosaicker.
+* The bundle's fixed pattern: it multiplies every frame and stays put in the bundle, so it always correlates best at
+  zero shift. A peak within fixed_pattern_radius_px of zero is checked against the frames' coarse content (6 x 6 px
+  averages, where the core-scale pattern is weak): if that registers at least fixed_pattern_motion_px away, or does
+  not register at all and no command kept the probe still, the peak is the pattern. The best peak away from zero,
+  near the coarse shift, is taken instead if it passes every check; otherwise the frame is rejected as
+  fixed_pattern, as is an ambiguous peak whose rival sits at zero. The pattern itself is estimated and divided out
+  by engine/fixed_pattern.py; this check covers the frames before that estimate is ready.
+* A ridge (elongated peak) with the central template is retried with four off-centre templates (a quarter of the
+  free margin out along each axis): a straight mortar line or fibre across the centre may meet a corner or a
+  crossing line elsewhere in the frame. Only frames with a ridge pay for it.
 
 Sign convention: RegistrationResult.shift_px is the displacement of the probe between the two frames, in image axes
 (x = column, to the right; y = row, downwards), which is minus the displacement of the image content. A probe moving
@@ -69,7 +80,7 @@ _PEAK_NEIGHBOURHOOD = np.ones((3, 3), np.uint8)
 
 
 class RejectReason(str, Enum):
-    """Why a frame pair gave no usable shift."""
+    """Why a frame pair gave no usable shift; `description` says it in words for the console."""
 
     dark = "dark"
     saturated = "saturated"

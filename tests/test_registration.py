@@ -247,6 +247,27 @@ def test_a_single_straight_line_gives_an_elongated_peak(registrar, rng):
     assert result.peak_roundness < 0.02
 
 
+def test_a_line_across_the_centre_is_registered_by_a_corner_off_it(registrar, rng):
+    """The same line with a blob 47 px to its side, outside the central template: an off-centre template that holds
+    both fixes the shift along the line too (a brick's mortar line and the joint beside it)."""
+    cols, rows = np.meshgrid(np.arange(256.0) - 128, np.arange(256.0) - 128)
+    across = cols * math.cos(math.radians(30)) + rows * math.sin(math.radians(30))
+    line = np.where(np.abs(across) < 12, 0.8, 0.3) + 0.5 * np.exp(-((cols - 47) ** 2 + rows**2) / (2 * 5.0**2))
+    texture = ShiftableTexture(cv2.GaussianBlur(line, (0, 0), 1.5))
+    first, moved = texture.frame((0.0, 0.0), rng), texture.frame((2.5, 1.5), rng)
+    assert registrar.register(first, moved, MASK).reason is RejectReason.elongated_peak  # the whole frame: rivals
+    # Around a prediction, as the mosaicker registers (and with its ambiguity limit), the corner settles it.
+    windowed = Registrar(max_ambiguity=0.97).register(first, moved, MASK, (2.0, 1.0))
+    assert windowed.accepted
+    assert windowed.shift_px == pytest.approx((2.5, 1.5), abs=0.15)
+
+
+def test_reasons_are_described_in_plain_words():
+    assert all(reason.description and "_" not in reason.description for reason in RejectReason)
+    assert "pattern" in RejectReason.fixed_pattern.description
+    assert "detail" in RejectReason.no_texture.description
+
+
 def test_motion_beyond_the_search_window_puts_the_peak_on_its_edge(registrar, rng):
     texture = ShiftableTexture(random_texture(rng, feature_sigma_px=2.0))
     previous, current = texture.frame((0.0, 0.0), rng), texture.frame((13.0, 0.0), rng)

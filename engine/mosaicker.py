@@ -29,6 +29,9 @@ Once the probe has travelled beyond the last accepted frame's reach at its recen
 frame is only looked for in the mosaic: registering against an old reference could only find a look-alike.
 
 Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
+
+Over 400 lines because registering one frame is one decision taken in order (window, whole frame, mosaic, command,
+texture) over the same track state; split apart, each step would need the whole state passed to it.
 """
 
 from __future__ import annotations

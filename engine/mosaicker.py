@@ -29,9 +29,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from engine.global_positioning import GlobalPositioning, GlobalPositioningConfig
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
+from engine.overlap_registration import shift_covariance_px2
 from engine.ports import Frame
+from engine.pose_graph import SolveReport
 from engine.registration import Registrar, RejectReason, locate_template
 
 log = logging.getLogger(__name__)
@@ -72,6 +75,7 @@ class MosaickerConfig(BaseModel):
     )
     relocalise_radius_px: int = Field(60, ge=4, le=500, description="search radius in the mosaic after a gap")
     max_bridge_frames: int = Field(60, ge=1, le=100_000, description="consecutive rejections before the track is lost")
+    global_positioning: GlobalPositioningConfig = GlobalPositioningConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,6 +122,7 @@ class Mosaicker:
         self._pipeline = pipeline
         self.um_per_px = pipeline.um_per_working_px(um_per_camera_px)
         self._registrar: Registrar | None = None
+        self._global: GlobalPositioning | None = None
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
@@ -207,6 +212,8 @@ class Mosaicker:
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)
+            if self.config.global_positioning.enabled:
+                self._global = GlobalPositioning(self.config.global_positioning, mask, self.um_per_px)
         registrar = self._registrar
         self.frames += 1
         commanded = commanded_shift_um is not None
@@ -252,6 +259,7 @@ class Mosaicker:
         if not result.accepted:
             return self._reject(frame, predicted_um, result.reason, result.quality)
 
+        via_keyframe = reference is self._keyframe
         shift_um = np.asarray(result.shift_px) * self.um_per_px
         measured = reference_um + shift_um
         step_um = measured - self._measured_um
@@ -271,6 +279,10 @@ class Mosaicker:
         if ahead_um >= self.config.keyframe_shift_px * self.um_per_px:
             self._keyframe = image
             self._key_position_um = measured.copy()
+            if self._global is not None:
+                covariance = self._chain_covariance_px2(reference, result.quality, via_keyframe)
+                self._correct(self._global.keyframe(image, measured, covariance))
+        self._record(frame.seq)
         return FrameEstimate(
             frame.seq,
             frame.t_acq_s,
@@ -335,6 +347,9 @@ class Mosaicker:
         self._consecutive_rejects = 0
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
+        if self._global is not None:
+            self._global.anchor(image, measured, self.config.global_positioning.relocalised_sigma_um)
+        self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
     def _anchor(
@@ -350,7 +365,8 @@ class Mosaicker:
         reason = registrar.check_frame(image, mask)
         if reason is not None:
             return self._reject(frame, bridged_um, reason, None)
-        if self._keyframe is not None:
+        restarted = self._keyframe is not None
+        if restarted:
             log.warning(
                 "registration track re-anchored at frame %d after %d rejected frames",
                 frame.seq,
@@ -367,6 +383,9 @@ class Mosaicker:
         self._consecutive_rejects = 0
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
+        if self._global is not None:
+            self._global.anchor(image, bridged_um, self.config.global_positioning.bridge_sigma_um if restarted else None)
+        self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
     def _reject(
@@ -375,6 +394,50 @@ class Mosaicker:
         self.rejected += 1
         self._consecutive_rejects += 1
         self._position_um = bridged_um.copy()
+        self._record(frame.seq)
         return FrameEstimate(
             frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True, self.tracking_lost
         )
+
+    # ------------------------------------------------------------------------------------------ global positioning
+
+    def _record(self, seq: int) -> None:
+        if self._global is not None:
+            self._global.record(seq, self._position_um)
+
+    def _correct(self, correction_um: np.ndarray) -> None:
+        """Move the live track by the incremental solve's correction of the current keyframe."""
+        self._key_position_um = self._key_position_um + correction_um
+        self._measured_um = self._measured_um + correction_um
+        self._position_um = self._position_um + correction_um
+        if self._pending_insert is not None:
+            image, mask, (x_um, y_um), seq = self._pending_insert
+            self._pending_insert = (image, mask, (x_um + correction_um[0], y_um + correction_um[1]), seq)
+
+    def _chain_covariance_px2(self, reference: np.ndarray, quality: float | None, via_keyframe: bool) -> np.ndarray:
+        """Covariance of the new keyframe's offset from the current one: the registration's (from its template and
+        peak); twice that when it was measured from the last frame rather than the keyframe (two registrations)."""
+        t = self.config.template_px
+        t0 = (reference.shape[0] - t) // 2
+        covariance = shift_covariance_px2(
+            reference[t0 : t0 + t, t0 : t0 + t], quality or 0.0, self.config.global_positioning.shift_floor_px
+        )
+        return covariance if via_keyframe else 2.0 * covariance
+
+    def refine(self) -> SolveReport | None:
+        """Solve the whole track's pose graph (at the end of a scan); None when global positioning is off."""
+        return None if self._global is None else self._global.refine()
+
+    def refined_positions_um(self) -> dict[int, tuple[float, float]]:
+        """Each frame's position after refine() (seq -> x, y um); empty when global positioning is off."""
+        return {} if self._global is None else self._global.refined_positions_um()
+
+    def keyframe_mosaic(self, refined: bool = True) -> Mosaic | None:
+        """The keyframes composed at their refined (or live) positions; None when global positioning is off."""
+        if self._global is None:
+            return None
+        return self._global.compose(refined, self.config.tile_px, self.config.insert_mode)
+
+    @property
+    def global_positioning(self) -> GlobalPositioning | None:
+        return self._global

@@ -22,6 +22,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--um-per-px", type=float, help="camera scale; default: meta.json beside FRAMES, else the FoV")
     parser.add_argument("--config", help="instrument configuration (TOML); default: the shipped one")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument(
+        "--no-refine",
+        dest="refine",
+        action="store_false",
+        help="write the live positions and mosaic, without the global pose-graph refinement",
+    )
     parser.set_defaults(handler=_replay)
 
 
@@ -39,6 +45,7 @@ def _replay(args: argparse.Namespace) -> int:
             config.probes[probe_key],
             background_path=args.background,
             um_per_camera_px=args.um_per_px,
+            refine=args.refine,
         )
     except (RecordingError, BundleCalibrationError, ImagingError) as error:
         raise CommandError(str(error)) from None

@@ -1,0 +1,222 @@
+"""Globally consistent keyframe positions for one track: the pose graph fed while scanning, solved in full at the end.
+
+The mosaicker tells this part about every keyframe (with the registration that placed it against the keyframe
+before: a chain constraint), every re-anchoring (a bridge constraint, as uncertain as the motion that bridged the
+gap), and every frame (which keyframe it was measured from, and how far from it). Each new keyframe is registered
+against the earlier keyframes that overlap it but are not its chain neighbours (engine.overlap_registration; found
+with a spatial index over the keyframes' current estimates), and each such shift is an overlap constraint.
+
+While scanning, every solve_every_keyframes keyframes that brought new overlap constraints, the last window_keyframes
+keyframes are re-solved with the older ones held (engine.pose_graph): the cost is bounded by the window, whatever
+the scan's length, and the correction of the newest keyframe is handed back so the live estimate follows. When the
+scan ends, refine() solves every keyframe; every frame's refined position is its keyframe's refined position plus the
+offset it was measured at, and compose() puts the keyframes' images into a mosaic at either the refined or the live
+positions.
+
+Memory: every keyframe's working image is kept, as float16 (80 KB at 200 px; about 200 keyframes for a 1.1 mm spiral,
+16 MB); max_keyframes bounds it, after which new keyframes are no longer registered against overlaps (the chain
+goes on as before) and a warning says so.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from engine.mosaic import InsertMode, Mosaic
+from engine.overlap_registration import KeyframeIndex, OverlapRegistrar
+from engine.pose_graph import ConstraintKind, PoseGraph, SolveReport
+
+log = logging.getLogger(__name__)
+
+
+class GlobalPositioningConfig(BaseModel):
+    """Settings of the pose graph and of the overlap registration (working pixels unless named otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+    overlap_search_radius_px: int = Field(
+        6, ge=2, le=60, description="search around the estimated offset of an overlapping pair: the drift allowed"
+    )
+    min_overlap_template_px: int = Field(24, ge=8, le=200, description="smallest side of an overlap template")
+    max_overlap_template_px: int = Field(75, ge=8, le=400)
+    overlap_min_quality: float = Field(0.6, gt=0, lt=1, description="NCC peak below which an overlap is not used")
+    overlap_min_contrast: float = Field(0.03, ge=0, description="template std / mean below which it is not tried")
+    max_overlap_pairs: int = Field(3, ge=1, le=50, description="overlapping keyframes registered per new keyframe")
+    chain_exclusion_keyframes: int = Field(
+        8, ge=1, le=10_000, description="the last keyframes (chain neighbours) that are not overlap candidates"
+    )
+    window_keyframes: int = Field(48, ge=2, le=10_000, description="keyframes re-solved while scanning")
+    solve_every_keyframes: int = Field(4, ge=1, le=10_000)
+    shift_floor_px: float = Field(0.05, gt=0, le=10, description="standard deviation added to every measured shift")
+    bridge_sigma_um: float = Field(30.0, gt=0, description="uncertainty of a gap bridged by the commanded motion")
+    relocalised_sigma_um: float = Field(2.0, gt=0, description="uncertainty of a frame relocated on the mosaic")
+    cauchy_scale: float = Field(3.0, gt=0, le=100, description="robust loss scale, in standard deviations")
+    final_iterations: int = Field(6, ge=1, le=100)
+    window_iterations: int = Field(2, ge=1, le=100)
+    max_keyframes: int = Field(20_000, ge=1)
+
+
+@dataclass(frozen=True, slots=True)
+class _FrameAnchor:
+    seq: int
+    node: int
+    offset_um: tuple[float, float]
+
+
+class GlobalPositioning:
+    """The pose graph of one track (see the module docstring); not thread-safe, like the mosaicker that owns it."""
+
+    def __init__(self, config: GlobalPositioningConfig, mask: np.ndarray, um_per_px: float) -> None:
+        self.config = config
+        self.um_per_px = float(um_per_px)
+        self._mask = mask.copy()
+        self._overlaps = OverlapRegistrar(
+            mask,
+            search_radius_px=config.overlap_search_radius_px,
+            min_template_px=config.min_overlap_template_px,
+            max_template_px=config.max_overlap_template_px,
+            min_quality=config.overlap_min_quality,
+            min_contrast=config.overlap_min_contrast,
+            floor_px=config.shift_floor_px,
+        )
+        self._reach_um = self._overlaps.reach_px() * self.um_per_px
+        self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, iterations=config.window_iterations)
+        self._index = KeyframeIndex(max(self._reach_um, self.um_per_px))
+        self._images: list[np.ndarray] = []
+        self._live_um: list[np.ndarray] = []
+        self._frames: list[_FrameAnchor] = []
+        self._node: int | None = None
+        self._keyframes_since_solve = 0
+        self._overlaps_since_solve = 0
+        self._refined: SolveReport | None = None
+
+    @property
+    def overlap_constraints(self) -> int:
+        return sum(kind is ConstraintKind.overlap for kind in self.graph.kinds())
+
+    @property
+    def node(self) -> int | None:
+        """The keyframe node that new frames are measured from."""
+        return self._node
+
+    def anchor(self, image: np.ndarray, position_um: np.ndarray, sigma_um: float | None = None) -> None:
+        """A keyframe placed without a registration to the last one: the first, or after a gap, relocated or bridged.
+
+        sigma_um: the uncertainty of its offset from the current keyframe (None for the first: it fixes the origin).
+        """
+        previous = self._node
+        node = self._add_node(image, position_um)
+        if previous is not None and sigma_um is not None:
+            offset = np.asarray(position_um, dtype=float) - self.graph.position_um(previous)
+            self.graph.add_constraint(previous, node, offset, np.eye(2) * sigma_um**2, ConstraintKind.bridge)
+        self._node = node
+
+    def keyframe(
+        self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray
+    ) -> np.ndarray:
+        """A new keyframe registered from the current one; returns the correction (um) of the live estimate."""
+        previous = self._node
+        if previous is None:
+            raise ValueError("keyframe() before the first anchor()")
+        node = self._add_node(image, position_um)
+        offset = np.asarray(position_um, dtype=float) - self.graph.position_um(previous)
+        self.graph.add_constraint(
+            previous, node, offset, np.asarray(covariance_px2) * self.um_per_px**2, ConstraintKind.chain
+        )
+        self._node = node
+        if len(self._images) > self.config.max_keyframes:
+            return np.zeros(2)
+        self._overlaps_since_solve += self._register_overlaps(node, image)
+        self._keyframes_since_solve += 1
+        if self._keyframes_since_solve < self.config.solve_every_keyframes or not self._overlaps_since_solve:
+            return np.zeros(2)
+        before = self.graph.position_um(node)
+        self.graph.solve(window_nodes=self.config.window_keyframes)
+        self._keyframes_since_solve = self._overlaps_since_solve = 0
+        positions = self.graph.positions_um()
+        for moved in range(max(0, self.graph.nodes - self.config.window_keyframes), self.graph.nodes):
+            self._index.place(moved, positions[moved])
+        return positions[node] - before
+
+    def record(self, seq: int, position_um: np.ndarray) -> None:
+        """A frame's position (live, um), kept as an offset from the current keyframe node."""
+        if self._node is None:
+            return
+        offset = np.asarray(position_um, dtype=float) - self.graph.position_um(self._node)
+        self._frames.append(_FrameAnchor(seq, self._node, (float(offset[0]), float(offset[1]))))
+
+    def refine(self) -> SolveReport:
+        """Solve every keyframe (once; later calls return the same report unless keyframes were added)."""
+        if self._refined is None or self._keyframes_since_solve or self._overlaps_since_solve:
+            self.graph.iterations = self.config.final_iterations
+            self._refined = self.graph.solve()
+            self.graph.iterations = self.config.window_iterations
+            self._keyframes_since_solve = self._overlaps_since_solve = 0
+        return self._refined
+
+    def refined_positions_um(self) -> dict[int, tuple[float, float]]:
+        """Every recorded frame's position after refine(): its keyframe's solved position plus its offset."""
+        positions = self.graph.positions_um()
+        return {
+            f.seq: (float(positions[f.node, 0] + f.offset_um[0]), float(positions[f.node, 1] + f.offset_um[1]))
+            for f in self._frames
+        }
+
+    def keyframe_images(self) -> list[np.ndarray]:
+        return [image.astype(np.float32) for image in self._images]
+
+    def keyframe_positions_um(self, refined: bool) -> np.ndarray:
+        """(keyframes, 2): solved positions, or those the live track gave them when they were made."""
+        return self.graph.positions_um() if refined else np.array(self._live_um).reshape(-1, 2)
+
+    def compose(self, refined: bool, tile_px: int, mode: InsertMode) -> Mosaic:
+        """A mosaic of the keyframes' images at their refined (or live) positions, in keyframe order."""
+        mosaic = Mosaic(self.um_per_px, tile_px=tile_px, mode=mode)
+        for node, (image, position) in enumerate(zip(self._images, self.keyframe_positions_um(refined))):
+            mosaic.insert(image.astype(np.float32), self._mask, (float(position[0]), float(position[1])), seq=node)
+        return mosaic
+
+    def _add_node(self, image: np.ndarray, position_um: np.ndarray) -> int:
+        node = self.graph.add_node(position_um)
+        self._live_um.append(np.asarray(position_um, dtype=float).copy())
+        if len(self._images) < self.config.max_keyframes:
+            self._images.append(image.astype(np.float16))
+        elif len(self._images) == self.config.max_keyframes:
+            log.warning("%d keyframes kept: later ones are not registered against overlaps", len(self._images))
+        return node
+
+    def _register_overlaps(self, node: int, image: np.ndarray) -> int:
+        """Overlap constraints from the new keyframe to earlier non-neighbouring ones; how many were added."""
+        position = self.graph.position_um(node)
+        positions = self.graph.positions_um()
+        newest_candidate = node - self.config.chain_exclusion_keyframes
+        candidates = [c for c in self._index.near(position, self._reach_um) if c <= newest_candidate]
+        self._index.place(node, position)
+        if not candidates:
+            return 0
+        distances = np.linalg.norm(positions[candidates] - position, axis=1)
+        added = 0
+        for rank in np.argsort(distances):
+            if distances[rank] > self._reach_um or added >= self.config.max_overlap_pairs:
+                break
+            older = candidates[int(rank)]
+            if older >= len(self._images):
+                continue
+            predicted_px = (position - positions[older]) / self.um_per_px
+            measured = self._overlaps.register(self._images[older], image, predicted_px)
+            if measured is None:
+                continue
+            self.graph.add_constraint(
+                older,
+                node,
+                np.asarray(measured.offset_px) * self.um_per_px,
+                measured.covariance_px2 * self.um_per_px**2,
+                ConstraintKind.overlap,
+            )
+            added += 1
+        return added

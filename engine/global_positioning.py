@@ -13,8 +13,8 @@ scan ends, refine() solves every keyframe; every frame's refined position is its
 offset it was measured at, and compose() puts the keyframes' images into a mosaic at either the refined or the live
 positions.
 
-Memory: every keyframe's working image is kept, as float16 (80 KB at 200 px; about 200 keyframes for a 1.1 mm spiral,
-16 MB); max_keyframes bounds it, after which new keyframes are no longer registered against overlaps (the chain
+Memory: every keyframe's working image is kept (160 KB at 200 px; about 240 keyframes for a 1.1 mm spiral, 38 MB;
+a minute of scanning at 1 mm/s, 2000 keyframes, 320 MB); max_keyframes bounds it, after which new keyframes are no longer registered against overlaps (the chain
 goes on as before) and a warning says so.
 """
 
@@ -46,19 +46,19 @@ class GlobalPositioningConfig(BaseModel):
     max_overlap_template_px: int = Field(75, ge=8, le=400)
     overlap_min_quality: float = Field(0.6, gt=0, lt=1, description="NCC peak below which an overlap is not used")
     overlap_min_contrast: float = Field(0.03, ge=0, description="template std / mean below which it is not tried")
-    max_overlap_pairs: int = Field(3, ge=1, le=50, description="overlapping keyframes registered per new keyframe")
+    max_overlap_pairs: int = Field(1, ge=1, le=50, description="overlapping keyframes registered per new keyframe")
     chain_exclusion_keyframes: int = Field(
         8, ge=1, le=10_000, description="the last keyframes (chain neighbours) that are not overlap candidates"
     )
     window_keyframes: int = Field(48, ge=2, le=10_000, description="keyframes re-solved while scanning")
-    solve_every_keyframes: int = Field(4, ge=1, le=10_000)
+    solve_every_keyframes: int = Field(8, ge=1, le=10_000)
     shift_floor_px: float = Field(0.05, gt=0, le=10, description="standard deviation added to every measured shift")
     bridge_sigma_um: float = Field(30.0, gt=0, description="uncertainty of a gap bridged by the commanded motion")
     relocalised_sigma_um: float = Field(2.0, gt=0, description="uncertainty of a frame relocated on the mosaic")
     cauchy_scale: float = Field(3.0, gt=0, le=100, description="robust loss scale, in standard deviations")
     final_iterations: int = Field(6, ge=1, le=100)
     window_iterations: int = Field(2, ge=1, le=100)
-    max_keyframes: int = Field(20_000, ge=1)
+    max_keyframes: int = Field(2000, ge=1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,6 +94,11 @@ class GlobalPositioning:
         self._keyframes_since_solve = 0
         self._overlaps_since_solve = 0
         self._refined: SolveReport | None = None
+
+    @property
+    def mask(self) -> np.ndarray:
+        """The bundle mask of the keyframes' images."""
+        return self._mask
 
     @property
     def overlap_constraints(self) -> int:
@@ -138,10 +143,10 @@ class GlobalPositioning:
         before = self.graph.position_um(node)
         self.graph.solve(window_nodes=self.config.window_keyframes)
         self._keyframes_since_solve = self._overlaps_since_solve = 0
-        positions = self.graph.positions_um()
-        for moved in range(max(0, self.graph.nodes - self.config.window_keyframes), self.graph.nodes):
-            self._index.place(moved, positions[moved])
-        return positions[node] - before
+        first = max(0, self.graph.nodes - self.config.window_keyframes)
+        for moved, position in enumerate(self.graph.positions_um(first), start=first):
+            self._index.place(moved, position)
+        return self.graph.position_um(node) - before
 
     def record(self, seq: int, position_um: np.ndarray) -> None:
         """A frame's position (live, um), kept as an offset from the current keyframe node."""
@@ -168,7 +173,7 @@ class GlobalPositioning:
         }
 
     def keyframe_images(self) -> list[np.ndarray]:
-        return [image.astype(np.float32) for image in self._images]
+        return list(self._images)
 
     def keyframe_positions_um(self, refined: bool) -> np.ndarray:
         """(keyframes, 2): solved positions, or those the live track gave them when they were made."""
@@ -178,14 +183,14 @@ class GlobalPositioning:
         """A mosaic of the keyframes' images at their refined (or live) positions, in keyframe order."""
         mosaic = Mosaic(self.um_per_px, tile_px=tile_px, mode=mode)
         for node, (image, position) in enumerate(zip(self._images, self.keyframe_positions_um(refined))):
-            mosaic.insert(image.astype(np.float32), self._mask, (float(position[0]), float(position[1])), seq=node)
+            mosaic.insert(image, self._mask, (float(position[0]), float(position[1])), seq=node)
         return mosaic
 
     def _add_node(self, image: np.ndarray, position_um: np.ndarray) -> int:
         node = self.graph.add_node(position_um)
         self._live_um.append(np.asarray(position_um, dtype=float).copy())
         if len(self._images) < self.config.max_keyframes:
-            self._images.append(image.astype(np.float16))
+            self._images.append(image.copy())
         elif len(self._images) == self.config.max_keyframes:
             log.warning("%d keyframes kept: later ones are not registered against overlaps", len(self._images))
         return node
@@ -193,13 +198,13 @@ class GlobalPositioning:
     def _register_overlaps(self, node: int, image: np.ndarray) -> int:
         """Overlap constraints from the new keyframe to earlier non-neighbouring ones; how many were added."""
         position = self.graph.position_um(node)
-        positions = self.graph.positions_um()
         newest_candidate = node - self.config.chain_exclusion_keyframes
         candidates = [c for c in self._index.near(position, self._reach_um) if c <= newest_candidate]
         self._index.place(node, position)
         if not candidates:
             return 0
-        distances = np.linalg.norm(positions[candidates] - position, axis=1)
+        positions = self.graph.positions_of(candidates)
+        distances = np.linalg.norm(positions - position, axis=1)
         added = 0
         for rank in np.argsort(distances):
             if distances[rank] > self._reach_um or added >= self.config.max_overlap_pairs:
@@ -207,7 +212,7 @@ class GlobalPositioning:
             older = candidates[int(rank)]
             if older >= len(self._images):
                 continue
-            predicted_px = (position - positions[older]) / self.um_per_px
+            predicted_px = (position - positions[int(rank)]) / self.um_per_px
             measured = self._overlaps.register(self._images[older], image, predicted_px)
             if measured is None:
                 continue

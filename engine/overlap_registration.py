@@ -25,6 +25,7 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from engine.registration import locate_template
@@ -35,13 +36,18 @@ _MAX_QUALITY = 0.999
 
 def shift_covariance_px2(template: np.ndarray, quality: float, floor_px: float) -> np.ndarray:
     """2 x 2 covariance (px^2) of a shift measured with `template` at NCC peak `quality`; see the module docstring."""
-    values = template.astype(np.float64)
-    gy, gx = np.gradient(values)
-    tensor = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]])
+    values = np.asarray(template, dtype=np.float32)
+    gx = (values[1:-1, 2:] - values[1:-1, :-2]).ravel() * 0.5  # central differences, interior pixels
+    gy = (values[2:, 1:-1] - values[:-2, 1:-1]).ravel() * 0.5
+    sxx, sxy, syy = float(np.dot(gx, gx)), float(np.dot(gx, gy)), float(np.dot(gy, gy))
+    _, std = cv2.meanStdDev(values)
     q = min(max(quality, 1e-3), _MAX_QUALITY)
-    noise_variance = float(values.var()) * (1.0 / (q * q) - 1.0)
-    scale = max(float(np.trace(tensor)), 1e-12)
-    inverse = np.linalg.inv(tensor + np.eye(2) * scale * 1e-6)
+    noise_variance = float(std[0, 0]) ** 2 * (1.0 / (q * q) - 1.0)
+    # A tensor that is (nearly) singular, a featureless direction, is regularised to a millionth of its trace.
+    epsilon = max(sxx + syy, 1e-12) * 1e-6
+    sxx, syy = sxx + epsilon, syy + epsilon
+    det = sxx * syy - sxy * sxy
+    inverse = np.array([[syy, -sxy], [-sxy, sxx]]) / det
     return noise_variance * inverse + np.eye(2) * floor_px**2
 
 
@@ -138,19 +144,17 @@ class OverlapRegistrar:
         pixel for the rounding of the template's corner.
         """
         ux, uy = abs(offset_px[0]) / 2.0, abs(offset_px[1]) / 2.0
-        r, radius = self.search_radius_px, self.inside_radius_px
-        best: tuple[int, int] | None = None
+        margin = self.search_radius_px + 1
         low, high = self.min_template_px // 2, self.max_template_px // 2
-        for half_w in range(low, high + 1):
-            room = radius**2 - (ux + half_w + r + 1) ** 2
-            if room <= 0:
-                break
-            half_h = min(high, math.floor(math.sqrt(room) - uy - r - 1))
-            if half_h < low:
-                continue
-            if best is None or half_w * half_h > best[0] * best[1]:
-                best = (half_w, half_h)
-        return best
+        half_w = np.arange(low, high + 1)
+        room = self.inside_radius_px**2 - (ux + half_w + margin) ** 2
+        half_h = np.minimum(high, np.floor(np.sqrt(np.maximum(room, 0.0)) - uy - margin))
+        half_h[room <= 0] = -1
+        area = np.where(half_h >= low, half_w * half_h, -1)
+        best = int(np.argmax(area))
+        if area[best] < 0:
+            return None
+        return int(half_w[best]), int(half_h[best])
 
     def register(
         self, older: np.ndarray, newer: np.ndarray, predicted_offset_px: np.ndarray
@@ -165,8 +169,8 @@ class OverlapRegistrar:
         corner_new = np.round(self._centre - offset / 2.0 - np.array([half_w, half_h])).astype(int)
         x0, y0 = int(corner_new[0]), int(corner_new[1])
         template = np.ascontiguousarray(newer[y0 : y0 + 2 * half_h + 1, x0 : x0 + 2 * half_w + 1], dtype=np.float32)
-        mean = float(template.mean())
-        if mean <= 0 or float(template.std()) / mean < self.min_contrast:
+        mean, std = cv2.meanStdDev(template)
+        if mean[0, 0] <= 0 or std[0, 0] / mean[0, 0] < self.min_contrast:
             return None
         r = self.search_radius_px
         expected = corner_new + offset

@@ -127,9 +127,7 @@ def replay(
     return summary
 
 
-def _write_positions(
-    path: Path, estimates: list[FrameEstimate], refined_um: dict[int, tuple[float, float]]
-) -> None:
+def _write_positions(path: Path, estimates: list[FrameEstimate], refined_um: dict[int, tuple[float, float]]) -> None:
     """x_um, y_um: the refined position (the live one where there is none); live_x_um, live_y_um: as estimated live."""
     with open(path, "w", newline="") as file:
         writer = csv.writer(file)

@@ -14,8 +14,8 @@ offset it was measured at, and compose() puts the keyframes' images into a mosai
 positions.
 
 Memory: every keyframe's working image is kept (160 KB at 200 px; about 240 keyframes for a 1.1 mm spiral, 38 MB;
-a minute of scanning at 1 mm/s, 2000 keyframes, 320 MB); max_keyframes bounds it, after which new keyframes are no longer registered against overlaps (the chain
-goes on as before) and a warning says so.
+a minute of scanning at 1 mm/s, 2000 keyframes, 320 MB); max_keyframes bounds it, after which new keyframes are no
+longer registered against overlaps (the chain goes on as before) and a warning says so.
 """
 
 from __future__ import annotations
@@ -121,9 +121,7 @@ class GlobalPositioning:
             self.graph.add_constraint(previous, node, offset, np.eye(2) * sigma_um**2, ConstraintKind.bridge)
         self._node = node
 
-    def keyframe(
-        self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray
-    ) -> np.ndarray:
+    def keyframe(self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray) -> np.ndarray:
         """A new keyframe registered from the current one; returns the correction (um) of the live estimate."""
         previous = self._node
         if previous is None:

@@ -34,7 +34,7 @@ def overlapping_pairs(
     of a frame's width along the line between them."""
     positions = np.asarray(positions_um, dtype=float) / um_per_px
     limit = diameter_px * (1.0 - min_overlap_fraction)
-    pairs = []
+    pairs: list[tuple[int, int]] = []
     for j in range(len(positions)):
         if j < min_gap:
             continue
@@ -72,7 +72,7 @@ def seam_figures(
         move = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
         moved = cv2.warpAffine(images[j], move, (cols, rows), flags=cv2.INTER_LINEAR)
         moved_inside = cv2.warpAffine(inside, move, (cols, rows), flags=cv2.INTER_NEAREST)
-        both = (inside & moved_inside).astype(bool)
+        both = cv2.bitwise_and(inside, moved_inside).astype(bool)
         count = int(np.count_nonzero(both))
         if count == 0:
             continue

@@ -384,7 +384,9 @@ class Mosaicker:
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         if self._global is not None:
-            self._global.anchor(image, bridged_um, self.config.global_positioning.bridge_sigma_um if restarted else None)
+            self._global.anchor(
+                image, bridged_um, self.config.global_positioning.bridge_sigma_um if restarted else None
+            )
         self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 

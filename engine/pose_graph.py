@@ -174,7 +174,9 @@ class PoseGraph:
         if window_nodes is None:
             used = np.arange(self._edges)
         else:
-            used = np.unique(np.concatenate([np.asarray(self._incident[k], dtype=np.int64) for k in range(free_from, n)]))
+            used = np.unique(
+                np.concatenate([np.asarray(self._incident[k], dtype=np.int64) for k in range(free_from, n)])
+            )
         ends = self._ends[used] - free_from
         offsets, information = self._offsets[used], self._information[used]
         before = self._positions[free_from:n].copy()

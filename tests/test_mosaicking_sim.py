@@ -7,19 +7,27 @@ the simulator's printed grid phantom (marker soaked into paper, whose fibres are
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import tifffile
 
 from drivers.sim.phantoms import GridPhantom
 from endoscan.configuration import load_config
 from endoscan.offline_replay import ReplaySummary, replay
 from endoscan.sim_recording import read_truth
+from engine.bundle_calibration import calibrate_bundle
+from engine.imaging import ImagingPipeline
+from engine.mosaic_seams import overlapping_pairs, seam_figures
+from engine.mosaicker import Mosaicker, MosaickerConfig
+from engine.ports import Frame
 from sim_recordings import (
     drift_against_truth,
+    drift_of_estimates,
     grid_widths,
     read_ome_mosaic,
     read_positions,
@@ -38,9 +46,9 @@ FRAME_CHECK_REASONS = {"blank": {"dark"}, "saturated": {"saturated"}}
 PEAK_REASONS = {"weak_peak", "ambiguous_peak", "elongated_peak", "peak_at_search_edge"}
 
 
-def _replay(recording: Path, out_dir: Path) -> ReplaySummary:
+def _replay(recording: Path, out_dir: Path, refine: bool = True) -> ReplaySummary:
     probe = load_config().active_probe
-    return replay(recording / "frames.tif", out_dir, probe, background_path=recording / "background.tif")
+    return replay(recording / "frames.tif", out_dir, probe, background_path=recording / "background.tif", refine=refine)
 
 
 @pytest.fixture(scope="module")
@@ -65,10 +73,17 @@ def cells_replay(cells: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple
 
 
 @pytest.fixture(scope="module")
-def grid_mosaic(paper_grid: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, float, float]:
-    out = tmp_path_factory.mktemp("grid_replay")
-    _replay(paper_grid, out)
-    image, um_per_px = read_ome_mosaic(out / "mosaic.ome.tif")
+def grid_replays(paper_grid: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The grid replayed with the global refinement (the default) and with the keyframe chain alone."""
+    outs = {"refined": tmp_path_factory.mktemp("grid_replay"), "chain": tmp_path_factory.mktemp("grid_chain")}
+    _replay(paper_grid, outs["refined"])
+    _replay(paper_grid, outs["chain"], refine=False)
+    return outs
+
+
+@pytest.fixture(scope="module")
+def grid_mosaic(grid_replays: dict[str, Path], paper_grid: Path) -> tuple[np.ndarray, float, float]:
+    image, um_per_px = read_ome_mosaic(grid_replays["refined"] / "mosaic.ome.tif")
     phi_deg = json.loads((paper_grid / "meta.json").read_text())["phi_deg"]
     return image, um_per_px, phi_deg
 
@@ -129,8 +144,67 @@ def test_corrupted_frames_are_rejected_and_bridged_without_a_reset(cells: Path, 
     assert {rejected[seq] for seq in DISPLACED} <= PEAK_REASONS
     drift = drift_against_truth(corrupted, tmp_path / "replay" / "positions.csv")
     assert drift["max_drift_fraction"] < MAX_DRIFT_FRACTION, drift
-    # No reset: the mosaic spans the same area as the clean replay's (to a working pixel).
-    assert summary.mosaic_size_um == pytest.approx(clean.mosaic_size_um, abs=summary.um_per_px * 1.01)
+    # No reset: the mosaic spans the same area as the clean replay's. It is composed of the keyframes, and the
+    # rejected frames shift which frames become keyframes, so its edge may move by up to a keyframe step.
+    keyframe_step_um = MosaickerConfig().keyframe_shift_px * summary.um_per_px
+    assert summary.mosaic_size_um == pytest.approx(clean.mosaic_size_um, abs=keyframe_step_um)
     clean_image, _ = read_ome_mosaic(clean_out / "mosaic.ome.tif")
     image, _ = read_ome_mosaic(tmp_path / "replay" / "mosaic.ome.tif")
     assert np.count_nonzero(image) == pytest.approx(np.count_nonzero(clean_image), rel=0.01)
+
+
+def _live_drift(recording: Path, positions_csv: Path) -> dict[str, float]:
+    """Drift of the live estimates (with the incremental solve) a refined replay also writes."""
+    with open(positions_csv, newline="") as file:
+        rows = [row for row in csv.DictReader(file) if row["accepted"] == "1"]
+    seqs = np.array([int(row["seq"]) for row in rows])
+    return drift_of_estimates(
+        recording, seqs, np.array([[float(row["live_x_um"]), float(row["live_y_um"])] for row in rows])
+    )
+
+
+def test_global_refinement_lowers_the_grids_max_error_and_drift(paper_grid: Path, grid_replays) -> None:
+    chain = drift_against_truth(paper_grid, grid_replays["chain"] / "positions.csv")
+    refined = drift_against_truth(paper_grid, grid_replays["refined"] / "positions.csv")
+    live = _live_drift(paper_grid, grid_replays["refined"] / "positions.csv")
+    summary = json.loads((grid_replays["refined"] / "summary.json").read_text())
+    # The chain alone: about 3 um at worst on this recording; tied turn to turn: about 1 um.
+    assert summary["refined"] and summary["overlap_constraints"] > 150
+    assert refined["max_error_um"] < 0.6 * chain["max_error_um"], (refined, chain)
+    assert refined["median_error_um"] < 0.6 * chain["median_error_um"]
+    assert refined["max_error_um"] < 2.0
+    # The live estimate, corrected by the windowed solve while scanning, already gains most of it.
+    assert live["max_error_um"] < 0.8 * chain["max_error_um"], (live, chain)
+
+
+def test_refined_mosaic_has_no_gap_between_spiral_turns(grid_mosaic) -> None:
+    image, um_per_px, _ = grid_mosaic
+    rows, cols = image.shape
+    yy, xx = np.mgrid[:rows, :cols]
+    centre_y, centre_x = (rows - 1) / 2.0, (cols - 1) / 2.0
+    # Inside the scanned disc (the spiral's sweep, shrunk by the drag, plus the field of view), every pixel has data.
+    radius_px = 0.8 * min(rows, cols) / 2.0
+    inside = (xx - centre_x) ** 2 + (yy - centre_y) ** 2 < radius_px**2
+    assert np.count_nonzero(image[inside] == 0.0) == 0
+
+
+def test_seams_between_turns_are_smaller_at_the_refined_positions(cells: Path) -> None:
+    frames = tifffile.imread(cells / "frames.tif")
+    background = tifffile.imread(cells / "background.tif")
+    meta = json.loads((cells / "meta.json").read_text())
+    mosaicker = Mosaicker(ImagingPipeline(calibrate_bundle(background), background=background), meta["um_per_px"])
+    for seq, pixels in enumerate(frames):
+        mosaicker.add(Frame(seq=seq, t_acq_s=seq / meta["fps"], pixels=pixels, um_per_px=meta["um_per_px"]))
+    mosaicker.refine()
+    positioning = mosaicker.global_positioning
+    assert positioning is not None
+    refined_um = positioning.keyframe_positions_um(refined=True)
+    live_um = positioning.keyframe_positions_um(refined=False)
+    pairs = overlapping_pairs(
+        refined_um, mosaicker.um_per_px, positioning.mask.shape[0], positioning.config.chain_exclusion_keyframes
+    )
+    images = positioning.keyframe_images()
+    live = seam_figures(images, positioning.mask, live_um, mosaicker.um_per_px, pairs)
+    refined = seam_figures(images, positioning.mask, refined_um, mosaicker.um_per_px, pairs)
+    assert live.pairs > 1000
+    assert refined.mean_abs_difference < live.mean_abs_difference, (refined, live)

@@ -17,7 +17,17 @@ from sim_recordings import drift_against_truth, read_ome_mosaic, read_positions,
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 OUTPUTS = ("mosaic.ome.tif", "mosaic.png", "positions.csv", "summary.json")
-SUMMARY_FIELDS = {"frames", "rejected", "elapsed_s", "fps", "um_per_px", "mosaic_size_um"}
+SUMMARY_FIELDS = {
+    "frames",
+    "rejected",
+    "elapsed_s",
+    "fps",
+    "um_per_px",
+    "mosaic_size_um",
+    "refined",
+    "overlap_constraints",
+    "max_refinement_um",
+}
 SPIRAL_DIAMETER_UM = 300.0
 # The working frame spans the 240 um bundle with 200 px; the simulated camera has 0.4 um pixels.
 WORKING_UM_PER_PX = 1.2
@@ -55,7 +65,16 @@ def test_tiff_replay_writes_the_four_outputs(recording: Path, tiff_replay) -> No
 
     frames = json.loads((recording / "meta.json").read_text())["frames"]
     with open(out / "positions.csv", newline="") as file:
-        assert next(csv.reader(file)) == ["seq", "x_um", "y_um", "quality", "accepted", "reason"]
+        assert next(csv.reader(file)) == [
+            "seq",
+            "x_um",
+            "y_um",
+            "quality",
+            "accepted",
+            "reason",
+            "live_x_um",
+            "live_y_um",
+        ]
     positions = read_positions(out / "positions.csv")
     assert summary["frames"] == frames == len(positions["seq"])
     assert positions["seq"].tolist() == list(range(frames))
@@ -114,3 +133,19 @@ def test_a_missing_path_is_one_line_and_exit_code_2(recording: Path, tmp_path: P
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("endoscan replay: ") and str(absent) in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_no_refine_writes_the_live_positions_and_says_so(recording: Path, tiff_replay, tmp_path: Path) -> None:
+    result = run_replay(
+        recording / "frames.tif", "--background", recording / "background.tif", "--no-refine", "--out", tmp_path
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["refined"] is False and summary["overlap_constraints"] == 0
+    with open(tmp_path / "positions.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert all(row["x_um"] == row["live_x_um"] and row["y_um"] == row["live_y_um"] for row in rows)
+    # With the refinement the two columns differ (the full solve moves every keyframe a little).
+    with open(tiff_replay[0] / "positions.csv", newline="") as file:
+        refined_rows = list(csv.DictReader(file))
+    assert any(row["x_um"] != row["live_x_um"] for row in refined_rows)

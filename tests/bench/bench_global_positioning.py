@@ -124,15 +124,19 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
     um_per_px = graph.mosaicker.um_per_px
     refined_keys = positioning.keyframe_positions_um(refined=True)
     live_keys = positioning.keyframe_positions_um(refined=False)
-    pairs = overlapping_pairs(refined_keys, um_per_px, float(mask.shape[0]), positioning.config.chain_exclusion_keyframes)
+    pairs = overlapping_pairs(
+        refined_keys, um_per_px, float(mask.shape[0]), positioning.config.chain_exclusion_keyframes
+    )
     seams = {}
     if pairs:
         seams = {
             "live": seam_figures(images, mask, live_keys, um_per_px, pairs),
             "refined": seam_figures(images, mask, refined_keys, um_per_px, pairs),
         }
-    print(f"\n{name}: {len(frames)} frames, {len(frames) - len(graph.accepted)} rejected, {len(images)} keyframes, "
-          f"{positioning.overlap_constraints} overlap constraints")
+    print(
+        f"\n{name}: {len(frames)} frames, {len(frames) - len(graph.accepted)} rejected, {len(images)} keyframes, "
+        f"{positioning.overlap_constraints} overlap constraints"
+    )
     for label, drift, run in rows:
         print(
             f"  {label:<12} max err {drift['max_error_um']:8.2f} um  median {drift['median_error_um']:7.2f} um  "

@@ -10,7 +10,9 @@ costs from raw pixels to mosaic. Each pipeline runs the whole scan several times
 the fastest run counts (as timeit does: other processes on a shared machine only ever slow a run down). A run is:
 
 * endoscan: Mosaicker.add(Frame): ImagingPipeline (background, honeycomb filter, resize to 200 px, mask), keyframe
-  registration with sub-pixel peak and rejection checks, and dead-leaf insertion into the tiled mosaic.
+  registration with sub-pixel peak and rejection checks, each new keyframe's registration against the earlier turn
+  it overlaps and the windowed pose-graph update, and dead-leaf insertion into the tiled mosaic; then the full
+  pose-graph solve at the end (its time charged to the last frame). The positions compared are the refined ones.
 * PyFibreBundle (the paper's method): PyBundle.process (background subtraction, Gaussian core removal with the
   paper's sigma, 1.4 px at 3 px core spacing, scaled to this bundle's spacing, which comes from endoscan's bundle
   calibration because pybundle.find_core_spacing fails under numpy 2; bundle located, masked and cropped from the
@@ -89,13 +91,18 @@ def run_endoscan(frames: list[np.ndarray], background: np.ndarray, um_per_camera
         started = time.perf_counter()
         estimates.append(mosaicker.add(frame))
         seconds[seq] = time.perf_counter() - started
+    # The full pose-graph solve at the end of the scan is part of the cost: it is charged to the last frame.
+    started = time.perf_counter()
+    mosaicker.refine()
+    seconds[-1] += time.perf_counter() - started
+    refined = mosaicker.refined_positions_um()
     accepted = [e for e in estimates if e.accepted]
     return Track(
         "endoscan",
         mosaicker.um_per_px,
         seconds,
         np.array([e.seq for e in accepted]),
-        np.array([e.position_um for e in accepted]),
+        np.array([refined.get(e.seq, e.position_um) for e in accepted]),
     )
 
 

@@ -47,9 +47,11 @@ def write_scan_outputs(
 ) -> dict:
     """mosaic.ome.tif, mosaic.png, trajectory.csv (with true_*), and the scan's summary dict."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    if record.mosaic is not None and record.mosaic.bounds_um() is not None:
-        write_ome_tiff(out_dir / f"{prefix}mosaic.ome.tif", record.mosaic)
-        write_png(out_dir / f"{prefix}mosaic.png", record.mosaic)
+    # The mosaic composed from the refined keyframe positions where the engine has them, else the live one.
+    mosaic = session.engine.refined_mosaic(record) or record.mosaic
+    if mosaic is not None and mosaic.bounds_um() is not None:
+        write_ome_tiff(out_dir / f"{prefix}mosaic.ome.tif", mosaic)
+        write_png(out_dir / f"{prefix}mosaic.png", mosaic)
     samples = record.sample_array()
     if samples.shape[0] == 0:
         return record.summary().as_dict()

@@ -63,7 +63,8 @@ from engine.instrument_state import Command, Decision, InstrumentState, Instrume
 from engine.json_types import JsonDict, JsonValue
 from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
-from engine.mosaicker import FrameEstimate, MosaickerConfig
+from engine.mosaic import Mosaic
+from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
 from engine.motion_control import MotionControl
 from engine.motor_commands import MotorCommands
 from engine.ports import Frame
@@ -442,6 +443,16 @@ class Engine:
     def scans(self) -> list[ScanRecord]:
         """Every scan of the session, newest last."""
         return self._scans.records
+
+    def refined_mosaic(self, record: ScanRecord) -> Mosaic | None:
+        """The scan's mosaic composed from the globally refined keyframe positions (engine.global_positioning), the
+        one to export; None when the mosaicker runs in the vision process (its keyframes are not here: the live
+        mosaic is exported) or global positioning is off. A full solve and a composition: call it once the scan has
+        ended, off the control loop."""
+        mosaicker = self._acquisition.mosaicker
+        if not isinstance(mosaicker, Mosaicker) or record.mosaic is None:
+            return None
+        return mosaicker.keyframe_mosaic(refined=True, of=record.mosaic)
 
     # ---- laser
 

@@ -47,6 +47,9 @@ class GlobalPositioningConfig(BaseModel):
     overlap_min_quality: float = Field(0.6, gt=0, lt=1, description="NCC peak below which an overlap is not used")
     overlap_min_contrast: float = Field(0.03, ge=0, description="template std / mean below which it is not tried")
     max_overlap_pairs: int = Field(1, ge=1, le=50, description="overlapping keyframes registered per new keyframe")
+    overlap_every_keyframes: int = Field(
+        2, ge=1, le=1000, description="register overlaps for every n-th keyframe only (their cost per frame)"
+    )
     chain_exclusion_keyframes: int = Field(
         8, ge=1, le=10_000, description="the last keyframes (chain neighbours) that are not overlap candidates"
     )
@@ -57,7 +60,7 @@ class GlobalPositioningConfig(BaseModel):
     relocalised_sigma_um: float = Field(2.0, gt=0, description="uncertainty of a frame relocated on the mosaic")
     cauchy_scale: float = Field(3.0, gt=0, le=100, description="robust loss scale, in standard deviations")
     final_iterations: int = Field(6, ge=1, le=100)
-    window_iterations: int = Field(2, ge=1, le=100)
+    window_iterations: int = Field(1, ge=1, le=100)
     max_keyframes: int = Field(2000, ge=1)
 
 
@@ -88,6 +91,7 @@ class GlobalPositioning:
         self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, iterations=config.window_iterations)
         self._index = KeyframeIndex(max(self._reach_um, self.um_per_px))
         self._images: list[np.ndarray] = []
+        self._canvas: list[int | None] = []  # per kept image, the mosaic (canvas number) it went into, if any
         self._live_um: list[np.ndarray] = []
         self._frames: list[_FrameAnchor] = []
         self._node: int | None = None
@@ -109,24 +113,29 @@ class GlobalPositioning:
         """The keyframe node that new frames are measured from."""
         return self._node
 
-    def anchor(self, image: np.ndarray, position_um: np.ndarray, sigma_um: float | None = None) -> None:
+    def anchor(
+        self, image: np.ndarray, position_um: np.ndarray, canvas: int | None, sigma_um: float | None = None
+    ) -> None:
         """A keyframe placed without a registration to the last one: the first, or after a gap, relocated or bridged.
 
+        canvas: the number of the mosaic the frame went into (None when it only tracked the probe).
         sigma_um: the uncertainty of its offset from the current keyframe (None for the first: it fixes the origin).
         """
         previous = self._node
-        node = self._add_node(image, position_um)
+        node = self._add_node(image, position_um, canvas)
         if previous is not None and sigma_um is not None:
             offset = np.asarray(position_um, dtype=float) - self.graph.position_um(previous)
             self.graph.add_constraint(previous, node, offset, np.eye(2) * sigma_um**2, ConstraintKind.bridge)
         self._node = node
 
-    def keyframe(self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray) -> np.ndarray:
+    def keyframe(
+        self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray, canvas: int | None
+    ) -> np.ndarray:
         """A new keyframe registered from the current one; returns the correction (um) of the live estimate."""
         previous = self._node
         if previous is None:
             raise ValueError("keyframe() before the first anchor()")
-        node = self._add_node(image, position_um)
+        node = self._add_node(image, position_um, canvas)
         offset = np.asarray(position_um, dtype=float) - self.graph.position_um(previous)
         self.graph.add_constraint(
             previous, node, offset, np.asarray(covariance_px2) * self.um_per_px**2, ConstraintKind.chain
@@ -134,7 +143,10 @@ class GlobalPositioning:
         self._node = node
         if len(self._images) > self.config.max_keyframes:
             return np.zeros(2)
-        self._overlaps_since_solve += self._register_overlaps(node, image)
+        if node % self.config.overlap_every_keyframes == 0:
+            self._overlaps_since_solve += self._register_overlaps(node, image)
+        else:
+            self._index.place(node, self.graph.position_um(node))
         self._keyframes_since_solve += 1
         if self._keyframes_since_solve < self.config.solve_every_keyframes or not self._overlaps_since_solve:
             return np.zeros(2)
@@ -177,19 +189,27 @@ class GlobalPositioning:
         """(keyframes, 2): solved positions, or those the live track gave them when they were made."""
         return self.graph.positions_um() if refined else np.array(self._live_um).reshape(-1, 2)
 
-    def compose(self, refined: bool, tile_px: int, mode: InsertMode) -> Mosaic:
-        """A mosaic of the keyframes' images at their refined (or live) positions, in keyframe order."""
+    def compose(self, refined: bool, tile_px: int, mode: InsertMode, canvas: int | None = None) -> Mosaic | None:
+        """A mosaic of the keyframes' images at their refined (or live) positions, in keyframe order: those that went
+        into mosaic number `canvas`, or into any mosaic; None when there is none."""
+        positions = self.keyframe_positions_um(refined)
+        nodes = [
+            k for k in range(len(self._images)) if self._canvas[k] is not None and canvas in (None, self._canvas[k])
+        ]
+        if not nodes:
+            return None
         mosaic = Mosaic(self.um_per_px, tile_px=tile_px, mode=mode)
-        for node, (image, position) in enumerate(zip(self._images, self.keyframe_positions_um(refined))):
-            mosaic.insert(image, self._mask, (float(position[0]), float(position[1])), seq=node)
+        for node in nodes:
+            mosaic.insert(self._images[node], self._mask, (float(positions[node, 0]), float(positions[node, 1])), node)
         return mosaic
 
-    def _add_node(self, image: np.ndarray, position_um: np.ndarray) -> int:
+    def _add_node(self, image: np.ndarray, position_um: np.ndarray, canvas: int | None) -> int:
         node = self.graph.add_node(position_um)
         self._live_um.append(np.asarray(position_um, dtype=float).copy())
         if len(self._images) < self.config.max_keyframes:
             self._images.append(image.copy())
-        elif len(self._images) == self.config.max_keyframes:
+            self._canvas.append(canvas)
+        elif node == self.config.max_keyframes:
             log.warning("%d keyframes kept: later ones are not registered against overlaps", len(self._images))
         return node
 

@@ -124,6 +124,8 @@ class Mosaicker:
         self._registrar: Registrar | None = None
         self._global: GlobalPositioning | None = None
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        self._canvases: list[Mosaic] = [self.mosaic]
+        """Every mosaic this track has filled, in order: a keyframe's canvas number is its index here."""
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
         self.last_processed: np.ndarray | None = None
@@ -170,6 +172,7 @@ class Mosaicker:
         """Start a fresh mosaic canvas (a new scan) in the same frame, keeping the registration track."""
         self.finish_insert()
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        self._canvases.append(self.mosaic)
         return self.mosaic
 
     def add(
@@ -281,7 +284,7 @@ class Mosaicker:
             self._key_position_um = measured.copy()
             if self._global is not None:
                 covariance = self._chain_covariance_px2(reference, result.quality, via_keyframe)
-                self._correct(self._global.keyframe(image, measured, covariance))
+                self._correct(self._global.keyframe(image, measured, covariance, self._canvas(insert)))
         self._record(frame.seq)
         return FrameEstimate(
             frame.seq,
@@ -348,7 +351,8 @@ class Mosaicker:
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         if self._global is not None:
-            self._global.anchor(image, measured, self.config.global_positioning.relocalised_sigma_um)
+            sigma_um = self.config.global_positioning.relocalised_sigma_um
+            self._global.anchor(image, measured, self._canvas(insert), sigma_um)
         self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
@@ -384,9 +388,8 @@ class Mosaicker:
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         if self._global is not None:
-            self._global.anchor(
-                image, bridged_um, self.config.global_positioning.bridge_sigma_um if restarted else None
-            )
+            sigma_um = self.config.global_positioning.bridge_sigma_um if restarted else None
+            self._global.anchor(image, bridged_um, self._canvas(insert), sigma_um)
         self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
@@ -402,6 +405,10 @@ class Mosaicker:
         )
 
     # ------------------------------------------------------------------------------------------ global positioning
+
+    def _canvas(self, insert: bool) -> int | None:
+        """The number of the mosaic a frame goes into (None when it only tracks the probe)."""
+        return len(self._canvases) - 1 if insert else None
 
     def _record(self, seq: int) -> None:
         if self._global is not None:
@@ -434,11 +441,24 @@ class Mosaicker:
         """Each frame's position after refine() (seq -> x, y um); empty when global positioning is off."""
         return {} if self._global is None else self._global.refined_positions_um()
 
-    def keyframe_mosaic(self, refined: bool = True) -> Mosaic | None:
-        """The keyframes composed at their refined (or live) positions; None when global positioning is off."""
+    def keyframe_mosaic(self, refined: bool = True, of: Mosaic | None = None) -> Mosaic | None:
+        """The keyframes composed at their refined (or live) positions: those inserted into the mosaic `of` (one this
+        track filled, e.g. a scan's), or into any; None when global positioning is off or there is no such keyframe.
+
+        refined=True solves the whole graph first (refine()), so it costs a full solve plus one insertion per
+        keyframe: call it off the acquisition path, at the end of a scan.
+        """
         if self._global is None:
             return None
-        return self._global.compose(refined, self.config.tile_px, self.config.insert_mode)
+        canvas = None
+        if of is not None:
+            matches = [number for number, mosaic in enumerate(self._canvases) if mosaic is of]
+            if not matches:
+                return None
+            canvas = matches[0]
+        if refined:
+            self._global.refine()
+        return self._global.compose(refined, self.config.tile_px, self.config.insert_mode, canvas)
 
     @property
     def global_positioning(self) -> GlobalPositioning | None:

@@ -36,9 +36,10 @@ _MAX_QUALITY = 0.999
 
 def shift_covariance_px2(template: np.ndarray, quality: float, floor_px: float) -> np.ndarray:
     """2 x 2 covariance (px^2) of a shift measured with `template` at NCC peak `quality`; see the module docstring."""
-    values = np.asarray(template, dtype=np.float32)
-    gx = (values[1:-1, 2:] - values[1:-1, :-2]).ravel() * 0.5  # central differences, interior pixels
-    gy = (values[2:, 1:-1] - values[:-2, 1:-1]).ravel() * 0.5
+    values = np.ascontiguousarray(template, dtype=np.float32)
+    # Central differences (the Sobel filter's smoothing across is harmless: the tensor is a sum over the template).
+    gx = cv2.Sobel(values, cv2.CV_32F, 1, 0, ksize=3, scale=0.125).ravel()
+    gy = cv2.Sobel(values, cv2.CV_32F, 0, 1, ksize=3, scale=0.125).ravel()
     sxx, sxy, syy = float(np.dot(gx, gx)), float(np.dot(gx, gy)), float(np.dot(gy, gy))
     _, std = cv2.meanStdDev(values)
     q = min(max(quality, 1e-3), _MAX_QUALITY)

@@ -14,9 +14,10 @@ import pytest
 
 from drivers.sim.phantoms import GridPhantom
 from endoscan.procedures import open_session, run_scan
-from endoscan.scan_outputs import scan_metrics
+from endoscan.scan_outputs import scan_metrics, write_scan_outputs
 from endoscan.session import InstrumentSession
 from engine.mosaic_export import write_ome_tiff
+from engine.mosaicker import MosaickerConfig
 from engine.scan_record import ScanRecord, ScanStatus
 from engine_sessions import covered_diameter_um, spiral
 from sim_recordings import grid_widths, read_ome_mosaic, sim_config
@@ -66,6 +67,26 @@ def test_servoed_grid_mosaic_measures_the_printed_widths(
     assert len(widths.lines_um) >= 10 and len(widths.squares_um) >= 10, widths
     assert widths.line_um == pytest.approx(GridPhantom.LINE_UM, rel=WIDTH_TOLERANCE), widths.line_um
     assert widths.square_um == pytest.approx(GridPhantom.SQUARE_UM, rel=WIDTH_TOLERANCE), widths.square_um
+
+
+def test_the_scan_export_is_composed_from_the_refined_keyframes_of_that_scan(
+    grid_session: InstrumentSession, grid_scan: ScanRecord, tmp_path: Path
+) -> None:
+    refined = grid_session.engine.refined_mosaic(grid_scan)
+    assert refined is not None and grid_scan.mosaic is not None
+    # Only this scan's keyframes (not the calibration's or the approach's): the same extent as the live mosaic,
+    # to a keyframe step.
+    live_bounds, refined_bounds = grid_scan.mosaic.bounds_um(), refined.bounds_um()
+    assert live_bounds is not None and refined_bounds is not None
+    assert refined_bounds == pytest.approx(live_bounds, abs=MosaickerConfig().keyframe_shift_px * refined.um_per_px)
+    image, um_per_px = read_ome_mosaic(write_ome_tiff(tmp_path / "refined.ome.tif", refined))
+    widths = grid_widths(image, um_per_px, grid_session.engine.calibration.phi_deg)
+    assert widths.line_um == pytest.approx(GridPhantom.LINE_UM, rel=WIDTH_TOLERANCE), widths.line_um
+    assert widths.square_um == pytest.approx(GridPhantom.SQUARE_UM, rel=WIDTH_TOLERANCE), widths.square_um
+    write_scan_outputs(grid_session, grid_scan, np.zeros((0, 2)), tmp_path / "out")
+    exported, um_per_px = read_ome_mosaic(tmp_path / "out" / "mosaic.ome.tif")
+    width_um = (exported.shape[1] - 1) * um_per_px
+    assert width_um == pytest.approx(refined_bounds[2] - refined_bounds[0], abs=0.01)
 
 
 def test_open_loop_scan_on_deforming_tissue_covers_at_least_ten_percent_less(open_loop_scan) -> None:

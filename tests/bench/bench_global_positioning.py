@@ -11,7 +11,8 @@ For each, the whole replay pipeline runs with and without global positioning and
 * accuracy against the simulator's truth: max and median error (um) and max error / path length, for the chain
   alone, for the live estimate with the incremental (windowed) solve, and for the refined positions (full solve);
 * the seam metric (engine.mosaic_seams) over the keyframes' turn-to-turn overlaps, placed at the live and at the
-  refined positions;
+  refined positions, and the floor it sits on: the same metric over consecutive keyframes (noise, the bundle's
+  fixed pattern and deformation, which no placement removes);
 * speed: frames/s of the whole replay loop (imaging, registration, graph, live mosaic insertion and the final solve;
   fastest of --runs), and the live per-frame cost of registration plus the graph update (Mosaicker.add with the
   insertion deferred, as the live engine runs it), p50 / p95 / max in ms.
@@ -129,7 +130,11 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
     )
     seams = {}
     if pairs:
+        # The floor: consecutive keyframes, placed by one registration each, differ only by noise, the bundle's
+        # fixed pattern and deformation; what the turn-to-turn pairs show above it is placement.
+        neighbours = [(k, k + 1) for k in range(len(images) - 1)]
         seams = {
+            "floor": seam_figures(images, mask, live_keys, um_per_px, neighbours),
             "live": seam_figures(images, mask, live_keys, um_per_px, pairs),
             "refined": seam_figures(images, mask, refined_keys, um_per_px, pairs),
         }
@@ -146,9 +151,11 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
         p50, p95 = np.percentile(run.add_ms, [50, 95])
         print(f"  live per-frame cost ({label}): p50 {p50:.3f} ms  p95 {p95:.3f} ms  max {run.add_ms.max():.2f} ms")
     for label, seam in seams.items():
+        excess = seam.mean_abs_difference - seams["floor"].mean_abs_difference
         print(
             f"  seams ({label:<7}): mean |difference| {seam.mean_abs_difference:.4f} "
-            f"({100 * seam.relative_difference:.2f} % of the level) over {seam.pairs} pairs, {seam.pixels} px"
+            f"({100 * seam.relative_difference:.2f} % of the level; {excess:+.4f} over the neighbours' floor) "
+            f"over {seam.pairs} pairs, {seam.pixels} px"
         )
     if side_by_side is not None:
         write_side_by_side(side_by_side, graph.mosaicker, name)

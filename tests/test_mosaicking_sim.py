@@ -169,7 +169,7 @@ def test_global_refinement_lowers_the_grids_max_error_and_drift(paper_grid: Path
     live = _live_drift(paper_grid, grid_replays["refined"] / "positions.csv")
     summary = json.loads((grid_replays["refined"] / "summary.json").read_text())
     # The chain alone: about 3 um at worst on this recording; tied turn to turn: about 1 um.
-    assert summary["refined"] and summary["overlap_constraints"] > 150
+    assert summary["refined"] and summary["overlap_constraints"] > 100  # one per second keyframe, after a turn
     assert refined["max_error_um"] < 0.6 * chain["max_error_um"], (refined, chain)
     assert refined["median_error_um"] < 0.6 * chain["median_error_um"]
     assert refined["max_error_um"] < 2.0

@@ -104,7 +104,7 @@ def replay(
     report = mosaicker.refine()
     elapsed_s += time.perf_counter() - started
     refined = mosaicker.refined_positions_um()
-    mosaic = mosaicker.keyframe_mosaic(refined=True) or mosaicker.mosaic
+    mosaic = mosaicker.keyframe_mosaic() or mosaicker.mosaic
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_positions(out_dir / "positions.csv", estimates, refined)
     write_ome_tiff(out_dir / "mosaic.ome.tif", mosaic)

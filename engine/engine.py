@@ -452,7 +452,7 @@ class Engine:
         mosaicker = self._acquisition.mosaicker
         if not isinstance(mosaicker, Mosaicker) or record.mosaic is None:
             return None
-        return mosaicker.keyframe_mosaic(refined=True, of=record.mosaic)
+        return mosaicker.keyframe_mosaic(of=record.mosaic)
 
     # ---- laser
 

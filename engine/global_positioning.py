@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -64,6 +65,16 @@ class GlobalPositioningConfig(BaseModel):
     max_keyframes: int = Field(2000, ge=1)
 
 
+class KeyframePositions(str, Enum):
+    """Which positions of the keyframes: solved (refined), as the live track had them when each was made (with the
+    windowed solve's corrections so far), or integrated from the chain's own measurements alone (no overlap at all:
+    what the keyframe chain without global positioning gives)."""
+
+    refined = "refined"
+    live = "live"
+    chain = "chain"
+
+
 @dataclass(frozen=True, slots=True)
 class _FrameAnchor:
     seq: int
@@ -93,6 +104,7 @@ class GlobalPositioning:
         self._images: list[np.ndarray] = []
         self._canvas: list[int | None] = []  # per kept image, the mosaic (canvas number) it went into, if any
         self._live_um: list[np.ndarray] = []
+        self._chain_um: list[np.ndarray] = []  # per node, its position integrated from chain and bridge offsets
         self._frames: list[_FrameAnchor] = []
         self._node: int | None = None
         self._keyframes_since_solve = 0
@@ -126,6 +138,7 @@ class GlobalPositioning:
         if previous is not None and sigma_um is not None:
             offset = np.asarray(position_um, dtype=float) - self.graph.position_um(previous)
             self.graph.add_constraint(previous, node, offset, np.eye(2) * sigma_um**2, ConstraintKind.bridge)
+            self._chain_um[node] = self._chain_um[previous] + offset
         self._node = node
 
     def keyframe(
@@ -140,6 +153,7 @@ class GlobalPositioning:
         self.graph.add_constraint(
             previous, node, offset, np.asarray(covariance_px2) * self.um_per_px**2, ConstraintKind.chain
         )
+        self._chain_um[node] = self._chain_um[previous] + offset
         self._node = node
         if len(self._images) > self.config.max_keyframes:
             return np.zeros(2)
@@ -185,14 +199,18 @@ class GlobalPositioning:
     def keyframe_images(self) -> list[np.ndarray]:
         return list(self._images)
 
-    def keyframe_positions_um(self, refined: bool) -> np.ndarray:
-        """(keyframes, 2): solved positions, or those the live track gave them when they were made."""
-        return self.graph.positions_um() if refined else np.array(self._live_um).reshape(-1, 2)
+    def keyframe_positions_um(self, which: KeyframePositions) -> np.ndarray:
+        """(keyframes, 2) positions of the kind asked for (KeyframePositions)."""
+        if which is KeyframePositions.refined:
+            return self.graph.positions_um()
+        return np.array(self._live_um if which is KeyframePositions.live else self._chain_um).reshape(-1, 2)
 
-    def compose(self, refined: bool, tile_px: int, mode: InsertMode, canvas: int | None = None) -> Mosaic | None:
-        """A mosaic of the keyframes' images at their refined (or live) positions, in keyframe order: those that went
-        into mosaic number `canvas`, or into any mosaic; None when there is none."""
-        positions = self.keyframe_positions_um(refined)
+    def compose(
+        self, which: KeyframePositions, tile_px: int, mode: InsertMode, canvas: int | None = None
+    ) -> Mosaic | None:
+        """A mosaic of the keyframes' images at positions `which`, in keyframe order: those that went into mosaic
+        number `canvas`, or into any mosaic; None when there is none."""
+        positions = self.keyframe_positions_um(which)
         nodes = [
             k for k in range(len(self._images)) if self._canvas[k] is not None and canvas in (None, self._canvas[k])
         ]
@@ -206,6 +224,7 @@ class GlobalPositioning:
     def _add_node(self, image: np.ndarray, position_um: np.ndarray, canvas: int | None) -> int:
         node = self.graph.add_node(position_um)
         self._live_um.append(np.asarray(position_um, dtype=float).copy())
+        self._chain_um.append(np.asarray(position_um, dtype=float).copy())  # replaced by the integrated offsets
         if len(self._images) < self.config.max_keyframes:
             self._images.append(image.copy())
             self._canvas.append(canvas)

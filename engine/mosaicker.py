@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from engine.global_positioning import GlobalPositioning, GlobalPositioningConfig
+from engine.global_positioning import GlobalPositioning, GlobalPositioningConfig, KeyframePositions
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
 from engine.overlap_registration import shift_covariance_px2
@@ -441,12 +441,14 @@ class Mosaicker:
         """Each frame's position after refine() (seq -> x, y um); empty when global positioning is off."""
         return {} if self._global is None else self._global.refined_positions_um()
 
-    def keyframe_mosaic(self, refined: bool = True, of: Mosaic | None = None) -> Mosaic | None:
-        """The keyframes composed at their refined (or live) positions: those inserted into the mosaic `of` (one this
-        track filled, e.g. a scan's), or into any; None when global positioning is off or there is no such keyframe.
+    def keyframe_mosaic(
+        self, which: KeyframePositions = KeyframePositions.refined, of: Mosaic | None = None
+    ) -> Mosaic | None:
+        """The keyframes composed at positions `which`: those inserted into the mosaic `of` (one this track filled,
+        e.g. a scan's), or into any; None when global positioning is off or there is no such keyframe.
 
-        refined=True solves the whole graph first (refine()), so it costs a full solve plus one insertion per
-        keyframe: call it off the acquisition path, at the end of a scan.
+        The refined positions need the whole graph solved first (refine()), so this costs a full solve plus one
+        insertion per keyframe: call it off the acquisition path, at the end of a scan.
         """
         if self._global is None:
             return None
@@ -456,9 +458,9 @@ class Mosaicker:
             if not matches:
                 return None
             canvas = matches[0]
-        if refined:
+        if which is KeyframePositions.refined:
             self._global.refine()
-        return self._global.compose(refined, self.config.tile_px, self.config.insert_mode, canvas)
+        return self._global.compose(which, self.config.tile_px, self.config.insert_mode, canvas)
 
     @property
     def global_positioning(self) -> GlobalPositioning | None:

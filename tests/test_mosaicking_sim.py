@@ -21,6 +21,7 @@ from endoscan.configuration import load_config
 from endoscan.offline_replay import ReplaySummary, replay
 from endoscan.sim_recording import read_truth
 from engine.bundle_calibration import calibrate_bundle
+from engine.global_positioning import KeyframePositions
 from engine.imaging import ImagingPipeline
 from engine.mosaic_seams import overlapping_pairs, seam_figures
 from engine.mosaicker import Mosaicker, MosaickerConfig
@@ -198,13 +199,13 @@ def test_seams_between_turns_are_smaller_at_the_refined_positions(cells: Path) -
     mosaicker.refine()
     positioning = mosaicker.global_positioning
     assert positioning is not None
-    refined_um = positioning.keyframe_positions_um(refined=True)
-    live_um = positioning.keyframe_positions_um(refined=False)
+    refined_um = positioning.keyframe_positions_um(KeyframePositions.refined)
+    chain_um = positioning.keyframe_positions_um(KeyframePositions.chain)
     pairs = overlapping_pairs(
         refined_um, mosaicker.um_per_px, positioning.mask.shape[0], positioning.config.chain_exclusion_keyframes
     )
     images = positioning.keyframe_images()
-    live = seam_figures(images, positioning.mask, live_um, mosaicker.um_per_px, pairs)
+    chain = seam_figures(images, positioning.mask, chain_um, mosaicker.um_per_px, pairs)
     refined = seam_figures(images, positioning.mask, refined_um, mosaicker.um_per_px, pairs)
-    assert live.pairs > 1000
-    assert refined.mean_abs_difference < live.mean_abs_difference, (refined, live)
+    assert chain.pairs > 1000
+    assert refined.mean_abs_difference < chain.mean_abs_difference, (refined, chain)

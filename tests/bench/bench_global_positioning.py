@@ -10,15 +10,16 @@ For each, the whole replay pipeline runs with and without global positioning and
 
 * accuracy against the simulator's truth: max and median error (um) and max error / path length, for the chain
   alone, for the live estimate with the incremental (windowed) solve, and for the refined positions (full solve);
-* the seam metric (engine.mosaic_seams) over the keyframes' turn-to-turn overlaps, placed at the live and at the
-  refined positions, and the floor it sits on: the same metric over consecutive keyframes (noise, the bundle's
-  fixed pattern and deformation, which no placement removes);
+* the seam metric (engine.mosaic_seams) over the keyframes' turn-to-turn overlaps, placed at the chain's own
+  positions (its measurements integrated, no overlap constraint), at the live and at the refined positions, and the
+  floor it sits on: the same metric over consecutive keyframes (noise, the bundle's fixed pattern and deformation,
+  which no placement removes);
 * speed: frames/s of the whole replay loop (imaging, registration, graph, live mosaic insertion and the final solve;
   fastest of --runs), and the live per-frame cost of registration plus the graph update (Mosaicker.add with the
   insertion deferred, as the live engine runs it), p50 / p95 / max in ms.
 
---side-by-side writes the keyframe mosaics of the first texture at live and at refined positions next to each
-other (the README's picture), with the overlap of the last spiral turn on the one before shown enlarged.
+--side-by-side writes the keyframe mosaics of the first texture at the chain's and at the refined positions next to each
+other (the README's picture).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ import tifffile  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the recording helpers
 
 from engine.bundle_calibration import calibrate_bundle  # noqa: E402
-from engine.global_positioning import GlobalPositioningConfig  # noqa: E402
+from engine.global_positioning import GlobalPositioningConfig, KeyframePositions  # noqa: E402
 from engine.imaging import ImagingPipeline  # noqa: E402
 from engine.mosaic_seams import overlapping_pairs, seam_figures  # noqa: E402
 from engine.mosaicker import Mosaicker, MosaickerConfig  # noqa: E402
@@ -123,8 +124,9 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
     images = positioning.keyframe_images()
     mask = positioning.mask
     um_per_px = graph.mosaicker.um_per_px
-    refined_keys = positioning.keyframe_positions_um(refined=True)
-    live_keys = positioning.keyframe_positions_um(refined=False)
+    refined_keys = positioning.keyframe_positions_um(KeyframePositions.refined)
+    live_keys = positioning.keyframe_positions_um(KeyframePositions.live)
+    chain_keys = positioning.keyframe_positions_um(KeyframePositions.chain)
     pairs = overlapping_pairs(
         refined_keys, um_per_px, float(mask.shape[0]), positioning.config.chain_exclusion_keyframes
     )
@@ -134,7 +136,8 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
         # fixed pattern and deformation; what the turn-to-turn pairs show above it is placement.
         neighbours = [(k, k + 1) for k in range(len(images) - 1)]
         seams = {
-            "floor": seam_figures(images, mask, live_keys, um_per_px, neighbours),
+            "floor": seam_figures(images, mask, chain_keys, um_per_px, neighbours),
+            "chain": seam_figures(images, mask, chain_keys, um_per_px, pairs),
             "live": seam_figures(images, mask, live_keys, um_per_px, pairs),
             "refined": seam_figures(images, mask, refined_keys, um_per_px, pairs),
         }
@@ -162,17 +165,17 @@ def figures(name: str, folder: Path, runs: int, side_by_side: Path | None) -> No
 
 
 def write_side_by_side(path: Path, mosaicker: Mosaicker, name: str) -> None:
-    live = mosaicker.keyframe_mosaic(refined=False)
-    refined = mosaicker.keyframe_mosaic(refined=True)
-    assert live is not None and refined is not None
-    bounds = [live.bounds_um(), refined.bounds_um()]
+    chain = mosaicker.keyframe_mosaic(KeyframePositions.chain)
+    refined = mosaicker.keyframe_mosaic(KeyframePositions.refined)
+    assert chain is not None and refined is not None
+    bounds = [chain.bounds_um(), refined.bounds_um()]
     region = (
         min(b[0] for b in bounds if b),
         min(b[1] for b in bounds if b),
         max(b[2] for b in bounds if b),
         max(b[3] for b in bounds if b),
     )
-    panels = [m.render(region, as_uint8=True)[0] for m in (live, refined)]
+    panels = [m.render(region, as_uint8=True)[0] for m in (chain, refined)]
     gap = np.full((panels[0].shape[0], 16), 255, np.uint8)
     image = np.hstack([panels[0], gap, panels[1]])
     for x, label in ((10, f"{name}: keyframe chain"), (panels[0].shape[1] + 26, f"{name}: pose graph")):

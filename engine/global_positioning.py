@@ -109,7 +109,7 @@ class GlobalPositioning:
         self._node: int | None = None
         self._keyframes_since_solve = 0
         self._overlaps_since_solve = 0
-        self._refined: SolveReport | None = None
+        self._refined: tuple[tuple[int, int], SolveReport] | None = None  # (nodes, constraints) solved, report
 
     @property
     def mask(self) -> np.ndarray:
@@ -180,13 +180,14 @@ class GlobalPositioning:
         self._frames.append(_FrameAnchor(seq, self._node, (float(offset[0]), float(offset[1]))))
 
     def refine(self) -> SolveReport:
-        """Solve every keyframe (once; later calls return the same report unless keyframes were added)."""
-        if self._refined is None or self._keyframes_since_solve or self._overlaps_since_solve:
+        """Solve every keyframe (again only if keyframes or constraints were added since the last time)."""
+        size = (self.graph.nodes, self.graph.constraints)
+        if self._refined is None or self._refined[0] != size:
             self.graph.iterations = self.config.final_iterations
-            self._refined = self.graph.solve()
+            report = self.graph.solve()
             self.graph.iterations = self.config.window_iterations
-            self._keyframes_since_solve = self._overlaps_since_solve = 0
-        return self._refined
+            self._refined = (size, report)
+        return self._refined[1]
 
     def refined_positions_um(self) -> dict[int, tuple[float, float]]:
         """Every recorded frame's position after refine(): its keyframe's solved position plus its offset."""

@@ -18,7 +18,16 @@ placed at the prediction and the track goes on from it.
 After max_bridge_frames consecutive rejections the track is declared lost (the engine faults on that); if frames
 become usable again, the next good one is re-anchored at the bridged position.
 
+Global positioning (engine.global_positioning, on unless its config says otherwise): every keyframe, re-anchoring and
+frame is also told to the track's pose graph; the windowed solve's correction of the newest keyframe moves the live
+track (so the next frames and the servo follow it), and refine() / keyframe_mosaic() give the refined positions and
+the mosaic composed from them at the end of a scan.
+
 Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
+
+Over 400 lines because prediction, registration against the keyframe, the whole-frame fallback, relocalisation,
+bridging and the hand-over to the pose graph all read and move the same track state (keyframe, last measurement,
+commanded motion since, unexplained rate); split apart they would share it by reaching into each other.
 """
 
 from __future__ import annotations

@@ -28,10 +28,16 @@ just before (or only through the pattern) is rejected as no_texture: the tissue 
 Once the probe has travelled beyond the last accepted frame's reach at its recent speed, or the track is lost, a
 frame is only looked for in the mosaic: registering against an old reference could only find a look-alike.
 
+Global positioning (engine.global_positioning, on unless its config says otherwise): every keyframe, re-anchoring and
+frame is also told to the track's pose graph; the windowed solve's correction of the newest keyframe moves the live
+track (so the next frames and the servo follow it), and refine() / keyframe_mosaic() give the refined positions and
+the mosaic composed from them at the end of a scan.
+
 Coordinates: the mosaic (image) frame, um, x right and y down, origin at the first accepted frame's centre.
 
 Over 400 lines because registering one frame is one decision taken in order (window, whole frame, mosaic, command,
-texture) over the same track state; split apart, each step would need the whole state passed to it.
+texture, pose graph) over the same track state (keyframe, last measurement, commanded motion since, unexplained
+rate, fixed-pattern correction); split apart, each step would need the whole state passed to it.
 """
 
 from __future__ import annotations
@@ -43,9 +49,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from engine.fixed_pattern import FixedPatternEstimator
+from engine.global_positioning import GlobalPositioning, GlobalPositioningConfig, KeyframePositions
 from engine.imaging import ImagingPipeline
 from engine.mosaic import InsertMode, Mosaic
+from engine.overlap_registration import shift_covariance_px2
 from engine.ports import Frame
+from engine.pose_graph import SolveReport
 from engine.registration import Registrar, RegistrationResult, RejectReason, locate_template
 
 log = logging.getLogger(__name__)
@@ -93,6 +102,7 @@ class MosaickerConfig(BaseModel):
         description="views of different tissue averaged before the bundle's fixed pattern, estimated from the frames, "
         "is divided out (engine/fixed_pattern.py); None: never (a flat field, when the pipeline has one, does it)",
     )
+    global_positioning: GlobalPositioningConfig = GlobalPositioningConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,7 +159,10 @@ class Mosaicker:
             if min_views is not None and not pipeline.has_flat
             else None
         )
+        self._global: GlobalPositioning | None = None
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        self._canvases: list[Mosaic] = [self.mosaic]
+        """Every mosaic this track has filled, in order: a keyframe's canvas number is its index here."""
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
         self._previous_image: np.ndarray | None = None  # the frame just before, accepted or not: the texture check
@@ -198,6 +211,7 @@ class Mosaicker:
         """Start a fresh mosaic canvas (a new scan) in the same frame, keeping the registration track."""
         self.finish_insert()
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
+        self._canvases.append(self.mosaic)
         return self.mosaic
 
     def add(
@@ -248,6 +262,8 @@ class Mosaicker:
         mask = self._pipeline.mask
         if self._registrar is None:
             self._registrar = self._make_registrar(frame.pixels)
+            if self.config.global_positioning.enabled:
+                self._global = GlobalPositioning(self.config.global_positioning, mask, self.um_per_px)
         registrar = self._registrar
         self.frames += 1
         commanded = commanded_shift_um is not None
@@ -262,7 +278,7 @@ class Mosaicker:
         if self._keyframe is None or (self.tracking_lost and commanded):
             return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
-        reference_um = self._key_position_um
+        reference, reference_um = self._keyframe, self._key_position_um
         result: RegistrationResult | None = None
         if not (self.tracking_lost or self._travelled_beyond_reach(since_s)):
             # Once the track is lost or the probe has travelled beyond the last accepted frame's reach, registering
@@ -281,7 +297,6 @@ class Mosaicker:
             # moved in a way the recent motion did not foretell. Search the whole frame, against the last accepted
             # frame (the nearest: most overlap); with a command, accept the result only if the motion it implies is
             # one the tissue can make.
-            reference = self._keyframe
             if self._last_image is not None:
                 reference, reference_um = self._last_image, self._measured_um
             result = registrar.register(reference, image, mask, None)
@@ -321,6 +336,7 @@ class Mosaicker:
         if result is None or not result.accepted:
             return self._reject(frame, predicted_um, reason, None if result is None else result.quality)
 
+        via_keyframe = reference is self._keyframe
         shift_um = np.asarray(result.shift_px) * self.um_per_px
         measured = reference_um + shift_um
         step_um = measured - self._measured_um
@@ -340,6 +356,10 @@ class Mosaicker:
         if ahead_um >= self.config.keyframe_shift_px * self.um_per_px:
             self._keyframe = image
             self._key_position_um = measured.copy()
+            if self._global is not None:
+                covariance = self._chain_covariance_px2(reference, result.quality, via_keyframe)
+                self._correct(self._global.keyframe(image, measured, covariance, self._canvas(insert)))
+        self._record(frame.seq)
         return FrameEstimate(
             frame.seq,
             frame.t_acq_s,
@@ -434,6 +454,10 @@ class Mosaicker:
         self._consecutive_rejects = 0
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
+        if self._global is not None:
+            sigma_um = self.config.global_positioning.relocalised_sigma_um
+            self._global.anchor(image, measured, self._canvas(insert), sigma_um)
+        self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, quality, True, None, False, False)
 
     def _anchor(
@@ -449,7 +473,8 @@ class Mosaicker:
         reason = registrar.check_frame(image, mask)
         if reason is not None:
             return self._reject(frame, bridged_um, reason, None)
-        if self._keyframe is not None:
+        restarted = self._keyframe is not None
+        if restarted:
             log.warning(
                 "registration track re-anchored at frame %d after %d rejected frames",
                 frame.seq,
@@ -466,6 +491,10 @@ class Mosaicker:
         self._consecutive_rejects = 0
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
+        if self._global is not None:
+            sigma_um = self.config.global_positioning.bridge_sigma_um if restarted else None
+            self._global.anchor(image, bridged_um, self._canvas(insert), sigma_um)
+        self._record(frame.seq)
         return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
 
     def _reject(
@@ -474,6 +503,69 @@ class Mosaicker:
         self.rejected += 1
         self._consecutive_rejects += 1
         self._position_um = bridged_um.copy()
+        self._record(frame.seq)
         return FrameEstimate(
             frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True, self.tracking_lost
         )
+
+    # ------------------------------------------------------------------------------------------ global positioning
+
+    def _canvas(self, insert: bool) -> int | None:
+        """The number of the mosaic a frame goes into (None when it only tracks the probe)."""
+        return len(self._canvases) - 1 if insert else None
+
+    def _record(self, seq: int) -> None:
+        if self._global is not None:
+            self._global.record(seq, self._position_um)
+
+    def _correct(self, correction_um: np.ndarray) -> None:
+        """Move the live track by the incremental solve's correction of the current keyframe."""
+        self._key_position_um = self._key_position_um + correction_um
+        self._measured_um = self._measured_um + correction_um
+        self._position_um = self._position_um + correction_um
+        if self._pending_insert is not None:
+            image, mask, (x_um, y_um), seq = self._pending_insert
+            self._pending_insert = (image, mask, (x_um + correction_um[0], y_um + correction_um[1]), seq)
+
+    def _chain_covariance_px2(self, reference: np.ndarray, quality: float | None, via_keyframe: bool) -> np.ndarray:
+        """Covariance of the new keyframe's offset from the current one: the registration's (from its template and
+        peak); twice that when it was measured from the last frame rather than the keyframe (two registrations)."""
+        t = self.config.template_px
+        t0 = (reference.shape[0] - t) // 2
+        covariance = shift_covariance_px2(
+            reference[t0 : t0 + t, t0 : t0 + t], quality or 0.0, self.config.global_positioning.shift_floor_px
+        )
+        return covariance if via_keyframe else 2.0 * covariance
+
+    def refine(self) -> SolveReport | None:
+        """Solve the whole track's pose graph (at the end of a scan); None when global positioning is off."""
+        return None if self._global is None else self._global.refine()
+
+    def refined_positions_um(self) -> dict[int, tuple[float, float]]:
+        """Each frame's position after refine() (seq -> x, y um); empty when global positioning is off."""
+        return {} if self._global is None else self._global.refined_positions_um()
+
+    def keyframe_mosaic(
+        self, which: KeyframePositions = KeyframePositions.refined, of: Mosaic | None = None
+    ) -> Mosaic | None:
+        """The keyframes composed at positions `which`: those inserted into the mosaic `of` (one this track filled,
+        e.g. a scan's), or into any; None when global positioning is off or there is no such keyframe.
+
+        The refined positions need the whole graph solved first (refine()), so this costs a full solve plus one
+        insertion per keyframe: call it off the acquisition path, at the end of a scan.
+        """
+        if self._global is None:
+            return None
+        canvas = None
+        if of is not None:
+            matches = [number for number, mosaic in enumerate(self._canvases) if mosaic is of]
+            if not matches:
+                return None
+            canvas = matches[0]
+        if which is KeyframePositions.refined:
+            self._global.refine()
+        return self._global.compose(which, self.config.tile_px, self.config.insert_mode, canvas)
+
+    @property
+    def global_positioning(self) -> GlobalPositioning | None:
+        return self._global

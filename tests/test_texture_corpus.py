@@ -108,7 +108,9 @@ def _fixed_pattern_contrast() -> float:
     pipeline = ImagingPipeline(calibrate_bundle(darkfield), background=darkfield)
     image = pipeline.process(frames).astype(np.float32)
     inside = pipeline.mask.astype(np.float32)
-    local_mean = cv2.GaussianBlur(image * inside, (0, 0), 10.0) / np.maximum(cv2.GaussianBlur(inside, (0, 0), 10.0), 1e-6)
+    local_mean = cv2.GaussianBlur(image * inside, (0, 0), 10.0) / np.maximum(
+        cv2.GaussianBlur(inside, (0, 0), 10.0), 1e-6
+    )
     core = cv2.erode(inside.astype(np.uint8), np.ones((41, 41), np.uint8)).astype(bool)
     return float((image[core] / local_mean[core]).std())
 

@@ -33,7 +33,8 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -61,17 +62,23 @@ PAPER_SIGMA_PER_SPACING = 1.4 / 3.0  # the paper's Gaussian, 1.4 px at about 3 p
 
 @dataclass(frozen=True)
 class Track:
-    """One pipeline's run: per-frame seconds, the frames it positioned and their positions (mosaic frame, um), and
-    the size of its mosaic's pixels."""
+    """One pipeline's run: per-frame seconds, the frames it positioned and their positions (mosaic frame, um), the
+    size of its mosaic's pixels, and the frames it rejected by reason (a pipeline that always positions: none)."""
 
     name: str
     um_per_px: float
     seconds: np.ndarray
     seqs: np.ndarray
     xy_um: np.ndarray
+    rejected: dict[str, int] = field(default_factory=dict)
 
     def warm_fps(self, warmup: int) -> float:
         return (len(self.seconds) - warmup) / float(self.seconds[warmup:].sum())
+
+
+def use_one_core() -> None:
+    """OpenCV on one thread (numpy's BLAS is pinned to one by the environment, set when this module loads)."""
+    cv2.setNumThreads(1)
 
 
 def load_recording(folder: Path) -> tuple[list[np.ndarray], np.ndarray, dict]:
@@ -96,6 +103,7 @@ def run_endoscan(frames: list[np.ndarray], background: np.ndarray, um_per_camera
         seconds,
         np.array([e.seq for e in accepted]),
         np.array([e.position_um for e in accepted]),
+        dict(Counter(str(e.reason.value) for e in estimates if not e.accepted and e.reason is not None)),
     )
 
 
@@ -183,7 +191,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="runs of each pipeline; the fastest counts")
     args = parser.parse_args()
 
-    cv2.setNumThreads(1)
+    use_one_core()
     with tempfile.TemporaryDirectory() as scratch:
         folder = args.recording or Path(scratch) / "recording"
         if not (folder / "meta.json").is_file():

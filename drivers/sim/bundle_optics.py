@@ -25,6 +25,14 @@ CORE_JITTER_PER_SPACING = 0.06
 # 5.2 px pitch (its mean over the disc is 0.43 of its core peaks; this gives 0.40).
 MODE_FWHM_PER_SPACING = 0.5
 # Core-to-core differences in coupling and transmission (relative standard deviation), and in autofluorescence.
+# The transmission multiplies the tissue's light core by core and stays with the bundle while the tissue moves; the
+# darkfield does not remove it (it removes the autofluorescence). Measured on the three evenly lit real bundles in
+# shared/data/pyfibrebundle by a least-squares fit of one Gaussian spot per core plus a constant, each core over the
+# median of the cores within 5 pitches (robust sigma): FujikuraHD1.tif 0.17, raw_example_calib.tif 0.13,
+# tissue_paper_back.tif 0.15. The same fit reads 0.14 on this simulator's flats (mean of 32 frames) for the 0.12 set
+# here, so the real bundles' spread is about this one's. After the honeycomb filter the real (widefield) images are
+# evener than the simulator's (1.7-4.7 % against 7.9 % at 200 px): they carry light between the cores (the fit's
+# constant, 0.3 to 4 times a core's amplitude) that dilutes the pattern; a confocal probe's slit rejects most of it.
 TRANSMISSION_SPREAD = 0.12
 AUTOFLUORESCENCE_SPREAD = 0.3
 # Fraction of a core's light that couples into its neighbours along the bundle.

@@ -12,7 +12,8 @@ Per texture, on the paper's scan (a 1.1 mm spiral at 1000 um/s, 120 fps, no tiss
 * servo: `endoscan scan`'s procedure (endoscan.procedures: the session prepared, then run_scan; endoscan.scan_outputs'
   scan_metrics, the figures `scan` writes in summary.json), open loop then with the visual servo, on the static
   specimen and with the stage moving randomly +-100 um at 1.25 mm/s: RMS of the true path minus the planned one.
-  A procedure that refuses (the phi calibration on a texture too weak to register) is reported with its reason.
+  phi is calibrated once, on the cells phantom, and loaded by every session (see calibrate_phi). A procedure that
+  refuses is reported with its reason.
 
 Recordings go to --out (reused on later runs if present) or to a temporary folder.
 """
@@ -38,11 +39,11 @@ from bench_mosaicking import (  # the mosaicking benchmark's pipelines; it pins 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the corpus and the recording helpers
 
-from endoscan.procedures import prepare, run_scan  # noqa: E402
+from endoscan.procedures import open_session, prepare, run_scan  # noqa: E402
 from endoscan.scan_outputs import scan_metrics  # noqa: E402
 from endoscan.session import SessionError, build_session  # noqa: E402
 from engine.bundle_calibration import calibrate_bundle  # noqa: E402
-from engine.events import EventKind  # noqa: E402
+from engine.events import EventCode  # noqa: E402
 from engine.probe_calibration import ProbeCalibrationError  # noqa: E402
 from engine.trajectory import parse_plan  # noqa: E402
 from sim_recordings import drift_of_estimates, sim_config  # noqa: E402
@@ -87,18 +88,27 @@ def replay_figures(texture: Texture, folder: Path, runs: int, warmup: int) -> tu
     return figures, rejected
 
 
-def servo_figures(texture: Texture, phantom: Path, stage: bool) -> tuple[str, str]:
+def calibrate_phi(calibration_dir: Path) -> None:
+    """The probe's phi calibration, made once on the cells phantom and saved for every texture's sessions to load.
+
+    phi is the probe's rotation in the scanner, not a property of the tissue; the corpus images (1.0-1.5 mm) are
+    narrower than the calibration's 800 um scans from the centre plus a field of view, which would run off them.
+    """
+    open_session(sim_config(phantom="cells", seed=SEED, deformation=False), calibration_dir=calibration_dir).close()
+
+
+def servo_figures(texture: Texture, phantom: Path, stage: bool, calibration_dir: Path) -> tuple[str, str]:
     """RMS true minus planned (um), open loop and servo, as `endoscan scan` reports it; or the refusal."""
     moving = {"disturbance_speed_um_s": STAGE_SPEED_UM_S, "disturbance_range_um": STAGE_RANGE_UM} if stage else {}
     config = sim_config(phantom=str(phantom), seed=SEED, deformation=False, image_um_per_px=texture.um_per_px, **moving)
-    session = build_session(config, realtime=False, calibration_dir=None)
+    session = build_session(config, realtime=False, calibration_dir=calibration_dir)
     results = []
     try:
         try:
             prepare(session)  # what open_session does, with the session kept open to read why it refused
         except (SessionError, ProbeCalibrationError) as error:
-            calibration_events = session.engine.events.events(kinds=[EventKind.calibration])
-            reason = f"refused: {calibration_events[-1].message if calibration_events else error}"
+            refusals = session.engine.events.events(codes=[EventCode.phi_rejected])
+            reason = f"refused: {refusals[-1].message if refusals else error}"
             return reason, reason
         for servo in (False, True):
             plan = parse_plan(
@@ -144,7 +154,10 @@ def main() -> None:
             if not args.no_servo_scans:
                 print(f"{texture.name}: servo scans ...", file=sys.stderr, flush=True)
                 phantom = folder / "phantom" / f"{texture.name}.png"
-                servo = servo_figures(texture, phantom, stage=False), servo_figures(texture, phantom, stage=True)
+                calibration_dir = base / "calibration"
+                if not calibration_dir.is_dir():
+                    calibrate_phi(calibration_dir)
+                servo = tuple(servo_figures(texture, phantom, stage, calibration_dir) for stage in (False, True))
             rows.append((texture, replays, rejected, servo))
 
     print(

@@ -29,7 +29,7 @@ MODE_FWHM_PER_SPACING = 0.5
 # darkfield does not remove it (it removes the autofluorescence). Measured on the three evenly lit real bundles in
 # shared/data/pyfibrebundle by a least-squares fit of one Gaussian spot per core plus a constant, each core over the
 # median of the cores within 5 pitches (robust sigma): FujikuraHD1.tif 0.17, raw_example_calib.tif 0.13,
-# tissue_paper_back.tif 0.15. The same fit reads 0.14 on this simulator's flats (mean of 32 frames) for the 0.12 set
+# tissue_paper_back.tif 0.145. The same fit reads 0.14 on this simulator's flats (mean of 32 frames) for the 0.12 set
 # here, so the real bundles' spread is about this one's. After the honeycomb filter the real (widefield) images are
 # evener than the simulator's (1.7-4.7 % against 7.9 % at 200 px): they carry light between the cores (the fit's
 # constant, 0.3 to 4 times a core's amplitude) that dilutes the pattern; a confocal probe's slit rejects most of it.

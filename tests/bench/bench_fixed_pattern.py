@@ -1,6 +1,6 @@
 """Measurement: the fibre bundle's fixed pattern on real evenly lit bundles, and on the simulator's, by one estimator.
 
-Run from the repository root: python tests/bench/bench_fixed_pattern.py [--data DIR]
+Run from the repository root: python tests/bench/bench_fixed_pattern.py [--data DIR]   (minutes: sparse fits)
 
 The figures behind drivers/sim/bundle_optics.py's TRANSMISSION_SPREAD. Two measures, on every image:
 

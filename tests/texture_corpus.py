@@ -83,8 +83,8 @@ class Texture:
     def relative_contrast(self) -> float:
         """Standard deviation, relative to the local mean, of the texture between the probe's resolution and the
         template's scale: how strongly the tissue itself modulates a frame where registration looks."""
-        gray = self.image().astype(np.float32)
-        gray /= float(np.iinfo(self.image().dtype).max)
+        image = self.image()
+        gray = image.astype(np.float32) / float(np.iinfo(image.dtype).max)
         fine = cv2.GaussianBlur(gray, (0, 0), PROBE_RESOLUTION_UM / _FWHM_PER_SIGMA / self.um_per_px)
         coarse = cv2.GaussianBlur(gray, (0, 0), TEMPLATE_SCALE_UM / self.um_per_px)
         relative = (fine - coarse) / np.maximum(coarse, 1e-3)

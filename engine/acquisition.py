@@ -24,6 +24,7 @@ from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker
 from engine.motion_control import MotionControl
 from engine.ports import Frame
+from engine.position_filter import vision_variance_um2
 from engine.publish import Topic
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanStatus
@@ -148,7 +149,10 @@ class Acquisition:
         if routine is not None:
             routine.on_estimate(frame, estimate, commanded_now)
         if inserting and scan is not None:
-            self._scans.record_estimate(scan, frame, estimate, est_drive, calibrated=self.image_to_drive is not None)
+            variance_um2 = vision_variance_um2(estimate.quality, mosaicker.um_per_px) * to_drive.scale**2
+            self._scans.record_estimate(
+                scan, frame, estimate, est_drive, variance_um2, calibrated=self.image_to_drive is not None
+            )
             now_s = self._clock.now_s()
             self.acquisition_delays_s.append(now_s - frame.t_acq_s)
             self.pipeline_delays_s.append(now_s - self._frame_received_s)

@@ -104,8 +104,9 @@ class ControlTick:
         phase changes, telemetry."""
         if excess[0] != 0.0 or excess[1] != 0.0:
             self._servo.notify_clamped(excess)
+        read_back = tick % self._readback_every_ticks == 0
         try:
-            if tick % self._readback_every_ticks == 0:
+            if read_back:
                 self._measured_um = np.array(self._forward_table.tip_um(*self._devices.motors.measured_deg()))
                 self._measured_t_s = t_s
             measured = self._measured_um
@@ -114,6 +115,8 @@ class ControlTick:
             return
         with self._lock:
             self._motion.record_commanded(t_s, commanded)
+            if read_back:
+                self._motion.record_measured(t_s, measured)
             scan = self._scans.current
             if scan is not None and scan.status is ScanStatus.running:
                 est = self._acquisition.last_estimate_drive_um

@@ -67,6 +67,7 @@ from engine.mosaicker import FrameEstimate, MosaickerConfig
 from engine.motion_control import MotionControl
 from engine.motor_commands import MotorCommands
 from engine.ports import Frame
+from engine.position_filter import PositionFilterConfig
 from engine.probe_calibration import ProbeCalibration
 from engine.publish import Topic
 from engine.readouts import engine_status, state_update
@@ -101,6 +102,7 @@ class Engine:
         calibration_dir: Path | None = None,
         servo_config: ServoConfig | None = None,
         mosaicker_config: MosaickerConfig | None = None,
+        position_filter_config: PositionFilterConfig | None = None,
         settings: EngineSettings | None = None,
     ) -> None:
         self.config = config
@@ -125,7 +127,9 @@ class Engine:
         self._motion = MotionControl(
             self._lock, clock, settings.approach_speed_um_s, settings.settle_s, settings.samples_history
         )
-        self._scans = ScanController(config, clock, self._motion, self.servo, self.interlock, self.events, self.state)
+        self._scans = ScanController(
+            config, clock, self._motion, self.servo, self.interlock, self.events, self.state, position_filter_config
+        )
         self._acquisition = Acquisition(
             clock,
             devices,

@@ -103,6 +103,13 @@ class EventCode(str, Enum):
     scan_stopped = "scan.stopped", EventKind.scan
     scan_aborted = "scan.aborted", EventKind.scan
     scan_faulted = "scan.faulted", EventKind.scan
+    # the engine: the position estimate (engine.position_filter)
+    tracking_diverged = "tracking.diverged", EventKind.scan
+    """The camera's registrations disagree with the kinematics: the estimate falls back to the kinematics."""
+    tracking_lost = "tracking.lost", EventKind.scan
+    """No usable camera frame for a while: the estimate falls back to the kinematics."""
+    tracking_restored = "tracking.restored", EventKind.scan
+    """The camera agrees with the kinematics again: its registrations are fused again."""
     # the engine: calibration
     calibration_loaded = "calibration.loaded", EventKind.calibration
     calibration_saved = "calibration.saved", EventKind.calibration

@@ -39,6 +39,7 @@ class MotionControl:
         self.last_commanded_um = np.zeros(2)
         """Under lock: the tip position the newest tick commanded."""
         self._commanded: deque[tuple[float, float, float]] = deque(maxlen=history_samples)
+        self._measured: deque[tuple[float, float, float]] = deque(maxlen=history_samples)
         self._settle_deadline_s: float | None = None
         self.control_process: ControlProcess | None = None
         """Live with the loop in a process of its own (engine.runner.LiveRunner): every program change is sent to it."""
@@ -74,6 +75,26 @@ class MotionControl:
         """The tick at t_s commanded commanded_um; under lock."""
         self.last_commanded_um = commanded_um.copy()
         self._commanded.append((t_s, float(commanded_um[0]), float(commanded_um[1])))
+
+    def record_measured(self, t_s: float, measured_um: np.ndarray) -> None:
+        """The encoders read measured_um (tip, through the forward model) at the tick t_s; under lock."""
+        self._measured.append((t_s, float(measured_um[0]), float(measured_um[1])))
+
+    def kinematic_at(self, t_s: float) -> np.ndarray | None:
+        """Where the kinematics put the tip at t_s: the encoder readback interpolated between the readings around
+        t_s; past the newest reading, that reading moved on by the commanded motion since (the readback comes every
+        few ticks, a frame's exposure may fall after it). None before the first tick."""
+        with self.lock:
+            measured = list(self._measured)
+        if not measured:
+            return self.commanded_at(t_s)
+        times = np.array([m[0] for m in measured])
+        if t_s > times[-1]:
+            newest = np.array(measured[-1][1:])
+            then, now = self.commanded_at(times[-1]), self.commanded_at(t_s)
+            return newest if then is None or now is None else newest + (now - then)
+        values = np.array([m[1:] for m in measured])
+        return np.array([np.interp(t_s, times, values[:, 0]), np.interp(t_s, times, values[:, 1])])
 
     def commanded_at(self, t_s: float) -> np.ndarray | None:
         """The commanded tip position at the first tick at or after t_s in the recent history (the newest if t_s is

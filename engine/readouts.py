@@ -34,6 +34,7 @@ def telemetry_sample(
     estimate = acquisition.last_estimate
     est_drive = acquisition.last_estimate_drive_um
     status = servo.status
+    position = None if scan is None else scan.position
     return Telemetry(
         t_s=t_s,
         state=state.current.value,
@@ -46,6 +47,9 @@ def telemetry_sample(
         servo_correction_um=status.correction_um,
         registration_quality=None if estimate is None else estimate.quality,
         registration_accepted=None if estimate is None else estimate.accepted,
+        position_um=None if position is None else position.position_um,
+        position_source=None if position is None else position.source.value,
+        position_sigma_um=None if position is None else position.sigma_um,
         # Counters only: the percentiles (a sort over the stats window) are computed on the reader's thread by
         # engine_status(), never in the control loop.
         frame_rate_hz=acquisition.frame_rate_hz,

@@ -22,6 +22,7 @@ from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram, ScanMotion
 from engine.motion_control import MotionControl
 from engine.ports import Frame
+from engine.position_filter import PositionEstimate, PositionFilter, PositionFilterConfig, Transition
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import VisualServo
 from engine.trajectory import PlanFigures, ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
@@ -44,6 +45,7 @@ class ScanController:
         interlock: LaserInterlock,
         events: EventLog,
         state: InstrumentStateMachine,
+        filter_config: PositionFilterConfig | None = None,
     ) -> None:
         self._config = config
         self._probe = config.active_probe
@@ -56,7 +58,8 @@ class ScanController:
         self._state = state
         self.current: ScanRecord | None = None
         self.scan_motion: ScanMotion | None = None
-        self._est_origin_um: np.ndarray | None = None
+        self.position_filter = PositionFilter(filter_config)
+        """The fused estimate of the running scan (engine.position_filter), fed by record_estimate()."""
         self.records: list[ScanRecord] = []
 
     # --- plans ----------------------------------------------------------------------------------------------------
@@ -80,7 +83,6 @@ class ScanController:
             self.current = record
             self.records.append(record)
             self.scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
-            self._est_origin_um = None
             self._motion.start_move(trajectory.xy_um[0].copy())
             self._servo.set_enabled(plan.servo)
             self._interlock.scanning = True
@@ -119,6 +121,7 @@ class ScanController:
             if scan is None or old is None:
                 return
             self._servo.reset()
+            self.position_filter.reset()
             self.scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
             self._motion.set(self.scan_motion, self.servo_applies_to(self.scan_motion))
             scan.status = ScanStatus.running
@@ -172,20 +175,64 @@ class ScanController:
     # --- from the acquisition ---------------------------------------------------------------------------------------
 
     def record_estimate(
-        self, scan: ScanRecord, frame: Frame, estimate: FrameEstimate, est_drive_um: np.ndarray, calibrated: bool
+        self,
+        scan: ScanRecord,
+        frame: Frame,
+        estimate: FrameEstimate,
+        est_drive_um: np.ndarray,
+        vision_variance_um2: float,
+        calibrated: bool,
     ) -> None:
-        """A running scan's frame: its estimate kept, and (servoed scans, once phi is calibrated) the servo fed with
-        the tracked position relative to the scan's first accepted frame against the planned one."""
+        """A running scan's frame: its estimate kept and fused with the kinematics at its exposure time
+        (engine.position_filter), and (servoed scans, once phi is calibrated) the servo fed with the fused position
+        relative to the scan's first registration against the planned one. vision_variance_um2: the registration's
+        variance in the drive frame (um^2 per axis)."""
         scan.estimates.append(estimate)
         scan_motion = self.scan_motion
         if scan_motion is None:
             return
-        if self._est_origin_um is None:
-            if not estimate.accepted:
-                return
-            self._est_origin_um = est_drive_um.copy()
+        kinematic_um = self._motion.kinematic_at(frame.t_acq_s)
+        if kinematic_um is None:
+            return
+        fused = self.position_filter.update(
+            frame.t_acq_s,
+            kinematic_um,
+            est_drive_um if estimate.accepted and calibrated else None,
+            vision_variance_um2,
+        )
+        origin = self.position_filter.origin_um
+        if fused is None or origin is None:
+            return
+        scan.add_position(fused)
+        if fused.transition is not None:
+            self._report(scan, fused)
         scan_t_s = scan_motion.scan_time_s(frame.t_acq_s)
         planned = scan_motion.planned_at_scan_time(scan_t_s) - scan_motion.trajectory.xy_um[0]
-        relative = est_drive_um - self._est_origin_um
+        relative = np.asarray(fused.position_um) - np.asarray(origin)
         if scan.plan.servo and calibrated and not scan_motion.paused:
-            self._servo.update(frame.t_acq_s, relative, planned, valid=estimate.accepted)
+            self._servo.update(frame.t_acq_s, relative, planned, valid=True)
+
+    def _report(self, scan: ScanRecord, fused: PositionEstimate) -> None:
+        """The estimate's source changed to or from the kinematics: an event in the surgeon's words."""
+        sigma = f"about {fused.sigma_um:.0f} um"
+        if fused.transition is Transition.vision_restored:
+            code = EventCode.tracking_restored
+            message = f"camera tracking agrees with the scanner again: position from the camera ({sigma})"
+        elif fused.transition is Transition.vision_lost:
+            code = EventCode.tracking_lost
+            message = f"no usable camera image: position from the scanner's motion alone ({sigma})"
+        else:
+            code = EventCode.tracking_diverged
+            message = (
+                "camera tracking disagrees with the scanner's motion more than the tissue can move: "
+                f"position from the scanner's motion alone ({sigma})"
+            )
+        assert fused.transition is not None
+        self._events.append(
+            code,
+            message,
+            scan_id=scan.scan_id,
+            reason=fused.transition.value,
+            source=fused.source.value,
+            sigma_um=round(fused.sigma_um, 2),
+        )

@@ -19,6 +19,7 @@ import numpy as np
 from engine.json_types import JsonDict
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate
+from engine.position_filter import EstimateSource, PositionEstimate
 from engine.trajectory import PlanFigures, ScanPlan
 
 _scan_ids = itertools.count(1)
@@ -47,7 +48,9 @@ class ScanStatus(str, Enum):
 @dataclass(frozen=True)
 class ScanSummary:
     """A scan's outcome at one time: its plan and figures, how many frames it took and rejected, how long it ran
-    (None until it has ended) and the tissue area its mosaic covers."""
+    (None until it has ended), the tissue area its mosaic covers, and how much of it the camera tracked: the
+    fraction of the fused estimates (one per frame) and of the scan's time (between those estimates) whose source was
+    the camera ("vision" or "fused", not "kinematics"); None before the first estimate."""
 
     scan_id: int
     status: ScanStatus
@@ -57,6 +60,8 @@ class ScanSummary:
     rejected_frames: int
     duration_s: float | None
     mosaic_coverage_mm2: float
+    tracked_visually_fraction: float | None
+    tracked_visually_time_fraction: float | None
 
     def as_dict(self) -> JsonDict:
         """The JSON document of the summary (scan results, the console's status), keys as the field names."""
@@ -69,6 +74,8 @@ class ScanSummary:
             "rejected_frames": self.rejected_frames,
             "duration_s": self.duration_s,
             "mosaic_coverage_mm2": self.mosaic_coverage_mm2,
+            "tracked_visually_fraction": self.tracked_visually_fraction,
+            "tracked_visually_time_fraction": self.tracked_visually_time_fraction,
         }
 
 
@@ -84,6 +91,30 @@ class ScanRecord:
     origin_drive_um: tuple[float, float] | None = None
     samples: list[tuple[float, float, float, float, float, float, float, float, float]] = field(default_factory=list)
     estimates: list[FrameEstimate] = field(default_factory=list)
+    position: PositionEstimate | None = None
+    """The newest fused estimate (engine.position_filter), None before the scan's first registration."""
+    _position_counts: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    """Fused estimates in all, those from the camera, time covered in all (s), time from the camera (s)."""
+
+    def add_position(self, position: PositionEstimate) -> None:
+        """The fused estimate of a new frame (one writer: the acquisition)."""
+        visual = position.source is not EstimateSource.kinematics
+        counts = self._position_counts
+        counts[0] += 1
+        counts[1] += visual
+        if self.position is not None:
+            dt_s = max(position.t_s - self.position.t_s, 0.0)
+            counts[2] += dt_s
+            counts[3] += dt_s * visual
+        self.position = position
+
+    def tracked_visually(self) -> tuple[float | None, float | None]:
+        """(fraction of the fused estimates, fraction of the time) whose source was the camera."""
+        total, visual, time_s, visual_s = self._position_counts
+        return (
+            None if total == 0 else visual / total,
+            None if time_s <= 0 else visual_s / time_s,
+        )
 
     @property
     def finished(self) -> bool:
@@ -98,6 +129,7 @@ class ScanRecord:
         duration = None
         if self.t_started_s is not None and self.t_ended_s is not None:
             duration = self.t_ended_s - self.t_started_s
+        frames_fraction, time_fraction = self.tracked_visually()
         return ScanSummary(
             scan_id=self.scan_id,
             status=self.status,
@@ -107,6 +139,8 @@ class ScanRecord:
             rejected_frames=rejected,
             duration_s=duration,
             mosaic_coverage_mm2=self.mosaic.coverage_mm2,
+            tracked_visually_fraction=frames_fraction,
+            tracked_visually_time_fraction=time_fraction,
         )
 
 

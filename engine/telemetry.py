@@ -38,7 +38,9 @@ class Telemetry:
 
     planned_um: where the plan wants the tip; commanded_um: what was sent to the drives (plan plus servo correction);
     measured_um: the encoders' tip; estimated_um: the mosaic's estimate in the drive frame (None before the first
-    registered frame). registration_*: of the newest frame (None before one). scan_id: the current scan, if any.
+    registered frame). registration_*: of the newest frame (None before one). position_*: the running scan's fused
+    estimate (engine.position_filter: the kinematics and the camera), its source ("vision", "fused", "kinematics")
+    and its 1-sigma (None outside a scan and before its first registration). scan_id: the current scan, if any.
     """
 
     t_s: float
@@ -52,6 +54,9 @@ class Telemetry:
     servo_correction_um: Pair
     registration_quality: float | None
     registration_accepted: bool | None
+    position_um: Pair | None
+    position_source: str | None
+    position_sigma_um: float | None
     frame_rate_hz: float
     loop: LoopCounters
     scan_id: int | None
@@ -71,6 +76,9 @@ class Telemetry:
             "servo_correction_um": self.servo_correction_um,
             "registration_quality": self.registration_quality,
             "registration_accepted": self.registration_accepted,
+            "position_um": self.position_um,
+            "position_source": self.position_source,
+            "position_sigma_um": self.position_sigma_um,
             "frame_rate_hz": self.frame_rate_hz,
             "loop": asdict(self.loop),
             "scan_id": self.scan_id,

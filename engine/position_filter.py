@@ -25,7 +25,7 @@ The divergence monitor decides what the camera is worth. A registration is suspe
     motion, it is a registration locked onto the bundle's pattern.
 A suspect registration is not fused. After suspect_frames suspect registrations in a row, or no usable frame for
 coast_frames frames, the estimate falls back to the kinematics (source "kinematics": d relaxes to zero, its sigma
-grows to the mechanism's and the tissue's), which a servo on a still specimen can never do worse than. It returns when
+grows to the mechanism's and tissue_offset_um), which a servo on a still specimen can never do worse than. It returns when
 return_frames consecutive registrations move as the kinematics and the tissue model say (neither stuck nor beyond
 the gate in their increments); the camera's positions are then re-referenced to the estimate (their absolute value
 drifted while they were not trusted), so the return is seamless.
@@ -62,6 +62,13 @@ class PositionFilterConfig(Strict):
     )
     tissue_speed_um_s: float = Field(1500.0, gt=0, le=100_000, description="RMS speed of tissue motion allowed for")
     tissue_velocity_time_s: float = Field(0.1, gt=0, le=100, description="how long a tissue velocity persists")
+    tissue_offset_um: float = Field(
+        25.0,
+        gt=0,
+        le=10_000,
+        description="RMS offset of the tissue from where the kinematics put the probe that an estimate without the "
+        "camera allows for (a still specimen's drag), beside the mechanism's error",
+    )
     offset_relaxation_s: float = Field(
         1.0, gt=0, le=1000, description="time over which the tissue offset returns to zero without the camera"
     )
@@ -264,7 +271,7 @@ class PositionFilter:
     def _bound_offset_variance(self) -> None:
         """Without the camera the offset's variance tends to the kinematics' own (mechanism and tissue), no more."""
         cfg = self.config
-        limit = cfg.mechanism_sigma_um**2 + (cfg.tissue_speed_um_s * cfg.tissue_velocity_time_s) ** 2
+        limit = cfg.mechanism_sigma_um**2 + cfg.tissue_offset_um**2
         for i in (0, 1):
             if self._p[i, i] > limit:
                 scale = math.sqrt(limit / self._p[i, i])

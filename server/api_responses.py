@@ -173,6 +173,10 @@ class ScanSummary(Document):
     rejected_frames: int
     duration_s: float | None
     mosaic_coverage_mm2: float
+    tracked_visually_fraction: float | None = Field(
+        description="fraction of the frames whose position estimate came from the camera (not the kinematics alone)"
+    )
+    tracked_visually_time_fraction: float | None = Field(description="the same as a fraction of the scan's time")
 
 
 class Clock(Document):
@@ -248,6 +252,8 @@ class StoredScanSummary(Document):
     rejected_frames: int | None = None
     duration_s: float | None = None
     mosaic_coverage_mm2: float | None = None
+    tracked_visually_fraction: float | None = None
+    tracked_visually_time_fraction: float | None = None
     session_id: int | None = None
     started_at: float | None = None
     control_loop: LoopTiming | None = None
@@ -279,6 +285,10 @@ class ScanDocument(Document):
     rejected_frames: int | None
     duration_s: float | None
     coverage_mm2: float | None
+    tracked_visually_fraction: float | None = Field(
+        None, description="fraction of the frames whose position came from the camera (summary of the scan)"
+    )
+    tracked_visually_time_fraction: float | None = Field(None, description="the same as a fraction of its time")
     partial: bool = Field(description="the files are a snapshot (running, or interrupted)")
     results: ScanResults
 

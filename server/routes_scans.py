@@ -128,6 +128,8 @@ def scan_document(runtime: ServerRuntime, row: dict, live: ScanRecord | None) ->
         "rejected_frames": summary.get("rejected_frames"),
         "duration_s": summary.get("duration_s"),
         "coverage_mm2": summary.get("mosaic_coverage_mm2"),
+        "tracked_visually_fraction": summary.get("tracked_visually_fraction"),
+        "tracked_visually_time_fraction": summary.get("tracked_visually_time_fraction"),
         "partial": (not live.finished) if live is not None else not row["final"],
         "results": {name: f"{base}/{name}" for name in RESULT_FILES if name in available},
     }

@@ -104,6 +104,13 @@ class TelemetryMessage(BaseModel):
     servo_correction_um: Pair
     registration_quality: float | None
     registration_accepted: bool | None
+    position_um: Pair | None = Field(
+        description="the fused estimate of the probe on the tissue (kinematics and camera), None outside a scan"
+    )
+    position_source: Literal["vision", "fused", "kinematics"] | None = Field(
+        description="what the estimate rests on: the camera, both, or the kinematics alone (fallback)"
+    )
+    position_sigma_um: float | None = Field(description="the estimate's 1-sigma per axis")
     frame_rate_hz: float
     loop: LoopCounters
     scan_id: int | None

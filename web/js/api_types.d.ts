@@ -296,6 +296,10 @@ export interface ScanDetail {
   rejected_frames: number | null;
   duration_s: number | null;
   coverage_mm2: number | null;
+  /** fraction of the frames whose position came from the camera (summary of the scan) */
+  tracked_visually_fraction?: number | null;
+  /** the same as a fraction of its time */
+  tracked_visually_time_fraction?: number | null;
   /** the files are a snapshot (running, or interrupted) */
   partial: boolean;
   results: ScanResults;
@@ -316,6 +320,10 @@ export interface ScanDocument {
   rejected_frames: number | null;
   duration_s: number | null;
   coverage_mm2: number | null;
+  /** fraction of the frames whose position came from the camera (summary of the scan) */
+  tracked_visually_fraction?: number | null;
+  /** the same as a fraction of its time */
+  tracked_visually_time_fraction?: number | null;
   /** the files are a snapshot (running, or interrupted) */
   partial: boolean;
   results: ScanResults;
@@ -367,6 +375,10 @@ export interface ScanSummary {
   rejected_frames: number;
   duration_s: number | null;
   mosaic_coverage_mm2: number;
+  /** fraction of the frames whose position estimate came from the camera (not the kinematics alone) */
+  tracked_visually_fraction: number | null;
+  /** the same as a fraction of the scan's time */
+  tracked_visually_time_fraction: number | null;
 }
 
 /** GET /api/session, and the hello of /ws/state. */
@@ -457,6 +469,8 @@ export interface StoredScanSummary {
   rejected_frames?: number | null;
   duration_s?: number | null;
   mosaic_coverage_mm2?: number | null;
+  tracked_visually_fraction?: number | null;
+  tracked_visually_time_fraction?: number | null;
   session_id?: number | null;
   started_at?: number | null;
   control_loop?: LoopTiming | null;
@@ -511,6 +525,12 @@ export interface TelemetryMessage {
   servo_correction_um: [number, number];
   registration_quality: number | null;
   registration_accepted: boolean | null;
+  /** the fused estimate of the probe on the tissue (kinematics and camera), None outside a scan */
+  position_um: [number, number] | null;
+  /** what the estimate rests on: the camera, both, or the kinematics alone (fallback) */
+  position_source: ("vision" | "fused" | "kinematics") | null;
+  /** the estimate's 1-sigma per axis */
+  position_sigma_um: number | null;
   frame_rate_hz: number;
   loop: LoopCounters;
   scan_id: number | null;

@@ -63,4 +63,12 @@ export function dateTime(wallTime) {
     second: "2-digit", hour12: false });
 }
 
+/** How much of a scan the camera tracked (the rest rested on the scanner's motion alone), from the scan summary's
+    fractions of its frames and of its time. */
+export function trackedByCamera(framesFraction, timeFraction) {
+  if (!isNum(framesFraction)) return DASH;
+  const time = isNum(timeFraction) ? `, ${(100 * timeFraction).toFixed(0)} % of the time` : "";
+  return `${(100 * framesFraction).toFixed(0)} % of frames${time}`;
+}
+
 export const dash = DASH;

@@ -68,6 +68,8 @@ export class HistoryPanel {
       fmt.isNum(scan.coverage_mm2) ? `${scan.coverage_mm2.toFixed(2)} mm² imaged`
         : fmt.isNum(f.area_mm2) ? `${f.area_mm2.toFixed(2)} mm² planned` : null,
       fmt.isNum(scan.frames) ? `${scan.frames} frames` : null,
+      fmt.isNum(scan.tracked_visually_fraction)
+        ? `tracked by camera: ${fmt.trackedByCamera(scan.tracked_visually_fraction, scan.tracked_visually_time_fraction)}` : null,
     ].filter(Boolean).join(" · ");
     return el("li", { className: "scan-item", dataset: { scanId: id } },
       el("span", { className: "scan-title" }, `Scan ${id}`),

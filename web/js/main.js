@@ -511,8 +511,22 @@ export class ConsoleApp {
     else if (fmt.isNum(quality)) level = t.registration_accepted === false ? "poor" : quality >= 0.6 ? "good" : quality >= 0.35 ? "fair" : "poor";
     chip.dataset.level = level;
     setText(byId("reg-value"), fmt.isNum(quality) ? `${quality.toFixed(2)}${t.registration_accepted === false ? " rejected" : ""}${fresh ? "" : " (old)"}` : "—");
+
+    // Position estimate chip: what it rests on and its 1-sigma.
+    const posChip = byId("pos-chip");
+    const source = t ? t.position_source : null;
+    const sigma = t ? t.position_sigma_um : null;
+    posChip.dataset.level = !source ? "none" : !fresh ? "stale" : POSITION_LEVEL[source];
+    posChip.dataset.source = source || "none";
+    setText(byId("pos-value"), source
+      ? `${POSITION_SOURCE[source]}${fmt.isNum(sigma) ? ` ±${sigma < 10 ? sigma.toFixed(1) : sigma.toFixed(0)} µm` : ""}${fresh ? "" : " (old)"}`
+      : "—");
   }
 }
+
+/** The position chip's words and colour per estimate source (engine.position_filter.EstimateSource). */
+const POSITION_SOURCE = { vision: "camera", fused: "camera + scanner", kinematics: "scanner only" };
+const POSITION_LEVEL = { vision: "good", fused: "fair", kinematics: "poor" };
 
 /** mosaic = R(-phi) drive / L: the inverse of the calibration's image-to-drive similarity (engine.servo.ImageToDrive).
     The state document carries phi but not the scale L (drive um per mosaic um), which is taken as 1.

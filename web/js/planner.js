@@ -257,7 +257,8 @@ export class Planner {
         el("dt", {}, "Servo"), el("dd", {}, plan.servo === false ? "off" : "on"),
         el("dt", {}, "Planned duration"), el("dd", {}, fmt.seconds(figures.duration_s)),
         el("dt", {}, "Frames"), el("dd", {}, `${scan.frames ?? fmt.dash} (${scan.rejected_frames ?? 0} rejected)`),
-        el("dt", {}, "Mosaic area"), el("dd", {}, fmt.isNum(scan.mosaic_coverage_mm2) ? `${scan.mosaic_coverage_mm2.toFixed(2)} mm²` : fmt.dash)));
+        el("dt", {}, "Mosaic area"), el("dd", {}, fmt.isNum(scan.mosaic_coverage_mm2) ? `${scan.mosaic_coverage_mm2.toFixed(2)} mm²` : fmt.dash),
+        el("dt", {}, "Tracked by camera"), el("dd", {}, fmt.trackedByCamera(scan.tracked_visually_fraction, scan.tracked_visually_time_fraction))));
   }
 }
 

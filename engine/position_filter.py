@@ -25,8 +25,8 @@ The divergence monitor decides what the camera is worth. A registration is suspe
     motion, it is a registration locked onto the bundle's pattern.
 A suspect registration is not fused. After suspect_frames suspect registrations in a row, or no usable frame for
 coast_frames frames, the estimate falls back to the kinematics (source "kinematics": d relaxes to zero, its sigma
-grows to the mechanism's and tissue_offset_um), which a servo on a still specimen can never do worse than. It returns when
-return_frames consecutive registrations move as the kinematics and the tissue model say (neither stuck nor beyond
+grows to the mechanism's and tissue_offset_um), which a servo on a still specimen can never do worse than. It returns
+when return_frames consecutive registrations move as the kinematics and the tissue model say (neither stuck nor beyond
 the gate in their increments); the camera's positions are then re-referenced to the estimate (their absolute value
 drifted while they were not trusted), so the return is seamless.
 

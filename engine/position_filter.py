@@ -19,16 +19,20 @@ so the processing delay costs nothing here (the servo compensates its own, engin
 kin(t) + d(t), with its 1-sigma.
 
 The divergence monitor decides what the camera is worth. A registration is suspect when
-  * it departs from the prediction beyond what the tissue model allows (normalised innovation above innovation_gate),
+  * it departs from the prediction beyond what the tissue model allows (normalised innovation above innovation_gate,
+    allowing besides for the tissue turning at tissue_speed_um_s since the previous frame),
   * or the camera sees almost none of the motion the kinematics made since the previous registration (less than
     stuck_fraction of at least min_motion_um): tissue that moves with the probe over several frames is not tissue
     motion, it is a registration locked onto the bundle's pattern.
 A suspect registration is not fused. After suspect_frames suspect registrations in a row, or no usable frame for
 coast_frames frames, the estimate falls back to the kinematics (source "kinematics": d relaxes to zero, its sigma
-grows to the mechanism's and tissue_offset_um), which a servo on a still specimen can never do worse than. It returns
-when return_frames consecutive registrations move as the kinematics and the tissue model say (neither stuck nor beyond
-the gate in their increments); the camera's positions are then re-referenced to the estimate (their absolute value
-drifted while they were not trusted), so the return is seamless.
+grows to the mechanism's and tissue_offset_um, over fallback_relaxation_s), which a servo on a still specimen can
+never do worse than. It returns when return_frames consecutive registrations move as the kinematics and the tissue
+model say (neither stuck nor beyond the gate in their increments); the camera's positions are then re-referenced to
+the estimate (their absolute value drifted while they were not trusted), so the return is seamless. A camera that
+diverged before in the scan must agree for longer: return_frames doubles with each divergence (up to
+max_return_frames), so registrations that keep failing (smooth tissue, a bundle pattern that wins now and then) leave
+the estimate on the kinematics rather than on a camera that is right only between its failures.
 
 Source: "vision" while registrations are fused and dominate the estimate (position gain at least vision_gain), "fused"
 while they are fused with less weight or a few frames were bridged, "kinematics" in fallback.
@@ -72,6 +76,9 @@ class PositionFilterConfig(Strict):
     offset_relaxation_s: float = Field(
         1.0, gt=0, le=1000, description="time over which the tissue offset returns to zero without the camera"
     )
+    fallback_relaxation_s: float = Field(
+        0.25, gt=0, le=1000, description="time over which the tissue offset returns to zero in fallback"
+    )
     vision_gain: float = Field(0.8, gt=0, lt=1, description="position gain from which the source is 'vision'")
     innovation_gate: float = Field(
         13.8, gt=0, le=1000, description="normalised innovation (2 dof chi-square) above which a frame is suspect"
@@ -84,7 +91,15 @@ class PositionFilterConfig(Strict):
     )
     suspect_frames: int = Field(3, ge=1, le=1000, description="suspect registrations in a row before falling back")
     coast_frames: int = Field(30, ge=1, le=100_000, description="frames without a registration before falling back")
-    return_frames: int = Field(6, ge=1, le=1000, description="agreeing registrations in a row before returning")
+    return_frames: int = Field(
+        6,
+        ge=1,
+        le=1000,
+        description="agreeing registrations in a row before returning; doubled after each divergence of the scan",
+    )
+    max_return_frames: int = Field(
+        240, ge=1, le=100_000, description="the most agreeing registrations a return can ask for"
+    )
 
     @property
     def mechanism_sigma_um(self) -> float:
@@ -171,6 +186,7 @@ class PositionFilter:
         self._x = np.zeros(4)
         self._p = np.zeros((4, 4))
         self._t_s: float | None = None
+        self._dt_s = 0.0
         self._origin_kin_um: np.ndarray | None = None
         self._origin_vision_um = np.zeros(2)
         self._last_kin_um = np.zeros(2)
@@ -179,6 +195,7 @@ class PositionFilter:
         self._suspect_run = 0
         self._missing_run = 0
         self._agree_run = 0
+        self._divergences = 0
         self.last: PositionEstimate | None = None
 
     @property
@@ -244,6 +261,7 @@ class PositionFilter:
         cfg = self.config
         assert self._t_s is not None
         dt = t_s - self._t_s
+        self._dt_s = dt
         travel_um = float(np.hypot(*(kin - self._last_kin_um)))
         self._t_s = t_s
         self._last_kin_um = kin
@@ -251,7 +269,7 @@ class PositionFilter:
             return
         tau = cfg.tissue_velocity_time_s
         a = math.exp(-dt / tau)
-        r = math.exp(-dt / cfg.offset_relaxation_s)
+        r = math.exp(-dt / (cfg.fallback_relaxation_s if self._fallback else cfg.offset_relaxation_s))
         f = np.eye(4)
         f[0, 0] = f[1, 1] = r
         f[0, 2] = f[1, 3] = tau * (1.0 - a)
@@ -290,7 +308,10 @@ class PositionFilter:
         r = np.eye(2) * variance_um2
         innovation = vision - kin - self._x[:2]
         s = self._p[:2, :2] + r
-        nis = float(innovation @ np.linalg.solve(s, innovation))
+        # The gate allows for a manoeuvre too: tissue turning at full speed since the previous frame (a stage at a
+        # waypoint), which the Gauss-Markov model, tuned for the motion in between, calls improbable.
+        manoeuvre_um = self.config.tissue_speed_um_s * self._dt_s
+        nis = float(innovation @ np.linalg.solve(s + np.eye(2) * manoeuvre_um**2, innovation))
         stuck = self._stuck(kin, vision)
         self._prev_vision = (kin, vision)
         if nis > self.config.innovation_gate or stuck:
@@ -322,7 +343,8 @@ class PositionFilter:
             agrees = float(residual @ residual) / spread_um2 <= self.config.innovation_gate
         self._prev_vision = (kin, vision)
         self._agree_run = self._agree_run + 1 if agrees else 0
-        if self._agree_run < self.config.return_frames:
+        needed = min(self.config.return_frames * 2 ** max(self._divergences - 1, 0), self.config.max_return_frames)
+        if self._agree_run < needed:
             return self._estimate(t_s, kin, EstimateSource.kinematics, False, None)
         self._fallback = False
         self._agree_run = 0
@@ -335,6 +357,7 @@ class PositionFilter:
 
     def _enter_fallback(self, why: Transition) -> Transition:
         self._fallback = True
+        self._divergences += why is Transition.vision_diverged
         self._agree_run = 0
         self._bound_offset_variance()
         return why

@@ -159,5 +159,7 @@ class Acquisition:
         mosaicker.finish_insert()  # after the servo: the correction does not wait for the mosaic
         if inserting and scan is not None and estimate.accepted:
             self._mosaic_updates.publish(MosaicUpdate(scan_id=scan.scan_id, seq=frame.seq, t_acq_s=frame.t_acq_s))
-        if estimate.tracking_lost and self._state.current in (S.scanning, S.moving_to_target, S.laser_armed):
+        # A scan goes on without the camera (its estimate falls back to the kinematics, engine.position_filter, and
+        # an event says so); aiming the laser does not: it needs the camera's view of the target.
+        if estimate.tracking_lost and self._state.current in (S.moving_to_target, S.laser_armed):
             self._fault(f"registration lost for more than {self._max_bridge_frames} frames")

@@ -28,11 +28,15 @@ A suspect registration is not fused. After suspect_frames suspect registrations 
 coast_frames frames, the estimate falls back to the kinematics (source "kinematics": d relaxes to zero, its sigma
 grows to the mechanism's and tissue_offset_um, over fallback_relaxation_s), which a servo on a still specimen can
 never do worse than. It returns when return_frames consecutive registrations move as the kinematics and the tissue
-model say (neither stuck nor beyond the gate in their increments); the camera's positions are then re-referenced to
-the estimate (their absolute value drifted while they were not trusted), so the return is seamless. A camera that
+model say (neither stuck nor beyond the gate in their increments); if the camera's positions then disagree with the
+estimate beyond the gate (their absolute value drifted while they were not trusted) they are re-referenced to it, so
+the return is seamless. A camera that
 diverged before in the scan must agree for longer: return_frames doubles with each divergence (up to
 max_return_frames), so registrations that keep failing (smooth tissue, a bundle pattern that wins now and then) leave
 the estimate on the kinematics rather than on a camera that is right only between its failures.
+
+A scan starts on the kinematics: the camera is trusted from its first return_frames registrations that agree (no
+event then; vision_restored afterwards).
 
 Source: "vision" while registrations are fused and dominate the estimate (position gain at least vision_gain), "fused"
 while they are fused with less weight or a few frames were bridged, "kinematics" in fallback.
@@ -196,6 +200,7 @@ class PositionFilter:
         self._missing_run = 0
         self._agree_run = 0
         self._divergences = 0
+        self._trusted_before = False
         self.last: PositionEstimate | None = None
 
     @property
@@ -254,7 +259,10 @@ class PositionFilter:
         # Both are relative to this instant, so the offset is zero exactly; the tissue may be moving already.
         self._p = np.diag([0.0, 0.0, self.config.tissue_speed_um_s**2, self.config.tissue_speed_um_s**2])
         self._prev_vision = (np.zeros(2), np.zeros(2))
-        return self._estimate(t_s, np.zeros(2), EstimateSource.vision, True, None)
+        # The camera earns its trust: the scan starts on the kinematics until return_frames registrations have moved
+        # as the kinematics did (a registration locked from the first frame is never followed).
+        self._fallback = True
+        return self._estimate(t_s, np.zeros(2), EstimateSource.kinematics, False, None)
 
     def _predict(self, t_s: float, kin: np.ndarray) -> None:
         """Step the tissue model from the previous frame to t_s (the probe travelled from the last kinematics)."""
@@ -308,10 +316,7 @@ class PositionFilter:
         r = np.eye(2) * variance_um2
         innovation = vision - kin - self._x[:2]
         s = self._p[:2, :2] + r
-        # The gate allows for a manoeuvre too: tissue turning at full speed since the previous frame (a stage at a
-        # waypoint), which the Gauss-Markov model, tuned for the motion in between, calls improbable.
-        manoeuvre_um = self.config.tissue_speed_um_s * self._dt_s
-        nis = float(innovation @ np.linalg.solve(s + np.eye(2) * manoeuvre_um**2, innovation))
+        nis = self._gated_nis(innovation, s)
         stuck = self._stuck(kin, vision)
         self._prev_vision = (kin, vision)
         if nis > self.config.innovation_gate or stuck:
@@ -324,13 +329,22 @@ class PositionFilter:
             return self._estimate(t_s, kin, source, False, transition)
         self._suspect_run = 0
         self._missing_run = 0
+        return self._estimate(t_s, kin, self._correct(innovation, r, s), True, None)
+
+    def _gated_nis(self, innovation: np.ndarray, s: np.ndarray) -> float:
+        """The normalised innovation, allowing for a manoeuvre: tissue turning at full speed since the previous frame
+        (a stage at a waypoint), which the Gauss-Markov model, tuned for the motion in between, calls improbable."""
+        manoeuvre_um = self.config.tissue_speed_um_s * self._dt_s
+        return float(innovation @ np.linalg.solve(s + np.eye(2) * manoeuvre_um**2, innovation))
+
+    def _correct(self, innovation: np.ndarray, r: np.ndarray, s: np.ndarray) -> EstimateSource:
+        """The Kalman update with one registration (Joseph form); the source it makes the estimate."""
         gain = self._p[:, :2] @ np.linalg.inv(s)
         self._x = self._x + gain @ innovation
         i_kh = np.eye(4) - gain @ _H
         self._p = i_kh @ self._p @ i_kh.T + gain @ r @ gain.T
         dominant = float(np.trace(gain[:2])) / 2.0 >= self.config.vision_gain
-        source = EstimateSource.vision if dominant else EstimateSource.fused
-        return self._estimate(t_s, kin, source, True, None)
+        return EstimateSource.vision if dominant else EstimateSource.fused
 
     def _in_fallback(self, t_s: float, kin: np.ndarray, vision: np.ndarray, variance_um2: float) -> PositionEstimate:
         """In fallback: does the camera move as the kinematics and the tissue model say? Enough agreement in a row
@@ -350,10 +364,18 @@ class PositionFilter:
         self._agree_run = 0
         self._suspect_run = 0
         self._missing_run = 0
-        # From now on the camera's position is measured from where the estimate says the probe is.
-        self._origin_vision_um = self._origin_vision_um + vision - (kin + self._x[:2])
+        transition = Transition.vision_restored if self._trusted_before else None
+        self._trusted_before = True
+        r = np.eye(2) * variance_um2
+        innovation = vision - kin - self._x[:2]
+        s = self._p[:2, :2] + r
+        if self._gated_nis(innovation, s) <= self.config.innovation_gate:
+            # The camera's positions still agree with the estimate: fused as they are.
+            return self._estimate(t_s, kin, self._correct(innovation, r, s), True, transition)
+        # They drifted while not trusted: from now on they are measured from where the estimate says the probe is.
+        self._origin_vision_um = self._origin_vision_um + innovation
         self._prev_vision = (kin, kin + self._x[:2])
-        return self._estimate(t_s, kin, EstimateSource.fused, True, Transition.vision_restored)
+        return self._estimate(t_s, kin, EstimateSource.fused, True, transition)
 
     def _enter_fallback(self, why: Transition) -> Transition:
         self._fallback = True

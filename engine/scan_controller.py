@@ -22,7 +22,7 @@ from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram, ScanMotion
 from engine.motion_control import MotionControl
 from engine.ports import Frame
-from engine.position_filter import PositionEstimate, PositionFilter, PositionFilterConfig, Transition
+from engine.position_filter import EstimateSource, PositionEstimate, PositionFilter, PositionFilterConfig, Transition
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import VisualServo
 from engine.trajectory import PlanFigures, ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
@@ -210,7 +210,10 @@ class ScanController:
         planned = scan_motion.planned_at_scan_time(scan_t_s) - scan_motion.trajectory.xy_um[0]
         relative = np.asarray(fused.position_um) - np.asarray(origin)
         if scan.plan.servo and calibrated and not scan_motion.paused:
-            self._servo.update(frame.t_acq_s, relative, planned, valid=True)
+            if fused.source is EstimateSource.kinematics:
+                self._servo.release(frame.t_acq_s)
+            else:
+                self._servo.update(frame.t_acq_s, relative, planned, valid=True)
 
     def _report(self, scan: ScanRecord, fused: PositionEstimate) -> None:
         """The estimate's source changed to or from the kinematics: an event in the surgeon's words."""

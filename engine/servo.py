@@ -54,6 +54,8 @@ What turns the law into a controller:
 * Exact discretisation: each update closes the fraction 1 - exp(-kp_per_s dt) of the predicted error, so a longer
   gap between frames never makes an update overshoot.
 * Holding on rejected registrations: the correction stays and nothing integrates.
+* Releasing when the position estimate falls back to the kinematics (release()): the correction returns to zero,
+  so a camera that cannot be trusted makes the scan open loop, never worse.
 * Limits: each axis's correction stays within +-max_correction_um, and the correction never moves faster than
   max_correction_rate_um_s, so one bad frame cannot jerk the probe.
 * Anti-windup by conditional integration: the integral of an axis stops growing while that axis's correction is at
@@ -372,6 +374,25 @@ class VisualServo:
             workspace_clamped=(bool(clamp_excess_um[0]), bool(clamp_excess_um[1])),
             rate_limited=self._rate_limited,
         )
+        return self._target_um.copy()
+
+    def release(self, t_meas_s: float) -> np.ndarray:
+        """The position estimate rests on the kinematics alone (engine.position_filter's fallback): they tell the
+        servo nothing the plan does not, so the correction returns to zero (at the rate limit, never a jump) and the
+        integral and the lead's history are cleared: the scan runs open loop until the camera is trusted again.
+        t_meas_s: the frame's exposure time, as for update(); returns the correction being approached (zero)."""
+        if not math.isfinite(t_meas_s):
+            raise ValueError(f"t_meas_s must be finite, got {t_meas_s!r}")
+        if self._last_t_meas_s is not None and t_meas_s <= self._last_t_meas_s:
+            raise ValueError(f"t_meas_s must increase: {t_meas_s!r} s follows {self._last_t_meas_s!r} s")
+        self._last_t_meas_s = t_meas_s
+        with self._clamp_lock:
+            self._clamp_excess_um = np.zeros(2)
+        if self._enabled and (self._target_um.any() or self._integral_um_s.any()):
+            self._integral_um_s = np.zeros(2)
+            self._disturbances.clear()
+            self._apply(np.zeros(2), self._clock.now_s())
+            self._status = replace(self._status, integral_um_s=_ZERO, correction_um=_ZERO, t_meas_s=float(t_meas_s))
         return self._target_um.copy()
 
     def _step(self, predicted_um: np.ndarray, dt_s: float, clamp_excess_um: np.ndarray, now_s: float) -> None:

@@ -36,7 +36,7 @@ max_return_frames), so registrations that keep failing (smooth tissue, a bundle 
 the estimate on the kinematics rather than on a camera that is right only between its failures.
 
 A scan starts on the kinematics: the camera is trusted from its first return_frames registrations that agree (no
-event then; vision_restored afterwards).
+event then; vision_not_acquired if that has not happened within coast_frames frames).
 
 Source: "vision" while registrations are fused and dominate the estimate (position gain at least vision_gain), "fused"
 while they are fused with less weight or a few frames were bridged, "kinematics" in fallback.
@@ -126,6 +126,8 @@ class Transition(str, Enum):
     """Registrations disagreed with the kinematics beyond what tissue motion explains: fell back to kinematics."""
     vision_lost = "vision_lost"
     """No usable registration for coast_frames frames: fell back to kinematics."""
+    vision_not_acquired = "vision_not_acquired"
+    """The scan's first coast_frames frames brought no registration that moved as the kinematics did."""
     vision_restored = "vision_restored"
     """Registrations agree with the kinematics again: the camera is trusted again."""
 
@@ -201,6 +203,7 @@ class PositionFilter:
         self._agree_run = 0
         self._divergences = 0
         self._trusted_before = False
+        self._frames_untrusted = 0
         self.last: PositionEstimate | None = None
 
     @property
@@ -309,8 +312,17 @@ class PositionFilter:
         transition = None
         if not self._fallback and self._missing_run >= self.config.coast_frames:
             transition = self._enter_fallback(Transition.vision_lost)
+        elif self._fallback:
+            transition = self._not_acquired()
         source = EstimateSource.kinematics if self._fallback else EstimateSource.fused
         return self._estimate(t_s, kin, source, False, transition)
+
+    def _not_acquired(self) -> Transition | None:
+        """vision_not_acquired once, when the scan's first coast_frames frames have not earned the camera trust."""
+        if self._trusted_before:
+            return None
+        self._frames_untrusted += 1
+        return Transition.vision_not_acquired if self._frames_untrusted == self.config.coast_frames else None
 
     def _fuse(self, t_s: float, kin: np.ndarray, vision: np.ndarray, variance_um2: float) -> PositionEstimate:
         r = np.eye(2) * variance_um2
@@ -353,13 +365,14 @@ class PositionFilter:
         if self._prev_vision is not None and not self._stuck(kin, vision):
             kin_prev, vision_prev = self._prev_vision
             residual = (vision - vision_prev) - (kin - kin_prev)
-            spread_um2 = 2.0 * variance_um2 + self._p[0, 0] + self._p[1, 1]
+            # Two registrations' noise and the tissue moving at up to tissue_speed_um_s in between.
+            spread_um2 = 2.0 * variance_um2 + (self.config.tissue_speed_um_s * self._dt_s) ** 2
             agrees = float(residual @ residual) / spread_um2 <= self.config.innovation_gate
         self._prev_vision = (kin, vision)
         self._agree_run = self._agree_run + 1 if agrees else 0
         needed = min(self.config.return_frames * 2 ** max(self._divergences - 1, 0), self.config.max_return_frames)
         if self._agree_run < needed:
-            return self._estimate(t_s, kin, EstimateSource.kinematics, False, None)
+            return self._estimate(t_s, kin, EstimateSource.kinematics, False, self._not_acquired())
         self._fallback = False
         self._agree_run = 0
         self._suspect_run = 0

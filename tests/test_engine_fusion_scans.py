@@ -37,33 +37,35 @@ def smooth_texture(path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def smooth_session(tmp_path_factory: pytest.TempPathFactory):
+def smooth_scans(tmp_path_factory: pytest.TempPathFactory):
+    """The first scan of two sessions of the same world (seed), one open loop and one servoed, so that both start
+    alike (from home); and the engine of the servoed one."""
     folder = tmp_path_factory.mktemp("fusion")
     calibration_dir = folder / "calibration"
     open_session(sim_config(phantom="cells", seed=3, deformation=False), calibration_dir=calibration_dir).close()
     config = sim_config(
         phantom=str(smooth_texture(folder / "smooth.png")), seed=3, deformation=False, image_um_per_px=3.0
     )
-    session = open_session(config, calibration_dir=calibration_dir)
-    yield session
-    session.close()
+    scans = {}
+    for servo in (False, True):
+        session = open_session(config, calibration_dir=calibration_dir)
+        try:
+            scans[servo] = (*run_scan(session, spiral(DIAMETER_UM, servo=servo)), session.engine)
+        finally:
+            session.close()
+    return scans
 
 
-def test_on_a_texture_the_camera_cannot_track_the_servo_is_no_worse_than_open_loop(smooth_session) -> None:
-    engine = smooth_session.engine
+def test_on_a_texture_the_camera_cannot_track_the_servo_is_no_worse_than_open_loop(smooth_scans) -> None:
+    open_record, open_truth, _ = smooth_scans[False]
+    servo_record, servo_truth, engine = smooth_scans[True]
     fov_um = engine.config.active_probe.fov_um
-    first_record, first_truth = run_scan(smooth_session, spiral(DIAMETER_UM, servo=False))
-    servo_record, servo_truth = run_scan(smooth_session, spiral(DIAMETER_UM, servo=True))
-    # Compared with an open-loop scan that starts as the servoed one did (where a scan of the plan ended): the
-    # session's first scan starts from home, and open loop alone differs by about 1 % between the two.
-    open_record, open_truth = run_scan(smooth_session, spiral(DIAMETER_UM, servo=False))
-    assert first_record.status is ScanStatus.completed
     assert open_record.status is ScanStatus.completed and servo_record.status is ScanStatus.completed
     open_metrics = scan_metrics(open_record, open_truth, fov_um)
     servo_metrics = scan_metrics(servo_record, servo_truth, fov_um)
     # The camera's own estimate is hundreds of um off: servoing on it would have been that far off the plan.
     assert open_metrics["rms_estimate_error_um"] > 100.0, open_metrics
-    # Open loop the path errs by the mechanism's error (16 um RMS with this seed); the servo must not exceed it.
+    # Open loop the path errs by the mechanism's error; the servo must not exceed it.
     assert 8.0 < open_metrics["rms_true_minus_planned_um"] < 30.0, open_metrics
     assert servo_metrics["rms_true_minus_planned_um"] <= open_metrics["rms_true_minus_planned_um"], (
         servo_metrics,

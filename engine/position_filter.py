@@ -28,15 +28,11 @@ A suspect registration is not fused. After suspect_frames suspect registrations 
 coast_frames frames, the estimate falls back to the kinematics (source "kinematics": d relaxes to zero, its sigma
 grows to the mechanism's and tissue_offset_um, over fallback_relaxation_s), which a servo on a still specimen can
 never do worse than. It returns when return_frames consecutive registrations move as the kinematics and the tissue
-model say (neither stuck nor beyond the gate in their increments); if the camera's positions then disagree with the
-estimate beyond the gate (their absolute value drifted while they were not trusted) they are re-referenced to it, so
-the return is seamless. A camera that
+model say (neither stuck nor beyond the gate in their increments); the camera's positions are then re-referenced to
+the estimate (their absolute value drifted while they were not trusted), so the return is seamless. A camera that
 diverged before in the scan must agree for longer: return_frames doubles with each divergence (up to
 max_return_frames), so registrations that keep failing (smooth tissue, a bundle pattern that wins now and then) leave
 the estimate on the kinematics rather than on a camera that is right only between its failures.
-
-A scan starts on the kinematics: the camera is trusted from its first return_frames registrations that agree (no
-event then; vision_not_acquired if that has not happened within coast_frames frames).
 
 Source: "vision" while registrations are fused and dominate the estimate (position gain at least vision_gain), "fused"
 while they are fused with less weight or a few frames were bridged, "kinematics" in fallback.
@@ -126,8 +122,6 @@ class Transition(str, Enum):
     """Registrations disagreed with the kinematics beyond what tissue motion explains: fell back to kinematics."""
     vision_lost = "vision_lost"
     """No usable registration for coast_frames frames: fell back to kinematics."""
-    vision_not_acquired = "vision_not_acquired"
-    """The scan's first coast_frames frames brought no registration that moved as the kinematics did."""
     vision_restored = "vision_restored"
     """Registrations agree with the kinematics again: the camera is trusted again."""
 
@@ -202,8 +196,6 @@ class PositionFilter:
         self._missing_run = 0
         self._agree_run = 0
         self._divergences = 0
-        self._trusted_before = False
-        self._frames_untrusted = 0
         self.last: PositionEstimate | None = None
 
     @property
@@ -262,10 +254,7 @@ class PositionFilter:
         # Both are relative to this instant, so the offset is zero exactly; the tissue may be moving already.
         self._p = np.diag([0.0, 0.0, self.config.tissue_speed_um_s**2, self.config.tissue_speed_um_s**2])
         self._prev_vision = (np.zeros(2), np.zeros(2))
-        # The camera earns its trust: the scan starts on the kinematics until return_frames registrations have moved
-        # as the kinematics did (a registration locked from the first frame is never followed).
-        self._fallback = True
-        return self._estimate(t_s, np.zeros(2), EstimateSource.kinematics, False, None)
+        return self._estimate(t_s, np.zeros(2), EstimateSource.vision, True, None)
 
     def _predict(self, t_s: float, kin: np.ndarray) -> None:
         """Step the tissue model from the previous frame to t_s (the probe travelled from the last kinematics)."""
@@ -312,17 +301,8 @@ class PositionFilter:
         transition = None
         if not self._fallback and self._missing_run >= self.config.coast_frames:
             transition = self._enter_fallback(Transition.vision_lost)
-        elif self._fallback:
-            transition = self._not_acquired()
         source = EstimateSource.kinematics if self._fallback else EstimateSource.fused
         return self._estimate(t_s, kin, source, False, transition)
-
-    def _not_acquired(self) -> Transition | None:
-        """vision_not_acquired once, when the scan's first coast_frames frames have not earned the camera trust."""
-        if self._trusted_before:
-            return None
-        self._frames_untrusted += 1
-        return Transition.vision_not_acquired if self._frames_untrusted == self.config.coast_frames else None
 
     def _fuse(self, t_s: float, kin: np.ndarray, vision: np.ndarray, variance_um2: float) -> PositionEstimate:
         r = np.eye(2) * variance_um2
@@ -372,23 +352,17 @@ class PositionFilter:
         self._agree_run = self._agree_run + 1 if agrees else 0
         needed = min(self.config.return_frames * 2 ** max(self._divergences - 1, 0), self.config.max_return_frames)
         if self._agree_run < needed:
-            return self._estimate(t_s, kin, EstimateSource.kinematics, False, self._not_acquired())
+            return self._estimate(t_s, kin, EstimateSource.kinematics, False, None)
         self._fallback = False
         self._agree_run = 0
         self._suspect_run = 0
         self._missing_run = 0
-        transition = Transition.vision_restored if self._trusted_before else None
-        self._trusted_before = True
-        r = np.eye(2) * variance_um2
+        # The camera's positions drifted while not trusted: from now on they are measured from where the estimate
+        # says the probe is.
         innovation = vision - kin - self._x[:2]
-        s = self._p[:2, :2] + r
-        if self._gated_nis(innovation, s) <= self.config.innovation_gate:
-            # The camera's positions still agree with the estimate: fused as they are.
-            return self._estimate(t_s, kin, self._correct(innovation, r, s), True, transition)
-        # They drifted while not trusted: from now on they are measured from where the estimate says the probe is.
         self._origin_vision_um = self._origin_vision_um + innovation
         self._prev_vision = (kin, kin + self._x[:2])
-        return self._estimate(t_s, kin, EstimateSource.fused, True, transition)
+        return self._estimate(t_s, kin, EstimateSource.fused, True, Transition.vision_restored)
 
     def _enter_fallback(self, why: Transition) -> Transition:
         self._fallback = True

@@ -224,12 +224,6 @@ class ScanController:
         elif fused.transition is Transition.vision_lost:
             code = EventCode.tracking_lost
             message = f"no usable camera image: position from the scanner's motion alone ({sigma})"
-        elif fused.transition is Transition.vision_not_acquired:
-            code = EventCode.tracking_diverged
-            message = (
-                "camera tracking does not follow the scanner's motion: "
-                f"position from the scanner's motion alone ({sigma})"
-            )
         else:
             code = EventCode.tracking_diverged
             message = (

@@ -97,10 +97,7 @@ def test_kinematics_alone_err_by_the_mechanism_and_the_fused_estimate_by_the_cam
     assert 8.0 < rms(kinematic_error) < 30.0
     # Within half as much again as the camera's own noise (the tissue may move at any time, so it is not averaged).
     assert rms(errors) < 1.5 * math.sqrt(2.0) * scan.vision_sigma_um, rms(errors)
-    # The camera is trusted once its first registrations moved as the kinematics did, and from then on.
-    first_trusted = next(i for i, e in enumerate(estimates) if e.source is not EstimateSource.kinematics)
-    assert first_trusted == PositionFilterConfig().return_frames
-    assert all(e.source is EstimateSource.vision for e in estimates[first_trusted + 1 :])
+    assert all(e.source is EstimateSource.vision for e in estimates)
     assert not any(e.transition for e in estimates)
 
 
@@ -170,10 +167,7 @@ def test_no_registration_for_a_quarter_second_falls_back_to_the_kinematics_and_s
 def test_a_moving_stage_seen_by_a_good_camera_is_followed_without_falling_back() -> None:
     scan = Scan(seed=6, stage_speed_um_s=1250.0)
     estimates, errors = scan.run()
-    # Until the camera has earned its trust (the first return_frames frames) the stage's motion is not seen, and
-    # the estimate converges on the camera over the next few frames.
-    trusted = errors[int(0.2 * FPS) :]
-    assert rms(trusted) < 1.8 * math.sqrt(2.0) * scan.vision_sigma_um
+    assert rms(errors) < 1.8 * math.sqrt(2.0) * scan.vision_sigma_um
     assert not any(e.transition for e in estimates)
 
 

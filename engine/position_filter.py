@@ -196,20 +196,11 @@ class PositionFilter:
         self._missing_run = 0
         self._agree_run = 0
         self._divergences = 0
-        self.last: PositionEstimate | None = None
-
-    @property
-    def started(self) -> bool:
-        return self._t_s is not None
 
     @property
     def origin_um(self) -> tuple[float, float] | None:
         """The kinematic tip at the scan's first registration: the origin of the estimate relative to the scan."""
         return None if self._origin_kin_um is None else _pair(self._origin_kin_um)
-
-    @property
-    def in_fallback(self) -> bool:
-        return self._fallback
 
     def update(
         self,
@@ -386,7 +377,7 @@ class PositionFilter:
     ) -> PositionEstimate:
         sigma_um = math.sqrt(max(float(self._p[0, 0] + self._p[1, 1]), 0.0) / 2.0)
         origin = self._origin_kin_um if self._origin_kin_um is not None else np.zeros(2)
-        estimate = PositionEstimate(
+        return PositionEstimate(
             t_s=float(t_s),
             position_um=_pair(origin + kin + self._x[:2]),
             kinematic_um=_pair(origin + kin),
@@ -397,5 +388,3 @@ class PositionFilter:
             vision_used=used,
             transition=transition,
         )
-        self.last = estimate
-        return estimate

@@ -24,6 +24,7 @@ from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker
 from engine.motion_control import MotionControl
 from engine.ports import Frame
+from engine.position_filter import vision_variance_um2
 from engine.publish import Topic
 from engine.scan_controller import ScanController
 from engine.scan_record import ScanStatus
@@ -148,12 +149,17 @@ class Acquisition:
         if routine is not None:
             routine.on_estimate(frame, estimate, commanded_now)
         if inserting and scan is not None:
-            self._scans.record_estimate(scan, frame, estimate, est_drive, calibrated=self.image_to_drive is not None)
+            variance_um2 = vision_variance_um2(estimate.quality, mosaicker.um_per_px) * to_drive.scale**2
+            self._scans.record_estimate(
+                scan, frame, estimate, est_drive, variance_um2, calibrated=self.image_to_drive is not None
+            )
             now_s = self._clock.now_s()
             self.acquisition_delays_s.append(now_s - frame.t_acq_s)
             self.pipeline_delays_s.append(now_s - self._frame_received_s)
         mosaicker.finish_insert()  # after the servo: the correction does not wait for the mosaic
         if inserting and scan is not None and estimate.accepted:
             self._mosaic_updates.publish(MosaicUpdate(scan_id=scan.scan_id, seq=frame.seq, t_acq_s=frame.t_acq_s))
-        if estimate.tracking_lost and self._state.current in (S.scanning, S.moving_to_target, S.laser_armed):
+        # A scan goes on without the camera (its estimate falls back to the kinematics, engine.position_filter, and
+        # an event says so); aiming the laser does not: it needs the camera's view of the target.
+        if estimate.tracking_lost and self._state.current in (S.moving_to_target, S.laser_armed):
             self._fault(f"registration lost for more than {self._max_bridge_frames} frames")

@@ -111,6 +111,8 @@ class FrameEstimate:
 
     position_um: probe position in the mosaic frame after this frame (measured, or bridged when not accepted).
     shift_um: measured displacement from the reference frame (keyframe or last accepted; None if not measured).
+    anchored: the track (re)started at this frame, placed where the prediction put it: accepted into the mosaic but
+    not a measurement, so the positions that follow are relative to a guess (a fusion must re-reference them).
     """
 
     seq: int
@@ -122,6 +124,7 @@ class FrameEstimate:
     reason: RejectReason | None
     bridged: bool
     tracking_lost: bool
+    anchored: bool = False
 
 
 class Mosaicker:
@@ -495,7 +498,9 @@ class Mosaicker:
             sigma_um = self.config.global_positioning.bridge_sigma_um if restarted else None
             self._global.anchor(image, bridged_um, self._canvas(insert), sigma_um)
         self._record(frame.seq)
-        return FrameEstimate(frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False)
+        return FrameEstimate(
+            frame.seq, frame.t_acq_s, self.position_um, None, None, True, None, False, False, anchored=True
+        )
 
     def _reject(
         self, frame: Frame, bridged_um: np.ndarray, reason: RejectReason | None, quality: float | None

@@ -208,10 +208,14 @@ class PositionFilter:
         kinematic_um: ArrayLike,
         vision_um: ArrayLike | None,
         vision_variance_um2: float | None = None,
+        vision_restarted: bool = False,
     ) -> PositionEstimate | None:
         """One frame: the kinematic tip at its exposure time t_s and, if the frame was registered, the camera's
         position with its variance (um^2 per axis); all in the drive frame, absolute um. Returns the estimate at t_s,
-        or None before the first registration (which sets the origin of both)."""
+        or None before the first registration (which sets the origin of both). vision_restarted: the camera's track
+        restarted at this frame from a guessed position (a re-anchored registration track), so its positions from now
+        on are measured from where the estimate says the probe is: the guess neither moves the estimate nor, through
+        the frames registered against it, drags it later."""
         if not math.isfinite(t_s):
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self._t_s is not None and t_s < self._t_s:
@@ -231,6 +235,10 @@ class PositionFilter:
             return self._without_vision(t_s, kin)
         vision = vision_abs - self._origin_vision_um
         assert vision_variance_um2 is not None
+        if vision_restarted:
+            self._rebase_vision(kin, vision)
+            source = EstimateSource.kinematics if self._fallback else EstimateSource.fused
+            return self._estimate(t_s, kin, source, False, None)
         if self._fallback:
             return self._in_fallback(t_s, kin, vision, vision_variance_um2)
         return self._fuse(t_s, kin, vision, vision_variance_um2)
@@ -350,10 +358,13 @@ class PositionFilter:
         self._missing_run = 0
         # The camera's positions drifted while not trusted: from now on they are measured from where the estimate
         # says the probe is.
-        innovation = vision - kin - self._x[:2]
-        self._origin_vision_um = self._origin_vision_um + innovation
-        self._prev_vision = (kin, kin + self._x[:2])
+        self._rebase_vision(kin, vision)
         return self._estimate(t_s, kin, EstimateSource.fused, True, Transition.vision_restored)
+
+    def _rebase_vision(self, kin: np.ndarray, vision: np.ndarray) -> None:
+        """Measure the camera's positions from where the estimate puts the probe now."""
+        self._origin_vision_um = self._origin_vision_um + (vision - kin - self._x[:2])
+        self._prev_vision = (kin, kin + self._x[:2])
 
     def _enter_fallback(self, why: Transition) -> Transition:
         self._fallback = True

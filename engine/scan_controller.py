@@ -199,6 +199,7 @@ class ScanController:
             kinematic_um,
             est_drive_um if estimate.accepted and calibrated else None,
             vision_variance_um2,
+            vision_restarted=estimate.anchored,
         )
         origin = self.position_filter.origin_um
         if fused is None or origin is None:

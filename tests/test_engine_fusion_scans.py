@@ -1,12 +1,13 @@
 """Scans through the whole engine where the camera cannot be trusted: the servo on the fused estimate
 (engine.position_filter) must never do worse than open loop.
 
-The tissue is a smooth texture generated here (blobs of about 90 um at 3 um/px, faint finer detail: like a
-fluorescence image of large structures), on which today's registration locks onto the bundle's own pattern and
-reports almost no motion while the probe sweeps a 1.1 mm spiral. Servoing on those registrations would drag the
-probe hundreds of um off the plan; the divergence monitor leaves them for the kinematics, says so in events, and the
-scan's summary says how little of it the camera tracked. phi is calibrated once on the cells phantom (the probe's
-rotation does not depend on the tissue; a smooth texture cannot calibrate it) and loaded from the calibration folder.
+The tissue is a smooth, faint texture generated here (blobs of about 90 um at 3 um/px and finer detail, at a
+contrast of about a tenth of the signal: weaker than the bundle's own pattern at the probe's scale), on which the
+registration rejects most frames and may accept a few wrongly, while the probe sweeps a 1.1 mm spiral. Servoing on
+those registrations would drag the probe off the plan; the divergence monitor leaves them for the kinematics, says so
+in events, and the scan's summary says how little of it the camera tracked. phi is calibrated once on the cells
+phantom (the probe's rotation does not depend on the tissue; a faint texture cannot calibrate it) and loaded from the
+calibration folder.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def smooth_texture(path: Path) -> Path:
     noise = rng.normal(size=(512, 512)).astype(np.float32)
     image = cv2.GaussianBlur(noise, (0, 0), 12) + 0.15 * cv2.GaussianBlur(noise, (0, 0), 4)
     image = (image - image.min()) / (image.max() - image.min())
-    cv2.imwrite(str(path), (40 + 180 * image).astype(np.uint8))
+    cv2.imwrite(str(path), (100 + 30 * image).astype(np.uint8))
     return path
 
 

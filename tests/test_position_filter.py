@@ -171,6 +171,34 @@ def test_a_moving_stage_seen_by_a_good_camera_is_followed_without_falling_back()
     assert not any(e.transition for e in estimates)
 
 
+def test_a_camera_track_restarted_from_a_guess_is_measured_from_the_estimate() -> None:
+    """A registration track re-anchored at a guessed position carries the guess's error in all its later positions;
+    told so, the filter takes them relative to its own estimate, and only the estimate's own error at the restart (a
+    few um) remains, not the guess's (47 um here); not told, the estimate follows the guess."""
+
+    def worst_error_after_restart_um(told: bool) -> float:
+        scan = Scan(seed=4)
+        restart = int(np.flatnonzero(scan.t_s >= 2.0)[0])
+        scan.vision_um[restart:] += np.array([40.0, -25.0])
+        position_filter = PositionFilter()
+        worst_um = 0.0
+        for i, t_s in enumerate(scan.t_s):
+            estimate = position_filter.update(
+                t_s,
+                scan.kinematic_um[i],
+                scan.vision_um[i],
+                scan.vision_sigma_um**2,
+                vision_restarted=told and i == restart,
+            )
+            if estimate is not None and i >= restart:
+                relative = np.asarray(estimate.position_um) - np.asarray(position_filter.origin_um)
+                worst_um = max(worst_um, float(np.hypot(*(relative - (scan.true_um[i] - scan.true_um[0])))))
+        return worst_um
+
+    assert worst_error_after_restart_um(told=True) < 0.3 * math.hypot(40.0, -25.0)
+    assert worst_error_after_restart_um(told=False) > 0.6 * math.hypot(40.0, -25.0)
+
+
 def test_vision_variance_grows_as_the_peak_weakens() -> None:
     assert vision_variance_um2(0.95, 1.2) < vision_variance_um2(0.7, 1.2) < vision_variance_um2(0.5, 1.2)
     assert vision_variance_um2(None, 1.2) == vision_variance_um2(0.5, 1.2)

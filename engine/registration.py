@@ -54,6 +54,8 @@ from enum import Enum
 import cv2
 import numpy as np
 
+from engine.masked_correlation import MaskedCorrelator
+
 # Least-squares fit of z = a0 + a1 x + a2 y + a3 x^2 + a4 x y + a5 y^2 to the 3 x 3 neighbourhood (row-major,
 # x = column offset, y = row offset); the pseudo-inverse turns the fit into one 6 x 9 matrix product.
 _OFFSETS_X, _OFFSETS_Y = np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0])
@@ -171,6 +173,7 @@ class _MaskGeometry:
     valid_y: tuple[int, int]
     coarse_invalid: np.ndarray  # the same over coarse template positions (coarse frames: _COARSE_FACTOR smaller)
     coarse_template: tuple[int, int, int]  # (x, y, side) of the coarse template in the coarse previous frame
+    correlator: MaskedCorrelator  # whole-frame NCC over the overlap, the last retry on a ridge
 
 
 def _require(condition: bool, message: str) -> None:
@@ -311,7 +314,46 @@ class Registrar:
             for origin in geometry.alternative_origins
         )
         accepted = [retry for retry in retries if retry.accepted]
-        return max(accepted, key=lambda retry: retry.quality or 0.0) if accepted else result
+        if accepted:
+            return max(accepted, key=lambda retry: retry.quality or 0.0)
+        # No square template inside the bundle holds detail across the lines: the whole frames, over their overlap,
+        # may (a joint or crossing near the bundle's edge).
+        overlap = self._register_overlap(previous, current, geometry, predicted_shift_px, check_prediction)
+        return overlap if overlap.accepted else result
+
+    def _register_overlap(
+        self,
+        previous: np.ndarray,
+        current: np.ndarray,
+        geometry: _MaskGeometry,
+        predicted_shift_px: tuple[float, float] | None,
+        check_prediction: bool,
+    ) -> RegistrationResult:
+        """register() by the whole frames' masked NCC (engine/masked_correlation.py), with the same checks."""
+        everything = (slice(None), slice(None))
+        stats = self._statistics(current, geometry.mask_u8, everything)
+        windowed = predicted_shift_px is not None
+        r = geometry.correlator.max_shift_px
+        # Flipped so that, as for a template, the shift is origin - (corner + index): origin (0, 0), corner (-r, -r).
+        scores = geometry.correlator.scores(previous, current)[::-1, ::-1]
+        x_range: tuple[int, int] | None = (0, 2 * r)
+        y_range: tuple[int, int] | None = (0, 2 * r)
+        if predicted_shift_px is not None:
+            px, py = predicted_shift_px
+            s = self.search_radius_px
+            x_range = _clip_range(r - round(px) - s, r - round(px) + s, (0, 2 * r))
+            y_range = _clip_range(r - round(py) - s, r - round(py) + s, (0, 2 * r))
+        if x_range is None or y_range is None:
+            return RegistrationResult(None, None, None, None, RejectReason.no_overlap, windowed, stats)
+        (x0, x1), (y0, y1) = x_range, y_range
+        window = np.ascontiguousarray(scores[y0 : y1 + 1, x0 : x1 + 1])
+        invalid = window <= -1.0
+        commanded = predicted_shift_px if check_prediction else None
+        result = self._evaluate_peak(window, invalid, (x0 - r, y0 - r), (0, 0), windowed, stats, commanded)
+        if result.shift_px is None or math.hypot(*result.shift_px) > self.fixed_pattern_radius_px:
+            return result
+        is_pattern, _ = self._fixed_pattern_peak(previous, current, geometry, commanded)
+        return replace(result, reason=RejectReason.fixed_pattern) if is_pattern else result
 
     def _register_template(
         self,
@@ -461,6 +503,7 @@ class Registrar:
             valid_y=(int(valid_rows[0]), int(valid_rows[-1])),
             coarse_invalid=coarse_invalid,
             coarse_template=(coarse_origin, coarse_origin, coarse_t),
+            correlator=MaskedCorrelator(mask, max_shift_px=self.working_px // 2 - 4),
         )
         return self._geometry
 

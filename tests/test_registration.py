@@ -262,6 +262,32 @@ def test_a_line_across_the_centre_is_registered_by_a_corner_off_it(registrar, rn
     assert windowed.shift_px == pytest.approx((2.5, 1.5), abs=0.15)
 
 
+def brick_wall(joint_row_px: float) -> ShiftableTexture:
+    """Bright mortar lines 64 px apart down a periodic 256 px texture, and one joint across the middle brick at
+    joint_row_px (texture rows; the frames' centre is row 128): a brick wall seen where its bricks are tall."""
+    cols, rows = np.meshgrid(np.arange(256.0), np.arange(256.0))
+    lines = np.abs((cols - 32.0) % 64.0 - 32.0) > 29.0
+    joint = (np.abs(rows - joint_row_px) < 3.0) & (cols > 96.0) & (cols < 160.0)
+    return ShiftableTexture(cv2.GaussianBlur(np.where(lines | joint, 0.8, 0.3), (0, 0), 1.5))
+
+
+def test_a_brick_joint_near_the_bundle_edge_fixes_the_shift_along_the_mortar_lines(rng):
+    """The joint 85 px below the centre is outside every square template that fits in the bundle (the central one
+    and the four off-centre ones see parallel lines only: before the whole-frame retry, this frame pair was rejected
+    as elongated_peak); correlating the whole frames over their overlap sees it, and the shift along the lines with
+    it. Without the joint the same pair stays a ridge. Around a prediction, with the mosaicker's ambiguity limit (the
+    lines' own bumps along the ridge reach 0.87 of the peak)."""
+    registrar = Registrar(max_ambiguity=0.97)
+    shift = (4.3, 11.6)
+    wall = brick_wall(joint_row_px=128.0 + 85.0)
+    result = registrar.register(wall.frame((0.0, 0.0), rng), wall.frame(shift, rng), MASK, (4.0, 10.0))
+    assert result.accepted, result
+    assert result.shift_px == pytest.approx(shift, abs=0.2)
+    lines_only = brick_wall(joint_row_px=-100.0)
+    ridge = registrar.register(lines_only.frame((0.0, 0.0), rng), lines_only.frame(shift, rng), MASK, (4.0, 10.0))
+    assert ridge.reason is RejectReason.elongated_peak
+
+
 def test_reasons_are_described_in_plain_words():
     assert all(reason.description and "_" not in reason.description for reason in RejectReason)
     assert "pattern" in RejectReason.fixed_pattern.description

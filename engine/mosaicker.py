@@ -292,6 +292,23 @@ class Mosaicker:
                 (float(predicted_px[0]), float(predicted_px[1])),
                 check_prediction=commanded,
             )
+            if (
+                result.reason is RejectReason.elongated_peak
+                and self._last_image is not None
+                and self._last_image is not self._keyframe
+            ):
+                # Only lines shared with the keyframe (a brick's mortar, fibres): the last accepted frame is nearer
+                # the probe, so more of the two frames overlaps, and with it more of what crosses the lines.
+                last_px = (predicted_um - self._measured_um) / self.um_per_px
+                nearer = registrar.register(
+                    self._last_image,
+                    image,
+                    mask,
+                    (float(last_px[0]), float(last_px[1])),
+                    check_prediction=commanded,
+                )
+                if nearer.accepted:
+                    reference, reference_um, result = self._last_image, self._measured_um, nearer
         if result is not None and result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
             # moved in a way the recent motion did not foretell. Search the whole frame, against the last accepted

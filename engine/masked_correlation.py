@@ -11,8 +11,10 @@ masks m, the overlap's pixel count, sums and sums of squares at every shift are 
 and their squares with the masks; the NCC at each shift follows from them. Images are first normalised (mean 0,
 unit spread inside the mask) so the differences of large sums the formula takes keep their precision in float32.
 Shifts where the overlap is below min_overlap_fraction of the bundle are left at -1 (too little shared tissue for
-the score to mean anything). Cost: nine real FFTs of the padded size (0.3-0.6 ms each at 256 px on one core), so
-it is a retry for the frames the template could not register, not the first try.
+the score to mean anything). Cost: nine real FFTs of 300 px (shifts up to 96 px) and the formula over the centred
+window, 6 ms a call on one core of this loaded 2-core machine (a windowed template registration: 0.2 ms), so it is
+a retry for the frames no template could register, not the first try: 43 of the brick texture's 719 frames at
+2 um/px, 18 % of its replay time; none on grass, gravel or ihc.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ class MaskedCorrelator:
         self._size = (cv2.getOptimalDFTSize(rows + max_shift_px), cv2.getOptimalDFTSize(cols + max_shift_px))
         self._weights = mask.astype(np.float32)
         self._mask_spectrum = self._spectrum(self._weights)
+        r = max_shift_px
+        self._rows = np.r_[-r : r + 1] % self._size[0]
+        self._cols = np.r_[-r : r + 1] % self._size[1]
         overlap = self._correlate(self._mask_spectrum, self._mask_spectrum)
         self._overlap = np.maximum(np.rint(overlap), 1.0)
         self._too_small = overlap < min_overlap_fraction * float(mask.sum())
@@ -67,7 +72,7 @@ class MaskedCorrelator:
         ncc = np.where(
             (variance > floor * floor) & ~self._too_small, covariance / np.sqrt(np.maximum(variance, 1e-30)), -1.0
         )
-        return self._centred(np.clip(ncc, -1.0, 1.0).astype(np.float32))
+        return np.clip(ncc, -1.0, 1.0).astype(np.float32)
 
     def _normalised(self, image: np.ndarray) -> np.ndarray:
         mean, std = cv2.meanStdDev(image, mask=self.mask.astype(np.uint8))
@@ -81,12 +86,7 @@ class MaskedCorrelator:
         return cv2.dft(padded)
 
     def _correlate(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """sum_x a(x + d) b(x) at every (wrapped) d, from the two spectra."""
+        """sum_x a(x + d) b(x) for |dx|, |dy| up to max_shift_px (centred, float64), from the two spectra."""
         product = cv2.mulSpectrums(a, b, 0, conjB=True)
-        return cv2.idft(product, flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE).astype(np.float64)
-
-    def _centred(self, wrapped: np.ndarray) -> np.ndarray:
-        r = self.max_shift_px
-        rows = np.r_[-r : r + 1] % wrapped.shape[0]
-        cols = np.r_[-r : r + 1] % wrapped.shape[1]
-        return np.ascontiguousarray(wrapped[np.ix_(rows, cols)])
+        wrapped = cv2.idft(product, flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
+        return wrapped[np.ix_(self._rows, self._cols)].astype(np.float64)

@@ -6,6 +6,10 @@ accepted frame that the probe has moved at least keyframe_shift_px away from; wh
 distance, every frame is measured against the same keyframe and adds no error at all, and along a scan the number of
 integrated steps drops by keyframe_shift_px / (shift per frame) (about 4x at 1 mm/s and 120 fps).
 
+A frame whose registration against the keyframe is a ridge (only lines shared: a brick wall's mortar, parallel
+fibres) is registered against the last accepted frame instead, around the same prediction: nearer the probe, it
+shares more of the frame, and with it more of what crosses the lines.
+
 A frame whose registration is rejected (dark, saturated, featureless, weak or ambiguous peak, disagreeing with the
 commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it with the
 prediction: the commanded motion where the engine knows it, plus the recent motion the commands did not explain

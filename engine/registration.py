@@ -31,7 +31,10 @@ by the integrated shifts and one bad shift corrupts every position after it:
   by engine/fixed_pattern.py; this check covers the frames before that estimate is ready.
 * A ridge (elongated peak) with the central template is retried with four off-centre templates (a quarter of the
   free margin out along each axis): a straight mortar line or fibre across the centre may meet a corner or a
-  crossing line elsewhere in the frame. Only frames with a ridge pay for it.
+  crossing line elsewhere in the frame. If none of them resolves it, the whole frames are correlated over their
+  overlap (engine/masked_correlation.py, the same checks): a joint or crossing near the bundle's edge, which no
+  square template inside the circular bundle reaches, fixes the shift along the lines (on the brick texture at
+  2 um/px, joints 85-100 px from the centre). Only frames with a ridge pay for it (about 6 ms).
 
 Sign convention: RegistrationResult.shift_px is the displacement of the probe between the two frames, in image axes
 (x = column, to the right; y = row, downwards), which is minus the displacement of the image content. A probe moving

@@ -209,3 +209,41 @@ def test_seams_between_turns_are_smaller_at_the_refined_positions(cells: Path) -
     refined = seam_figures(images, positioning.mask, refined_um, mosaicker.um_per_px, pairs)
     assert chain.pairs > 1000
     assert refined.mean_abs_difference < chain.mean_abs_difference, (refined, chain)
+
+
+def brick_wall_png(path: Path, seed: int = 7) -> Path:
+    """A 512 px brick wall (uint8) for 2 um/px: bricks 70 um wide and 200 um tall in columns offset at random,
+    bright 8 um mortar, grainy faces, turned 7 degrees; like scikit-image's brick photograph, the bundle often sees
+    only parallel mortar lines near its centre, with the joints that fix the motion along them towards its edge."""
+    rng = np.random.default_rng(seed)
+    side, width_px, height_px, mortar_px = 1024, 35, 100, 4
+    rows, cols = np.mgrid[:side, :side].astype(np.float32)
+    column = (cols // width_px).astype(int)
+    offsets = rng.uniform(0.0, height_px, side // width_px + 1)[column]
+    mortar = (cols % width_px < mortar_px) | ((rows + offsets) % height_px < mortar_px)
+    wall = cv2.GaussianBlur(
+        (np.where(mortar, 200.0, 70.0) + rng.normal(0.0, 6.0, (side, side))).astype(np.float32), (0, 0), 0.8
+    )
+    turned = cv2.warpAffine(wall, cv2.getRotationMatrix2D((side / 2, side / 2), 7.0, 1.0), (side, side))
+    cv2.imwrite(str(path), np.clip(turned[256:768, 256:768], 0, 255).astype(np.uint8))
+    return path
+
+
+def test_a_brick_wall_is_tracked_through_the_ridges_of_its_mortar_lines(tmp_path: Path) -> None:
+    """A 700 um spiral over a brick wall, no command (a replay): before the ridge retries (the whole frames over
+    their overlap, and against the last accepted frame) 278 of its 294 frames were rejected, the track lost after
+    16 frames and a run of parallel mortar lines, never found again; now 1 is, and the whole spiral is tracked to
+    0.9 um."""
+    wall = brick_wall_png(tmp_path / "brick.png")
+    recording = record_spiral(
+        tmp_path / "recording", diameter_um=700.0, phantom=str(wall), image_um_per_px=2.0, deformation=False
+    )
+    _replay(recording, tmp_path / "replay")
+    positions = read_positions(tmp_path / "replay" / "positions.csv")
+    assert positions["accepted"].mean() > 0.95
+    drift = drift_against_truth(recording, tmp_path / "replay" / "positions.csv")
+    truth_seq, truth_um = read_truth(recording / "truth.csv")
+    whole_path_um = float(np.sum(np.linalg.norm(np.diff(truth_um, axis=0), axis=1)))
+    assert drift["path_length_um"] > 0.95 * whole_path_um
+    assert drift["max_error_um"] < 5.0
+    assert drift["max_drift_fraction"] < 0.002

@@ -34,7 +34,7 @@ by the integrated shifts and one bad shift corrupts every position after it:
   crossing line elsewhere in the frame. If none of them resolves it, the whole frames are correlated over their
   overlap (engine/masked_correlation.py, the same checks): a joint or crossing near the bundle's edge, which no
   square template inside the circular bundle reaches, fixes the shift along the lines (on the brick texture at
-  2 um/px, joints 85-100 px from the centre). Only frames with a ridge pay for it (about 6 ms).
+  2 um/px, joints 85-100 px from the centre). Only frames with a ridge pay for it (about 3 ms).
 
 Sign convention: RegistrationResult.shift_px is the displacement of the probe between the two frames, in image axes
 (x = column, to the right; y = row, downwards), which is minus the displacement of the image content. A probe moving
@@ -337,22 +337,21 @@ class Registrar:
         stats = self._statistics(current, geometry.mask_u8, everything)
         windowed = predicted_shift_px is not None
         r = geometry.correlator.max_shift_px
-        # Flipped so that, as for a template, the shift is origin - (corner + index): origin (0, 0), corner (-r, -r).
-        scores = geometry.correlator.scores(previous, current)[::-1, ::-1]
-        x_range: tuple[int, int] | None = (0, 2 * r)
-        y_range: tuple[int, int] | None = (0, 2 * r)
+        x_range: tuple[int, int] | None = (-r, r)
+        y_range: tuple[int, int] | None = (-r, r)
         if predicted_shift_px is not None:
-            px, py = predicted_shift_px
+            px, py = round(predicted_shift_px[0]), round(predicted_shift_px[1])
             s = self.search_radius_px
-            x_range = _clip_range(r - round(px) - s, r - round(px) + s, (0, 2 * r))
-            y_range = _clip_range(r - round(py) - s, r - round(py) + s, (0, 2 * r))
+            x_range, y_range = _clip_range(px - s, px + s, (-r, r)), _clip_range(py - s, py + s, (-r, r))
         if x_range is None or y_range is None:
             return RegistrationResult(None, None, None, None, RejectReason.no_overlap, windowed, stats)
-        (x0, x1), (y0, y1) = x_range, y_range
-        window = np.ascontiguousarray(scores[y0 : y1 + 1, x0 : x1 + 1])
+        # Flipped so that, as for a template, the shift is origin - (corner + index): origin (0, 0), corner at minus
+        # the largest shift searched.
+        window = geometry.correlator.scores(previous, current, x_range, y_range)[::-1, ::-1]
+        window = np.ascontiguousarray(window)
         invalid = window <= -1.0
         commanded = predicted_shift_px if check_prediction else None
-        result = self._evaluate_peak(window, invalid, (x0 - r, y0 - r), (0, 0), windowed, stats, commanded)
+        result = self._evaluate_peak(window, invalid, (-x_range[1], -y_range[1]), (0, 0), windowed, stats, commanded)
         if result.shift_px is None or math.hypot(*result.shift_px) > self.fixed_pattern_radius_px:
             return result
         is_pattern, _ = self._fixed_pattern_peak(previous, current, geometry, commanded)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import tifffile
 
+from engine.masked_correlation import MaskedCorrelator
 from engine.registration import Registrar, RegistrationResult, RejectReason
 
 WORKING_PX = 200
@@ -286,6 +287,23 @@ def test_a_brick_joint_near_the_bundle_edge_fixes_the_shift_along_the_mortar_lin
     lines_only = brick_wall(joint_row_px=-100.0)
     ridge = registrar.register(lines_only.frame((0.0, 0.0), rng), lines_only.frame(shift, rng), MASK, (4.0, 10.0))
     assert ridge.reason is RejectReason.elongated_peak
+
+
+def test_the_whole_frame_correlation_peaks_at_the_shift_over_the_overlap_only(rng):
+    """previous(x + d) = current(x) at d = (17, -9) px; a window of shifts that leaves it out peaks elsewhere, lower;
+    beyond the overlap's 30 % of the bundle the scores are -1; ranges beyond max_shift_px are named."""
+    texture = ShiftableTexture(random_texture(rng, 2.0))
+    correlator = MaskedCorrelator(MASK, max_shift_px=96)
+    scores = correlator.scores(texture.frame((0.0, 0.0), rng), texture.frame((17.0, -9.0), rng))
+    row, col = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    assert (col - 96, row - 96) == (17, -9)
+    assert scores[row, col] > 0.9
+    window = correlator.scores(texture.frame((0.0, 0.0), rng), texture.frame((17.0, -9.0), rng), (20, 30), (-5, 5))
+    assert window.shape == (11, 11) and window.max() < 0.5
+    assert scores[0, 0] == -1.0  # (-96, -96): 136 px apart, the two bundles share 15 % of their area
+    assert scores[96, 0] > -1.0  # (-96, 0): they share 40 %
+    with pytest.raises(ValueError, match="shift ranges must lie within -96..96"):
+        correlator.scores(texture.frame((0.0, 0.0), rng), texture.frame((0.0, 0.0), rng), (-100, 0), None)
 
 
 def test_reasons_are_described_in_plain_words():

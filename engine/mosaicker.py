@@ -6,6 +6,10 @@ accepted frame that the probe has moved at least keyframe_shift_px away from; wh
 distance, every frame is measured against the same keyframe and adds no error at all, and along a scan the number of
 integrated steps drops by keyframe_shift_px / (shift per frame) (about 4x at 1 mm/s and 120 fps).
 
+A frame whose registration against the keyframe is a ridge (only lines shared: a brick wall's mortar, parallel
+fibres) is registered against the last accepted frame instead, around the same prediction: nearer the probe, it
+shares more of the frame, and with it more of what crosses the lines.
+
 A frame whose registration is rejected (dark, saturated, featureless, weak or ambiguous peak, disagreeing with the
 commanded motion) neither moves the measured position nor enters the mosaic. The estimate bridges it with the
 prediction: the commanded motion where the engine knows it, plus the recent motion the commands did not explain
@@ -295,6 +299,23 @@ class Mosaicker:
                 (float(predicted_px[0]), float(predicted_px[1])),
                 check_prediction=commanded,
             )
+            if (
+                result.reason is RejectReason.elongated_peak
+                and self._last_image is not None
+                and self._last_image is not self._keyframe
+            ):
+                # Only lines shared with the keyframe (a brick's mortar, fibres): the last accepted frame is nearer
+                # the probe, so more of the two frames overlaps, and with it more of what crosses the lines.
+                last_px = (predicted_um - self._measured_um) / self.um_per_px
+                nearer = registrar.register(
+                    self._last_image,
+                    image,
+                    mask,
+                    (float(last_px[0]), float(last_px[1])),
+                    check_prediction=commanded,
+                )
+                if nearer.accepted:
+                    reference, reference_um, result = self._last_image, self._measured_um, nearer
         if result is not None and result.reason in self._WINDOW_MISSES:
             # The window around the prediction missed: the probe accelerated, frames were dropped, or the tissue
             # moved in a way the recent motion did not foretell. Search the whole frame, against the last accepted

@@ -31,7 +31,10 @@ by the integrated shifts and one bad shift corrupts every position after it:
   by engine/fixed_pattern.py; this check covers the frames before that estimate is ready.
 * A ridge (elongated peak) with the central template is retried with four off-centre templates (a quarter of the
   free margin out along each axis): a straight mortar line or fibre across the centre may meet a corner or a
-  crossing line elsewhere in the frame. Only frames with a ridge pay for it.
+  crossing line elsewhere in the frame. If none of them resolves it, the whole frames are correlated over their
+  overlap (engine/masked_correlation.py, the same checks): a joint or crossing near the bundle's edge, which no
+  square template inside the circular bundle reaches, fixes the shift along the lines (on the brick texture at
+  2 um/px, joints 85-100 px from the centre). Only frames with a ridge pay for it (about 3 ms).
 
 Sign convention: RegistrationResult.shift_px is the displacement of the probe between the two frames, in image axes
 (x = column, to the right; y = row, downwards), which is minus the displacement of the image content. A probe moving
@@ -53,6 +56,8 @@ from enum import Enum
 
 import cv2
 import numpy as np
+
+from engine.masked_correlation import MaskedCorrelator
 
 # Least-squares fit of z = a0 + a1 x + a2 y + a3 x^2 + a4 x y + a5 y^2 to the 3 x 3 neighbourhood (row-major,
 # x = column offset, y = row offset); the pseudo-inverse turns the fit into one 6 x 9 matrix product.
@@ -171,6 +176,7 @@ class _MaskGeometry:
     valid_y: tuple[int, int]
     coarse_invalid: np.ndarray  # the same over coarse template positions (coarse frames: _COARSE_FACTOR smaller)
     coarse_template: tuple[int, int, int]  # (x, y, side) of the coarse template in the coarse previous frame
+    correlator: MaskedCorrelator  # whole-frame NCC over the overlap, the last retry on a ridge
 
 
 def _require(condition: bool, message: str) -> None:
@@ -311,7 +317,45 @@ class Registrar:
             for origin in geometry.alternative_origins
         )
         accepted = [retry for retry in retries if retry.accepted]
-        return max(accepted, key=lambda retry: retry.quality or 0.0) if accepted else result
+        if accepted:
+            return max(accepted, key=lambda retry: retry.quality or 0.0)
+        # No square template inside the bundle holds detail across the lines: the whole frames, over their overlap,
+        # may (a joint or crossing near the bundle's edge).
+        overlap = self._register_overlap(previous, current, geometry, predicted_shift_px, check_prediction)
+        return overlap if overlap.accepted else result
+
+    def _register_overlap(
+        self,
+        previous: np.ndarray,
+        current: np.ndarray,
+        geometry: _MaskGeometry,
+        predicted_shift_px: tuple[float, float] | None,
+        check_prediction: bool,
+    ) -> RegistrationResult:
+        """register() by the whole frames' masked NCC (engine/masked_correlation.py), with the same checks."""
+        everything = (slice(None), slice(None))
+        stats = self._statistics(current, geometry.mask_u8, everything)
+        windowed = predicted_shift_px is not None
+        r = geometry.correlator.max_shift_px
+        x_range: tuple[int, int] | None = (-r, r)
+        y_range: tuple[int, int] | None = (-r, r)
+        if predicted_shift_px is not None:
+            px, py = round(predicted_shift_px[0]), round(predicted_shift_px[1])
+            s = self.search_radius_px
+            x_range, y_range = _clip_range(px - s, px + s, (-r, r)), _clip_range(py - s, py + s, (-r, r))
+        if x_range is None or y_range is None:
+            return RegistrationResult(None, None, None, None, RejectReason.no_overlap, windowed, stats)
+        # Flipped so that, as for a template, the shift is origin - (corner + index): origin (0, 0), corner at minus
+        # the largest shift searched.
+        window = geometry.correlator.scores(previous, current, x_range, y_range)[::-1, ::-1]
+        window = np.ascontiguousarray(window)
+        invalid = window <= -1.0
+        commanded = predicted_shift_px if check_prediction else None
+        result = self._evaluate_peak(window, invalid, (-x_range[1], -y_range[1]), (0, 0), windowed, stats, commanded)
+        if result.shift_px is None or math.hypot(*result.shift_px) > self.fixed_pattern_radius_px:
+            return result
+        is_pattern, _ = self._fixed_pattern_peak(previous, current, geometry, commanded)
+        return replace(result, reason=RejectReason.fixed_pattern) if is_pattern else result
 
     def _register_template(
         self,
@@ -461,6 +505,7 @@ class Registrar:
             valid_y=(int(valid_rows[0]), int(valid_rows[-1])),
             coarse_invalid=coarse_invalid,
             coarse_template=(coarse_origin, coarse_origin, coarse_t),
+            correlator=MaskedCorrelator(mask, max_shift_px=self.working_px // 2 - 4),
         )
         return self._geometry
 

@@ -134,6 +134,10 @@ class FrameEstimate:
 class Mosaicker:
     """Owns the registration state and the mosaic of one scan; not thread-safe (one acquisition thread feeds it)."""
 
+    _TISSUE_CAUSES = frozenset({RejectReason.fixed_pattern, RejectReason.no_texture})
+    """Rejections that blame the tissue, not the frame: a run of rejections that began with one keeps its name
+    while the track has nothing left to register against."""
+
     _WINDOW_MISSES = frozenset(
         {
             RejectReason.peak_at_search_edge,
@@ -183,6 +187,8 @@ class Mosaicker:
         self._unexplained_um_s = np.zeros(2)
         self._last_accepted_t_s: float | None = None
         self._consecutive_rejects = 0
+        self._run_cause: RejectReason | None = None
+        """Why the current run of rejections began: the tissue's fixed pattern or lack of texture, if so."""
         self._pending_insert: tuple[np.ndarray, np.ndarray, tuple[float, float], int] | None = None
         self.frames = 0
         self.rejected = 0
@@ -371,7 +377,7 @@ class Mosaicker:
         self._commanded_since_um = np.zeros(2)
         self._measured_um = measured
         self._position_um = measured.copy()
-        self._consecutive_rejects = 0
+        self._end_rejection_run()
         if insert:
             self._pending_insert = (image, mask, (float(measured[0]), float(measured[1])), frame.seq)
         self._last_image = image
@@ -475,7 +481,7 @@ class Mosaicker:
         self._position_um = measured.copy()
         self._commanded_since_um = np.zeros(2)
         self._last_accepted_t_s = frame.t_acq_s
-        self._consecutive_rejects = 0
+        self._end_rejection_run()
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         if self._global is not None:
@@ -512,7 +518,7 @@ class Mosaicker:
         self._commanded_since_um = np.zeros(2)
         self._unexplained_um_s = np.zeros(2)
         self._last_accepted_t_s = frame.t_acq_s
-        self._consecutive_rejects = 0
+        self._end_rejection_run()
         if insert:
             self._pending_insert = (image, mask, self.position_um, frame.seq)
         if self._global is not None:
@@ -528,11 +534,21 @@ class Mosaicker:
     ) -> FrameEstimate:
         self.rejected += 1
         self._consecutive_rejects += 1
+        if reason in self._TISSUE_CAUSES:
+            self._run_cause = self._run_cause or reason
+        elif reason is RejectReason.no_overlap and self._run_cause is not None:
+            # Nothing left to register against because the run began on tissue the camera cannot follow: that, not
+            # the overlap, is what the surgeon needs to read.
+            reason = self._run_cause
         self._position_um = bridged_um.copy()
         self._record(frame.seq)
         return FrameEstimate(
             frame.seq, frame.t_acq_s, self.position_um, None, quality, False, reason, True, self.tracking_lost
         )
+
+    def _end_rejection_run(self) -> None:
+        self._consecutive_rejects = 0
+        self._run_cause = None
 
     # ------------------------------------------------------------------------------------------ global positioning
 

@@ -106,6 +106,14 @@ class MosaickerConfig(BaseModel):
         description="views of different tissue averaged before the bundle's fixed pattern, estimated from the frames, "
         "is divided out (engine/fixed_pattern.py); None: never (a flat field, when the pipeline has one, does it)",
     )
+    commands_may_be_untold: bool = Field(
+        False,
+        description="frames without a commanded shift may come from a probe moving under commands the mosaicker is "
+        "not told (the engine before phi is calibrated: its commands cannot yet be put in the image frame): a lost "
+        "track is then re-anchored at its predicted position, and a zero-shift peak the coarse content cannot "
+        "confirm is not taken for the fixed pattern for want of a command. An offline replay (False) keeps a lost "
+        "track lost until a frame relocates on the mosaic, and rejects such a peak",
+    )
     global_positioning: GlobalPositioningConfig = GlobalPositioningConfig()
 
 
@@ -210,6 +218,7 @@ class Mosaicker:
             max_ambiguity=self.config.max_ambiguity,
             dark_level=self.config.dark_fraction * full_scale,
             saturation_level=self._pipeline.process(saturated),
+            uncommanded_zero_is_pattern=not self.config.commands_may_be_untold,
         )
 
     @property
@@ -288,7 +297,7 @@ class Mosaicker:
             + self._commanded_since_um
             + self._unexplained_um_s * min(since_s, self.config.max_extrapolation_s)
         )
-        if self._keyframe is None or (self.tracking_lost and commanded):
+        if self._keyframe is None or (self.tracking_lost and (commanded or self.config.commands_may_be_untold)):
             return self._anchor(registrar, frame, image, mask, predicted_um, insert)
 
         reference, reference_um = self._keyframe, self._key_position_um
@@ -418,7 +427,14 @@ class Mosaicker:
         return float(np.hypot(*(predicted_um - self._measured_um))) > self._reach_um()
 
     def _recorrect_references(self, regain: np.ndarray) -> None:
-        """Bring the frames registered against to the fixed-pattern correction now applied to new frames."""
+        """Bring the frames registered against, and the level at which a frame's pixel counts as saturated, to the
+        fixed-pattern correction now applied to new frames (a corrected pixel near full scale is multiplied too)."""
+        registrar = self._registrar
+        if registrar is not None and isinstance(registrar.saturation_level, np.ndarray):
+            mask = self._pipeline.mask
+            registrar.saturation_level = np.where(
+                mask, registrar.saturation_level * regain, registrar.saturation_level
+            ).astype(np.float32)
         if self._keyframe is not None:
             self._keyframe = self._keyframe * regain
         if self._last_image is not None:

@@ -215,6 +215,7 @@ class Registrar:
         min_contrast: float = 0.03,
         fixed_pattern_radius_px: float = 1.0,
         fixed_pattern_motion_px: float = 3.0,
+        uncommanded_zero_is_pattern: bool = True,
     ) -> None:
         _require(
             isinstance(working_px, int) and working_px >= 16, f"working_px must be an int >= 16, got {working_px!r}"
@@ -281,6 +282,7 @@ class Registrar:
         self.min_contrast = float(min_contrast)
         self.fixed_pattern_radius_px = float(fixed_pattern_radius_px)
         self.fixed_pattern_motion_px = float(fixed_pattern_motion_px)
+        self.uncommanded_zero_is_pattern = bool(uncommanded_zero_is_pattern)
         self._geometry: _MaskGeometry | None = None
 
     # ----------------------------------------------------------------------------------------------------- public
@@ -569,12 +571,16 @@ class Registrar:
         share any tissue. The frames' coarse content (6 x 6 px averages, where the core-scale pattern is weak) says
         whether the probe moved: when it registers, the peak is the pattern if the coarse shift is at least
         fixed_pattern_motion_px. When it does not (the frames share no coarse structure: most often they no longer
-        overlap), only a command that kept the probe within that distance confirms the zero shift.
+        overlap), only a command that kept the probe within that distance confirms the zero shift; with no command at
+        all, the zero shift stands only where the caller says frames without one may come from a probe at rest
+        (uncommanded_zero_is_pattern False: the engine before phi is calibrated).
         """
         coarse_shift = self._coarse_shift(previous, current, geometry)
         if coarse_shift is not None:
             return math.hypot(*coarse_shift) >= self.fixed_pattern_motion_px, coarse_shift
-        return commanded_px is None or math.hypot(*commanded_px) >= self.fixed_pattern_motion_px, None
+        if commanded_px is None:
+            return self.uncommanded_zero_is_pattern, None
+        return math.hypot(*commanded_px) >= self.fixed_pattern_motion_px, None
 
     def _coarse_shift(
         self, previous: np.ndarray, current: np.ndarray, geometry: _MaskGeometry

@@ -117,13 +117,8 @@ class Engine:
         self._probe = config.active_probe
         self.servo = VisualServo(servo_config or ServoConfig(), clock, 1.0 / self._probe.fps)
         # Before phi is calibrated the engine's commands cannot be given to the mosaicker in its frame (the phi
-        # calibration's own lines move the probe without them). The fixed-pattern estimate from the frames stays off
-        # live: the phi calibration sweeps the same tissue back and forth, so its views are not of different tissue,
-        # the estimate absorbs the tissue and dividing by it leaves a pattern the registration locks onto. A flat
-        # field, or the registration's own zero-shift rejection, removes the pattern live.
-        self._mosaicker_config = mosaicker_config or MosaickerConfig(
-            commands_may_be_untold=True, fixed_pattern_min_views=None
-        )
+        # calibration's own lines move the probe without them).
+        self._mosaicker_config = mosaicker_config or MosaickerConfig(commands_may_be_untold=True)
         self.calibration: ProbeCalibration | None = None
         self.background: np.ndarray | None = None
         self.telemetry = Topic[Telemetry]("telemetry")

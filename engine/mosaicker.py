@@ -274,7 +274,10 @@ class Mosaicker:
     def _register(self, frame: Frame, commanded_shift_um: tuple[float, float] | None, insert: bool) -> FrameEstimate:
         image = self._pipeline.process(frame.pixels)
         if self.fixed_pattern is not None:
-            regain = self.fixed_pattern.update(image)
+            # Only frames that go into a mosaic (a scan) teach the estimate: between scans (a calibration sweeping
+            # the same tissue back and forth, an approach, a rest) the views are not of different tissue, and the
+            # estimate would take in the tissue itself.
+            regain = self.fixed_pattern.update(image) if insert else None
             if regain is not None:
                 self._recorrect_references(regain)
             image = self.fixed_pattern.correct(image)

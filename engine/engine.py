@@ -117,8 +117,12 @@ class Engine:
         self._probe = config.active_probe
         self.servo = VisualServo(servo_config or ServoConfig(), clock, 1.0 / self._probe.fps)
         # Before phi is calibrated the engine's commands cannot be given to the mosaicker in its frame (the phi
-        # calibration's own lines move the probe without them).
-        self._mosaicker_config = mosaicker_config or MosaickerConfig(commands_may_be_untold=True)
+        # calibration's own lines move the probe without them). The fixed-pattern estimate from the frames stays off
+        # live until it is shown to keep the laser's aim (the console's aim-fire-rescan test missed its mark once with
+        # it on); a flat field or the registration's zero-shift rejection removes the pattern live.
+        self._mosaicker_config = mosaicker_config or MosaickerConfig(
+            commands_may_be_untold=True, fixed_pattern_min_views=None
+        )
         self.calibration: ProbeCalibration | None = None
         self.background: np.ndarray | None = None
         self.telemetry = Topic[Telemetry]("telemetry")

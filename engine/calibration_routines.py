@@ -115,16 +115,23 @@ class BackgroundRoutine(CalibrationRoutine):
 
 
 class PhiRoutine(CalibrationRoutine):
-    """The paper's phi calibration, fitted rather than adjusted by hand: repeated linear x scans, each out and back;
-    every leg pairs the commanded drive displacement with the mosaic's measured one, and a least-squares rotation
-    through all pairs is phi. A fit whose legs disagree (the specimen moved) is refused."""
+    """The paper's phi calibration, fitted rather than adjusted by hand: straight legs, each pairing the commanded
+    drive displacement with the mosaic's measured one, and a least-squares rotation through all pairs is phi. A fit
+    whose legs disagree (the specimen moved) is refused.
+
+    The legs are spokes through one centre, out along +u, across to -u and back, for u along x and then y (and
+    further directions if configured). Why not the paper's repeated x lines: the mechanism's repeatable error
+    differs between a leg's two ends and tilts that leg by its perpendicular part over the leg's length, so repeats of
+    one 800 um line keep the same tilt (about 1.5 deg at the 90th percentile of the simulated mechanisms: 26 um at the
+    laser fibre's 1 mm offset). Legs twice as long, across two directions, average the tilt down to about 0.45 deg.
+    The centre is where the tip is, moved in just enough for every spoke to stay inside the workspace.
+    """
 
     name = "phi"
 
     def __init__(self, engine: RoutineHost) -> None:
         super().__init__(engine)
-        self._legs_done = 0
-        self._outward = True
+        self._waypoints: list[np.ndarray] = []
         self._start_cmd: np.ndarray | None = None
         self._start_est: np.ndarray | None = None
         self._latest_est: np.ndarray | None = None
@@ -133,12 +140,19 @@ class PhiRoutine(CalibrationRoutine):
         self._pairs_image: list[np.ndarray] = []
 
     def begin(self, t_s: float) -> None:
+        self._waypoints = phi_waypoints_um(
+            self.engine.commanded_um,
+            self.engine.settings.calibration_scan_um,
+            self.engine.settings.calibration_directions,
+            self.engine.config.workspace.half_width_x_um,
+            self.engine.config.workspace.half_width_y_um,
+        )
         self._leg()
 
     def _leg(self) -> None:
-        settings = self.engine.settings
-        distance = settings.calibration_scan_um * (1.0 if self._outward else -1.0)
-        self._start_cmd = self.engine.move_by(np.array([distance, 0.0]), settings.calibration_scan_speed_um_s)
+        waypoint = self._waypoints.pop(0)
+        offset = waypoint - self.engine.commanded_um
+        self._start_cmd = self.engine.move_by(offset, self.engine.settings.calibration_scan_speed_um_s)
         self._start_est = self._latest_est
         self._settle_until_s = None
 
@@ -154,19 +168,18 @@ class PhiRoutine(CalibrationRoutine):
             return
         if t_s < self._settle_until_s:
             return
-        if self._start_est is not None and self._latest_est is not None:
-            self._pairs_drive.append(self.engine.commanded_um - self._start_cmd)
+        drive = self.engine.commanded_um - self._start_cmd
+        if self._start_est is not None and self._latest_est is not None and float(np.hypot(*drive)) > 1.0:
+            self._pairs_drive.append(drive)
             self._pairs_image.append(self._latest_est - self._start_est)
-        self._legs_done += 1
-        self._outward = not self._outward
-        if self._legs_done < 2 * self.engine.settings.calibration_repeats:
+        if self._waypoints:
             self._leg()
             return
         self._finish()
 
     def _finish(self) -> None:
         engine = self.engine
-        if len(self._pairs_drive) < 2:
+        if len(self._pairs_drive) < 3:
             engine.finish_routine(
                 False, EventCode.phi_failed, "phi calibration failed: the mosaic did not track the calibration scans"
             )
@@ -199,3 +212,31 @@ class PhiRoutine(CalibrationRoutine):
             residual_um=fit.residual_um,
             legs=len(self._pairs_drive),
         )
+
+
+def phi_waypoints_um(
+    start_um: np.ndarray, leg_um: float, directions: int, half_width_x_um: float, half_width_y_um: float
+) -> list[np.ndarray]:
+    """The phi calibration's path (drive frame, um): for each of `directions` directions u spread over half a turn
+    (x first, then y for two), the spoke ends centre + u leg/2 and centre - u leg/2, then the centre again. The centre
+    is start_um moved in just enough for every spoke end to lie inside the workspace."""
+    if directions < 1:
+        raise ValueError(f"calibration_directions must be at least 1, got {directions}")
+    half = leg_um / 2.0
+    if half > min(half_width_x_um, half_width_y_um):
+        raise ValueError(
+            f"calibration_scan_um {leg_um:g} does not fit the workspace ({2 * half_width_x_um:g} x "
+            f"{2 * half_width_y_um:g} um)"
+        )
+    centre = np.array(
+        [
+            float(np.clip(start_um[0], -half_width_x_um + half, half_width_x_um - half)),
+            float(np.clip(start_um[1], -half_width_y_um + half, half_width_y_um - half)),
+        ]
+    )
+    waypoints: list[np.ndarray] = []
+    for k in range(directions):
+        angle = np.pi * k / directions
+        u = np.array([np.cos(angle), np.sin(angle)])
+        waypoints += [centre + half * u, centre - half * u, centre.copy()]
+    return waypoints

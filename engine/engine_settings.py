@@ -26,7 +26,10 @@ class EngineSettings:
     control_stall_s: float = 0.05
     """No tick record from the control process for this long: it has stopped, and the engine faults."""
     samples_history: int = 400
-    calibration_scan_um: float = 800.0
-    calibration_max_residual_um: float = 15.0
+    calibration_scan_um: float = 1800.0
+    """Length of each phi calibration leg (a spoke through the calibration's centre)."""
+    calibration_max_residual_um: float = 30.0
+    """RMS disagreement of the phi legs above which the fit is refused: the mechanism's own repeatable error (up
+    to some 20 um RMS over 1.8 mm legs) passes, a specimen that moved during the scans (100s of um) does not."""
     calibration_scan_speed_um_s: float = 1000.0
-    calibration_repeats: int = 3
+    calibration_directions: int = 2

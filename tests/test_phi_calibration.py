@@ -1,0 +1,55 @@
+"""The phi calibration's legs and its accuracy on simulated mechanisms it was not tuned on.
+
+phi matters most to the laser: the fibre sits 1 mm beside the probe, so every 0.1 deg of phi error moves the spot
+1.7 um off the target. The mechanism's repeatable error field (a different one per seed) is what tilts a leg.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endoscan.procedures import open_session
+from engine.calibration_routines import phi_waypoints_um
+from sim_recordings import sim_config
+
+LEG_UM = 1800.0
+HALF_WIDTH_UM = 1850.0
+
+
+def test_the_spokes_cross_at_the_start_when_they_fit_the_workspace() -> None:
+    points = phi_waypoints_um(np.array([100.0, -50.0]), LEG_UM, 2, HALF_WIDTH_UM, HALF_WIDTH_UM)
+    assert len(points) == 6
+    np.testing.assert_allclose(points[0], [1000.0, -50.0])
+    np.testing.assert_allclose(points[1], [-800.0, -50.0])
+    np.testing.assert_allclose(points[3], [100.0, 850.0], atol=1e-9)
+    np.testing.assert_allclose(points[4], [100.0, -950.0], atol=1e-9)
+    np.testing.assert_allclose(points[2], [100.0, -50.0])
+
+
+def test_the_centre_moves_in_so_that_no_spoke_leaves_the_workspace() -> None:
+    points = np.array(phi_waypoints_um(np.array([1800.0, -1700.0]), LEG_UM, 3, HALF_WIDTH_UM, HALF_WIDTH_UM))
+    assert np.abs(points).max() <= HALF_WIDTH_UM + 1e-9
+    np.testing.assert_allclose(points[2], [950.0, -950.0])
+
+
+def test_a_leg_longer_than_the_workspace_is_refused_naming_the_setting() -> None:
+    with pytest.raises(ValueError, match="calibration_scan_um 4000"):
+        phi_waypoints_um(np.zeros(2), 4000.0, 2, HALF_WIDTH_UM, HALF_WIDTH_UM)
+    with pytest.raises(ValueError, match="calibration_directions"):
+        phi_waypoints_um(np.zeros(2), LEG_UM, 0, HALF_WIDTH_UM, HALF_WIDTH_UM)
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_phi_is_within_half_a_degree_on_mechanisms_of_other_seeds(seed: int) -> None:
+    # The paper's repeated 800 um x lines were 1.47 and 1.56 deg off on these two mechanisms (26 um at the fibre).
+    session = open_session(sim_config(phantom="cells", seed=seed))
+    try:
+        calibration = session.engine.calibration
+        assert calibration is not None
+        error_deg = calibration.phi_deg - session.engine.config.simulation.phi_deg
+        print(f"seed {seed}: phi {calibration.phi_deg:.3f} deg, error {error_deg:+.3f} deg")
+        assert abs(error_deg) < 0.5
+        assert calibration.fit is not None and calibration.fit.residual_um < 30.0
+    finally:
+        session.close()

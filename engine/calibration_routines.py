@@ -39,6 +39,11 @@ class RoutineHost(Protocol):
         ...
 
     @property
+    def camera_frame_rate_hz(self) -> float:
+        """Frames per second the camera delivers now (0 before two frames)."""
+        ...
+
+    @property
     def bundle_calibration(self) -> BundleCalibration | None: ...
 
     def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
@@ -152,9 +157,19 @@ class PhiRoutine(CalibrationRoutine):
     def _leg(self) -> None:
         waypoint = self._waypoints.pop(0)
         offset = waypoint - self.engine.commanded_um
-        self._start_cmd = self.engine.move_by(offset, self.engine.settings.calibration_scan_speed_um_s)
+        self._start_cmd = self.engine.move_by(offset, self._leg_speed_um_s())
         self._start_est = self._latest_est
         self._settle_until_s = None
+
+    def _leg_speed_um_s(self) -> float:
+        """The configured leg speed, or slower when the camera delivers too few frames for the mosaic to follow it
+        (a step of at most max_frame_step_fov of the field between frames; the move's peak is 1.875 x its mean)."""
+        settings = self.engine.settings
+        rate_hz = self.engine.camera_frame_rate_hz
+        if rate_hz <= 0:
+            return settings.calibration_scan_speed_um_s
+        step_um = settings.max_frame_step_fov * self.engine.config.active_probe.fov_um
+        return min(settings.calibration_scan_speed_um_s, max(rate_hz * step_um / 1.875, 20.0))
 
     def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None:
         if estimate.accepted:

@@ -135,7 +135,15 @@ class Engine:
             self._lock, clock, settings.approach_speed_um_s, settings.settle_s, settings.samples_history
         )
         self._scans = ScanController(
-            config, clock, self._motion, self.servo, self.interlock, self.events, self.state, position_filter_config
+            config,
+            clock,
+            self._motion,
+            self.servo,
+            self.interlock,
+            self.events,
+            self.state,
+            position_filter_config,
+            max_frame_step_fov=self.settings.max_frame_step_fov,
         )
         self._acquisition = Acquisition(
             clock,
@@ -512,6 +520,11 @@ class Engine:
     def loop_scheduler(self) -> str:
         """How the 1 kHz loop is scheduled, and where."""
         return self._runner.loop_scheduler
+
+    @property
+    def camera_frame_rate_hz(self) -> float:
+        """Frames per second the camera delivers now (0 before two frames)."""
+        return self._acquisition.frame_rate_hz
 
     @property
     def commanded_um(self) -> np.ndarray:

@@ -33,3 +33,6 @@ class EngineSettings:
     to some 20 um RMS over 1.8 mm legs) passes, a specimen that moved during the scans (100s of um) does not."""
     calibration_scan_speed_um_s: float = 1000.0
     calibration_directions: int = 2
+    max_frame_step_fov: float = 0.1
+    """The largest step between two camera frames, as a fraction of the field of view, that scans and calibration
+    legs are slowed to keep when the camera delivers fewer frames than planned (engine.scan_pacing)."""

@@ -103,6 +103,10 @@ class EventCode(str, Enum):
     scan_stopped = "scan.stopped", EventKind.scan
     scan_aborted = "scan.aborted", EventKind.scan
     scan_faulted = "scan.faulted", EventKind.scan
+    scan_slowed = "scan.slowed", EventKind.scan
+    """Too few camera frames for the planned speed: the scan plays slower (details: speed_factor, frame_rate_hz)."""
+    scan_speed_restored = "scan.speed_restored", EventKind.scan
+    """The camera keeps up again: the scan plays at its planned speed."""
     # the engine: the position estimate (engine.position_filter)
     tracking_diverged = "tracking.diverged", EventKind.scan
     """The camera's registrations disagree with the kinematics: the estimate falls back to the kinematics."""

@@ -6,7 +6,9 @@ swaps programs (hold, move, scan) under a lock and the loop samples whichever is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -62,16 +64,38 @@ class MoveTo(MotionProgram):
 
 @dataclass
 class ScanMotion(MotionProgram):
-    """A planned trajectory played from t_start_s; pausing freezes scan time so resume continues where it stopped."""
+    """A planned trajectory played from t_start_s on a scan clock of its own: pausing stops that clock, so resume
+    continues where it stopped, and the clock may run slower than real time (speed_factor below 1) when the camera
+    delivers too few frames for the registration to keep the overlap it needs at the planned speed.
+
+    The clock is piecewise linear: each segment (from wall time t, scan time s, rate r) holds until the next, and the
+    recent segments are kept so that a frame's scan time is found from its exposure time even after a change."""
 
     trajectory: Trajectory
     t_start_s: float
-    _paused_at_s: float | None = None
-    _paused_total_s: float = 0.0
+    _segments: list[tuple[float, float, float]] = field(default_factory=list)
+    _paused: bool = False
+    _speed_factor: float = 1.0
+
+    _KEPT_SEGMENTS: ClassVar[int] = 256
+
+    def __post_init__(self) -> None:
+        self._segments = [(self.t_start_s, 0.0, 1.0)]
 
     def scan_time_s(self, t_s: float) -> float:
-        end = self._paused_at_s if self._paused_at_s is not None else t_s
-        return max(0.0, end - self.t_start_s - self._paused_total_s)
+        segments = self._segments
+        index = len(segments) - 1
+        while index > 0 and segments[index][0] > t_s:
+            index -= 1
+        t_from, scan_from, rate = segments[index]
+        if t_s <= t_from:
+            return scan_from
+        return scan_from + rate * (t_s - t_from)
+
+    def _set_rate(self, t_s: float, rate: float) -> None:
+        t_s = max(t_s, self._segments[-1][0])
+        self._segments.append((t_s, self.scan_time_s(t_s), rate))
+        del self._segments[: -self._KEPT_SEGMENTS]
 
     def setpoint_um(self, t_s: float) -> np.ndarray:
         return self.trajectory.position_at(self.scan_time_s(t_s))
@@ -82,17 +106,31 @@ class ScanMotion(MotionProgram):
         return self.trajectory.xy_um[index]
 
     def pause(self, t_s: float) -> None:
-        if self._paused_at_s is None:
-            self._paused_at_s = t_s
+        if not self._paused:
+            self._paused = True
+            self._set_rate(t_s, 0.0)
 
     def resume(self, t_s: float) -> None:
-        if self._paused_at_s is not None:
-            self._paused_total_s += t_s - self._paused_at_s
-            self._paused_at_s = None
+        if self._paused:
+            self._paused = False
+            self._set_rate(t_s, self._speed_factor)
 
     @property
     def paused(self) -> bool:
-        return self._paused_at_s is not None
+        return self._paused
+
+    @property
+    def speed_factor(self) -> float:
+        """The scan clock's rate while not paused: 1 plays the plan as planned."""
+        return self._speed_factor
+
+    def set_speed_factor(self, t_s: float, factor: float) -> None:
+        """From t_s on, play the plan at factor (0 < factor <= 1) of its planned speed (kept for resume if paused)."""
+        if not (math.isfinite(factor) and 0.0 < factor <= 1.0):
+            raise ValueError(f"speed factor must be in (0, 1], got {factor!r}")
+        self._speed_factor = float(factor)
+        if not self._paused:
+            self._set_rate(t_s, self._speed_factor)
 
     def done(self, t_s: float) -> bool:
         return self.scan_time_s(t_s) >= self.trajectory.duration_s

@@ -23,12 +23,17 @@ from engine.motion import MotionProgram, ScanMotion
 from engine.motion_control import MotionControl
 from engine.ports import Frame
 from engine.position_filter import EstimateSource, PositionEstimate, PositionFilter, PositionFilterConfig, Transition
+from engine.scan_pacing import ScanPacer, peak_speed_um_s
 from engine.scan_record import ScanRecord, ScanStatus
 from engine.servo import VisualServo
 from engine.trajectory import PlanFigures, ScanPlan, Trajectory, build_trajectory, check_workspace, plan_figures
 from engine.vectors import pair
 
 S = InstrumentState
+
+
+_PACE_EVERY_S = 0.1
+"""How often a running scan's speed is matched to the frames received."""
 
 
 class ScanController:
@@ -46,6 +51,7 @@ class ScanController:
         events: EventLog,
         state: InstrumentStateMachine,
         filter_config: PositionFilterConfig | None = None,
+        max_frame_step_fov: float = 0.1,
     ) -> None:
         self._config = config
         self._probe = config.active_probe
@@ -61,6 +67,9 @@ class ScanController:
         self.position_filter = PositionFilter(filter_config)
         """The fused estimate of the running scan (engine.position_filter), fed by record_estimate()."""
         self.records: list[ScanRecord] = []
+        self._max_frame_step_um = max_frame_step_fov * self._probe.fov_um
+        self._pacer: ScanPacer | None = None
+        self._paced_at_s = -math.inf
 
     # --- plans ----------------------------------------------------------------------------------------------------
 
@@ -114,6 +123,43 @@ class ScanController:
             with self._lock:
                 self.end_locked(ScanStatus.completed)
             self._state.complete(S.scanning)
+        elif scan.status is ScanStatus.running:
+            self._pace(t_s, scan, scan_motion)
+
+    def _pace(self, t_s: float, scan: ScanRecord, scan_motion: ScanMotion) -> None:
+        """At most every _PACE_EVERY_S: the scan clock's speed for the frames the camera delivers (engine.scan_pacing),
+        changed when it differs by more than a tenth from the one in force, and told to the surgeon when it first
+        slows and when it is back to the plan."""
+        pacer = self._pacer
+        if pacer is None or t_s - self._paced_at_s < _PACE_EVERY_S:
+            return
+        self._paced_at_s = t_s
+        factor = pacer.factor(t_s)
+        current = scan_motion.speed_factor
+        if abs(factor - current) <= 0.1 * current and not (factor == 1.0 and current < 1.0):
+            return
+        with self._lock:
+            scan_motion.set_speed_factor(t_s, factor)
+            self._motion.set(scan_motion, self.servo_applies_to(scan_motion))
+            scan.slowest_speed_factor = min(scan.slowest_speed_factor, factor)
+        interval_s = pacer.frame_interval_s(t_s)
+        rate_hz = 0.0 if not interval_s else 1.0 / interval_s
+        if factor < 1.0 and current == 1.0:
+            self._events.append(
+                EventCode.scan_slowed,
+                f"scan slowed to {100 * factor:.0f} % of its planned speed: the camera delivers {rate_hz:.0f} frames "
+                f"a second, too few to keep the mosaic joined at full speed",
+                scan_id=scan.scan_id,
+                speed_factor=factor,
+                frame_rate_hz=rate_hz,
+            )
+        elif factor == 1.0:
+            self._events.append(
+                EventCode.scan_speed_restored,
+                f"scan back to its planned speed: the camera delivers {rate_hz:.0f} frames a second",
+                scan_id=scan.scan_id,
+                frame_rate_hz=rate_hz,
+            )
 
     def _begin_scanning(self, t_s: float) -> None:
         with self._lock:
@@ -123,6 +169,8 @@ class ScanController:
             self._servo.reset()
             self.position_filter.reset()
             self.scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
+            self._pacer = ScanPacer(self._max_frame_step_um, peak_speed_um_s(old.trajectory))
+            self._paced_at_s = t_s
             self._motion.set(self.scan_motion, self.servo_applies_to(self.scan_motion))
             scan.status = ScanStatus.running
             scan.t_started_s = t_s
@@ -167,6 +215,8 @@ class ScanController:
             return
         with self._lock:
             self.scan_motion.resume(self._clock.now_s())
+            if self._pacer is not None:
+                self._pacer.resume(self._clock.now_s())
             program = self._motion.program
             self._motion.set(program, self.servo_applies_to(program))
             if self.current is not None:
@@ -188,6 +238,8 @@ class ScanController:
         relative to the scan's first registration against the planned one. vision_variance_um2: the registration's
         variance in the drive frame (um^2 per axis)."""
         scan.estimates.append(estimate)
+        if self._pacer is not None:
+            self._pacer.on_frame(frame.t_acq_s, self._clock.now_s())
         scan_motion = self.scan_motion
         if scan_motion is None:
             return

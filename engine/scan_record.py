@@ -50,7 +50,9 @@ class ScanSummary:
     """A scan's outcome at one time: its plan and figures, how many frames it took and rejected, how long it ran
     (None until it has ended), the tissue area its mosaic covers, and how much of it the camera tracked: the
     fraction of the fused estimates (one per frame) and of the scan's time (between those estimates) whose source was
-    the camera ("vision" or "fused", not "kinematics"); None before the first estimate."""
+    the camera ("vision" or "fused", not "kinematics"); None before the first estimate. frame_rate_hz: the frames
+    the scan received per second of its running time (None until it has ended); slowest_speed_factor: the lowest
+    fraction of the planned speed the scan was slowed to for want of frames (engine.scan_pacing; 1: as planned)."""
 
     scan_id: int
     status: ScanStatus
@@ -62,6 +64,8 @@ class ScanSummary:
     mosaic_coverage_mm2: float
     tracked_visually_fraction: float | None
     tracked_visually_time_fraction: float | None
+    frame_rate_hz: float | None = None
+    slowest_speed_factor: float = 1.0
 
     def as_dict(self) -> JsonDict:
         """The JSON document of the summary (scan results, the console's status), keys as the field names."""
@@ -76,6 +80,8 @@ class ScanSummary:
             "mosaic_coverage_mm2": self.mosaic_coverage_mm2,
             "tracked_visually_fraction": self.tracked_visually_fraction,
             "tracked_visually_time_fraction": self.tracked_visually_time_fraction,
+            "frame_rate_hz": self.frame_rate_hz,
+            "slowest_speed_factor": self.slowest_speed_factor,
         }
 
 
@@ -93,6 +99,8 @@ class ScanRecord:
     estimates: list[FrameEstimate] = field(default_factory=list)
     position: PositionEstimate | None = None
     """The newest fused estimate (engine.position_filter), None before the scan's first registration."""
+    slowest_speed_factor: float = 1.0
+    """The lowest fraction of the planned speed the scan was played at for want of camera frames."""
     _position_counts: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     """Fused estimates in all, those from the camera, time covered in all (s), time from the camera (s)."""
 
@@ -141,6 +149,8 @@ class ScanRecord:
             mosaic_coverage_mm2=self.mosaic.coverage_mm2,
             tracked_visually_fraction=frames_fraction,
             tracked_visually_time_fraction=time_fraction,
+            frame_rate_hz=None if not duration else len(self.estimates) / duration,
+            slowest_speed_factor=self.slowest_speed_factor,
         )
 
 

@@ -3,6 +3,9 @@
 The aim is closed on the mosaic, not on the drive: each move goes by the drive-frame displacement between where the
 mosaic says the probe is and where the fibre (offset from the probe's centre by the laser's known offset) must be,
 and after each move the tip settles and the position is measured again, until the residual is within tolerance.
+"Measured again" means by a frame exposed after the tip came to rest and registered on the tissue: on a busy
+machine the newest estimate can be of a frame taken during the move, or a prediction standing in for a rejected
+frame, and an aim confirmed by either is an aim at where the probe was, or was guessed to be.
 The laser interlock (engine.laser_interlock) decides whether arming and firing are allowed; this module keeps the
 bookkeeping of what was aimed at and when the pulse ends.
 """
@@ -21,6 +24,7 @@ from engine.engine_devices import EngineDevices
 from engine.events import EventCode, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
+from engine.motion import MoveTo
 from engine.motion_control import MotionControl
 from engine.vectors import pair
 
@@ -44,6 +48,7 @@ class Targeting:
         tolerance_um: float,
         max_iterations: int,
         fault: Callable[[str], None],
+        confirm_timeout_s: float = 2.0,
     ) -> None:
         self._laser_config = laser_config
         self._clock = clock
@@ -56,10 +61,13 @@ class Targeting:
         self._acquisition = acquisition
         self._tolerance_um = tolerance_um
         self._max_iterations = max_iterations
+        self._confirm_timeout_s = confirm_timeout_s
         self._fault = fault
         self.target_image_um: np.ndarray | None = None
         self._iteration = 0
         self._fire_end_s: float | None = None
+        self._still_from_s = 0.0
+        """When the current aiming move ends: only frames exposed from then on measure where it brought the probe."""
 
     @property
     def _offset_um(self) -> np.ndarray:
@@ -85,7 +93,14 @@ class Targeting:
         self._iteration = 0
         self._interlock.moving = True
         _, error = self._aim()
-        self._motion.start_move(self._motion.last_commanded_um + error)
+        self._move_by(error)
+
+    def _move_by(self, error_um: np.ndarray) -> None:
+        self._motion.start_move(self._motion.last_commanded_um + error_um)
+        program = self._motion.program
+        self._still_from_s = (
+            program.t_start_s + program.duration_s if isinstance(program, MoveTo) else self._clock.now_s()
+        )
 
     def _aim(self) -> tuple[np.ndarray, np.ndarray]:
         """The target and the drive-frame displacement that would put the probe at the aim point, from the newest
@@ -99,7 +114,18 @@ class Targeting:
 
     def refine(self) -> None:
         """From the control tick once a move has settled: aimed (the state leaves moving_to_target), another move,
-        or a fault when the target is not reached in the allowed number of moves."""
+        or a fault when the target is not reached in the allowed number of moves. Until a frame exposed at rest has
+        registered, nothing is decided (the tick calls again after another settle), for at most confirm_timeout_s."""
+        estimate = self._acquisition.last_estimate
+        if estimate is None or not estimate.accepted or estimate.anchored or estimate.t_s < self._still_from_s:
+            waited_s = self._clock.now_s() - self._still_from_s
+            if waited_s > self._confirm_timeout_s:
+                self._interlock.moving = False
+                self._fault(
+                    f"laser aim: no camera frame registered on the tissue within {self._confirm_timeout_s:g} s of "
+                    "the tip coming to rest, so its position over the target is not known"
+                )
+            return
         target, error = self._aim()
         if float(np.hypot(*error)) <= self._tolerance_um:
             self._interlock.moving = False
@@ -120,7 +146,7 @@ class Targeting:
                 f"laser target not reached after {self._iteration} moves (residual {float(np.hypot(*error)):.1f} um)"
             )
             return
-        self._motion.start_move(self._motion.last_commanded_um + error)
+        self._move_by(error)
 
     def gate_arm(self) -> str | None:
         self._interlock.hardware_enable_ok = bool(self._devices.laser.interlock_ok())

@@ -177,6 +177,10 @@ class ScanSummary(Document):
         description="fraction of the frames whose position estimate came from the camera (not the kinematics alone)"
     )
     tracked_visually_time_fraction: float | None = Field(description="the same as a fraction of the scan's time")
+    frame_rate_hz: float | None = Field(None, description="camera frames the scan received per second of its time")
+    slowest_speed_factor: float = Field(
+        1.0, description="the lowest fraction of its planned speed the scan was slowed to for want of frames"
+    )
 
 
 class Clock(Document):
@@ -254,6 +258,8 @@ class StoredScanSummary(Document):
     mosaic_coverage_mm2: float | None = None
     tracked_visually_fraction: float | None = None
     tracked_visually_time_fraction: float | None = None
+    frame_rate_hz: float | None = None
+    slowest_speed_factor: float | None = None
     session_id: int | None = None
     started_at: float | None = None
     control_loop: LoopTiming | None = None
@@ -289,6 +295,10 @@ class ScanDocument(Document):
         None, description="fraction of the frames whose position came from the camera (summary of the scan)"
     )
     tracked_visually_time_fraction: float | None = Field(None, description="the same as a fraction of its time")
+    frame_rate_hz: float | None = Field(None, description="camera frames received per second of the scan's time")
+    slowest_speed_factor: float | None = Field(
+        None, description="the lowest fraction of its planned speed the scan was slowed to for want of frames"
+    )
     partial: bool = Field(description="the files are a snapshot (running, or interrupted)")
     results: ScanResults
 

@@ -130,6 +130,8 @@ def scan_document(runtime: ServerRuntime, row: dict, live: ScanRecord | None) ->
         "coverage_mm2": summary.get("mosaic_coverage_mm2"),
         "tracked_visually_fraction": summary.get("tracked_visually_fraction"),
         "tracked_visually_time_fraction": summary.get("tracked_visually_time_fraction"),
+        "frame_rate_hz": summary.get("frame_rate_hz"),
+        "slowest_speed_factor": summary.get("slowest_speed_factor"),
         "partial": (not live.finished) if live is not None else not row["final"],
         "results": {name: f"{base}/{name}" for name in RESULT_FILES if name in available},
     }

@@ -79,6 +79,8 @@ class FakeCamera:
         self._last_seq = -1
         self.frames_served = 0
         self.fail_with: str | None = None
+        self.paused = False
+        """While True, no frame is acquired (a camera that stalls without an error)."""
 
     @staticmethod
     def _frozen(pixels: np.ndarray) -> np.ndarray:
@@ -105,6 +107,9 @@ class FakeCamera:
         if self.fail_with is not None:
             raise DeviceFailure(self.fail_with)
         seq = math.floor(t_s * self._fps + 1e-9)  # slack for times summed from control periods
+        if self.paused:
+            self._last_seq = max(self._last_seq, seq)
+            return None
         if seq <= self._last_seq:
             return None
         self._last_seq = seq

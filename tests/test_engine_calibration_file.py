@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from endoscan.procedures import open_session
+from engine.engine_settings import EngineSettings
 from engine.events import EventCode, EventKind
 from engine.instrument_state import InstrumentState
 from engine.probe_calibration import load_probe_calibration
@@ -34,12 +35,15 @@ def test_the_phi_calibration_is_saved_with_probe_date_bundle_and_background(save
     calibration = load_probe_calibration(files[0])
     assert calibration.probe == "gastroflex_uhd"
     assert calibration.phi_deg == pytest.approx(phi_deg)
-    assert abs(calibration.phi_deg - 12.0) < 2.0  # the simulated probe sits at 12 deg
+    assert abs(calibration.phi_deg - 12.0) < 0.5  # the simulated probe sits at 12 deg
     assert calibration.created_utc.year >= 2024
     assert calibration.bundle is not None and calibration.bundle.radius_px == pytest.approx(300.0, abs=2.0)
     assert calibration.background_file is not None and (directory / calibration.background_file).is_file()
     document = json.loads(files[0].read_text())
-    assert document["format"] == "endoscan.probe_calibration" and document["fit"]["residual_um"] < 15.0
+    assert (
+        document["format"] == "endoscan.probe_calibration"
+        and document["fit"]["residual_um"] < EngineSettings().calibration_max_residual_um
+    )
 
 
 def test_the_next_engine_loads_it_at_start_up_and_skips_the_phi_scans(saved: tuple[Path, float]):

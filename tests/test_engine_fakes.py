@@ -248,6 +248,37 @@ def test_a_laser_that_fails_to_fire_faults_the_engine(aimed: FakeRig) -> None:
 # ------------------------------------------------------------------------------------------------------ e-stop
 
 
+def test_an_aim_waits_for_a_frame_taken_at_rest_and_faults_if_none_comes(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.calibrate()
+    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    x_um, y_um = _target_under_the_fibre(ready)
+    ready.require(engine.set_target(x_um + 40.0, y_um, source="test"), "set target")
+    ready.require(engine.move_to_target(source="test"), "move to target")
+    ready.camera.paused = True  # the camera stalls: the newest estimate is of a frame taken before the move
+    ready.run_until(lambda: engine.state.current is not S.moving_to_target, 5.0, "the aim to end")
+    assert engine.state.current is S.fault
+    cause = _fault_cause(ready)
+    assert cause is not None and "no camera frame registered on the tissue within 2 s" in cause, cause
+    assert not engine.events.events(codes=[EventCode.laser_aimed])
+
+
+def test_an_aim_stalled_camera_that_resumes_in_time_is_aimed_on_its_frames(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.calibrate()
+    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    x_um, y_um = _target_under_the_fibre(ready)
+    ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
+    ready.require(engine.move_to_target(source="test"), "move to target")
+    ready.camera.paused = True
+    engine.run_until(lambda: False, 1.0, step_s=0.001)
+    assert engine.state.current is S.moving_to_target  # settled long ago, but no frame at rest has come
+    ready.camera.paused = False
+    ready.run_until(lambda: engine.state.current is S.ready, 2.0, "aiming")
+    aimed = engine.events.events(codes=[EventCode.laser_aimed])
+    assert len(aimed) == 1
+
+
 def test_estop_mid_move_holds_the_point_commanded_at_the_next_tick_with_the_motors_on(aimed: FakeRig) -> None:
     engine = aimed.engine
     x_um, y_um = _target_under_the_fibre(aimed)

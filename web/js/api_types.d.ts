@@ -300,6 +300,10 @@ export interface ScanDetail {
   tracked_visually_fraction?: number | null;
   /** the same as a fraction of its time */
   tracked_visually_time_fraction?: number | null;
+  /** camera frames received per second of the scan's time */
+  frame_rate_hz?: number | null;
+  /** the lowest fraction of its planned speed the scan was slowed to for want of frames */
+  slowest_speed_factor?: number | null;
   /** the files are a snapshot (running, or interrupted) */
   partial: boolean;
   results: ScanResults;
@@ -324,6 +328,10 @@ export interface ScanDocument {
   tracked_visually_fraction?: number | null;
   /** the same as a fraction of its time */
   tracked_visually_time_fraction?: number | null;
+  /** camera frames received per second of the scan's time */
+  frame_rate_hz?: number | null;
+  /** the lowest fraction of its planned speed the scan was slowed to for want of frames */
+  slowest_speed_factor?: number | null;
   /** the files are a snapshot (running, or interrupted) */
   partial: boolean;
   results: ScanResults;
@@ -379,6 +387,10 @@ export interface ScanSummary {
   tracked_visually_fraction: number | null;
   /** the same as a fraction of the scan's time */
   tracked_visually_time_fraction: number | null;
+  /** camera frames the scan received per second of its time */
+  frame_rate_hz?: number | null;
+  /** the lowest fraction of its planned speed the scan was slowed to for want of frames */
+  slowest_speed_factor?: number;
 }
 
 /** GET /api/session, and the hello of /ws/state. */
@@ -471,6 +483,8 @@ export interface StoredScanSummary {
   mosaic_coverage_mm2?: number | null;
   tracked_visually_fraction?: number | null;
   tracked_visually_time_fraction?: number | null;
+  frame_rate_hz?: number | null;
+  slowest_speed_factor?: number | null;
   session_id?: number | null;
   started_at?: number | null;
   control_loop?: LoopTiming | null;

@@ -34,6 +34,8 @@ S = InstrumentState
 
 _PACE_EVERY_S = 0.1
 """How often a running scan's speed is matched to the frames received."""
+_RESTORE_AFTER_S = 1.0
+"""A slowed scan returns to its planned speed once the frames have kept up with it for this long."""
 
 
 class ScanController:
@@ -70,6 +72,7 @@ class ScanController:
         self._max_frame_step_um = max_frame_step_fov * self._probe.fov_um
         self._pacer: ScanPacer | None = None
         self._paced_at_s = -math.inf
+        self._full_speed_since_s: float | None = None
 
     # --- plans ----------------------------------------------------------------------------------------------------
 
@@ -136,8 +139,16 @@ class ScanController:
         self._paced_at_s = t_s
         factor = pacer.factor(t_s)
         current = scan_motion.speed_factor
-        if abs(factor - current) <= 0.1 * current and not (factor == 1.0 and current < 1.0):
-            return
+        if factor == 1.0 and current < 1.0:
+            # Back to the plan only once the frames have kept up for a while: a busy machine's frame rate swings.
+            if self._full_speed_since_s is None:
+                self._full_speed_since_s = t_s
+            if t_s - self._full_speed_since_s < _RESTORE_AFTER_S:
+                return
+        else:
+            self._full_speed_since_s = None
+            if abs(factor - current) <= 0.1 * current:
+                return
         with self._lock:
             scan_motion.set_speed_factor(t_s, factor)
             self._motion.set(scan_motion, self.servo_applies_to(scan_motion))
@@ -171,6 +182,7 @@ class ScanController:
             self.scan_motion = ScanMotion(old.trajectory, t_start_s=t_s)
             self._pacer = ScanPacer(self._max_frame_step_um, peak_speed_um_s(old.trajectory))
             self._paced_at_s = t_s
+            self._full_speed_since_s = None
             self._motion.set(self.scan_motion, self.servo_applies_to(self.scan_motion))
             scan.status = ScanStatus.running
             scan.t_started_s = t_s

@@ -1,4 +1,5 @@
-"""The simulated Faulhaber CF controller seen from a bare canopen RemoteNode (no endoscan master), and its tables."""
+"""The simulated Faulhaber CF controller seen from a bare canopen RemoteNode (no endoscan master), and its tables;
+the EDS the master and the simulation load."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import canopen
 import pytest
@@ -18,23 +20,30 @@ from drivers.canopen.cia402 import (
     state_from_statusword,
     statusword_for,
 )
-from drivers.canopen.faulhaber_protocol import CommandStatus, DriveStatus, FaulhaberCommand, analog_limit_increments
+from drivers.canopen.config import CanConfig
+from drivers.canopen.faulhaber_protocol import CommandStatus, FaulhaberCommand, analog_limit_increments
 from drivers.canopen.object_dictionary import (
     ERROR_REGISTER,
+    FAULT_CONFIGURATION,
+    FAULT_SWITCHES_SUBINDEX,
     GUARD_TIME,
     LIFE_TIME_FACTOR,
     MODES_OF_OPERATION,
     POSITION_ACTUAL,
+    SHIPPED_EDS,
     STATUSWORD,
     VELOCITY_ACTUAL,
-    build_object_dictionary,
+    EdsError,
+    load_object_dictionary,
+    pdo_layouts,
 )
 from drivers.sim.canopen.faulhaber_sim import FaulhaberControllerSim, error_register_for
 from drivers.sim.config import MechanicsSimConfig
 from drivers.sim.mechanics import ServoAxes
 from drivers.sim.servo_channel import ServoAxesDrive
+from endoscan.configuration import parse_config
 from engine.clock import VirtualClock
-from engine.config import ActuatorConfig, InstrumentConfig
+from engine.config import ActuatorConfig, ConfigError, InstrumentConfig
 
 canopen.Network.NOTIFIER_SHUTDOWN_TIMEOUT = 0
 
@@ -54,7 +63,7 @@ class Bench:
             NODE_ID, self.drive.channel(0), channel=channel, now_s=now_s, stepped=stepped
         )
         self.network = canopen.Network()
-        self.node = self.network.add_node(NODE_ID, build_object_dictionary(NODE_ID))
+        self.node = self.network.add_node(NODE_ID, load_object_dictionary(NODE_ID))
         self.node.sdo.RESPONSE_TIMEOUT = TIMEOUT_S
         self.guard_answers: list[int] = []
         self.booted = threading.Event()
@@ -132,6 +141,7 @@ def test_node_guarding_answers_carry_the_nmt_state_and_an_alternating_toggle_bit
 def test_life_guarding_faults_the_drive_when_the_master_stops_guarding(bench: Bench) -> None:
     bench.node.sdo[GUARD_TIME].raw = 20
     bench.node.sdo[LIFE_TIME_FACTOR].raw = 2
+    bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw = 0xFFFF
     bench.operational()
     assert bench.controller.drive_state is DriveState.SWITCH_ON_DISABLED
     emcy = bench.node.emcy.wait(0x8130, timeout=TIMEOUT_S)
@@ -150,6 +160,7 @@ def test_a_stepped_controller_judges_life_guarding_in_the_time_it_is_stepped_in(
         assert rig.booted.wait(TIMEOUT_S)
         rig.node.sdo[GUARD_TIME].raw = 20
         rig.node.sdo[LIFE_TIME_FACTOR].raw = 2
+        rig.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw = 1
         rig.operational()  # one guard request, at instrument time 0
         time.sleep(0.1)  # far past the 40 ms life time in wall time
         clock.advance(0.04)
@@ -179,7 +190,18 @@ def test_cia402_state_machine_follows_the_controlword_only_when_operational(benc
     assert bench.controlword(State402.CW_DISABLE_VOLTAGE) is DriveState.SWITCH_ON_DISABLED
 
 
+def test_with_the_default_fault_switches_an_error_sends_an_emcy_and_leaves_the_drive_enabled(bench: Bench) -> None:
+    assert bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw == 0
+    bench.operational()
+    assert bench.controlword(State402.CW_SHUTDOWN) is DriveState.READY_TO_SWITCH_ON
+    assert bench.controlword(State402.CW_OPERATION_ENABLED) is DriveState.OPERATION_ENABLED
+    bench.controller.inject_fault(0x2310)
+    assert bench.node.emcy.wait(0x2310, timeout=TIMEOUT_S) is not None
+    assert bench.controller.drive_state is DriveState.OPERATION_ENABLED
+
+
 def test_fault_reset_needs_a_rising_edge_of_bit_7(bench: Bench) -> None:
+    bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw = 0xFFFF
     bench.operational()
     bench.controller.inject_fault(0x4310)
     assert bench.node.emcy.wait(0x4310, timeout=TIMEOUT_S) is not None
@@ -220,6 +242,7 @@ def test_faulhaber_channel_refuses_unknown_codes_and_bad_arguments(bench: Bench)
     assert bench.command(0xEE) == (0xEE, 0, CommandStatus.UNKNOWN_COMMAND)
     assert bench.command(FaulhaberCommand.SOR, 9)[2] == CommandStatus.INVALID_PARAMETER
     assert bench.command(FaulhaberCommand.LL, 0)[2] == CommandStatus.INVALID_PARAMETER
+    bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw = 0xFFFF
     bench.controller.inject_fault(0x2310)
     assert bench.command(FaulhaberCommand.EN)[2] == CommandStatus.NOT_AVAILABLE
 
@@ -246,15 +269,17 @@ def test_nmt_reset_node_restores_the_drive_to_its_power_up_settings(bench: Bench
     assert bench.command(FaulhaberCommand.SOR, 1)[2] == CommandStatus.OK
     assert bench.command(FaulhaberCommand.HO)[2] == CommandStatus.OK
     assert bench.command(FaulhaberCommand.EN)[2] == CommandStatus.OK
-    assert bench.command(FaulhaberCommand.GST)[1] == DriveStatus.POWER_STAGE_ON | DriveStatus.ANALOG_SET_VALUE
+    bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw = 0xFFFF
+    assert bench.controller.drive_state is DriveState.OPERATION_ENABLED
     bench.booted.clear()
     bench.node.nmt.send_command(0x81)
     assert bench.booted.wait(TIMEOUT_S)
     assert bench.controller.nmt_state == "PRE-OPERATIONAL"
     assert bench.controller.drive_state is DriveState.SWITCH_ON_DISABLED
     assert bench.node.sdo[POSITION_ACTUAL].raw == round(0.5 * 3000 * 256 / 360)
+    assert bench.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].raw == 0
     bench.operational()
-    assert bench.command(FaulhaberCommand.GST)[1] == 0
+    assert bench.command(FaulhaberCommand.POS)[1] == round(0.5 * 3000 * 256 / 360)
 
 
 def test_modes_of_operation_outside_the_supported_set_are_refused(bench: Bench) -> None:
@@ -265,12 +290,34 @@ def test_modes_of_operation_outside_the_supported_set_are_refused(bench: Bench) 
     assert bench.node.sdo[MODES_OF_OPERATION].raw == 1
 
 
-def test_dictionary_has_node_guarding_and_no_heartbeat() -> None:
-    od = build_object_dictionary(3)
+def test_the_shipped_eds_has_node_guarding_no_heartbeat_and_the_cf_pdo_maps() -> None:
+    od = load_object_dictionary(3)
     assert GUARD_TIME in od and LIFE_TIME_FACTOR in od and 0x1017 not in od
     assert od[0x1800][1].default == 0x183 and od[0x1401][1].default == 0x303
+    layouts = {layout.name: layout for layout in pdo_layouts(od)}
+    assert layouts["TxPDO2"].entries == ((0x2301, 1, 8), (0x2302, 1, 32), (0x2302, 2, 8))
+    assert layouts["RxPDO2"].entries == ((0x2301, 1, 8), (0x2301, 2, 32))
+    assert layouts["TxPDO1"].entries == ((0x6041, 0, 16),) and layouts["RxPDO1"].entries == ((0x6040, 0, 16),)
+    assert od[0x2302][1].data_type == 0x0004 and od[0x2302][2].data_type == 0x0002  # INTEGER32, INTEGER8
+    assert od[0x1A01][1].access_type == "const"  # fixed maps
+    assert od[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX].default == 0
     with pytest.raises(ValueError, match="node id must be 1..127, not 0"):
-        build_object_dictionary(0)
+        load_object_dictionary(0)
+
+
+def test_a_bad_eds_path_or_file_is_a_config_error_naming_it(tmp_path: Path) -> None:
+    missing = tmp_path / "vendor.eds"
+    with pytest.raises(ConfigError, match=f"can.eds_file: Value error, EDS file {missing}: no such file"):
+        parse_config({"can": {"eds_file": str(missing)}})
+    broken = tmp_path / "broken.eds"
+    broken.write_text("[1000]\nParameterName=Device type\nObjectType=0x7\nDataType=nonsense\n")
+    with pytest.raises(ConfigError, match=f"EDS file {broken}: cannot be parsed"):
+        parse_config({"can": {"eds_file": str(broken)}})
+    incomplete = tmp_path / "incomplete.eds"
+    incomplete.write_text(SHIPPED_EDS.read_text().replace("[2320sub3]", "[2320sub9]"))
+    with pytest.raises(EdsError, match=f"EDS file {incomplete}: object 0x2320:03 is missing"):
+        load_object_dictionary(1, incomplete)
+    assert CanConfig(eds_file=SHIPPED_EDS).eds_file == SHIPPED_EDS
 
 
 @pytest.mark.parametrize("state", list(DriveState))

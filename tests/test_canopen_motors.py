@@ -14,7 +14,7 @@ import pytest
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.config import CanConfig
 from drivers.canopen.faulhaber_master import BringUpError, CanopenFault, FaulhaberMotors, ReadbackStaleError
-from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
+from drivers.canopen.faulhaber_protocol import FaulhaberCommand
 from drivers.canopen.object_dictionary import FAULHABER_VENDOR_ID
 from drivers.sim.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.mechanics import ServoAxes
@@ -129,8 +129,9 @@ def test_injected_fault_is_reported_and_cleared_by_fault_reset(rig: Rig) -> None
     rig.motors.controllers[0].inject_fault(0x2310)
     _, cause = rig.fault_matching("EMCY 0x2310")
     assert cause.startswith("node 1 (x axis)") and "over-current" in cause
-    rig.fault_matching("left Operation Enabled (FAULT)")
-    assert rig.master.state()[0].drive_state == DriveState.FAULT.value
+    # The fault switches the master set at bring-up put the drive in FAULT; the other drive holds, enabled.
+    wait_until(lambda: rig.master.state()[0].drive_state == DriveState.FAULT.value, 1.0, "the x drive in FAULT")
+    assert rig.master.state()[1].drive_state == DriveState.OPERATION_ENABLED.value
     assert not rig.axes.enabled
     with pytest.raises(CanopenFault, match="reset the fault"):
         rig.master.power_on()
@@ -155,18 +156,15 @@ def test_emcy_mid_run_calls_on_fault_and_stops_the_motion(rig: Rig) -> None:
     assert 0.0 < stopped_at[0] < 3.0 * rig.config.actuator.deg_per_v
 
 
-def test_a_silent_controller_is_detected_by_node_guarding_within_its_life_time(rig: Rig) -> None:
+def test_a_silent_controller_is_detected_by_node_guarding_after_its_life_time_factor_of_requests(rig: Rig) -> None:
     rig.master.power_on()
     can_config = rig.config.can
-    life_time_s = can_config.guard_time_ms * can_config.life_time_factor / 1000.0
     rig.motors.controllers[1].go_silent()
-    silent_at = time.monotonic()
-    stale_at, stale = rig.fault_matching("no position readback")
-    lost_at, lost = rig.fault_matching("no node-guarding answer")
-    assert stale.startswith("node 2 (y axis)") and lost.startswith("node 2 (y axis)") and "controller lost" in lost
-    # Detection counts from the last guarding answer, at most one guard period before the silence.
-    assert life_time_s - can_config.guard_time_ms / 1000.0 <= lost_at - silent_at <= life_time_s + 0.1
-    assert stale_at - silent_at <= can_config.stale_periods / rig.config.rates.can_status_hz + 0.1
+    _, stale = rig.fault_matching("no position readback", timeout_s=5.0)
+    _, lost = rig.fault_matching("node-guarding requests in a row", timeout_s=5.0)
+    assert stale.startswith("node 2 (y axis)") and f"for {can_config.stale_periods} status periods in a row" in stale
+    assert lost.startswith("node 2 (y axis)") and "controller lost" in lost
+    assert f"no answer to {can_config.life_time_factor} node-guarding requests" in lost
     with pytest.raises(ReadbackStaleError, match="node 2"):
         rig.master.measured_deg()
     assert rig.master.state()[0].faults == ()
@@ -195,11 +193,11 @@ def test_home_zeroes_the_readback_and_is_refused_while_enabled(rig: Rig) -> None
 
 
 def test_faulhaber_commands_answer_and_refuse_bad_arguments(rig: Rig) -> None:
-    status = DriveStatus(rig.master.command(0, FaulhaberCommand.GST))
-    assert DriveStatus.ANALOG_POSITIONING in status and DriveStatus.ANALOG_SET_VALUE in status
-    assert DriveStatus.POWER_STAGE_ON not in status
+    assert rig.master.command(0, FaulhaberCommand.OST) == 0
+    rig.axes.set_volts(1.0, 0.0)
     rig.master.power_on()
-    assert DriveStatus.POWER_STAGE_ON in DriveStatus(rig.master.command(1, FaulhaberCommand.GST))
+    rig.run_physics(0.5)
+    assert rig.master.command(0, FaulhaberCommand.POS) == 5_000
     with pytest.raises(CanopenFault, match="SOR 7 refused: INVALID_PARAMETER"):
         rig.master.command(0, FaulhaberCommand.SOR, 7)
     with pytest.raises(ValueError, match="axis must be 0"):

@@ -5,8 +5,8 @@ Detection times are instrument time and exact up to one status period, because t
 stepped at each status period of the world's time (drivers.sim.canopen.sim_bus):
   - an EMCY reaches the engine at its next readback: within readback_every_ticks control periods (5 ms);
   - a controller that falls silent faults the engine once its readback is stale: within can.stale_periods + 1 status
-    periods (55 ms); node guarding then reports it lost within guard time x life time factor + one status period
-    (155 ms) of the silence.
+    periods (55 ms); node guarding then reports it lost once life_time_factor guard requests in a row went
+    unanswered: 400 to 500 ms after the silence (guard time 100 ms x 4, plus up to one guard time).
 The session tests share one calibrated session and run in file order; the silent controller cannot come back, so
 that test comes last.
 """
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from drivers.canopen.cia402 import DriveState
-from drivers.canopen.faulhaber_protocol import DriveStatus, FaulhaberCommand
+from drivers.canopen.faulhaber_protocol import FaulhaberCommand
 from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
 from endoscan.procedures import open_session
 from endoscan.session import InstrumentSession
@@ -90,7 +90,7 @@ def test_the_drives_stay_off_and_refuse_motion_until_the_engine_powers_them_on()
         assert [controller.target_increments for controller in sim.motors.controllers] == [10_000, -5_000]
         assert list(sim.world.axes.angle_deg) == [0.0, 0.0]
         assert sim.motors.measured_deg() == (0.0, 0.0)
-        assert DriveStatus.POWER_STAGE_ON not in DriveStatus(sim.motors.master.command(0, FaulhaberCommand.GST))
+        assert sim.motors.master.command(0, FaulhaberCommand.POS) == 0
 
         use_one_opencv_thread()
         engine = Engine(
@@ -149,10 +149,10 @@ def test_the_traffic_of_one_instrument_second_is_logged_and_read_back(tmp_path: 
         queries = [f for f in frames if f.arbitration_id == 0x300 + node_id and bytes(f.data) == POS_QUERY]
         answers = [f for f in frames if f.arbitration_id == 0x280 + node_id and f.data[0] == FaulhaberCommand.POS]
         guards = [f for f in frames if f.arbitration_id == 0x700 + node_id and f.is_remote_frame]
-        # One query at bring-up, then one per status period (200 Hz) and one guard request per guard time (50 ms)
+        # One query at bring-up, then one per status period (200 Hz) and one guard request per guard time (100 ms)
         # of instrument time, however long the second took in wall time.
         assert len(queries) == 1 + 200 and len(answers) == len(queries)
-        assert len(guards) == 1 + 20
+        assert len(guards) == 1 + 10
         assert all(f.is_rx for f in answers) and not any(f.is_rx for f in queries)
 
 
@@ -262,14 +262,17 @@ def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guar
     t_fault_s = _run_until_fault(ready, 0.5)
     assert stale_s < t_fault_s - t_silent_s <= stale_s + STATUS_PERIOD_S + 1e-9
     assert "node 2 (y axis): no position readback" in fault_cause(engine)
-    engine.advance(0.3)
+    engine.advance(life_time_s + 0.2)
     lost = [
         event
         for event in engine.events.events(kinds=[EventKind.fault], t_from_s=t_silent_s)
-        if "no node-guarding answer" in event.details["cause"]
+        if "node-guarding requests in a row" in event.details["cause"]
     ]
     assert lost and "node 2 (y axis)" in lost[0].details["cause"] and "controller lost" in lost[0].details["cause"]
-    assert life_time_s - can_config.guard_time_ms / 1000.0 < lost[0].t_s - t_silent_s <= life_time_s + 0.01
+    # life_time_factor requests in a row unanswered, each judged when the next is sent: the first request after the
+    # silence comes within a guard time of it, the judgement of the last a guard time after that request.
+    guard_s = can_config.guard_time_ms / 1000.0
+    assert life_time_s - 1e-9 <= lost[0].t_s - t_silent_s <= life_time_s + guard_s + 1e-9
     assert record.status is ScanStatus.faulted
     assert list(sim.world.axes.angle_deg) == list(angles)
     held = engine.devices.analog_out.writes_after(t_fault_s + 0.0015)

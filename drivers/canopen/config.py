@@ -9,8 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
+from drivers.canopen.object_dictionary import load_object_dictionary
 from engine.config import Strict
 
 
@@ -18,18 +19,33 @@ class CanConfig(Strict):
     """The CANopen bus to the two Faulhaber motor controllers (initialisation, power, status; setpoints are analog).
 
     node_ids[0] drives analog channel 1 (x), node_ids[1] channel 2 (y). The status readback rate is rates.can_status_hz.
+    Node guarding: a controller is lost after life_time_factor consecutive guard requests without an answer, and a
+    controller not guarded for guard_time_ms x life_time_factor stops itself (life guarding): 100 ms x 4 = 400 ms by
+    default, long enough that a console thread scheduled late on a loaded machine (188 ms seen) is not taken for a
+    lost controller or a lost master, and short against the seconds a tissue contact takes to matter.
     """
 
     interface: str = Field("virtual", min_length=1, description="python-can interface: virtual, socketcan, pcan, ...")
     channel: str = Field("endoscan", min_length=1)
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
     node_ids: tuple[Annotated[int, Field(ge=1, le=127)], Annotated[int, Field(ge=1, le=127)]] = (1, 2)
-    guard_time_ms: int = Field(50, ge=1, le=65_535, description="node-guarding period (object 0x100C)")
-    life_time_factor: int = Field(3, ge=1, le=255, description="missed guards before loss (object 0x100D)")
+    guard_time_ms: int = Field(100, ge=1, le=65_535, description="node-guarding period (object 0x100C)")
+    life_time_factor: int = Field(4, ge=2, le=255, description="missed guards before loss (object 0x100D)")
     response_timeout_s: float = Field(0.5, gt=0, le=30, description="SDO, FAULHABER command and CiA 402 state change")
     bootup_timeout_s: float = Field(3.0, gt=0, le=60, description="boot-up message after NMT reset communication")
     stale_periods: int = Field(10, ge=2, le=10_000, description="missed status periods before the readback is stale")
     log_file: Path | None = Field(None, description="CAN traffic log, .asc or .blf")
+    eds_file: Path | None = Field(
+        None, description="the controllers' EDS (e.g. the vendor's); the EDS shipped with endoscan if not given"
+    )
+
+    @field_validator("eds_file")
+    @classmethod
+    def _readable_eds(cls, path: Path | None) -> Path | None:
+        """Parsed here, so that a missing or broken EDS stops start-up naming the file, not bring-up later."""
+        if path is not None:
+            load_object_dictionary(1, path)
+        return path
 
     @model_validator(mode="after")
     def _distinct_nodes(self) -> CanConfig:

@@ -3,15 +3,17 @@
 This is the driver run against the real controllers (and, unchanged, against drivers.sim.canopen.faulhaber_sim). It
 does what CAN does on the instrument: bring the controllers up, switch the motors' power stages on and off, reset
 faults, home, and read position and statusword back at rates.can_status_hz. The position set-values are analog
-voltages from the DAQ, configured here (SOR 1, APCMOD, LL) but never sent over CAN.
+voltages from the DAQ, configured here (SOR 1, APCMOD, LL) but never sent over CAN. The object dictionary is the
+EDS's ([can] eds_file, or the one shipped in drivers/canopen/eds).
 
 start(), per controller:
   1. NMT reset communication, then wait for the boot-up message (so a controller that booted before the master was
      listening is also seen);
   2. pre-operational, by SDO: device type (must be a CiA 402 drive), identity 0x1018, device name 0x1008 and
-     firmware 0x100A; guard time 0x100C and life time factor 0x100D; modes of operation 0x6060 = -1 (FAULHABER
-     mode; written directly, as canopen's BaseNode402.op_mode knows neither -1 nor a drive without 0x6502); the
-     PDO maps read back and checked against the fixed CF maps;
+     firmware 0x100A; guard time 0x100C and life time factor 0x100D; fault switches 0x2320:03 = every error (the
+     default 0 leaves a drive enabled after an EMCY); modes of operation 0x6060 = -1 (FAULHABER mode; written
+     directly, as canopen's BaseNode402.op_mode knows neither -1 nor a drive without 0x6502), then 0x6061 polled
+     until it shows the mode (it may lag the write); the PDO maps read back and checked against the EDS's;
   3. node guarding from the master, then NMT operational (confirmed by the guarding answers); PDOs work only now,
      so the FAULHABER commands that need RxPDO2 come after it;
   4. a fault left from before is reset; the drive is put in Switch On Disabled; SOR 1, LL +-range, APCMOD;
@@ -22,35 +24,42 @@ power_on() then walks CiA 402 to Operation Enabled by controlword (shutdown, swi
 the statusword after each step within can.response_timeout_s.
 
 Supervision, reported once per cause through on_fault(cause) and kept in state() until reset_fault():
-  - node guarding: no answer for guard time x life time factor (150 ms by default) means the controller is lost;
-    the supervisor looks every few ms, so loss is reported within life time + one supervisor tick of the last answer;
-    a toggle bit that does not alternate, an NMT state other than operational, or an unexpected boot-up also fault;
-  - EMCY messages;
+  - node guarding: a controller is lost when life_time_factor guard requests in a row went unanswered, each judged
+    when the next request is actually sent, so a supervisor thread that runs late (a loaded machine) sends late and
+    judges late and does not mistake its own delay for a silent controller; a toggle bit that does not alternate,
+    an NMT state other than operational, or a boot-up message (the controller rebooted) also fault;
+  - the position readback, judged the same way: stale after can.stale_periods unanswered queries;
+  - EMCY messages, to which the master reacts itself (fault policy, NOTES-canopen.md): the drive that sent it is
+    switched to Switch On Disabled at once, as its fault switches may leave it enabled; the other drive holds;
   - the statusword leaving Operation Enabled while the motors are meant to be powered;
-  - stale readback: no position answer for can.stale_periods status periods.
+  - the CAN bus: a send that fails (a bus-off raises here) or an error frame, reported as "CAN bus: ...".
 Each cause also reaches whoever reads the position: measured_deg() raises it once (ControllerFault, or
 ReadbackStaleError for a stale readback). The engine reads the readback on its control thread every few ticks and
 faults on anything a driver raises, so a controller fault stops the instrument on the engine's own thread within a
 few control periods, without a callback from the CAN threads into the engine.
 
-Time. Every age (guarding, readback) is measured on the Clock the master is given (a RealClock of its own if none),
-i.e. in the instrument's time. Free-running (the default, for the real controllers): python-can's cyclic tasks send
-the guard requests and position queries (with SocketCAN the kernel's broadcast manager sends them, whatever this
-process is doing) and a supervisor thread checks guarding and staleness, on the wall clock. Stepped (stepped=True,
-for the simulated instrument, drivers.sim.canopen.sim_bus): there are no such threads; whoever advances the
-instrument's time calls step_to(t_s) at each status period, which sends what is due, waits for the answers and
-supervises at t_s. On a VirtualClock the instrument's time stands still during a step, so on the simulated bus an
-answer arrives in no instrument time at all, and a run is as deterministic as the world it is stepped by.
+Time. Every age is measured on the Clock the master is given (a RealClock of its own if none), i.e. in the
+instrument's time. Free-running (the default, for the real controllers): a supervisor thread sends the guard
+requests and position queries when due and judges their answers, so a send failure is seen where it happens.
+Stepped (stepped=True, for the simulated instrument, drivers.sim.canopen.sim_bus): there is no such thread; whoever
+advances the instrument's time calls step_to(t_s) at each status period, which does the same cycle, waits for the
+answers and so judges at t_s. On a VirtualClock the instrument's time stands still during a step, so on the simulated
+bus an answer arrives in no instrument time at all, and a run is as deterministic as the world it is stepped by.
+
+Shutdown: power_off() tries every step on both drives before it raises one CanopenFault naming what failed; close()
+never raises: it tries each step, logs what failed and always stops the supervisor and python-can's notifier and
+releases the bus.
 
 Threads: canopen calls the PDO, EMCY and guarding callbacks on its notifier thread; the supervisor thread (or the
-caller of step_to()) checks guarding and staleness. on_fault may be called on any of them: it must return quickly and
-must not call back into this driver (the driver waits on the notifier thread for answers, so a blocking handler
-would stall it). No callback makes an SDO call. The public methods are meant for one caller thread (the engine's);
-measured_deg() and state() may be called from any thread.
+caller of step_to()) sends the cyclic frames and judges them. on_fault may be called on any of them: it must return
+quickly and must not call back into this driver (the driver waits on the notifier thread for answers, so a blocking
+handler would stall it). No callback makes an SDO call; the EMCY reaction only sends a controlword, under a lock of
+its own. The public methods are meant for one caller thread (the engine's); measured_deg() and state() may be
+called from any thread.
 
-Over 400 lines because bring-up, supervision (guarding, EMCY), the power and fault commands and the readback act on
-the same per-controller state and share its lock; the protocol tables and the object dictionary are already in
-modules of their own.
+Over 400 lines because bring-up, supervision (guarding, EMCY, the bus), the power and fault commands and the
+readback act on the same per-controller state and share its lock; the protocol tables and the object dictionary are
+already in modules of their own.
 """
 
 from __future__ import annotations
@@ -68,6 +77,7 @@ import can
 import canopen
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_COMMANDS, NMT_STATES
+from canopen.objectdictionary import ODVariable
 from canopen.pdo import PdoMap
 from canopen.profiles.p402 import State402
 
@@ -84,20 +94,31 @@ from drivers.canopen.faulhaber_protocol import (
 from drivers.canopen.network import new_network, notifier_listeners
 from drivers.canopen.object_dictionary import (
     CIA402_PROFILE,
+    COMMAND_ARGUMENT_SUBINDEX,
+    COMMAND_CODE_SUBINDEX,
+    CONTROLWORD,
     DEVICE_NAME,
     DEVICE_TYPE,
+    FAULHABER_COMMAND,
     FAULHABER_MODE,
-    FIXED_PDOS,
+    FAULHABER_RESULT,
+    FAULT_CONFIGURATION,
+    FAULT_SWITCHES_SUBINDEX,
     GUARD_TIME,
     IDENTITY,
     LIFE_TIME_FACTOR,
     MODES_OF_OPERATION,
     MODES_OF_OPERATION_DISPLAY,
+    RESULT_ERROR_SUBINDEX,
+    RESULT_VALUE_SUBINDEX,
+    SHIPPED_EDS,
     SOFTWARE_VERSION,
     STATUSWORD,
     ControllerIdentity,
-    build_object_dictionary,
+    PdoLayout,
     integer_value,
+    load_object_dictionary,
+    pdo_layouts,
 )
 from engine.clock import RealClock
 from engine.config import InstrumentConfig
@@ -125,18 +146,36 @@ EMCY_MEANINGS = {
     0x8611: "following error",
 }
 
+#: The error classes of a SocketCAN error frame (linux/can/error.h), named in the fault an error frame raises.
+ERROR_FRAME_CLASSES = {
+    0x001: "transmit timeout",
+    0x002: "arbitration lost",
+    0x004: "controller problem",
+    0x008: "protocol violation",
+    0x010: "transceiver status",
+    0x020: "no acknowledge",
+    0x040: "bus off",
+    0x080: "bus error",
+    0x100: "controller restarted",
+}
+
 _OPERATIONAL_CODE = 5
 _BOOTUP_CODE = 0
+#: The supervisor's longest sleep: how late after close() it notices, and how finely it keeps the schedule.
 _SUPERVISOR_TICK_S = 0.005
+#: Between reads of 0x6061 while waiting for the mode to show.
+_MODE_POLL_S = 0.01
 _STALE_KEY = "stale"
 _GUARDING_KEY = "guarding"
-#: Tolerance when comparing instrument times with the cyclic schedule and the age limits: stepped times are float
-#: sums of the physics step, and an age exactly at its limit must not be judged differently from run to run.
+_BOOTUP_KEY = "bootup"
+_BUS_KEY = "bus"
+#: Tolerance when comparing instrument times with the cyclic schedule: stepped times are float sums of the physics
+#: step, and a time exactly at its due time must not be judged differently from run to run.
 _SCHEDULE_EPS_S = 1e-9
 
 
 class CanopenFault(RuntimeError):
-    """The motor controllers cannot do what was asked; the message names the controller and the reason."""
+    """The motor controllers cannot do what was asked; the message names the controller (or the bus) and the reason."""
 
 
 class BringUpError(CanopenFault):
@@ -148,7 +187,7 @@ class ReadbackStaleError(CanopenFault):
 
 
 class ControllerFault(CanopenFault):
-    """A controller fault the supervision reported (EMCY, a lost node, a drive that left Operation Enabled)."""
+    """A fault the supervision reported: EMCY, a lost or rebooted node, a drive off unasked, the bus."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +208,35 @@ class ControllerState:
 
 
 @dataclass
+class _Request:
+    """A cyclic request (guard request or position query) and the answers to it, judged when the next one is sent."""
+
+    sent_s: float | None = None
+    answered: bool = False
+    misses: int = 0
+    first_missed_s: float | None = None
+
+    def judge_and_renew(self, now_s: float) -> int:
+        """Count the outstanding request as missed (or reset the count), start a new one at now_s; the misses."""
+        if self.sent_s is not None and not self.answered:
+            if self.misses == 0:
+                self.first_missed_s = self.sent_s
+            self.misses += 1
+        elif self.sent_s is not None:
+            self.misses = 0
+            self.first_missed_s = None
+        self.sent_s = now_s
+        self.answered = False
+        return self.misses
+
+    def clear(self) -> None:
+        self.sent_s = None
+        self.answered = False
+        self.misses = 0
+        self.first_missed_s = None
+
+
+@dataclass
 class _Controller:
     """Per-controller bookkeeping; fields written on the notifier thread are guarded by `changed`."""
 
@@ -177,6 +245,7 @@ class _Controller:
     axis: int
     changed: threading.Condition = field(default_factory=threading.Condition)
     command_lock: threading.Lock = field(default_factory=threading.Lock)
+    controlword_lock: threading.Lock = field(default_factory=threading.Lock)
     booted: threading.Event = field(default_factory=threading.Event)
     identity: ControllerIdentity | None = None
     statusword: int | None = None
@@ -188,11 +257,16 @@ class _Controller:
     answer: CommandResult | None = None
     guard_state_code: int | None = None
     expected_toggle: int | None = None
-    last_guard_answer_s: float | None = None
-    guarding_since_s: float | None = None
-    polling_since_s: float | None = None
+    guard: _Request = field(default_factory=_Request)
+    readback: _Request = field(default_factory=_Request)
+    guarding: bool = False
+    polling: bool = False
+    rebooted: bool = False
     expect_operational: bool = False
     expect_enabled: bool = False
+    #: Positions in TxPDO2 of the command echo, result and error code; in RxPDO2 of the code and argument.
+    result_slots: tuple[int, int, int] = (0, 1, 2)
+    command_slots: tuple[int, int] = (0, 1)
     faults: list[str] = field(default_factory=list)
     fault_keys: set[str] = field(default_factory=set)
 
@@ -208,6 +282,23 @@ class _Controller:
             return state_from_statusword(self.statusword)
         except ValueError:
             return None
+
+
+class _ErrorFrames(can.Listener):
+    """canopen drops error frames before its subscribers see them, so the bus's error reports are caught here."""
+
+    def __init__(self, on_error_frame: Callable[[can.Message], None]) -> None:
+        self._on_error_frame = on_error_frame
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self._on_error_frame(msg)
+
+
+def describe_error_frame(msg: can.Message) -> str:
+    """The error classes an error frame reports, by name ("bus off", ...), or its raw id for none known."""
+    names = [name for bit, name in ERROR_FRAME_CLASSES.items() if msg.arbitration_id & bit]
+    return ", ".join(names) if names else f"error frame 0x{msg.arbitration_id:X}"
 
 
 class FaulhaberMotors:
@@ -226,36 +317,42 @@ class FaulhaberMotors:
         self._now_s = (clock or RealClock()).now_s
         self._stepped = stepped
         self._can = can
+        self._eds_path = can.eds_file or SHIPPED_EDS
         self._actuator = config.actuator
         self._status_period_s = 1.0 / config.rates.can_status_hz
-        self._stale_s = self._can.stale_periods * self._status_period_s
         self._guard_s = self._can.guard_time_ms / 1000.0
-        self._life_time_s = self._guard_s * self._can.life_time_factor
         self._deg_per_increment = 360.0 / (self._actuator.increments_per_rev * self._actuator.gear_ratio)
         self._log_path = Path(log_file) if log_file is not None else self._can.log_file
         if self._log_path is not None:
             log_writer_for(self._log_path)
         self._network = new_network()
+        notifier_listeners(self._network).append(_ErrorFrames(self._on_error_frame))
         self._controllers = tuple(
             self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids)
         )
-        self._poll_tasks: list[canopen.network.PeriodicMessageTask] = []
-        self._supervising = threading.Event()
+        self._stop_supervisor = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._started = False
+        self._cycling = False
         self._next_query_s = 0.0
         self._next_guard_s = 0.0
         self._undelivered: list[tuple[str, str]] = []
         self._undelivered_lock = threading.Lock()
+        self._bus_faults: list[str] = []
 
     def _add_controller(self, node_id: int, axis: int) -> _Controller:
-        node = canopen.RemoteNode(node_id, build_object_dictionary(node_id))
+        node = canopen.RemoteNode(node_id, load_object_dictionary(node_id, self._can.eds_file))
         node.sdo.RESPONSE_TIMEOUT = self._can.response_timeout_s
         self._network.add_node(node)
         controller = _Controller(node, node_id, axis)
         self._network.subscribe(0x700 + node_id, lambda _id, data, _ts: self._on_guard_answer(controller, data))
         node.emcy.add_callback(lambda emcy: self._on_emcy(controller, emcy))
         return controller
+
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The python-can bus the master is on (None before start() and after close()), for diagnostics."""
+        return self._network.bus
 
     # ------------------------------------------------------------------------------------------------- life cycle
 
@@ -266,13 +363,20 @@ class FaulhaberMotors:
         self._started = True
         try:
             self._connect()
-            for controller in self._controllers:
-                self._bring_up(controller)
-            self._start_polling()
-            self._supervising.set()
+            self._cycling = True
+            now_s = self._now_s()
+            self._next_guard_s = now_s
+            self._next_query_s = now_s
             if not self._stepped:
                 self._supervisor = threading.Thread(target=self._supervise, name="canopen-supervisor", daemon=True)
                 self._supervisor.start()
+            for controller in self._controllers:
+                self._bring_up(controller)
+            self._start_polling(self._controllers)
+            if self._stepped:  # bring-up sent the first request and query; step_to() sends the next when due
+                now_s = self._now_s()
+                self._next_query_s = now_s + self._status_period_s
+                self._next_guard_s = now_s + self._guard_s
         except BaseException:
             self.close()
             raise
@@ -303,35 +407,55 @@ class FaulhaberMotors:
             ) from None
 
     def close(self) -> None:
-        """Power the motors off, stop supervision and guarding (disabling life guarding first), close the bus."""
-        self._supervising.clear()
+        """Power the motors off, stop supervision and guarding (disabling life guarding first), close the bus.
+
+        Never raises: each step is tried whatever the one before did, and a failure is logged. The supervisor and
+        python-can's notifier are always stopped and the bus released.
+        """
+        self._cycling = False
+        self._stop_supervisor.set()
         if self._supervisor is not None:
             self._supervisor.join()
             self._supervisor = None
         if self._network.bus is None:
             return
-        if any(controller.expect_enabled for controller in self._controllers):
-            try:
+        try:
+            if any(controller.expect_enabled for controller in self._controllers):
                 self.power_off()
-            except CanopenFault as error:
-                logger.error("while closing: %s", error)
-        for task in self._poll_tasks:
-            task.stop()
-        self._poll_tasks.clear()
+        except Exception as error:
+            logger.error("while closing: %s", error)
         for controller in self._controllers:
-            if controller.guarding_since_s is not None and _GUARDING_KEY not in controller.fault_keys:
+            if controller.guarding and not controller.fault_keys & {_GUARDING_KEY, _BUS_KEY}:
                 self._disable_life_guarding(controller)
-            controller.node.nmt.stop_node_guarding()
-            controller.guarding_since_s = None
-            controller.polling_since_s = None
+            controller.guarding = False
+            controller.polling = False
             controller.expect_operational = False
-        self._network.disconnect()
+        self._disconnect()
+
+    def _disconnect(self) -> None:
+        network = self._network
+        try:
+            network.disconnect()
+        except Exception as error:  # canopen re-raises a notifier-thread failure here; the bus must still close
+            logger.error("CAN bus: while closing: %s", error)
+        if network.bus is None:  # disconnect() got as far as closing the bus (its last check may have raised)
+            return
+        if network.notifier is not None:
+            try:
+                network.notifier.stop(network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            except Exception as error:
+                logger.error("CAN bus: stopping the receive thread: %s", error)
+        try:
+            network.bus.shutdown()
+        except Exception as error:
+            logger.error("CAN bus: shutting the interface down: %s", error)
+        network.bus = None
 
     def _disable_life_guarding(self, controller: _Controller) -> None:
         """A controller left guarded by nobody would fault on its own life guarding, so guard time 0 first."""
         try:
             controller.node.sdo[GUARD_TIME].raw = 0
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as error:
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError, RuntimeError) as error:
             logger.warning("%s: could not disable life guarding: %s", controller.name, error)
 
     def __enter__(self) -> FaulhaberMotors:
@@ -348,11 +472,21 @@ class FaulhaberMotors:
             yield
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as error:
             raise BringUpError(f"{controller.name}: {what} failed: {error}") from None
+        except (can.CanError, RuntimeError) as error:
+            raise BringUpError(self._bus_failure(f"{controller.name}: {what}", error)) from None
 
     def _bring_up(self, controller: _Controller) -> None:
         node = controller.node
+        with controller.changed:
+            controller.guarding = False
+            controller.polling = False
+            controller.expect_operational = False
+            controller.rebooted = False
+            controller.statusword = None
         controller.booted.clear()
-        node.nmt.send_command(NMT_COMMANDS["RESET COMMUNICATION"])
+        self._send_checked(
+            controller, "NMT reset communication", lambda: node.nmt.send_command(NMT_COMMANDS["RESET COMMUNICATION"])
+        )
         if not controller.booted.wait(self._can.bootup_timeout_s):
             raise BringUpError(
                 f"{controller.name}: no boot-up message within {self._can.bootup_timeout_s} s of NMT reset "
@@ -363,26 +497,23 @@ class FaulhaberMotors:
         with self._step(controller, "configuring node guarding (0x100C / 0x100D)"):
             node.sdo[GUARD_TIME].raw = self._can.guard_time_ms
             node.sdo[LIFE_TIME_FACTOR].raw = self._can.life_time_factor
-        with self._step(controller, "selecting FAULHABER mode (0x6060 = -1)"):
-            node.sdo[MODES_OF_OPERATION].raw = FAULHABER_MODE
-            mode = node.sdo[MODES_OF_OPERATION_DISPLAY].raw
-        if mode != FAULHABER_MODE:
-            raise BringUpError(f"{controller.name}: modes of operation display is {mode}, not {FAULHABER_MODE}")
+        self._configure_fault_switches(controller)
+        self._select_faulhaber_mode(controller)
         self._check_pdo_maps(controller)
         node.tpdo[1].add_callback(lambda pdo: self._on_statusword(controller, pdo))
         node.tpdo[2].add_callback(lambda pdo: self._on_result(controller, pdo))
 
-        controller.expected_toggle = 0
-        controller.last_guard_answer_s = None
-        controller.guarding_since_s = self._now_s()
+        # CiA 301: the first guarding answer after a boot-up carries toggle bit 0.
+        with controller.changed:
+            controller.expected_toggle = 0
+            controller.guard.clear()
+            controller.guard_state_code = None
+        self._send_checked(controller, "NMT operational", lambda: node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"]))
         if self._stepped:
             # One request here; step_to() sends the rest. Frames are handled in order, so the answer reports the
             # state the NMT command left.
-            node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
-            self._send_guard_request(controller)
-        else:
-            node.nmt.start_node_guarding(self._guard_s)
-            node.nmt.send_command(NMT_COMMANDS["OPERATIONAL"])
+            self._guard_tick(controller, self._now_s())
+        controller.guarding = True
         self._wait(
             controller,
             lambda waited: waited.guard_state_code == _OPERATIONAL_CODE,
@@ -435,38 +566,76 @@ class FaulhaberMotors:
             )
         return identity
 
+    def _configure_fault_switches(self, controller: _Controller) -> None:
+        """0x2320:03 = every error class: the drive then enters FAULT on its own errors (its default, 0, only sends
+        an EMCY and stays enabled). Every bit the object holds is set, so the value does not depend on a bit table;
+        the EMCY reaction below does not rely on it either."""
+        entry = controller.node.sdo[FAULT_CONFIGURATION][FAULT_SWITCHES_SUBINDEX]
+        all_errors = (1 << 8 * ODVariable.STRUCT_TYPES[entry.od.data_type].size) - 1
+        with self._step(controller, f"setting the fault switches (0x2320:03 = 0x{all_errors:X})"):
+            entry.raw = all_errors
+            written = entry.raw
+        if written != all_errors:
+            raise BringUpError(
+                f"{controller.name}: fault switches 0x2320:03 read back 0x{written:X}, not 0x{all_errors:X}"
+            )
+
+    def _select_faulhaber_mode(self, controller: _Controller) -> None:
+        """0x6060 = -1, then 0x6061 polled until it shows the mode: the display may lag the write."""
+        sdo = controller.node.sdo
+        with self._step(controller, "selecting FAULHABER mode (0x6060 = -1)"):
+            sdo[MODES_OF_OPERATION].raw = FAULHABER_MODE
+            deadline = time.monotonic() + self._can.response_timeout_s
+            while (mode := sdo[MODES_OF_OPERATION_DISPLAY].raw) != FAULHABER_MODE and time.monotonic() < deadline:
+                time.sleep(_MODE_POLL_S)
+        if mode != FAULHABER_MODE:
+            raise BringUpError(
+                f"{controller.name}: modes of operation display is {mode}, not {FAULHABER_MODE}, "
+                f"{self._can.response_timeout_s:.3g} s after the write"
+            )
+
     def _check_pdo_maps(self, controller: _Controller) -> None:
         node = controller.node
         with self._step(controller, "reading the PDO configuration"):
             node.tpdo.read()
             node.rpdo.read()
-        for layout in FIXED_PDOS:
-            pdo = (node.tpdo if layout.transmit else node.rpdo)[layout.number]
+        layouts = {(layout.transmit, layout.number): layout for layout in pdo_layouts(node.object_dictionary)}
+        for (transmit, number), layout in layouts.items():
+            pdo = (node.tpdo if transmit else node.rpdo)[number]
             mapped = tuple((var.index, var.subindex, var.length) for var in pdo.map)
-            if not pdo.enabled or pdo.cob_id != layout.cob_id(controller.node_id) or mapped != layout.entries:
+            if not pdo.enabled or pdo.cob_id != layout.cob_id or mapped != layout.entries:
                 raise BringUpError(
                     f"{controller.name}: {pdo.name} is {'enabled' if pdo.enabled else 'disabled'} at COB-ID "
-                    f"0x{pdo.cob_id:X} mapping {mapped}; a CF controller has 0x{layout.cob_id(controller.node_id):X} "
-                    f"mapping {layout.entries}"
+                    f"0x{pdo.cob_id:X} mapping {_describe_map(mapped)}; the EDS {self._eds_path.name} has "
+                    f"0x{layout.cob_id:X} mapping {_describe_map(layout.entries)}"
                 )
+        controller.result_slots = (
+            _slot(layouts[(True, 2)], FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, self._eds_path),
+            _slot(layouts[(True, 2)], FAULHABER_RESULT, RESULT_VALUE_SUBINDEX, self._eds_path),
+            _slot(layouts[(True, 2)], FAULHABER_RESULT, RESULT_ERROR_SUBINDEX, self._eds_path),
+        )
+        controller.command_slots = (
+            _slot(layouts[(False, 2)], FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, self._eds_path),
+            _slot(layouts[(False, 2)], FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, self._eds_path),
+        )
+        for transmit, index in ((False, CONTROLWORD), (True, STATUSWORD)):
+            _slot(layouts[(transmit, 1)], index, 0, self._eds_path)
 
-    def _start_polling(self) -> None:
-        now_s = self._now_s()
-        for controller in self._controllers:
+    def _start_polling(self, controllers: tuple[_Controller, ...]) -> None:
+        for controller in controllers:
             rpdo = controller.node.rpdo[2]
+            code_slot, argument_slot = controller.command_slots
             with controller.command_lock:
-                rpdo[0].raw = FaulhaberCommand.POS
-                rpdo[1].raw = 0
+                rpdo[code_slot].raw = FaulhaberCommand.POS
+                rpdo[argument_slot].raw = 0
                 controller.query = bytes(rpdo.data)
-            controller.polling_since_s = now_s
+            with controller.changed:
+                controller.readback.clear()
+                controller.polling = True
             if self._stepped:
-                self._network.send_message(rpdo.cob_id, controller.query)
-            else:
-                self._poll_tasks.append(
-                    self._network.send_periodic(rpdo.cob_id, controller.query, self._status_period_s)
-                )
+                self._query_tick(controller, self._now_s())
         # The first readback is there when start() returns, so a reader never sees "no readback yet".
-        for controller in self._controllers:
+        for controller in controllers:
             self._wait(
                 controller,
                 lambda waited: waited.readback_count > 0,
@@ -474,60 +643,107 @@ class FaulhaberMotors:
                 BringUpError,
                 "answer to the position query (POS)",
             )
-        self._next_query_s = now_s + self._status_period_s
-        self._next_guard_s = now_s + self._guard_s
 
-    def _send_guard_request(self, controller: _Controller) -> None:
-        self._network.send_message(0x700 + controller.node_id, b"", remote=True)
+    # ------------------------------------------------------------------------------------------- cyclic work
 
-    # --------------------------------------------------------------------------------------------- stepped time
+    def _supervise(self) -> None:
+        """Free-running: send what is due and judge the answers, until close()."""
+        while not self._stop_supervisor.is_set():
+            now_s = self._now_s()
+            self._cycle(now_s)
+            due_s = min(self._next_query_s, self._next_guard_s) - self._now_s()
+            self._stop_supervisor.wait(min(max(0.0, due_s), _SUPERVISOR_TICK_S))
+
+    def _cycle(self, now_s: float) -> tuple[bool, bool]:
+        """The position queries and guard requests due at now_s, each judging the one before; (query, guard) due.
+
+        A cycle that comes late sends once what is due, as frames lost on a busy bus would be, and the schedule
+        restarts from now: the judgement is by requests sent, so lateness is never counted as silence.
+        """
+        query_due = now_s + _SCHEDULE_EPS_S >= self._next_query_s
+        if query_due:
+            self._next_query_s = _next_due(self._next_query_s, self._status_period_s, now_s)
+        guard_due = now_s + _SCHEDULE_EPS_S >= self._next_guard_s
+        if guard_due:
+            self._next_guard_s = _next_due(self._next_guard_s, self._guard_s, now_s)
+        for controller in self._controllers:
+            if query_due and controller.polling:
+                self._query_tick(controller, now_s)
+            if guard_due and controller.guarding:
+                self._guard_tick(controller, now_s)
+        return query_due, guard_due
+
+    def _query_tick(self, controller: _Controller, now_s: float) -> None:
+        with controller.changed:
+            misses = controller.readback.judge_and_renew(now_s)
+            since_s = controller.readback.first_missed_s
+        if misses >= self._can.stale_periods and since_s is not None:
+            self._report(
+                controller,
+                _STALE_KEY,
+                f"{controller.name}: no position readback for {misses} status periods in a row "
+                f"(queries over the last {(now_s - since_s) * 1e3:.0f} ms)",
+            )
+        self._send_cyclic(controller.node.rpdo[2].cob_id, controller.query)
+
+    def _guard_tick(self, controller: _Controller, now_s: float) -> None:
+        with controller.changed:
+            misses = controller.guard.judge_and_renew(now_s)
+            since_s = controller.guard.first_missed_s
+        if misses >= self._can.life_time_factor and since_s is not None:
+            self._report(
+                controller,
+                _GUARDING_KEY,
+                f"{controller.name}: no answer to {misses} node-guarding requests in a row (sent over the last "
+                f"{(now_s - since_s) * 1e3:.0f} ms; life time {self._can.guard_time_ms} ms x "
+                f"{self._can.life_time_factor}): controller lost",
+            )
+        self._send_cyclic(0x700 + controller.node_id, b"", remote=True)
+
+    def _send_cyclic(self, cob_id: int, data: bytes, remote: bool = False) -> None:
+        """A cyclic frame; a failure is the bus's fault, reported, and the cycle goes on (it may recover)."""
+        try:
+            self._network.send_message(cob_id, data, remote=remote)
+        except (can.CanError, RuntimeError) as error:
+            self._bus_failure(f"sending 0x{cob_id:03X}", error)
 
     def step_to(self, t_s: float) -> None:
         """A stepped master's cyclic work up to instrument time t_s (see the module docstring).
 
-        Sends the position queries (every status period) and guard requests (every guard time) that are due, waits
-        for their answers, then judges guarding and readback age at t_s. Call it at each status period; a call that
-        skips periods sends what is due once, as frames lost on a busy bus would be. Does nothing before start()
-        and after close().
+        Sends the position queries (every status period) and guard requests (every guard time) that are due, each
+        judging the answers to the one before, and waits for their answers. Call it at each status period; a call
+        that skips periods sends what is due once. Does nothing before start() and after close().
 
         The wait is in wall time, up to can.response_timeout_s: on the in-process bus an answer takes well under a
         millisecond, but a loaded machine may not schedule the receiving threads for a while, and waiting keeps the
         run deterministic. A late answer only leaves that period's reading missing; a silent controller costs the
-        wait at every period until its readback is reported stale (can.stale_periods), and is not waited for after.
+        wait at every period until it is reported lost or stale, and is not waited for after.
         """
         if not self._stepped:
             raise CanopenFault("step_to() drives a stepped master; this one runs on its own threads")
-        if not self._supervising.is_set():
+        if not self._cycling:
             return
-        query_due = t_s + _SCHEDULE_EPS_S >= self._next_query_s
-        while t_s + _SCHEDULE_EPS_S >= self._next_query_s:
-            self._next_query_s += self._status_period_s
-        guard_due = t_s + _SCHEDULE_EPS_S >= self._next_guard_s
-        while t_s + _SCHEDULE_EPS_S >= self._next_guard_s:
-            self._next_guard_s += self._guard_s
-        awaited: list[tuple[_Controller, int, int]] = []
+        expected = []
         for controller in self._controllers:
             with controller.changed:
-                counts = (controller.readback_count + int(query_due), controller.guard_count + int(guard_due))
-                silent = bool(controller.fault_keys & {_STALE_KEY, _GUARDING_KEY})
-            if query_due:
-                self._network.send_message(controller.node.rpdo[2].cob_id, controller.query)
-            if guard_due:
-                self._send_guard_request(controller)
-            if (query_due or guard_due) and not silent:
-                awaited.append((controller, *counts))
+                expected.append((controller.readback_count, controller.guard_count))
+        query_due, guard_due = self._cycle(t_s)
         deadline_s = time.monotonic() + self._can.response_timeout_s
-        for controller, readbacks, guard_answers in awaited:
-            if not self._await_answers(controller, readbacks, guard_answers, max(0.0, deadline_s - time.monotonic())):
+        for controller, (readbacks, guard_answers) in zip(self._controllers, expected):
+            silent = bool(controller.fault_keys & {_STALE_KEY, _GUARDING_KEY, _BUS_KEY})
+            awaited_readbacks = readbacks + int(query_due and controller.polling)
+            awaited_guards = guard_answers + int(guard_due and controller.guarding)
+            if silent or (awaited_readbacks, awaited_guards) == (readbacks, guard_answers):
+                continue
+            if not self._await_answers(
+                controller, awaited_readbacks, awaited_guards, max(0.0, deadline_s - time.monotonic())
+            ):
                 logger.warning(
                     "%s: no answer within %.3g s of wall time at instrument time %.3f s",
                     controller.name,
                     self._can.response_timeout_s,
                     t_s,
                 )
-        for controller in self._controllers:
-            self._check_guarding(controller, t_s)
-            self._check_readback(controller, t_s)
 
     @staticmethod
     def _await_answers(controller: _Controller, readbacks: int, guard_answers: int, timeout_s: float) -> bool:
@@ -545,6 +761,8 @@ class FaulhaberMotors:
         for controller in self._controllers:
             if controller.drive_state is DriveState.FAULT:
                 raise CanopenFault(f"{controller.name}: drive is in FAULT: reset the fault before powering on")
+            if controller.faults:
+                raise CanopenFault(f"{controller.name}: {controller.faults[0]}: reset the fault before powering on")
         for controller in self._controllers:
             if controller.drive_state is not DriveState.OPERATION_ENABLED:
                 controller.expect_enabled = False
@@ -560,30 +778,49 @@ class FaulhaberMotors:
             controller.expect_enabled = True
 
     def power_off(self) -> None:
-        """Both power stages off (Switch On Disabled; a drive in FAULT is off already and stays there). The command
-        goes to both controllers before either is waited for."""
+        """Both power stages off (Switch On Disabled; a drive in FAULT is off already and stays there).
+
+        The command goes to both controllers before either is waited for, and every step is tried on both whatever
+        the other did; then one CanopenFault names each drive that could not be confirmed off.
+        """
         self._require_started()
+        failures: list[str] = []
         for controller in self._controllers:
             controller.expect_enabled = False
-            self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+            try:
+                self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+            except CanopenFault as error:
+                failures.append(str(error))
         for controller in self._controllers:
             if controller.drive_state is not DriveState.FAULT:
-                self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, CanopenFault)
+                try:
+                    self._wait_drive(controller, DriveState.SWITCH_ON_DISABLED, CanopenFault)
+                except CanopenFault as error:
+                    failures.append(str(error))
+        if failures:
+            raise CanopenFault("; ".join(failures))
 
     def reset_fault(self) -> None:
         """Fault reset on any drive in FAULT (it ends in Switch On Disabled: power_on() again) and clear the latched
-        causes (also those measured_deg() has not raised yet); a cause still present is reported anew."""
+        causes (also those measured_deg() has not raised yet); a cause still present is reported anew. A controller
+        that rebooted is brought up again first (its configuration was lost with the reboot)."""
         self._require_started()
         with self._undelivered_lock:
             self._undelivered.clear()
+            self._bus_faults.clear()
+        rebooted = tuple(controller for controller in self._controllers if controller.rebooted)
         for controller in self._controllers:
-            in_fault = controller.drive_state is DriveState.FAULT
-            if in_fault:
-                controller.expect_enabled = False
             with controller.changed:
                 controller.faults.clear()
                 controller.fault_keys.clear()
-            if in_fault:
+        for controller in rebooted:
+            controller.expect_enabled = False
+            self._bring_up(controller)
+        if rebooted:
+            self._start_polling(rebooted)
+        for controller in self._controllers:
+            if controller.drive_state is DriveState.FAULT:
+                controller.expect_enabled = False
                 self._fault_reset(controller, CanopenFault)
 
     def home(self) -> None:
@@ -614,9 +851,16 @@ class FaulhaberMotors:
 
     def _controlword(self, controller: _Controller, controlword: int) -> None:
         rpdo = controller.node.rpdo[1]
-        with controller.command_lock:
+        with controller.controlword_lock:
             rpdo[0].raw = controlword
-            rpdo.transmit()
+            self._send_checked(controller, f"controlword 0x{controlword:04X}", rpdo.transmit)
+
+    def _send_checked(self, controller: _Controller, what: str, send: Callable[[], None]) -> None:
+        """One frame the caller relies on: a send failure is reported as the bus's and raised as a CanopenFault."""
+        try:
+            send()
+        except (can.CanError, RuntimeError) as error:
+            raise CanopenFault(self._bus_failure(f"{controller.name}: {what}", error)) from None
 
     def _fault_reset(self, controller: _Controller, error: type[CanopenFault]) -> None:
         self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
@@ -627,22 +871,25 @@ class FaulhaberMotors:
         self, controller: _Controller, command: FaulhaberCommand, argument: int, error: type[CanopenFault]
     ) -> CommandResult:
         rpdo = controller.node.rpdo[2]
+        code_slot, argument_slot = controller.command_slots
         with controller.command_lock:
             with controller.changed:
                 controller.pending_command = int(command)
                 controller.answer = None
-            rpdo[0].raw = command
-            rpdo[1].raw = argument
-            rpdo.transmit()
-            answer = self._wait(
-                controller,
-                lambda waited: waited.answer,
-                self._can.response_timeout_s,
-                error,
-                f"an answer to {command.name} {argument}",
-            )
-            with controller.changed:
-                controller.pending_command = None
+            rpdo[code_slot].raw = command
+            rpdo[argument_slot].raw = argument
+            self._send_checked(controller, f"{command.name} {argument}", rpdo.transmit)
+            try:
+                answer = self._wait(
+                    controller,
+                    lambda waited: waited.answer,
+                    self._can.response_timeout_s,
+                    error,
+                    f"an answer to {command.name} {argument}",
+                )
+            finally:
+                with controller.changed:
+                    controller.pending_command = None
         if not answer.ok:
             raise error(f"{controller.name}: {command.name} {argument} refused: {answer.describe_status()}")
         return answer
@@ -680,8 +927,8 @@ class FaulhaberMotors:
         """Output-shaft angles from the latest position answers.
 
         Raises each fault the supervision reported once, in order (ControllerFault; ReadbackStaleError for a
-        readback older than can.stale_periods status periods), and ReadbackStaleError while there is no readback
-        yet. The age is judged by the supervision, on its schedule, not by the reader.
+        stale readback), and ReadbackStaleError while there is no readback yet. The age is judged by the
+        supervision, on its schedule, not by the reader.
         """
         with self._undelivered_lock:
             undelivered = self._undelivered.pop(0) if self._undelivered else None
@@ -728,6 +975,9 @@ class FaulhaberMotors:
                 return
             controller.fault_keys.add(key)
             controller.faults.append(cause)
+        self._deliver(key, cause)
+
+    def _deliver(self, key: str, cause: str) -> None:
         with self._undelivered_lock:
             self._undelivered.append((key, cause))
         logger.error("%s", cause)
@@ -737,20 +987,44 @@ class FaulhaberMotors:
             except Exception:
                 logger.exception("the fault handler failed on: %s", cause)
 
+    def _bus_failure(self, what: str, error: Exception) -> str:
+        """A send that failed: the bus's fault, reported once until reset_fault(); the cause, for raising."""
+        cause = f"CAN bus: send failed ({error})"
+        self._report_bus(cause)
+        return f"{cause}: {what}"
+
+    def _report_bus(self, cause: str) -> None:
+        with self._undelivered_lock:
+            if self._bus_faults:
+                return
+            self._bus_faults.append(cause)
+        for controller in self._controllers:
+            with controller.changed:
+                controller.fault_keys.add(_BUS_KEY)
+                controller.faults.append(cause)
+        self._deliver(_BUS_KEY, cause)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        self._report_bus(f"CAN bus: error frame ({describe_error_frame(msg)})")
+
     def _on_guard_answer(self, controller: _Controller, data: bytearray) -> None:
         state_code, toggle = data[0] & 0x7F, data[0] >> 7
         if state_code == _BOOTUP_CODE:
             controller.booted.set()
             if controller.expect_operational:
+                with controller.changed:
+                    controller.rebooted = True
+                    controller.expect_enabled = False
+                    controller.polling = False
                 self._report(
                     controller,
-                    "bootup",
-                    f"{controller.name}: the controller restarted (boot-up message) and lost its configuration",
+                    _BOOTUP_KEY,
+                    f"{controller.name}: the motor controller rebooted (boot-up message) and lost its configuration",
                 )
             return
         with controller.changed:
-            controller.last_guard_answer_s = self._now_s()
             controller.guard_count += 1
+            controller.guard.answered = True
             controller.guard_state_code = state_code
             toggle_ok = controller.expected_toggle is None or toggle == controller.expected_toggle
             controller.expected_toggle = toggle ^ 1
@@ -775,11 +1049,15 @@ class FaulhaberMotors:
             self._report(controller, "drive", f"{controller.name}: drive left Operation Enabled ({seen})")
 
     def _on_result(self, controller: _Controller, pdo: PdoMap) -> None:
-        result = CommandResult(command=integer_value(pdo[0]), value=integer_value(pdo[1]), status=integer_value(pdo[2]))
+        echo, value, status = controller.result_slots
+        result = CommandResult(
+            command=integer_value(pdo[echo]), value=integer_value(pdo[value]), status=integer_value(pdo[status])
+        )
         with controller.changed:
             if result.command == FaulhaberCommand.POS and result.ok:
                 controller.position = (result.value, self._now_s())
                 controller.readback_count += 1
+                controller.readback.answered = True
                 controller.changed.notify_all()
             if result.command == controller.pending_command:
                 controller.answer = result
@@ -788,53 +1066,38 @@ class FaulhaberMotors:
                 logger.warning("%s: unexpected answer to %s", controller.name, command_name(result.command))
 
     def _on_emcy(self, controller: _Controller, emcy: EmcyError) -> None:
+        """Report the error and switch that drive off now (fault policy): its fault switches may leave it enabled."""
         if emcy.code & 0xFF00 == 0:
             logger.info("%s: EMCY error reset", controller.name)
             return
+        controller.expect_enabled = False
         meaning = EMCY_MEANINGS.get(emcy.code, emcy.get_desc() or "unknown error")
         self._report(
             controller,
             f"emcy {emcy.code:04X}",
             f"{controller.name}: EMCY 0x{emcy.code:04X} {meaning} (error register 0x{emcy.register:02X})",
         )
+        try:
+            self._controlword(controller, State402.CW_DISABLE_VOLTAGE)
+        except CanopenFault as error:
+            logger.error("%s: could not switch the drive off after its EMCY: %s", controller.name, error)
 
-    # ------------------------------------------------------------------------------------------------ supervisor
 
-    def _supervise(self) -> None:
-        last_s = self._now_s()
-        while self._supervising.is_set():
-            time.sleep(_SUPERVISOR_TICK_S)
-            now_s = self._now_s()
-            # A tick that comes late means this process was not scheduled (the machine is loaded); the answers that
-            # arrived meanwhile still wait in the receive queue, unread, so judge as of when the tick was due. A
-            # controller that is really lost stays silent, and is reported at the next tick that runs on time.
-            late_s = max(0.0, now_s - last_s - _SUPERVISOR_TICK_S)
-            last_s = now_s
-            for controller in self._controllers:
-                self._check_guarding(controller, now_s - late_s)
-                self._check_readback(controller, now_s - late_s)
+def _next_due(due_s: float, period_s: float, now_s: float) -> float:
+    """The due time after due_s; from now_s if the schedule fell more than a period behind."""
+    due_s += period_s
+    return due_s if due_s + _SCHEDULE_EPS_S > now_s else now_s + period_s
 
-    def _check_guarding(self, controller: _Controller, now_s: float) -> None:
-        since_s = controller.last_guard_answer_s
-        if since_s is None:
-            since_s = controller.guarding_since_s
-        if since_s is None or now_s - since_s <= self._life_time_s + _SCHEDULE_EPS_S:
-            return
-        self._report(
-            controller,
-            _GUARDING_KEY,
-            f"{controller.name}: no node-guarding answer for {(now_s - since_s) * 1e3:.0f} ms (life time "
-            f"{self._can.guard_time_ms} ms x {self._can.life_time_factor}): controller lost",
-        )
 
-    def _check_readback(self, controller: _Controller, now_s: float) -> None:
-        sample = controller.position
-        since_s = sample[1] if sample else controller.polling_since_s
-        if since_s is None or now_s - since_s <= self._stale_s + _SCHEDULE_EPS_S:
-            return
-        self._report(
-            controller,
-            _STALE_KEY,
-            f"{controller.name}: no position readback for {(now_s - since_s) * 1e3:.0f} ms "
-            f"(more than {self._can.stale_periods} status periods)",
-        )
+def _slot(layout: PdoLayout, index: int, subindex: int, eds_path: Path) -> int:
+    """The position of (index, subindex) in the PDO; BringUpError naming the EDS if it does not map it."""
+    for k, (mapped_index, mapped_subindex, _bits) in enumerate(layout.entries):
+        if (mapped_index, mapped_subindex) == (index, subindex):
+            return k
+    raise BringUpError(
+        f"EDS {eds_path}: {layout.name} does not map 0x{index:04X}:{subindex:02X}, which endoscan relies on"
+    )
+
+
+def _describe_map(entries: tuple[tuple[int, int, int], ...]) -> str:
+    return "(" + ", ".join(f"0x{index:04X}:{subindex:02X} {bits} bit" for index, subindex, bits in entries) + ")"

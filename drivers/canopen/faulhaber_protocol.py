@@ -1,20 +1,27 @@
 """The FAULHABER command channel of the CF controllers, and the analog positioning it configures.
 
-A request travels in RxPDO2: the command code (0x2301:01) and a signed 32-bit argument (0x2301:02). The controller
-answers in TxPDO2 with the same code (0x2302:01), a signed 32-bit value (0x2302:02) and a status byte (0x2302:03,
-1 = executed). The code is repeated in the answer so that answers to the 200 Hz position queries and to the
-occasional configuration command can share the channel.
+A request travels in RxPDO2: the command code (0x2301:01, U8) and a signed 32-bit argument (0x2301:02). The
+controller answers in TxPDO2 with the command echoed (0x2301:01, U8), its result (0x2302:01, I32) and an error code
+(0x2302:02, I8; 1 = executed). The code is echoed so that answers to the 200 Hz position queries and to the
+occasional configuration command can share the channel. These objects are the EDS's (drivers/canopen/eds), and the
+master checks the controller's fixed maps against it.
 
-FaulhaberCommand is the subset endoscan uses. Check the codes against the command table of the installed firmware's
-manual before the first run on a new controller model: a controller answers a code it does not know with
-UNKNOWN_COMMAND, which the master turns into a bring-up error naming the command, so a wrong table stops bring-up
-instead of configuring the drive silently wrong.
+FaulhaberCommand is the subset endoscan uses. The codes, and where each comes from (a wrong code on hardware runs
+another command, e.g. 0x46 is STEPMOD, not a status query):
+  - GN 0x2B, OST 0x57, CST 0x58: the command table used on the instrument's controllers (issue 13), which also
+    corrected GN (was 0x43) and the status query (was "GST" 0x46, which is STEPMOD).
+  - DI 0x08, EN 0x0F, SOR 0x8E, APCMOD 0x02, CONTMOD 0x06, LL 0xB5, HO 0xB8, POS 0x40: endoscan's earlier table,
+    not confirmed against a document: the public corpus searched for issue 13 holds the "Communication / Function
+    Manual, Motion Control Series MCBL 300x CF with FAULHABER CAN" (4th ed., 2014) by title only, not its command
+    table. Check them against that table before the first run on hardware.
+A controller answers a code it does not know with UNKNOWN_COMMAND, and the master checks the echoed code of every
+answer, so a code the firmware lacks stops bring-up naming the command.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import IntEnum
 
 from engine.config import ActuatorConfig
 
@@ -31,8 +38,9 @@ class FaulhaberCommand(IntEnum):
     LL = 0xB5  # position range limit: positive argument sets the upper limit, negative the lower
     HO = 0xB8  # home: the actual position becomes the argument (0 = here is the centre)
     POS = 0x40  # query: actual position, increments
-    GN = 0x43  # query: actual velocity, motor rpm
-    GST = 0x46  # query: DriveStatus bits
+    GN = 0x2B  # query: actual velocity, motor rpm
+    OST = 0x57  # query: operation status (the controller's error and operating flags)
+    CST = 0x58  # query: configuration status (the modes the controller is configured in)
 
 
 class SetValueSource(IntEnum):
@@ -48,19 +56,9 @@ class CommandStatus(IntEnum):
     NOT_AVAILABLE = -8  # known, but not possible in the drive's present state
 
 
-class DriveStatus(IntFlag):
-    """Bits of the GST answer."""
-
-    POWER_STAGE_ON = 0x01
-    ANALOG_POSITIONING = 0x02
-    ANALOG_SET_VALUE = 0x04
-    FAULT = 0x08
-    TARGET_REACHED = 0x10
-
-
 @dataclass(frozen=True, slots=True)
 class CommandResult:
-    """One TxPDO2 answer."""
+    """One TxPDO2 answer: the command echoed, its result and the error code (status)."""
 
     command: int
     value: int

@@ -1,30 +1,28 @@
-"""The object dictionary of a Faulhaber MCBL 300x CF motor controller, built in code.
+"""The object dictionary of a Faulhaber MCBL 3002 S CF motor controller, read from an EDS file.
 
-Only the objects endoscan uses are described; the vendor's EDS is not shipped, so the dictionary the master and the
-simulated controller share is reviewed here like any other code. The CF controllers have fixed PDO maps (FIXED_PDOS):
-the master reads the controller's maps back by SDO at bring-up and refuses a controller whose maps differ, rather
-than trusting this table blindly.
+CANopen users describe a device by its EDS, so the dictionary is not built in code: canopen.import_od reads the
+project's own EDS (eds/MCBL3002S_CF.eds, written from the controller's CANopen facts) or the vendor's, if [can]
+eds_file points to it. The master and the simulated controllers load the same file. The CF controllers' PDO maps are
+fixed: the master reads the controller's maps back by SDO at bring-up and refuses a controller whose maps differ from
+the ones the EDS declares (pdo_layouts), so a wrong EDS or a different controller stops bring-up.
 
-There is deliberately no heartbeat object (0x1017): these controllers are supervised by node guarding
-(0x100C guard time, 0x100D life time factor).
+There is no heartbeat object (0x1017): these controllers are supervised by node guarding (0x100C guard time,
+0x100D life time factor).
 """
 
 from __future__ import annotations
 
+import configparser
 from dataclasses import dataclass
+from pathlib import Path
 
+import canopen
 from canopen import ObjectDictionary
-from canopen.objectdictionary import (
-    INTEGER8,
-    INTEGER32,
-    UNSIGNED8,
-    UNSIGNED16,
-    UNSIGNED32,
-    VISIBLE_STRING,
-    ODRecord,
-    ODVariable,
-)
+from canopen.objectdictionary import ODRecord, ODVariable
 from canopen.variable import Variable
+
+#: The EDS shipped with endoscan, used unless [can] eds_file names another.
+SHIPPED_EDS = Path(__file__).parent / "eds" / "MCBL3002S_CF.eds"
 
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
@@ -35,6 +33,7 @@ LIFE_TIME_FACTOR = 0x100D
 IDENTITY = 0x1018
 FAULHABER_COMMAND = 0x2301
 FAULHABER_RESULT = 0x2302
+FAULT_CONFIGURATION = 0x2320
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
 MODES_OF_OPERATION = 0x6060
@@ -42,10 +41,13 @@ MODES_OF_OPERATION_DISPLAY = 0x6061
 POSITION_ACTUAL = 0x6064
 VELOCITY_ACTUAL = 0x606C
 
-#: Sub-indices of the FAULHABER command (0x2301) and result (0x2302) records, in PDO byte order.
+#: Sub-indices of the FAULHABER command record 0x2301 (RxPDO2; 0x2301:01 is echoed in TxPDO2) and result 0x2302.
 COMMAND_CODE_SUBINDEX = 1
 COMMAND_ARGUMENT_SUBINDEX = 2
-RESULT_STATUS_SUBINDEX = 3
+RESULT_VALUE_SUBINDEX = 1
+RESULT_ERROR_SUBINDEX = 2
+#: 0x2320:03: the errors that switch the drive to FAULT (0, the default: an EMCY only, the drive stays enabled).
+FAULT_SWITCHES_SUBINDEX = 3
 
 #: 0x6060 value that hands the drive to the FAULHABER command set (SOR, APCMOD, ...).
 FAULHABER_MODE = -1
@@ -53,49 +55,28 @@ FAULHABER_MODE = -1
 SUPPORTED_MODES = (FAULHABER_MODE, 1, 3, 6)
 #: Low 16 bits of 0x1000: the CiA device profile number the master insists on.
 CIA402_PROFILE = 402
-#: 0x1000 of a CiA 402 servo drive.
-DEVICE_TYPE_SERVO_DRIVE = 0x0002_0000 | CIA402_PROFILE
 FAULHABER_VENDOR_ID = 0x0000_0147
 
-_ASYNCHRONOUS = 255
+#: The PDOs endoscan uses, by (transmit, number): the statusword / controlword and the FAULHABER command channel.
+USED_PDOS = ((False, 1), (False, 2), (True, 1), (True, 2))
+
+
+class EdsError(ValueError):
+    """An EDS file that cannot be read or lacks what endoscan needs; the message names the file."""
 
 
 @dataclass(frozen=True, slots=True)
 class PdoLayout:
-    """One fixed PDO of the controller: number 1..4 in its direction and the mapped (index, subindex, bits)."""
+    """One fixed PDO as the EDS declares it: number 1..4 in its direction, COB-ID and mapped (index, subindex, bits)."""
 
     number: int
     transmit: bool
+    cob_id: int
     entries: tuple[tuple[int, int, int], ...]
 
     @property
-    def communication_index(self) -> int:
-        return (0x1800 if self.transmit else 0x1400) + self.number - 1
-
-    @property
-    def mapping_index(self) -> int:
-        return (0x1A00 if self.transmit else 0x1600) + self.number - 1
-
-    def cob_id(self, node_id: int) -> int:
-        """The pre-defined connection set: TxPDOn at 0x80 + n * 0x100, RxPDOn at 0x100 + n * 0x100, plus the node id."""
-        return (0x80 if self.transmit else 0x100) + self.number * 0x100 + node_id
-
-
-RXPDO_CONTROLWORD = PdoLayout(1, False, ((CONTROLWORD, 0, 16),))
-RXPDO_COMMAND = PdoLayout(
-    2, False, ((FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, 8), (FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, 32))
-)
-TXPDO_STATUSWORD = PdoLayout(1, True, ((STATUSWORD, 0, 16),))
-TXPDO_RESULT = PdoLayout(
-    2,
-    True,
-    (
-        (FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, 8),
-        (FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, 32),
-        (FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, 8),
-    ),
-)
-FIXED_PDOS = (RXPDO_CONTROLWORD, RXPDO_COMMAND, TXPDO_STATUSWORD, TXPDO_RESULT)
+    def name(self) -> str:
+        return f"{'TxPDO' if self.transmit else 'RxPDO'}{self.number}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,6 +90,81 @@ class ControllerIdentity:
     serial_number: int
     device_name: str
     software_version: str
+
+
+def load_object_dictionary(node_id: int, eds_path: Path | None = None) -> ObjectDictionary:
+    """The dictionary of the controller at node_id ($NODEID in the EDS's COB-IDs) from eds_path or the shipped EDS.
+
+    EdsError naming the file when it is missing, does not parse, or lacks an object endoscan uses.
+    """
+    if not 1 <= node_id <= 127:
+        raise ValueError(f"CANopen node id must be 1..127, not {node_id}")
+    path = eds_path or SHIPPED_EDS
+    if not path.is_file():
+        raise EdsError(f"EDS file {path}: no such file")
+    try:
+        od = canopen.import_od(str(path), node_id)
+    except (configparser.Error, ValueError, KeyError, UnicodeDecodeError) as error:
+        raise EdsError(f"EDS file {path}: cannot be parsed: {error}") from None
+    _check_objects(od, path)
+    return od
+
+
+def _check_objects(od: ObjectDictionary, path: Path) -> None:
+    required = [
+        (DEVICE_TYPE, 0),
+        (IDENTITY, 1),
+        (GUARD_TIME, 0),
+        (LIFE_TIME_FACTOR, 0),
+        (FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX),
+        (FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX),
+        (FAULHABER_RESULT, RESULT_VALUE_SUBINDEX),
+        (FAULHABER_RESULT, RESULT_ERROR_SUBINDEX),
+        (FAULT_CONFIGURATION, FAULT_SWITCHES_SUBINDEX),
+        (CONTROLWORD, 0),
+        (STATUSWORD, 0),
+        (MODES_OF_OPERATION, 0),
+        (MODES_OF_OPERATION_DISPLAY, 0),
+    ]
+    for transmit, number in USED_PDOS:
+        base = (0x1800, 0x1A00) if transmit else (0x1400, 0x1600)
+        required += [(base[0] + number - 1, 1), (base[1] + number - 1, 0)]
+    for index, subindex in required:
+        if _entry(od, index, subindex) is None:
+            raise EdsError(f"EDS file {path}: object 0x{index:04X}:{subindex:02X} is missing")
+
+
+def _entry(od: ObjectDictionary, index: int, subindex: int) -> ODVariable | None:
+    if index not in od:
+        return None
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return obj if subindex == 0 else None
+    return obj[subindex] if subindex in obj else None
+
+
+def pdo_layouts(od: ObjectDictionary) -> tuple[PdoLayout, ...]:
+    """The fixed maps of the PDOs endoscan uses, as the EDS declares them (default values of 0x14xx-0x1Axx)."""
+    layouts = []
+    for transmit, number in USED_PDOS:
+        com_index = (0x1800 if transmit else 0x1400) + number - 1
+        map_index = (0x1A00 if transmit else 0x1600) + number - 1
+        mapping = od[map_index]
+        assert isinstance(mapping, ODRecord)
+        count = _default_int(mapping[0])
+        entries = []
+        for k in range(1, count + 1):
+            value = _default_int(mapping[k])
+            entries.append((value >> 16, (value >> 8) & 0xFF, value & 0xFF))
+        cob_id = _default_int(od[com_index][1]) & 0x7FF  # type: ignore[index]
+        layouts.append(PdoLayout(number, transmit, cob_id, tuple(entries)))
+    return tuple(layouts)
+
+
+def _default_int(od: ODVariable) -> int:
+    if not isinstance(od.default, int):
+        raise EdsError(f"{od.name} (0x{od.index:04X}:{od.subindex:02X}) has no integer default value in the EDS")
+    return od.default
 
 
 def integer_value(variable: Variable) -> int:
@@ -129,108 +185,3 @@ def _as_integer(value: object, od: ODVariable) -> int:
     if not isinstance(value, int):
         raise TypeError(f"{od.name} (0x{od.index:04X}:{od.subindex:02X}) holds {value!r}, not an integer")
     return value
-
-
-def _variable(
-    name: str,
-    index: int,
-    subindex: int,
-    data_type: int,
-    access: str,
-    default: int | None = None,
-    mappable: bool = False,
-) -> ODVariable:
-    variable = ODVariable(name, index, subindex)
-    variable.data_type = data_type
-    variable.access_type = access
-    variable.default = default
-    variable.pdo_mappable = mappable
-    return variable
-
-
-def _record(name: str, index: int, members: list[ODVariable]) -> ODRecord:
-    record = ODRecord(name, index)
-    record.add_member(_variable("Highest sub-index supported", index, 0, UNSIGNED8, "const", len(members)))
-    for member in members:
-        record.add_member(member)
-    return record
-
-
-def _pdo_objects(layout: PdoLayout, node_id: int) -> tuple[ODRecord, ODRecord]:
-    direction = "TxPDO" if layout.transmit else "RxPDO"
-    com_index = layout.communication_index
-    communication = _record(
-        f"{direction}{layout.number} communication parameter",
-        com_index,
-        [
-            _variable("COB-ID", com_index, 1, UNSIGNED32, "ro", layout.cob_id(node_id)),
-            _variable("Transmission type", com_index, 2, UNSIGNED8, "ro", _ASYNCHRONOUS),
-        ],
-    )
-    map_index = layout.mapping_index
-    mapping = _record(
-        f"{direction}{layout.number} mapping parameter",
-        map_index,
-        [
-            _variable(f"Mapped object {k}", map_index, k, UNSIGNED32, "const", (index << 16) | (subindex << 8) | bits)
-            for k, (index, subindex, bits) in enumerate(layout.entries, start=1)
-        ],
-    )
-    return communication, mapping
-
-
-def build_object_dictionary(node_id: int) -> ObjectDictionary:
-    """The dictionary of the controller at node_id (the PDO COB-IDs depend on it)."""
-    if not 1 <= node_id <= 127:
-        raise ValueError(f"CANopen node id must be 1..127, not {node_id}")
-    od = ObjectDictionary()
-    od.node_id = node_id
-    od.add_object(_variable("Device type", DEVICE_TYPE, 0, UNSIGNED32, "ro"))
-    od.add_object(_variable("Error register", ERROR_REGISTER, 0, UNSIGNED8, "ro"))
-    od.add_object(_variable("Manufacturer device name", DEVICE_NAME, 0, VISIBLE_STRING, "const"))
-    od.add_object(_variable("Manufacturer software version", SOFTWARE_VERSION, 0, VISIBLE_STRING, "const"))
-    od.add_object(_variable("Guard time", GUARD_TIME, 0, UNSIGNED16, "rw", 0))
-    od.add_object(_variable("Life time factor", LIFE_TIME_FACTOR, 0, UNSIGNED8, "rw", 0))
-    od.add_object(
-        _record(
-            "Identity object",
-            IDENTITY,
-            [
-                _variable("Vendor-ID", IDENTITY, 1, UNSIGNED32, "ro"),
-                _variable("Product code", IDENTITY, 2, UNSIGNED32, "ro"),
-                _variable("Revision number", IDENTITY, 3, UNSIGNED32, "ro"),
-                _variable("Serial number", IDENTITY, 4, UNSIGNED32, "ro"),
-            ],
-        )
-    )
-    od.add_object(
-        _record(
-            "FAULHABER command",
-            FAULHABER_COMMAND,
-            [
-                _variable("Command", FAULHABER_COMMAND, COMMAND_CODE_SUBINDEX, UNSIGNED8, "rw", 0, mappable=True),
-                _variable("Argument", FAULHABER_COMMAND, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "rw", 0, mappable=True),
-            ],
-        )
-    )
-    od.add_object(
-        _record(
-            "FAULHABER result",
-            FAULHABER_RESULT,
-            [
-                _variable("Command", FAULHABER_RESULT, COMMAND_CODE_SUBINDEX, UNSIGNED8, "ro", mappable=True),
-                _variable("Value", FAULHABER_RESULT, COMMAND_ARGUMENT_SUBINDEX, INTEGER32, "ro", mappable=True),
-                _variable("Status", FAULHABER_RESULT, RESULT_STATUS_SUBINDEX, INTEGER8, "ro", mappable=True),
-            ],
-        )
-    )
-    for layout in FIXED_PDOS:
-        for obj in _pdo_objects(layout, node_id):
-            od.add_object(obj)
-    od.add_object(_variable("Controlword", CONTROLWORD, 0, UNSIGNED16, "rw", 0, mappable=True))
-    od.add_object(_variable("Statusword", STATUSWORD, 0, UNSIGNED16, "ro", mappable=True))
-    od.add_object(_variable("Modes of operation", MODES_OF_OPERATION, 0, INTEGER8, "rw", FAULHABER_MODE))
-    od.add_object(_variable("Modes of operation display", MODES_OF_OPERATION_DISPLAY, 0, INTEGER8, "ro"))
-    od.add_object(_variable("Position actual value", POSITION_ACTUAL, 0, INTEGER32, "ro", mappable=True))
-    od.add_object(_variable("Velocity actual value", VELOCITY_ACTUAL, 0, INTEGER32, "ro", mappable=True))
-    return od

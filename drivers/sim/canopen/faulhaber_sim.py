@@ -1,21 +1,25 @@
 """A simulated Faulhaber MCBL 3002 S CF controller on a python-can bus.
 
-It is a canopen LocalNode with the CF dictionary (drivers.canopen.object_dictionary) on its own canopen Network, as a
-real controller has its own CAN interface, and it behaves as the master must expect of the real one:
+It is a canopen LocalNode with the dictionary of the controllers' EDS (drivers.canopen.object_dictionary, the same
+file the master loads) on its own canopen Network, as a real controller has its own CAN interface, and it behaves as
+the master must expect of the real one:
 
 - NMT: boot-up message on power-up and on reset; pre-operational, operational, stopped. PDOs are processed and sent
   only when operational; entering operational sends the statusword once (event-driven TxPDO1).
 - Node guarding: each remote request on 0x700 + node id is answered with the NMT state and the alternating toggle
   bit. Life guarding: once the master has guarded it (0x100C and 0x100D non-zero), a controller left unguarded for
-  guard time x life time factor sends EMCY 0x8130 and faults, stopping its motor.
+  guard time x life time factor sends EMCY 0x8130 (and faults, if its fault switches say so).
 - CiA 402: the controlword (RxPDO1, or 0x6040 by SDO) drives the state machine of drivers.canopen.cia402; every
   change of the statusword is sent in TxPDO1.
-- FAULHABER commands (RxPDO2) answered in TxPDO2: EN, DI, SOR, APCMOD, CONTMOD, LL, HO, POS, GN, GST.
+- FAULHABER commands (RxPDO2) answered in TxPDO2 (the command echoed, its result, the error code): EN, DI, SOR,
+  APCMOD, CONTMOD, LL, HO, POS, GN; OST and CST answer 0 (the simulation models none of their flags).
 - The motor (a ServoAxisChannel) is driven only in Operation Enabled, in FAULHABER mode (0x6060 = -1), with the
   analog set-value source (SOR 1) and analog positioning (APCMOD). Otherwise the analog input is ignored and the
   axis holds where it is. The target is the analog voltage mapped onto the LL range (+-10 V -> upper / lower limit).
-- Faults: inject_fault(code) raises an EMCY with that code and enters FAULT; a fault reset (controlword bit 7 rising)
-  clears it and sends the EMCY error reset. go_silent() kills the controller's CAN side outright.
+- Faults: inject_fault(code) raises an EMCY with that code; the drive enters FAULT only if the fault switches
+  (0x2320:03) are set, as on the real drive, whose default 0 leaves it in Operation Enabled after the EMCY. A fault
+  reset (controlword bit 7 rising) clears it and sends the EMCY error reset. go_silent() kills the controller's CAN
+  side outright.
 
 Time: free-running (the default), a timer thread at tick_hz watches life guarding and the statusword on the
 monotonic clock, as the real controller's firmware does. Stepped (stepped=True, for a simulated world on a
@@ -38,6 +42,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import can
 import canopen
@@ -46,7 +51,6 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.canopen.cia402 import (
     FAULT_RESET_BIT,
-    TARGET_REACHED_BIT,
     DriveState,
     decode_controlword,
     device_transition,
@@ -55,7 +59,6 @@ from drivers.canopen.cia402 import (
 from drivers.canopen.faulhaber_protocol import (
     ANALOG_FULL_SCALE_V,
     CommandStatus,
-    DriveStatus,
     FaulhaberCommand,
     SetValueSource,
 )
@@ -64,10 +67,10 @@ from drivers.canopen.object_dictionary import (
     CONTROLWORD,
     DEVICE_NAME,
     DEVICE_TYPE,
-    DEVICE_TYPE_SERVO_DRIVE,
     ERROR_REGISTER,
     FAULHABER_MODE,
-    FAULHABER_VENDOR_ID,
+    FAULT_CONFIGURATION,
+    FAULT_SWITCHES_SUBINDEX,
     GUARD_TIME,
     IDENTITY,
     LIFE_TIME_FACTOR,
@@ -79,9 +82,9 @@ from drivers.canopen.object_dictionary import (
     SUPPORTED_MODES,
     VELOCITY_ACTUAL,
     ControllerIdentity,
-    build_object_dictionary,
     decode_integer,
     integer_value,
+    load_object_dictionary,
 )
 from drivers.sim.canopen.motor_channel import MotorChannel
 
@@ -94,15 +97,17 @@ _NMT_STATE_CODE = {"INITIALISING": 0, "STOPPED": 4, "OPERATIONAL": 5, "PRE-OPERA
 _DEFAULT_LIMIT_INCREMENTS = 1_800_000_000
 
 
-def default_identity(node_id: int) -> ControllerIdentity:
+def default_identity(od: canopen.ObjectDictionary, node_id: int) -> ControllerIdentity:
+    """The identity the EDS declares, with a serial number of the node's own and a firmware string saying so."""
+    identity = od[IDENTITY]
     return ControllerIdentity(
-        device_type=DEVICE_TYPE_SERVO_DRIVE,
-        vendor_id=FAULHABER_VENDOR_ID,
-        product_code=3002,
+        device_type=od[DEVICE_TYPE].default,
+        vendor_id=identity[1].default,
+        product_code=identity[2].default,
         revision=0x0001_0005,
         serial_number=0x0005_0000 + node_id,
-        device_name="MCBL 3002 S CF",
-        software_version="3150.01K (simulated)",
+        device_name=od[DEVICE_NAME].default,
+        software_version=f"{od[SOFTWARE_VERSION].default} (simulated)",
     )
 
 
@@ -167,9 +172,11 @@ class FaulhaberControllerSim:
         target_window_increments: int = 20,
         now_s: Callable[[], float] | None = None,
         stepped: bool = False,
+        eds_path: Path | None = None,
     ) -> None:
         self.node_id = node_id
-        self.identity = identity or default_identity(node_id)
+        od = load_object_dictionary(node_id, eds_path)
+        self.identity = identity or default_identity(od, node_id)
         self._motor = motor
         # Acceptance filter, as a CAN controller's hardware has: NMT (0x000) and the COB-IDs of this node only, so
         # the other controller's traffic is dropped in the bus's receive and never dispatched.
@@ -186,7 +193,7 @@ class FaulhaberControllerSim:
 
         self._network = new_network()
         notifier_listeners(self._network).append(_GuardRequestListener(0x700 + node_id, self._on_guard_request))
-        self._node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
+        self._node = canopen.LocalNode(node_id, od)
         self._nmt = _ControllerNmt(node_id, self._on_nmt_command)
         # LocalNode annotates nmt as NmtSlave but uses only what NmtBase has (network, on_command).
         self._node.nmt = self._nmt  # type: ignore[assignment]
@@ -234,7 +241,7 @@ class FaulhaberControllerSim:
         if not 0x1000 <= emcy_code <= 0xFFFF:
             raise ValueError(f"EMCY error code must be 0x1000..0xFFFF, not 0x{emcy_code:X}")
         with self._lock:
-            self._enter_fault(emcy_code)
+            self._report_error(emcy_code)
 
     def go_silent(self) -> None:
         """The controller dies: no more guarding answers, SDO, PDO or EMCY; its motor stops."""
@@ -299,6 +306,7 @@ class FaulhaberControllerSim:
         self._upper_limit = _DEFAULT_LIMIT_INCREMENTS
         self._lower_limit = -_DEFAULT_LIMIT_INCREMENTS
         self._home_offset = 0
+        self._fault_switches = 0
         self._fault_code = 0
         self._last_statusword: int | None = None
 
@@ -329,7 +337,7 @@ class FaulhaberControllerSim:
         if now_s - self._last_guard_request_s > life_time_s:
             logger.warning("node %d: not guarded for %.0f ms: life guarding event", self.node_id, life_time_s * 1e3)
             self._last_guard_request_s = None
-            self._enter_fault(LIFE_GUARD_EMCY)
+            self._report_error(LIFE_GUARD_EMCY)
 
     # ---------------------------------------------------------------------------------------------- CiA 402
 
@@ -388,11 +396,13 @@ class FaulhaberControllerSim:
     def _may_send_emcy(self) -> bool:
         return not self._silent and self._nmt.state in ("PRE-OPERATIONAL", "OPERATIONAL")
 
-    def _enter_fault(self, emcy_code: int) -> None:
+    def _report_error(self, emcy_code: int) -> None:
+        """An error the drive detects: the EMCY, then FAULT if the fault switches (any set) say so."""
         self._fault_code = emcy_code
         if self._may_send_emcy:
             self._node.emcy.send(emcy_code, error_register_for(emcy_code))
-        self._set_drive_state(DriveState.FAULT)
+        if self._fault_switches:
+            self._set_drive_state(DriveState.FAULT)
 
     def _clear_fault(self) -> None:
         self._fault_code = 0
@@ -423,9 +433,9 @@ class FaulhaberControllerSim:
             command, argument = integer_value(pdo[0]), integer_value(pdo[1])
             value, status = self._execute(command, argument)
             answer = self._node.tpdo[2]
-            answer[0].raw = command
-            answer[1].raw = value
-            answer[2].raw = status
+            answer[0].raw = command  # 0x2301:01, the command echoed
+            answer[1].raw = value  # 0x2302:01
+            answer[2].raw = status  # 0x2302:02
             answer.transmit()
 
     def _execute(self, command: int, argument: int) -> tuple[int, CommandStatus]:
@@ -437,8 +447,8 @@ class FaulhaberControllerSim:
             return self._position(), CommandStatus.OK
         if code is FaulhaberCommand.GN:
             return round(self._motor.velocity_rpm()), CommandStatus.OK
-        if code is FaulhaberCommand.GST:
-            return int(self._drive_status()), CommandStatus.OK
+        if code in (FaulhaberCommand.OST, FaulhaberCommand.CST):
+            return 0, CommandStatus.OK
         if code is FaulhaberCommand.EN:
             if self._drive_state is DriveState.FAULT:
                 return 0, CommandStatus.NOT_AVAILABLE
@@ -465,20 +475,6 @@ class FaulhaberControllerSim:
         self._update_power()
         return 0, CommandStatus.OK
 
-    def _drive_status(self) -> DriveStatus:
-        status = DriveStatus(0)
-        if self._drive_state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE):
-            status |= DriveStatus.POWER_STAGE_ON
-        if self._analog_positioning:
-            status |= DriveStatus.ANALOG_POSITIONING
-        if self._set_value_source is SetValueSource.ANALOG:
-            status |= DriveStatus.ANALOG_SET_VALUE
-        if self._drive_state is DriveState.FAULT:
-            status |= DriveStatus.FAULT
-        if self._statusword() & TARGET_REACHED_BIT:
-            status |= DriveStatus.TARGET_REACHED
-        return status
-
     # ------------------------------------------------------------------------------------------------- SDO
 
     def _on_sdo_read(self, index: int, subindex: int, od: canopen.objectdictionary.ODVariable) -> int | str | None:
@@ -499,13 +495,14 @@ class FaulhaberControllerSim:
                 (STATUSWORD, 0): self._statusword(),
                 (MODES_OF_OPERATION, 0): self._mode,
                 (MODES_OF_OPERATION_DISPLAY, 0): self._mode,
+                (FAULT_CONFIGURATION, FAULT_SWITCHES_SUBINDEX): self._fault_switches,
                 (POSITION_ACTUAL, 0): self._position(),
                 (VELOCITY_ACTUAL, 0): round(self._motor.velocity_rpm()),
             }
             return live.get((index, subindex))
 
     def _on_sdo_write(self, index: int, subindex: int, od: canopen.objectdictionary.ODVariable, data: bytes) -> None:
-        if index not in (GUARD_TIME, LIFE_TIME_FACTOR, CONTROLWORD, MODES_OF_OPERATION):
+        if index not in (GUARD_TIME, LIFE_TIME_FACTOR, CONTROLWORD, MODES_OF_OPERATION, FAULT_CONFIGURATION):
             return
         value = decode_integer(od, data)
         with self._lock:
@@ -513,6 +510,9 @@ class FaulhaberControllerSim:
                 self._guard_time_ms = value
             elif index == LIFE_TIME_FACTOR:
                 self._life_time_factor = value
+            elif index == FAULT_CONFIGURATION:
+                if subindex == FAULT_SWITCHES_SUBINDEX:
+                    self._fault_switches = value
             elif index == CONTROLWORD:
                 self._apply_controlword(value)
             elif index == MODES_OF_OPERATION:

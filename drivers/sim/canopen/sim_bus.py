@@ -85,6 +85,7 @@ class SimCanopenMotors:
                 tick_hz=config.rates.can_status_hz,
                 now_s=None if clock is None else clock.now_s,
                 stepped=stepped,
+                eds_path=can_config.eds_file,
             )
             for axis, node_id in enumerate(can_config.node_ids)
         )

@@ -674,10 +674,11 @@ class FaulhaberMotors:
         return query_due, guard_due
 
     def _query_tick(self, controller: _Controller, now_s: float) -> None:
+        """Judge the last query and send the next; silence is not blamed on a controller while the bus is at fault."""
         with controller.changed:
             misses = controller.readback.judge_and_renew(now_s)
             since_s = controller.readback.first_missed_s
-        if misses >= self._can.stale_periods and since_s is not None:
+        if misses >= self._can.stale_periods and since_s is not None and not self._bus_faults:
             self._report(
                 controller,
                 _STALE_KEY,
@@ -690,7 +691,7 @@ class FaulhaberMotors:
         with controller.changed:
             misses = controller.guard.judge_and_renew(now_s)
             since_s = controller.guard.first_missed_s
-        if misses >= self._can.life_time_factor and since_s is not None:
+        if misses >= self._can.life_time_factor and since_s is not None and not self._bus_faults:
             self._report(
                 controller,
                 _GUARDING_KEY,

@@ -161,6 +161,20 @@ def pdo_layouts(od: ObjectDictionary) -> tuple[PdoLayout, ...]:
     return tuple(layouts)
 
 
+def declared_integer(od: ObjectDictionary, index: int, subindex: int = 0) -> int:
+    """The integer default value the EDS declares for index:subindex (EdsError if it declares none)."""
+    entry = _entry(od, index, subindex)
+    if entry is None:
+        raise EdsError(f"the EDS has no object 0x{index:04X}:{subindex:02X}")
+    return _default_int(entry)
+
+
+def declared_string(od: ObjectDictionary, index: int) -> str:
+    """The string default value the EDS declares for a VISIBLE_STRING variable (empty if none)."""
+    entry = _entry(od, index, 0)
+    return entry.default if entry is not None and isinstance(entry.default, str) else ""
+
+
 def _default_int(od: ODVariable) -> int:
     if not isinstance(od.default, int):
         raise EdsError(f"{od.name} (0x{od.index:04X}:{od.subindex:02X}) has no integer default value in the EDS")

@@ -82,6 +82,8 @@ from drivers.canopen.object_dictionary import (
     SUPPORTED_MODES,
     VELOCITY_ACTUAL,
     ControllerIdentity,
+    declared_integer,
+    declared_string,
     decode_integer,
     integer_value,
     load_object_dictionary,
@@ -99,15 +101,14 @@ _DEFAULT_LIMIT_INCREMENTS = 1_800_000_000
 
 def default_identity(od: canopen.ObjectDictionary, node_id: int) -> ControllerIdentity:
     """The identity the EDS declares, with a serial number of the node's own and a firmware string saying so."""
-    identity = od[IDENTITY]
     return ControllerIdentity(
-        device_type=od[DEVICE_TYPE].default,
-        vendor_id=identity[1].default,
-        product_code=identity[2].default,
+        device_type=declared_integer(od, DEVICE_TYPE),
+        vendor_id=declared_integer(od, IDENTITY, 1),
+        product_code=declared_integer(od, IDENTITY, 2),
         revision=0x0001_0005,
         serial_number=0x0005_0000 + node_id,
-        device_name=od[DEVICE_NAME].default,
-        software_version=f"{od[SOFTWARE_VERSION].default} (simulated)",
+        device_name=declared_string(od, DEVICE_NAME),
+        software_version=f"{declared_string(od, SOFTWARE_VERSION)} (simulated)",
     )
 
 

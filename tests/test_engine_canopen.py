@@ -205,7 +205,8 @@ def test_an_emcy_mid_scan_faults_the_engine_holding_the_motors_and_reset_clears_
     assert list(sim.world.axes.angle_deg) == list(angles)
     held = engine.devices.analog_out.writes_after(t_fault_s + 0.0015)
     assert len(held) >= 290 and np.all(np.diff(held[:, 1:], axis=0) == 0.0)
-    assert drive_states(sim)[1] == DriveState.FAULT.value
+    # Fault policy: the drive that reported the error is off; the other holds, enabled, at the held set-value.
+    assert drive_states(sim) == [DriveState.OPERATION_ENABLED.value, DriveState.FAULT.value]
 
     assert engine.reset(source="test").accepted
     assert engine.state.current is S.idle
@@ -247,6 +248,48 @@ def test_power_on_is_refused_naming_the_controller_that_cannot_enable(ready: Ins
     # The next readback brings the EMCY to the engine, idle or not.
     _run_until_fault(ready, 0.1)
     assert "node 1 (x axis): EMCY 0x4310 over-temperature" in fault_cause(engine)
+
+
+def test_a_bus_off_mid_scan_faults_the_engine_naming_the_can_bus_with_the_laser_latched_off(
+    ready: InstrumentSession, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    engine, sim = ready.engine, ready.sim
+    record = run_until_running(ready, spiral(SMALL_SCAN_UM))
+    engine.advance(0.3)
+    bus = sim.motors.master.bus
+    assert bus is not None
+
+    def bus_off(msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("bus off")
+
+    monkeypatch.setattr(bus, "send", bus_off)  # what python-can raises once the interface is bus-off
+    t_off_s = engine.clock.now_s()
+    t_fault_s = _run_until_fault(ready, 0.1)
+    # The next status period's query fails to send; the engine reads the cause at its next readback.
+    assert t_fault_s - t_off_s <= STATUS_PERIOD_S + engine.settings.readback_every_ticks * 0.001 + 1e-9
+    assert fault_cause(engine) == "motion drivers: CAN bus: send failed (bus off)"
+    assert record.status is ScanStatus.faulted
+    assert not engine.interlock.armed and engine.interlock.latched_by.startswith("fault")
+    assert not engine.fire_laser(source="test").accepted and sim.laser.pulses_delivered == 0
+    can_config = engine.config.can
+    life_time_s = can_config.guard_time_ms * can_config.life_time_factor / 1000.0
+    engine.advance(life_time_s + 0.1)
+    held = engine.devices.analog_out.writes_after(t_fault_s + 0.0015)
+    assert len(held) >= 490 and np.all(np.diff(held[:, 1:], axis=0) == 0.0)  # the engine holds its output
+    # Unguarded for their life time, the controllers switched themselves off (the fault switches set at bring-up)
+    # and said so by EMCY, which still arrives. The silence is not blamed on a node: the bus is the cause.
+    assert drive_states(sim) == ["FAULT"] * 2 and not sim.world.axes.enabled
+    for state in sim.motors.state():
+        assert state.faults[0] == "CAN bus: send failed (bus off)"
+        assert not any("readback" in fault or "node-guarding" in fault for fault in state.faults)
+    decision = engine.reset(source="test")
+    assert not decision.accepted and "CAN bus: send failed (bus off)" in decision.reason
+
+    monkeypatch.undo()  # the interface recovers from bus-off
+    assert engine.reset(source="test").accepted
+    assert drive_states(sim) == ["SWITCH ON DISABLED"] * 2
+    assert engine.power_on(source="test").accepted
+    ready.wait(ready.ready, 10.0, "homing after the bus recovered")
 
 
 def test_a_silent_controller_faults_the_engine_and_is_reported_lost_by_node_guarding(ready: InstrumentSession) -> None:

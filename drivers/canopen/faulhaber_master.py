@@ -814,6 +814,8 @@ class FaulhaberMotors:
             with controller.changed:
                 controller.faults.clear()
                 controller.fault_keys.clear()
+                controller.readback.clear()  # silence counted before the reset is not held against the new start
+                controller.guard.clear()
         for controller in rebooted:
             controller.expect_enabled = False
             self._bring_up(controller)

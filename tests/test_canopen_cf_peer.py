@@ -7,13 +7,14 @@ import queue
 import threading
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import canopen
 import pytest
 from cf_peer import APCMOD, LL, SOR, CfPeer
 
-from drivers.canopen.faulhaber_master import CanopenFault, ControllerFault, FaulhaberMotors
+from drivers.canopen.faulhaber_master import BringUpError, CanopenFault, ControllerFault, FaulhaberMotors
 from drivers.canopen.faulhaber_protocol import analog_limit_increments
 from drivers.canopen.object_dictionary import SHIPPED_EDS
 from endoscan.configuration import EndoscanConfig, parse_config
@@ -174,3 +175,50 @@ def test_an_error_frame_on_the_bus_is_a_can_bus_fault(rig: PeerRig) -> None:
     assert rig.fault_matching("CAN bus") == "CAN bus: error frame (bus off)"
     with pytest.raises(ControllerFault, match="CAN bus: error frame \\(bus off\\)"):
         rig.master.measured_deg()
+
+
+def test_a_controller_whose_fixed_maps_differ_from_the_eds_is_refused_naming_the_pdo_and_the_eds(
+    tmp_path: Path,
+) -> None:
+    """The peer maps the old layout (result code, value, status all in 0x2302): the master compares with the EDS."""
+    other = tmp_path / "other_firmware.eds"
+    eds = SHIPPED_EDS.read_text()
+    other.write_text(
+        eds.replace(
+            "DefaultValue=0x23010108\nPDOMapping=0\n\n[1A01sub2]", "DefaultValue=0x23020108\nPDOMapping=0\n\n[1A01sub2]"
+        )
+    )
+    rig = PeerRig()
+    rig.peers = tuple(CfPeer(node_id, rig.channel, other) for node_id in rig.config.can.node_ids)
+    for peer in rig.peers:
+        peer.start()
+    try:
+        with pytest.raises(BringUpError) as refused:
+            rig.master.start()
+        assert str(refused.value) == (
+            "node 1 (x axis): TxPDO2_node1 is enabled at COB-ID 0x281 mapping (0x2302:01 8 bit, 0x2302:01 32 bit, "
+            "0x2302:02 8 bit); the EDS MCBL3002S_CF.eds has 0x281 mapping (0x2301:01 8 bit, 0x2302:01 32 bit, "
+            "0x2302:02 8 bit)"
+        )
+        assert rig.master.bus is None
+    finally:
+        for peer in rig.peers:
+            peer.close()
+
+
+def test_can_eds_file_points_the_master_to_another_eds(tmp_path: Path) -> None:
+    vendor = tmp_path / "vendor_MCBL3002S_CF.eds"
+    vendor.write_text(SHIPPED_EDS.read_text())
+    rig = PeerRig()
+    config = parse_config({"can": {"channel": rig.channel, "eds_file": str(vendor), "bootup_timeout_s": 1.0}})
+    assert config.can.eds_file == vendor
+    master = FaulhaberMotors(config, config.can)
+    for peer in rig.peers:
+        peer.start()
+    try:
+        master.start()
+        assert [state.drive_state for state in master.state()] == ["SWITCH ON DISABLED"] * 2
+    finally:
+        master.close()
+        for peer in rig.peers:
+            peer.close()

@@ -20,6 +20,7 @@ from drivers.sim.canopen.sim_bus import SimCanopenMotors
 from drivers.sim.mechanics import ServoAxes
 from drivers.sim.servo_channel import ServoAxesDrive
 from endoscan.configuration import EndoscanConfig, load_config, parse_config
+from engine.clock import VirtualClock
 from engine.config import ConfigError
 from waiting import wait_until
 
@@ -265,3 +266,40 @@ def test_can_configuration_is_strict_and_shipped_in_step() -> None:
         parse_config({"can": {"guard_time": 50}})
     with pytest.raises(ConfigError, match="can.node_ids.1"):
         parse_config({"can": {"node_ids": [1, 128]}})
+
+
+def test_a_supervision_cycle_that_comes_late_is_not_taken_for_a_lost_controller() -> None:
+    """Stepped, so the lateness is exact: a second with no cycle at all (a paused process), then the cycles resume.
+    The guard requests and queries were not sent meanwhile, so none went unanswered; a silent controller is still
+    found after life_time_factor unanswered requests."""
+    config = fast_config()
+    clock = VirtualClock()
+    faults: list[str] = []
+    axes = ServoAxes(config.actuator, config.simulation.mechanics)
+    motors = SimCanopenMotors(
+        ServoAxesDrive(axes, config.actuator), config, config.can, on_fault=faults.append, clock=clock, stepped=True
+    )
+    with motors:
+        motors.start()
+        motors.power_on()
+
+        def run(duration_s: float) -> None:
+            for _ in range(round(duration_s / 0.005)):
+                clock.advance(0.005)
+                motors.on_time(clock.now_s())
+
+        run(0.2)
+        clock.advance(1.0)  # six life times of the master's guarding without a cycle
+        run(0.2)
+        assert faults == []
+        assert [state.drive_state for state in motors.state()] == ["OPERATION ENABLED"] * 2
+        assert motors.measured_deg() == (0.0, 0.0)
+
+        motors.controllers[1].go_silent()
+        run(config.can.guard_time_ms * (config.can.life_time_factor + 1) / 1000.0)
+        lost = [cause for cause in faults if "node-guarding requests in a row" in cause]
+        assert lost == [
+            f"node 2 (y axis): no answer to {config.can.life_time_factor} node-guarding requests in a row (sent over "
+            f"the last {config.can.guard_time_ms * config.can.life_time_factor} ms; life time "
+            f"{config.can.guard_time_ms} ms x {config.can.life_time_factor}): controller lost"
+        ]

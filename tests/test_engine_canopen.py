@@ -6,7 +6,7 @@ stepped at each status period of the world's time (drivers.sim.canopen.sim_bus):
   - an EMCY reaches the engine at its next readback: within readback_every_ticks control periods (5 ms);
   - a controller that falls silent faults the engine once its readback is stale: within can.stale_periods + 1 status
     periods (55 ms); node guarding then reports it lost once life_time_factor guard requests in a row went
-    unanswered: 400 to 500 ms after the silence (guard time 100 ms x 4, plus up to one guard time).
+    unanswered: 600 to 700 ms after the silence (guard time 100 ms x 6, plus up to one guard time).
 The session tests share one calibrated session and run in file order; the silent controller cannot come back, so
 that test comes last.
 """

@@ -20,9 +20,11 @@ class CanConfig(Strict):
 
     node_ids[0] drives analog channel 1 (x), node_ids[1] channel 2 (y). The status readback rate is rates.can_status_hz.
     Node guarding: a controller is lost after life_time_factor consecutive guard requests without an answer, and a
-    controller not guarded for guard_time_ms x life_time_factor stops itself (life guarding): 100 ms x 4 = 400 ms by
-    default, long enough that a console thread scheduled late on a loaded machine (188 ms seen) is not taken for a
-    lost controller or a lost master, and short against the seconds a tissue contact takes to matter.
+    controller not guarded for guard_time_ms x life_time_factor stops itself (life guarding): 100 ms x 6 = 600 ms by
+    default. A console thread scheduled late on a loaded machine sent guard requests 188 ms apart (issue 13) and,
+    with four busy threads in the master's process, up to 351 ms apart (tests/bench/bench_canopen.py): 600 ms keeps
+    the controllers' own life guarding clear of that, while a silent controller is caught far sooner by its stale
+    readback (stale_periods x 5 ms).
     """
 
     interface: str = Field("virtual", min_length=1, description="python-can interface: virtual, socketcan, pcan, ...")
@@ -30,7 +32,7 @@ class CanConfig(Strict):
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
     node_ids: tuple[Annotated[int, Field(ge=1, le=127)], Annotated[int, Field(ge=1, le=127)]] = (1, 2)
     guard_time_ms: int = Field(100, ge=1, le=65_535, description="node-guarding period (object 0x100C)")
-    life_time_factor: int = Field(4, ge=2, le=255, description="missed guards before loss (object 0x100D)")
+    life_time_factor: int = Field(6, ge=2, le=255, description="missed guards before loss (object 0x100D)")
     response_timeout_s: float = Field(0.5, gt=0, le=30, description="SDO, FAULHABER command and CiA 402 state change")
     bootup_timeout_s: float = Field(3.0, gt=0, le=60, description="boot-up message after NMT reset communication")
     stale_periods: int = Field(10, ge=2, le=10_000, description="missed status periods before the readback is stale")

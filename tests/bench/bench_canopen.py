@@ -7,7 +7,10 @@ Run from the repository root: python tests/bench/bench_canopen.py [--repeats 5] 
     operational, CiA 402 to Switch On Disabled, SOR / LL / APCMOD, first position readback), free-running (wall
     clock, as with real controllers) and stepped (the in-process simulated instrument);
   - a silent controller, free-running: wall time from go_silent() to the master's "no position readback" and
-    "no node-guarding answer" reports (config: 10 status periods = 50 ms, 50 ms x 3 = 150 ms);
+    guarding-lost reports (config: 10 unanswered status periods = 50 ms; 6 unanswered guard requests, 100 ms apart);
+  - supervision under load: the free-running pair for --load-s seconds while busy Python threads contend for the
+    interpreter (the console's other work on a loaded machine): the longest gap between guard requests and between
+    position answers, and whether any healthy controller was declared lost or stale (the aim: none);
   - a silent controller, stepped: the same in instrument time (deterministic);
   - a headless session (darkfield, phi calibration) and the paper's 1.1 mm spiral with the servo, cells phantom, on a
     VirtualClock: wall time in all, and the wall time spent in the CAN stepping (the world's step listener: the
@@ -21,9 +24,11 @@ import argparse
 import logging
 import queue
 import statistics
+import threading
 import time
 from collections.abc import Callable
 
+import can
 import canopen
 
 from drivers.sim.canopen.sim_bus import SimCanopenMotors
@@ -82,7 +87,7 @@ def silent_free_running(config: EndoscanConfig, repeats: int) -> None:
         seen: dict[str, float] = {}
         while len(seen) < 2:
             t_s, cause = reports.get(timeout=2.0)
-            for key, text in (("stale", "no position readback"), ("lost", "no node-guarding answer")):
+            for key, text in (("stale", "no position readback"), ("lost", "node-guarding requests in a row")):
                 if text in cause:
                     seen.setdefault(key, t_s - silent_at)
         stale.append(seen["stale"])
@@ -110,19 +115,68 @@ def silent_stepped(config: EndoscanConfig) -> None:
         silent_at = sim.world.t_s
         started = time.perf_counter()
         sim.motors.controllers[1].go_silent()
-        while not any("no node-guarding answer" in cause for _, cause in reports):
+        while not any("node-guarding requests in a row" in cause for _, cause in reports):
             step()
         wall_s = time.perf_counter() - started
         first = {
             text: next(t for t, cause in reports if text in cause) - silent_at
-            for text in ("no position readback", "no node-guarding answer")
+            for text in ("no position readback", "node-guarding requests in a row")
         }
         print(
             f"silent controller, stepped (instrument time): stale readback {first['no position readback'] * 1e3:.1f}"
-            f" ms, guarding lost {first['no node-guarding answer'] * 1e3:.1f} ms ({wall_s:.2f} s of wall time)"
+            f" ms, guarding lost {first['node-guarding requests in a row'] * 1e3:.1f} ms ({wall_s:.2f} s of wall time)"
         )
     finally:
         sim.close()
+
+
+class _FrameTimes(can.Listener):
+    """Receive times of the guard requests (remote 0x700 + id) and position answers (0x280 + id) of one node."""
+
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+        self.guards: list[float] = []
+        self.answers: list[float] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == 0x700 + self.node_id and msg.is_remote_frame:
+            self.guards.append(time.perf_counter())
+        elif msg.arbitration_id == 0x280 + self.node_id:
+            self.answers.append(time.perf_counter())
+
+
+def supervision_under_load(config: EndoscanConfig, load_s: float, load_threads: int) -> None:
+    faults: list[str] = []
+    motors = SimCanopenMotors(_drive(config), config, config.can, on_fault=faults.append)
+    motors.start()
+    motors.power_on()
+    channel = motors.master.bus.channel_info.split()[-1] if motors.master.bus else ""
+    times = _FrameTimes(config.can.node_ids[0])
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        notifier = can.Notifier(bus, [times], timeout=0.05)
+        stop = threading.Event()
+
+        def spin() -> None:
+            while not stop.is_set():
+                sum(k * k for k in range(2000))
+
+        load = [threading.Thread(target=spin, daemon=True) for _ in range(load_threads)]
+        for thread in load:
+            thread.start()
+        time.sleep(load_s)
+        stop.set()
+        for thread in load:
+            thread.join()
+        notifier.stop()
+    motors.close()
+    guard_gaps = [b - a for a, b in zip(times.guards, times.guards[1:])]
+    answer_gaps = [b - a for a, b in zip(times.answers, times.answers[1:])]
+    print(
+        f"supervision, {load_s:.0f} s with {load_threads} busy threads: longest gap between guard requests "
+        f"{max(guard_gaps) * 1e3:.0f} ms (nominal {config.can.guard_time_ms} ms, {len(times.guards)} sent), "
+        f"between position answers {max(answer_gaps) * 1e3:.0f} ms "
+        f"(nominal {1e3 / config.rates.can_status_hz:.0f} ms); faults: {faults or 'none'}"
+    )
 
 
 class _TimedListener:
@@ -168,6 +222,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-scan", action="store_true", help="skip the headless scan (about a minute)")
+    parser.add_argument("--load-s", type=float, default=20.0, help="duration of the supervision-under-load run")
+    parser.add_argument("--load-threads", type=int, default=4)
     args = parser.parse_args()
     logging.basicConfig(level=logging.CRITICAL)
     base = load_config()
@@ -177,6 +233,7 @@ def main() -> None:
     bring_up(config, args.repeats)
     silent_free_running(config, args.repeats)
     silent_stepped(config)
+    supervision_under_load(config, args.load_s, args.load_threads)
     if not args.no_scan:
         headless_scan(config)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -303,3 +304,28 @@ def test_a_supervision_cycle_that_comes_late_is_not_taken_for_a_lost_controller(
             f"the last {config.can.guard_time_ms * config.can.life_time_factor} ms; life time "
             f"{config.can.guard_time_ms} ms x {config.can.life_time_factor}): controller lost"
         ]
+
+
+def test_close_with_the_bus_off_and_the_drives_enabled_tries_every_step_and_raises_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    bench = Rig(fast_config())
+    bench.motors.start()
+    bench.master.power_on()
+    master_threads = [t for t in threading.enumerate() if t.name == "canopen-supervisor"]
+    bus = bench.master.bus
+    assert bus is not None and master_threads
+
+    def bus_off(msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("bus off")
+
+    monkeypatch.setattr(bus, "send", bus_off)
+    try:
+        bench.master.close()  # power off (fails: logged), life guarding (skipped: the bus is down), disconnect
+        assert bench.master.bus is None
+        assert not any(thread.is_alive() for thread in master_threads)
+        _, cause = bench.fault_matching("CAN bus")
+        assert cause == "CAN bus: send failed (bus off)"
+        assert bench.master.state()[0].power_requested is False
+    finally:
+        bench.motors.close()

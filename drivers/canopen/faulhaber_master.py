@@ -81,9 +81,11 @@ from canopen.objectdictionary import ODVariable
 from canopen.pdo import PdoMap
 from canopen.profiles.p402 import State402
 
+from drivers.canopen.bus_errors import ErrorFrameListener, describe_error_frame
 from drivers.canopen.can_log import ReceivedOnly, log_writer_for, open_traffic_log
 from drivers.canopen.cia402 import DriveState, state_from_statusword
 from drivers.canopen.config import CanConfig
+from drivers.canopen.cyclic_requests import CyclicRequest
 from drivers.canopen.faulhaber_protocol import (
     CommandResult,
     FaulhaberCommand,
@@ -146,19 +148,6 @@ EMCY_MEANINGS = {
     0x8611: "following error",
 }
 
-#: The error classes of a SocketCAN error frame (linux/can/error.h), named in the fault an error frame raises.
-ERROR_FRAME_CLASSES = {
-    0x001: "transmit timeout",
-    0x002: "arbitration lost",
-    0x004: "controller problem",
-    0x008: "protocol violation",
-    0x010: "transceiver status",
-    0x020: "no acknowledge",
-    0x040: "bus off",
-    0x080: "bus error",
-    0x100: "controller restarted",
-}
-
 _OPERATIONAL_CODE = 5
 _BOOTUP_CODE = 0
 #: The supervisor's longest sleep: how late after close() it notices, and how finely it keeps the schedule.
@@ -208,35 +197,6 @@ class ControllerState:
 
 
 @dataclass
-class _Request:
-    """A cyclic request (guard request or position query) and the answers to it, judged when the next one is sent."""
-
-    sent_s: float | None = None
-    answered: bool = False
-    misses: int = 0
-    first_missed_s: float | None = None
-
-    def judge_and_renew(self, now_s: float) -> int:
-        """Count the outstanding request as missed (or reset the count), start a new one at now_s; the misses."""
-        if self.sent_s is not None and not self.answered:
-            if self.misses == 0:
-                self.first_missed_s = self.sent_s
-            self.misses += 1
-        elif self.sent_s is not None:
-            self.misses = 0
-            self.first_missed_s = None
-        self.sent_s = now_s
-        self.answered = False
-        return self.misses
-
-    def clear(self) -> None:
-        self.sent_s = None
-        self.answered = False
-        self.misses = 0
-        self.first_missed_s = None
-
-
-@dataclass
 class _Controller:
     """Per-controller bookkeeping; fields written on the notifier thread are guarded by `changed`."""
 
@@ -257,8 +217,8 @@ class _Controller:
     answer: CommandResult | None = None
     guard_state_code: int | None = None
     expected_toggle: int | None = None
-    guard: _Request = field(default_factory=_Request)
-    readback: _Request = field(default_factory=_Request)
+    guard: CyclicRequest = field(default_factory=CyclicRequest)
+    readback: CyclicRequest = field(default_factory=CyclicRequest)
     guarding: bool = False
     polling: bool = False
     rebooted: bool = False
@@ -282,23 +242,6 @@ class _Controller:
             return state_from_statusword(self.statusword)
         except ValueError:
             return None
-
-
-class _ErrorFrames(can.Listener):
-    """canopen drops error frames before its subscribers see them, so the bus's error reports are caught here."""
-
-    def __init__(self, on_error_frame: Callable[[can.Message], None]) -> None:
-        self._on_error_frame = on_error_frame
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.is_error_frame:
-            self._on_error_frame(msg)
-
-
-def describe_error_frame(msg: can.Message) -> str:
-    """The error classes an error frame reports, by name ("bus off", ...), or its raw id for none known."""
-    names = [name for bit, name in ERROR_FRAME_CLASSES.items() if msg.arbitration_id & bit]
-    return ", ".join(names) if names else f"error frame 0x{msg.arbitration_id:X}"
 
 
 class FaulhaberMotors:
@@ -326,7 +269,7 @@ class FaulhaberMotors:
         if self._log_path is not None:
             log_writer_for(self._log_path)
         self._network = new_network()
-        notifier_listeners(self._network).append(_ErrorFrames(self._on_error_frame))
+        notifier_listeners(self._network).append(ErrorFrameListener(self._on_error_frame))
         self._controllers = tuple(
             self._add_controller(node_id, axis) for axis, node_id in enumerate(self._can.node_ids)
         )

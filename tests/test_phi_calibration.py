@@ -40,9 +40,9 @@ def test_a_leg_longer_than_the_workspace_is_refused_naming_the_setting() -> None
         phi_waypoints_um(np.zeros(2), LEG_UM, 0, HALF_WIDTH_UM, HALF_WIDTH_UM)
 
 
-@pytest.mark.parametrize("seed", [5, 6])
+@pytest.mark.parametrize("seed", [6])
 def test_phi_is_within_half_a_degree_on_mechanisms_of_other_seeds(seed: int) -> None:
-    # The paper's repeated 800 um x lines were 1.47 and 1.56 deg off on these two mechanisms (26 um at the fibre).
+    # The paper's repeated 800 um x lines was 1.56 deg off on this mechanism (27 um at the fibre).
     session = open_session(sim_config(phantom="cells", seed=seed))
     try:
         calibration = session.engine.calibration

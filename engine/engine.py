@@ -158,6 +158,7 @@ class Engine:
         )
         self._targeting = Targeting(
             config.laser,
+            config.workspace,
             clock,
             self._motion,
             self.interlock,
@@ -480,10 +481,17 @@ class Engine:
             return self._refuse(C.set_target, source, "target coordinates must be finite numbers")
         if self._acquisition.mosaicker is None:
             return self._refuse(C.set_target, source, "there is no mosaic to aim on: capture the background and scan")
+        out_of_reach = self._targeting.reach_error(np.array([x_um, y_um]))
+        if out_of_reach is not None:
+            return self._refuse(C.set_target, source, out_of_reach)
         decision = self._decide(C.set_target, source, target_um=[x_um, y_um])
         if decision.accepted:
             self._targeting.set_target(x_um, y_um)
         return decision
+
+    def laser_reach_error(self, x_um: float, y_um: float) -> str | None:
+        """Why the laser cannot be aimed at (x_um, y_um) of the mosaic, or None (engine.targeting.reach_error)."""
+        return self._targeting.reach_error(np.array([x_um, y_um], dtype=float))
 
     def move_to_target(self, source: str = "local") -> Decision:
         """Bring the laser fibre over the target: move by the visual error, settle, re-measure, repeat."""

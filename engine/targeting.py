@@ -19,7 +19,7 @@ import numpy as np
 
 from engine.acquisition import Acquisition
 from engine.clock import Clock
-from engine.config import LaserConfig
+from engine.config import LaserConfig, WorkspaceConfig
 from engine.engine_devices import EngineDevices
 from engine.events import EventCode, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
@@ -38,6 +38,7 @@ class Targeting:
     def __init__(
         self,
         laser_config: LaserConfig,
+        workspace: WorkspaceConfig,
         clock: Clock,
         motion: MotionControl,
         interlock: LaserInterlock,
@@ -51,6 +52,7 @@ class Targeting:
         confirm_timeout_s: float = 2.0,
     ) -> None:
         self._laser_config = laser_config
+        self._workspace = workspace
         self._clock = clock
         self._lock: threading.RLock = motion.lock
         self._motion = motion
@@ -86,7 +88,25 @@ class Targeting:
         acquisition = self._acquisition
         if acquisition.mosaicker is None or acquisition.image_to_drive is None or acquisition.last_estimate is None:
             return "the probe's position on the mosaic is not known"
-        return None
+        return self.reach_error(self.target_image_um)
+
+    def reach_error(self, target_image_um: np.ndarray) -> str | None:
+        """Why the fibre cannot be brought over target_image_um (mosaic frame, um), or None: the probe would have to
+        leave the linear workspace. None too while the calibration or the probe's position is not known (the move's
+        gate then refuses for that)."""
+        image_to_drive, estimate = self._acquisition.image_to_drive, self._acquisition.last_estimate
+        if image_to_drive is None or estimate is None:
+            return None
+        aim_image = np.asarray(target_image_um, dtype=float) - image_to_drive.to_image(self._offset_um)
+        goal = self._motion.last_commanded_um + image_to_drive.to_drive(aim_image - np.asarray(estimate.position_um))
+        half_x, half_y = self._workspace.half_width_x_um, self._workspace.half_width_y_um
+        if abs(goal[0]) <= half_x and abs(goal[1]) <= half_y:
+            return None
+        x_um, y_um = (float(v) for v in target_image_um)
+        return (
+            f"the target ({x_um:.0f}, {y_um:.0f}) um is out of the laser's reach: the probe would have to go to "
+            f"({goal[0]:.0f}, {goal[1]:.0f}) um, outside the workspace (|x| <= {half_x:g} um, |y| <= {half_y:g} um)"
+        )
 
     def begin_move(self) -> None:
         """An accepted move_to_target: the first move by the visual error."""

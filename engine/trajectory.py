@@ -45,6 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from pydantic_core import PydanticCustomError
 
 from engine.config import InstrumentConfig, ProbeProfile, WorkspaceConfig, validation_error_line
+from engine.input_numbers import FiniteNumber
 from engine.json_types import JsonDict
 
 DEFAULT_PITCH_FOV_FRACTION = 2.0 / 3.0
@@ -94,16 +95,16 @@ class ScanPlan(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     pattern: Pattern
-    centre_x_um: float = Field(0.0, ge=-5000, le=5000)
-    centre_y_um: float = Field(0.0, ge=-5000, le=5000)
-    diameter_um: float | None = Field(None, gt=0, le=10_000, validate_default=True)
-    width_um: float | None = Field(None, gt=0, le=10_000, validate_default=True)
-    height_um: float | None = Field(None, gt=0, le=10_000, validate_default=True)
-    length_um: float | None = Field(None, gt=0, le=10_000, validate_default=True)
-    angle_deg: float | None = Field(None, ge=-360, le=360, validate_default=True)
-    speed_um_s: float = Field(1000.0, gt=0, le=5000)
-    pitch_um: float | None = Field(None, gt=0, le=5000, validate_default=True)
-    point_rate_hz: float | None = Field(None, gt=0, le=100_000)
+    centre_x_um: FiniteNumber = Field(0.0, ge=-5000, le=5000)
+    centre_y_um: FiniteNumber = Field(0.0, ge=-5000, le=5000)
+    diameter_um: FiniteNumber | None = Field(None, gt=0, le=10_000, validate_default=True)
+    width_um: FiniteNumber | None = Field(None, gt=0, le=10_000, validate_default=True)
+    height_um: FiniteNumber | None = Field(None, gt=0, le=10_000, validate_default=True)
+    length_um: FiniteNumber | None = Field(None, gt=0, le=10_000, validate_default=True)
+    angle_deg: FiniteNumber | None = Field(None, ge=-360, le=360, validate_default=True)
+    speed_um_s: FiniteNumber = Field(1000.0, gt=0, le=5000)
+    pitch_um: FiniteNumber | None = Field(None, gt=0, le=5000, validate_default=True)
+    point_rate_hz: FiniteNumber | None = Field(None, gt=0, le=100_000)
     servo: bool = True
 
     @field_validator(*_FIELD_PATTERNS, mode="after")

@@ -1,12 +1,17 @@
 """Request bodies of the REST API. Every model forbids unknown fields, so a mistyped field is a 422 naming it
-instead of being ignored. Types are checked here (FastAPI's 422); limits that depend on the instrument (sizes,
-speeds, the workspace) are checked by the engine's plan validation (422 invalid_plan naming the field)."""
+instead of being ignored. Types are checked here (FastAPI's 422; numbers are finite and never coerced from a bool or
+a string); limits that depend on the instrument (sizes, speeds, the workspace, the laser's reach) are checked by the
+engine (422 invalid_plan or target_out_of_reach naming the field and the limit)."""
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from engine.input_numbers import FiniteNumber
 from engine.trajectory import Pattern
+
+TARGET_LIMIT_UM = 10_000.0
+"""No mosaic reaches 10 mm from its origin: the workspace is 3.7 mm across."""
 
 
 class Body(BaseModel):
@@ -18,15 +23,15 @@ class PlanRequest(Body):
     unset pitch the probe's default (2/3 of the field of view)."""
 
     pattern: Pattern
-    diameter_um: float | None = Field(None, description="spiral")
-    width_um: float | None = Field(None, description="raster")
-    height_um: float | None = Field(None, description="raster")
-    length_um: float | None = Field(None, description="linear")
-    angle_deg: float | None = Field(None, description="linear, from +x towards +y")
-    pitch_um: float | None = Field(None, description="spiral and raster")
-    speed_um_s: float = 1000.0
-    centre_um: tuple[float, float] = (0.0, 0.0)
-    servo: bool = True
+    diameter_um: FiniteNumber | None = Field(None, description="spiral")
+    width_um: FiniteNumber | None = Field(None, description="raster")
+    height_um: FiniteNumber | None = Field(None, description="raster")
+    length_um: FiniteNumber | None = Field(None, description="linear")
+    angle_deg: FiniteNumber | None = Field(None, description="linear, from +x towards +y")
+    pitch_um: FiniteNumber | None = Field(None, description="spiral and raster")
+    speed_um_s: FiniteNumber = 1000.0
+    centre_um: tuple[FiniteNumber, FiniteNumber] = (0.0, 0.0)
+    servo: bool = Field(True, strict=True)
 
     def plan_fields(self) -> dict:
         """The engine's ScanPlan fields (engine.trajectory.parse_plan validates them)."""
@@ -44,8 +49,11 @@ class LeaseRequest(Body):
 
 
 class LaserTarget(Body):
-    x_um: float
-    y_um: float
+    """A point of the latest mosaic (mosaic frame, um). The bounds here only keep absurd numbers out; whether the
+    fibre can reach the point is the engine's check (422 target_out_of_reach naming the workspace)."""
+
+    x_um: FiniteNumber = Field(ge=-TARGET_LIMIT_UM, le=TARGET_LIMIT_UM)
+    y_um: FiniteNumber = Field(ge=-TARGET_LIMIT_UM, le=TARGET_LIMIT_UM)
     scan_id: int | None = Field(None, description="the scan whose mosaic the point is on (the latest one)")
 
 

@@ -39,6 +39,9 @@ def build_router(guard: CommandGuard) -> APIRouter:
                     f"({'none yet' if latest is None else f'scan {latest.scan_id}'}), not scan "
                     f"{body.scan_id}: re-scan the area to aim there",
                 )
+            out_of_reach = runtime.engine.laser_reach_error(body.x_um, body.y_um)
+            if out_of_reach is not None:
+                raise ApiError(422, "target_out_of_reach", out_of_reach, field="x_um, y_um")
             return runtime.engine.set_target(body.x_um, body.y_um, source=source_of(principal))
 
         return guard.run(request, principal, body.model_dump(), act)

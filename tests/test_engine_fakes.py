@@ -248,6 +248,17 @@ def test_a_laser_that_fails_to_fire_faults_the_engine(aimed: FakeRig) -> None:
 # ------------------------------------------------------------------------------------------------------ e-stop
 
 
+def test_a_target_beyond_the_fibres_reach_is_refused_naming_the_workspace(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.calibrate()
+    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    x_um, y_um = _target_under_the_fibre(ready)
+    decision = engine.set_target(x_um + 2000.0, y_um, source="test")
+    assert not decision.accepted
+    assert "out of the laser's reach" in decision.reason and "|x| <= 1850 um" in decision.reason, decision.reason
+    assert engine.set_target(x_um + 500.0, y_um, source="test").accepted
+
+
 def test_an_aim_waits_for_a_frame_taken_at_rest_and_faults_if_none_comes(ready: FakeRig) -> None:
     engine = ready.engine
     ready.calibrate()

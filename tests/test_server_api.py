@@ -207,6 +207,11 @@ def test_plans_beyond_the_instruments_limits_get_422_naming_field_and_limit(alic
     ("path", "body", "field"),
     [
         ("/api/laser/target", {"x_um": "left", "y_um": 0}, "x_um"),
+        ("/api/laser/target", {"x_um": True, "y_um": 0}, "x_um"),
+        ("/api/laser/target", {"x_um": 1e308, "y_um": -1e308}, "x_um"),
+        ("/api/plans", {"pattern": "spiral", "diameter_um": True}, "diameter_um"),
+        ("/api/plans", {"pattern": "spiral", "diameter_um": "1100"}, "diameter_um"),
+        ("/api/plans", {"pattern": "spiral", "diameter_um": 400, "centre_um": [0, "1"]}, "centre_um"),
         ("/api/sim/probe", {"lifted": "maybe"}, "lifted"),
         ("/api/scans", {"plan_id": 12}, "plan_id"),
     ],
@@ -220,6 +225,15 @@ def test_other_bad_bodies_get_422_naming_the_field(alice, path, body, field):
     assert [(entry["command"], entry["outcome"], entry["body"]) for entry in audit] == [
         (path.removeprefix("/api/"), "invalid", body)
     ]
+
+
+def test_a_laser_target_beyond_the_fibres_reach_gets_422_naming_the_workspace(alice):
+    bring_to_ready(alice)
+    response = alice.post("/api/laser/target", json={"x_um": 6000.0, "y_um": 0.0})
+    assert response.status_code == 422, response.json()
+    detail = response.json()["detail"]
+    assert detail["error"] == "target_out_of_reach"
+    assert "out of the laser's reach" in detail["reason"] and "|x| <= 1850 um" in detail["reason"]
 
 
 def test_engine_refusals_are_409_with_the_engines_reason(alice):

@@ -156,6 +156,7 @@ export interface LaserStatus {
   pulses_permitted: number;
 }
 
+/** A point of the latest mosaic (mosaic frame, um). The bounds here only keep absurd numbers out; whether the fibre can reach the point is the engine's check (422 target_out_of_reach naming the workspace). */
 export interface LaserTarget {
   x_um: number;
   y_um: number;

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from drivers.cameras.config import make_camera
 from drivers.cameras.errors import CameraUnavailableError
 from drivers.canopen.faulhaber_master import CanopenFault, FaulhaberMotors, FaultHandler
-from drivers.daq.nidaq import DaqUnavailableError, NiAnalogOut, open_laser_lines
+from drivers.daq.nidaq import DaqUnavailableError, NiAnalogOut
+from drivers.daq.nidaq_laser import NiPulseTrigger
 from drivers.laser.daq_trigger import DaqTriggerLaser
 from drivers.recorded_frames import RecordingError
 from drivers.sim.instrument import SimInstrument, build_sim_instrument, start_sim_hardware
@@ -150,10 +151,10 @@ class DeviceBuilder:
         with self._opening("laser") as backend:
             if backend is Backend.SIM:
                 return self.sim().laser
-            trigger, enable = open_laser_lines(self.config.daq)
+            laser_config = self.config.laser
+            trigger = NiPulseTrigger(self.config.daq, laser_config.pulse_ms / 1000.0, laser_config.watchdog_ms / 1000.0)
             self._stack.callback(trigger.close)
-            self._stack.callback(enable.close)
-            laser = DaqTriggerLaser(trigger, enable, self.config.laser)
+            laser = DaqTriggerLaser(trigger, laser_config)
             # Runs first on close: the trigger line is released only once a pulse in progress has ended.
             self._stack.callback(laser.wait_pulse_end, self.config.laser.pulse_ms / 1000.0 + _PULSE_END_MARGIN_S)
             return laser

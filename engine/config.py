@@ -142,6 +142,13 @@ class LaserConfig(Strict):
     mode: str = Field("super_pulse", pattern="^super_pulse$")
     power_w: float = Field(3.0, gt=0, le=20)
     pulse_ms: float = Field(40.0, gt=0, le=1000)
+    watchdog_ms: float = Field(
+        100.0,
+        ge=10,
+        le=1000,
+        description="the trigger's hardware watchdog: trigger low and laser latched off when the console has not "
+        "fed it for this long",
+    )
     offset_x_um: float = Field(1000.0, ge=-3000, le=3000, description="laser spot minus probe centre, drive frame")
     offset_y_um: float = Field(0.0, ge=-3000, le=3000)
     arm_timeout_s: float = Field(20.0, gt=0, le=600)

@@ -94,27 +94,37 @@ class MotorAxes(Protocol):
         ...
 
 
+@dataclass(frozen=True, slots=True)
+class LaserHealth:
+    """What the laser reports at each keep_alive(): why its hardware holds it off by itself (its watchdog expired;
+    None otherwise: a shut_off() latch is the engine's own and not reported back), and how many pulses the
+    hardware-enable input has cut short since it was opened."""
+
+    latched_off: str | None
+    pulses_cut_short: int
+
+
 class Laser(Protocol):
-    """A laser that fires exactly one configured pulse per fire() call."""
+    """A laser that fires exactly one configured pulse per fire() call, timed by its hardware, and that drops its
+    trigger and latches itself off when the console stops calling keep_alive() (a hardware watchdog)."""
 
     def interlock_ok(self) -> bool:
         """The hardware enable input: False means the laser must not be armed."""
         ...
 
-    def fire(self, t_s: float) -> None: ...
-
-
-class DigitalOut(Protocol):
-    """One digital output line (the laser trigger), driven from software."""
-
-    def set_line(self, value: bool, t_s: float) -> None:
-        """Drive the line high (True) or low (False); t_s is the engine time the edge belongs to."""
+    def fire(self, t_s: float) -> None:
+        """Start one pulse now; returns at once, the hardware ends the pulse. Raises when it cannot."""
         ...
 
+    def keep_alive(self, t_s: float) -> LaserHealth:
+        """Feed the watchdog (from every control tick, so that a hung engine stops feeding it) and check a pulse in
+        progress against the enable input (an open input ends it at once)."""
+        ...
 
-class DigitalIn(Protocol):
-    """One digital input line (the laser's hardware enable), read on demand."""
+    def shut_off(self, reason: str) -> None:
+        """Drive the trigger low now and refuse to fire until rearm() (e-stop, fault)."""
+        ...
 
-    def read(self) -> bool:
-        """The line's logical level now (True means asserted)."""
+    def rearm(self) -> None:
+        """Clear shut_off()'s and the watchdog's latch (the engine's reset)."""
         ...

@@ -92,8 +92,8 @@ class ServerHandle:
 
     def start(self, timeout_s: float = STARTUP_TIMEOUT_S, attempts: int = 3) -> None:
         """Start the server and wait until it answers. A simulated instrument that did not come up within its
-        30 s (its process builds the tissue first, slow on a loaded machine) is recorded in ENGINE_FAILURES and
-        the server is started again, up to `attempts` times."""
+        START_TIMEOUT_S (drivers.sim.hardware_process; its process builds the tissue first, slow on a loaded
+        machine) is recorded in ENGINE_FAILURES and the server is started again, up to `attempts` times."""
         for attempt in range(1, attempts + 1):
             try:
                 self._start_once(timeout_s)

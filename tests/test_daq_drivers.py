@@ -1,4 +1,5 @@
-"""The DAQ drivers: channel configuration, the setpoint clamp, the missing-driver error and the simulated lines."""
+"""The DAQ drivers: channel configuration, the setpoint clamp and the missing-driver error (the simulated DAQ's
+laser trigger is tested in tests/test_laser_trigger.py, on the simulated hardware's process)."""
 
 from __future__ import annotations
 
@@ -15,11 +16,9 @@ from drivers.daq.nidaq import (
     DaqUnavailableError,
     NiAnalogOut,
     NiDigitalIn,
-    NiDigitalOut,
-    open_laser_lines,
 )
+from drivers.daq.nidaq_laser import NiPulseTrigger
 from drivers.daq.setpoint_limits import limit_setpoints_v, output_limit_v
-from drivers.daq.sim import SimDaqWriteError, SimDigitalIn, SimDigitalOut
 from engine.config import ActuatorConfig
 
 # This machine has no NI driver: with the nidaqmx package absent the package is missing, with it present the driver.
@@ -37,7 +36,9 @@ def _field_error(**fields: object) -> str:
 def test_default_channels_are_the_wired_pcie_6321() -> None:
     config = DaqConfig()
     assert (config.motor1_ao, config.motor2_ao) == ("Dev1/ao0", "Dev1/ao1")
-    assert (config.laser_trigger_line, config.laser_enable_line) == ("Dev1/port0/line0", "Dev1/port0/line1")
+    # The laser's pulse is timed by counter 0, whose output terminal (PFI12) is wired to the laser's trigger.
+    assert (config.laser_counter, config.laser_trigger_terminal) == ("Dev1/ctr0", "/Dev1/PFI12")
+    assert config.laser_enable_line == "Dev1/port0/line1"
 
 
 @pytest.mark.parametrize(
@@ -45,7 +46,8 @@ def test_default_channels_are_the_wired_pcie_6321() -> None:
     [
         ("motor1_ao", "Dev1/ai0"),
         ("motor2_ao", "ao1"),
-        ("laser_trigger_line", "Dev1/port0"),
+        ("laser_counter", "Dev1/port0/line0"),
+        ("laser_trigger_terminal", "Dev1/PFI12"),
         ("laser_enable_line", "Dev1/line1"),
     ],
 )
@@ -58,11 +60,6 @@ def test_malformed_channel_names_the_field(field: str, bad_value: str) -> None:
 def test_one_channel_for_both_motors_is_refused_naming_both() -> None:
     message = _field_error(motor1_ao="Dev1/ao0", motor2_ao="Dev1/ao0")
     assert "motor1_ao and motor2_ao" in message
-
-
-def test_trigger_and_enable_on_one_line_is_refused() -> None:
-    message = _field_error(laser_trigger_line="Dev1/port0/line3", laser_enable_line="Dev1/port0/line3")
-    assert "laser_trigger_line and laser_enable_line" in message
 
 
 def test_unknown_key_and_bad_timeout_name_the_key() -> None:
@@ -91,11 +88,10 @@ def test_non_finite_setpoint_is_refused(bad_v: float) -> None:
     "open_device",
     [
         lambda: NiAnalogOut(DaqConfig(), ActuatorConfig()),
-        lambda: NiDigitalOut("Dev1/port0/line0", 0.01),
         lambda: NiDigitalIn("Dev1/port0/line1", True, 0.01),
-        lambda: open_laser_lines(DaqConfig()),
+        lambda: NiPulseTrigger(DaqConfig(), pulse_s=0.04, watchdog_s=0.1),
     ],
-    ids=["analog_out", "digital_out", "digital_in", "laser_lines"],
+    ids=["analog_out", "digital_in", "laser_trigger"],
 )
 def test_missing_ni_daqmx_is_one_clear_line(open_device) -> None:
     with pytest.raises(DaqUnavailableError) as excinfo:
@@ -103,32 +99,3 @@ def test_missing_ni_daqmx_is_one_clear_line(open_device) -> None:
     message = str(excinfo.value)
     assert message == EXPECTED_UNAVAILABLE
     assert "\n" not in message
-
-
-def test_sim_output_records_only_level_changes() -> None:
-    line = SimDigitalOut()
-    line.set_line(False, 0.0)
-    line.set_line(True, 0.5)
-    line.set_line(True, 0.6)
-    line.set_line(False, 0.75)
-    assert [(edge.level, edge.t_s) for edge in line.edges] == [(True, 0.5), (False, 0.75)]
-    assert line.edges[1].perf_s >= line.edges[0].perf_s
-    assert line.high_intervals_s() == [line.edges[1].perf_s - line.edges[0].perf_s]
-    assert line.level is False
-
-
-def test_sim_output_write_error_still_changes_the_line() -> None:
-    line = SimDigitalOut()
-    line.fail_after_writes = 1
-    with pytest.raises(SimDaqWriteError, match="high"):
-        line.set_line(True, 1.0)
-    assert line.level is True
-    line.set_line(False, 1.1)
-    assert line.level is False
-
-
-def test_sim_input_reads_what_was_set() -> None:
-    enable = SimDigitalIn(level=False)
-    assert enable.read() is False
-    enable.level = True
-    assert enable.read() is True

@@ -11,6 +11,8 @@ from engine.config import Strict
 _NI_DEVICE = r"[A-Za-z][A-Za-z0-9_-]*"
 _NI_AO_CHANNEL = rf"^{_NI_DEVICE}/ao[0-9]+$"
 _NI_DIGITAL_LINE = rf"^{_NI_DEVICE}/port[0-9]+/line[0-9]+$"
+_NI_COUNTER = rf"^{_NI_DEVICE}/ctr[0-9]+$"
+_NI_PFI_TERMINAL = rf"^/{_NI_DEVICE}/PFI[0-9]+$"
 
 
 class DaqConfig(Strict):
@@ -18,10 +20,13 @@ class DaqConfig(Strict):
 
     motor1_ao: str = Field("Dev1/ao0", pattern=_NI_AO_CHANNEL, description="analog set value of motor controller 1")
     motor2_ao: str = Field("Dev1/ao1", pattern=_NI_AO_CHANNEL, description="analog set value of motor controller 2")
-    laser_trigger_line: str = Field(
-        "Dev1/port0/line0",
-        pattern=_NI_DIGITAL_LINE,
-        description="digital output to the laser's trigger input (high = emit)",
+    laser_counter: str = Field(
+        "Dev1/ctr0", pattern=_NI_COUNTER, description="the counter that times the laser's pulse in hardware"
+    )
+    laser_trigger_terminal: str = Field(
+        "/Dev1/PFI12",
+        pattern=_NI_PFI_TERMINAL,
+        description="the counter's output terminal, wired to the laser's trigger input (high = emit)",
     )
     laser_enable_line: str = Field(
         "Dev1/port0/line1",
@@ -37,9 +42,4 @@ class DaqConfig(Strict):
     def _distinct_channels(self) -> DaqConfig:
         if self.motor1_ao == self.motor2_ao:
             raise ValueError(f"motor1_ao and motor2_ao are both {self.motor1_ao!r}: each motor needs its own channel")
-        if self.laser_trigger_line == self.laser_enable_line:
-            raise ValueError(
-                f"laser_trigger_line and laser_enable_line are both {self.laser_trigger_line!r}: "
-                "a line cannot be both the trigger output and the enable input"
-            )
         return self

@@ -1,12 +1,12 @@
-"""NI-DAQmx drivers for the PCIe-6321: the motor controllers' analog setpoints, the laser trigger line and the
-laser's hardware-enable input.
+"""NI-DAQmx drivers for the PCIe-6321: the motor controllers' analog setpoints and the laser's hardware-enable
+input (the laser's hardware-timed trigger and its watchdog are drivers.daq.nidaq_laser).
 
 nidaqmx is the optional `ni` extra and needs NI's own NI-DAQmx driver underneath (the Python package imports without
 it; creating a Task then raises DaqNotFoundError). It is imported only when a device is opened, so the simulated
 instrument needs neither, and every way opening can fail (package missing, driver missing, device or channel
 missing) becomes one DaqUnavailableError whose message is a single line saying what is missing.
 
-Every task is on-demand (software-timed): a write is applied when it arrives and the control loop supplies the
+Every task here is on-demand (software-timed): a write is applied when it arrives and the control loop supplies the
 1 kHz pacing (RatesConfig.daq_hz); an on-demand update takes tens of microseconds on the 6321, well inside a tick.
 Writes and reads are bounded by DaqConfig.io_timeout_s so a stalled card is an error, not a frozen control loop.
 """
@@ -33,13 +33,14 @@ class DaqUnavailableError(RuntimeError):
     """The DAQ cannot be opened; the message is one line naming what is missing."""
 
 
-def _one_line(message: str) -> str:
+def one_line(message: str) -> str:
     """NI's messages span several lines (description, device, task, status code); the CLI shows one."""
     return " ".join(message.split())
 
 
-def _open_task(what: str, add_channels: Callable[[Any], None]) -> Any:
-    """A started NI-DAQmx task holding the channels add_channels creates, or DaqUnavailableError naming `what`.
+def open_task(what: str, add_channels: Callable[[Any], None], start: bool = True) -> Any:
+    """An NI-DAQmx task holding the channels add_channels creates (and configures), started unless start is False
+    (a task whose start is an action, as the laser's pulse is), or DaqUnavailableError naming `what`.
 
     The task is Any: nidaqmx is an optional extra and is not type-checked here.
     """
@@ -52,13 +53,16 @@ def _open_task(what: str, add_channels: Callable[[Any], None]) -> Any:
     except nidaqmx.errors.DaqNotFoundError as exc:
         raise DaqUnavailableError(DRIVER_MISSING_MESSAGE) from exc
     except nidaqmx.errors.Error as exc:
-        raise DaqUnavailableError(f"NI-DAQmx cannot create a task: {_one_line(str(exc))}") from exc
+        raise DaqUnavailableError(f"NI-DAQmx cannot create a task: {one_line(str(exc))}") from exc
     try:
         add_channels(task)
-        task.start()
+        if start:
+            task.start()
+        else:
+            task.control(nidaqmx.constants.TaskMode.TASK_COMMIT)  # reserved and checked now, not at the first pulse
     except nidaqmx.errors.Error as exc:
         task.close()
-        raise DaqUnavailableError(f"NI-DAQmx cannot open {what}: {_one_line(str(exc))}") from exc
+        raise DaqUnavailableError(f"NI-DAQmx cannot open {what}: {one_line(str(exc))}") from exc
     return task
 
 
@@ -69,7 +73,7 @@ class NiAnalogOut:
         # The channel range is the clamp itself, so NI-DAQmx also refuses anything beyond it.
         self._limit_v = output_limit_v(actuator)
         channels = f"{daq.motor1_ao},{daq.motor2_ao}"
-        self._task = _open_task(
+        self._task = open_task(
             f"analog outputs {channels}",
             lambda task: task.ao_channels.add_ao_voltage_chan(channels, min_val=-self._limit_v, max_val=self._limit_v),
         )
@@ -120,34 +124,11 @@ class NiAnalogOutOpener:
         return NiAnalogOut(self.daq, self.actuator)
 
 
-class NiDigitalOut:
-    """One on-demand digital output line (a DigitalOut): the laser trigger."""
-
-    def __init__(self, line: str, write_timeout_s: float) -> None:
-        self._task = _open_task(f"digital output {line}", lambda task: task.do_channels.add_do_chan(line))
-        from nidaqmx.stream_writers import DigitalSingleChannelWriter
-
-        self._writer = DigitalSingleChannelWriter(self._task.out_stream)
-        self._timeout_s = write_timeout_s
-        # The line's state before this task owned it is unknown: start from low (laser not triggered).
-        self._writer.write_one_sample_one_line(False, timeout=self._timeout_s)
-
-    def set_line(self, value: bool, t_s: float) -> None:
-        self._writer.write_one_sample_one_line(bool(value), timeout=self._timeout_s)
-
-    def close(self) -> None:
-        """Drive the line low before releasing it: a released DO line keeps its last level."""
-        try:
-            self._writer.write_one_sample_one_line(False, timeout=self._timeout_s)
-        finally:
-            self._task.close()
-
-
 class NiDigitalIn:
     """One on-demand digital input line (a DigitalIn): the laser's hardware enable, polarity from the wiring."""
 
     def __init__(self, line: str, active_high: bool, read_timeout_s: float) -> None:
-        self._task = _open_task(f"digital input {line}", lambda task: task.di_channels.add_di_chan(line))
+        self._task = open_task(f"digital input {line}", lambda task: task.di_channels.add_di_chan(line))
         from nidaqmx.stream_readers import DigitalSingleChannelReader
 
         self._reader = DigitalSingleChannelReader(self._task.in_stream)
@@ -159,14 +140,3 @@ class NiDigitalIn:
 
     def close(self) -> None:
         self._task.close()
-
-
-def open_laser_lines(daq: DaqConfig) -> tuple[NiDigitalOut, NiDigitalIn]:
-    """The laser's trigger output and hardware-enable input as wired in daq (for DaqTriggerLaser)."""
-    trigger = NiDigitalOut(daq.laser_trigger_line, daq.io_timeout_s)
-    try:
-        enable = NiDigitalIn(daq.laser_enable_line, daq.laser_enable_active_high, daq.io_timeout_s)
-    except DaqUnavailableError:
-        trigger.close()
-        raise
-    return trigger, enable

@@ -10,7 +10,7 @@ import math
 
 from drivers.sim.camera_render import BundleCameraRenderer
 from drivers.sim.world import SimWorld
-from engine.ports import Frame
+from engine.ports import Frame, LaserHealth
 
 
 class SimAnalogOut:
@@ -87,19 +87,35 @@ class SimCamera:
 
 
 class SimLaser:
-    """The CO2 laser: one super pulse per fire(); the world marks the tissue where the fibre points."""
+    """The CO2 laser: one super pulse per fire(); the world marks the tissue where the fibre points.
+
+    In process the world steps on the engine's virtual clock, so the pulse is one instant of the world's time and
+    no watchdog can expire; shut_off() and rearm() latch and clear as the hardware's do."""
 
     def __init__(self, world: SimWorld) -> None:
         self._world = world
         self.interlock_closed = True
         self.pulses_delivered = 0
+        self.latched_by: str | None = None
 
     def interlock_ok(self) -> bool:
         return self.interlock_closed
 
     def fire(self, t_s: float) -> None:
+        if self.latched_by is not None:
+            raise RuntimeError(f"laser latched off ({self.latched_by}): reset first")
         if not self.interlock_closed:
             raise RuntimeError("laser hardware enable is open: pulse refused")
         pulse_s = self._world.config.laser.pulse_ms / 1000.0
         self._world.fire_laser(t_s + pulse_s / 2.0)
         self.pulses_delivered += 1
+
+    def keep_alive(self, t_s: float) -> LaserHealth:
+        return LaserHealth(None, 0)
+
+    def shut_off(self, reason: str) -> None:
+        if self.latched_by is None:
+            self.latched_by = reason
+
+    def rearm(self) -> None:
+        self.latched_by = None

@@ -2,8 +2,9 @@
 
 The parent side (drivers.sim.hardware_process) starts this in a spawned child with the names of the shared blocks
 (drivers.sim.hardware_layout); the loop here applies the set-values the engine queued, publishes the encoder angles,
-the ground truth and each frame as it is exposed, and takes the commands that are events (lift, fire, stop, the
-motor controllers' power stages) from the queue.
+the ground truth and each frame as it is exposed, steps the laser trigger's hardware (drivers.sim.laser_hardware)
+on the console's requests in shared memory, and takes the commands that are events (lift, stop, the motor
+controllers' power stages, the laser's enable input) from the queue.
 """
 
 from __future__ import annotations
@@ -23,20 +24,23 @@ import numpy as np
 from drivers.sim.config import SimulationConfig
 from drivers.sim.hardware_layout import (
     FRAME_SLOTS,
+    LASER_FIELDS,
+    MAX_PULSES,
     MAX_SHOTS,
+    PULSE_FIELDS,
     SETPOINT_SLOTS,
     STATE_A1,
     STATE_A2,
     STATE_ALIVE,
     STATE_FIELDS,
     STATE_LIFTED,
-    STATE_PULSES,
     STATE_T,
     TRUTH_SLOTS,
     HardwareCommand,
     Layout,
     shared_block,
 )
+from drivers.sim.laser_hardware import SimLaserHardware
 from drivers.sim.physics import build_sim_physics
 from engine.config import InstrumentConfig, parse_model
 
@@ -74,6 +78,8 @@ def run_hardware(
     setpoint = attach(layout.setpoint_name, (SETPOINT_SLOTS + 1, 3), "float64")
     truth = attach(layout.truth_name, (TRUTH_SLOTS + 1, 3), "float64")
     shots = attach(layout.shots_name, (MAX_SHOTS + 1, 5), "float64")
+    laser_block = attach(layout.laser_name, (LASER_FIELDS,), "float64")
+    pulses = attach(layout.pulses_name, (MAX_PULSES, PULSE_FIELDS), "float64")
 
     def now_s() -> float:
         return time.perf_counter() - epoch_perf_s
@@ -92,6 +98,15 @@ def run_hardware(
     world.settle(0.0)
     camera = sim.camera
     camera.restart()
+
+    def deliver_pulse(rise_s: float, pulse_s: float) -> None:
+        shot = world.fire_laser(max(rise_s, world.t_s) + pulse_s / 2.0)
+        index = int(shots[MAX_SHOTS, 0])
+        if index < MAX_SHOTS:
+            shots[index] = (shot.t_s, *shot.spot_drive_um, *shot.spot_tissue_um)
+        shots[MAX_SHOTS, 0] = index + 1
+
+    laser = SimLaserHardware(laser_block, pulses, deliver_pulse)
     period_s = 1.0 / config.rates.daq_hz
     next_s = now_s()
     frames_written = 0
@@ -121,15 +136,10 @@ def run_hardware(
                     world.set_stage_running(bool(running))
                 case ("motors_powered", powered):  # the motor controllers, in the engine's process
                     world.axes.enabled = bool(powered)
-                case ("fire", fire_t_s):
-                    sim.laser.fire(max(fire_t_s, world.t_s))
-                    shot = world.laser_shots[-1]
-                    index = int(shots[MAX_SHOTS, 0])
-                    if index < MAX_SHOTS:
-                        shots[index] = (shot.t_s, *shot.spot_drive_um, *shot.spot_tissue_um)
-                    shots[MAX_SHOTS, 0] = index + 1
-                    state[STATE_PULSES] = sim.laser.pulses_delivered
+                case ("laser_enable", closed):  # the operator's key or a door switch on the enable input
+                    laser.set_enable(bool(closed), now_s())
             t = now_s()
+            laser.step(t)
             setpoints_written = int(setpoint[SETPOINT_SLOTS, 0])
             setpoints_read = max(setpoints_read, setpoints_written - SETPOINT_SLOTS)
             while setpoints_read < setpoints_written:

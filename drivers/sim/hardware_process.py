@@ -9,11 +9,13 @@ the latest analog set-values in, encoder angles and frames out, in the same orde
 
 Shared state (all float64 unless named): a ring of set-values [t, v1, v2] with a write count (the DAQ's output
 buffer: the child applies every sample at its own time, as hardware-timed analog output does, however late the
-child's loop runs after a long frame render); state [t, angle1, angle2, lifted, pulses, alive];
+child's loop runs after a long frame render); state [t, angle1, angle2, lifted, alive];
 a ring of the probe's true tissue position [t, x, y] (the ground truth, for tools and tests only); a ring of frames
 (uint8/uint16 pixels) with [write index, t_acq, camera seq] per slot (the camera's own frame counter, so the
-engine sees the frames the camera dropped); laser shots [t, drive x, y, tissue x, y]. Commands that are events
-rather than levels (lift or lower the probe, fire, stop, the motor controllers' power stages) go through a queue.
+engine sees the frames the camera dropped); laser shots [t, drive x, y, tissue x, y]; the laser trigger's block and
+its pulse records (drivers.sim.laser_hardware: the console asks for a pulse there, the hardware times it and feeds
+its watchdog from there). Commands that are events rather than levels (lift or lower the probe, stop, the motor
+controllers' power stages, the laser's enable input) go through a queue.
 The motor controllers themselves stay in the engine's process, on its CAN bus (drivers.sim.process_channel).
 
 This module is the parent's side: the handle that starts and stops the child and the proxies the engine holds. What
@@ -22,6 +24,7 @@ runs in the child is drivers.sim.hardware_main; the blocks' layout, shared by bo
 
 from __future__ import annotations
 
+import logging
 import math
 import multiprocessing as mp
 import time
@@ -31,27 +34,45 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from drivers.laser.daq_trigger import DaqTriggerLaser
 from drivers.sim.config import SimulationConfig
 from drivers.sim.hardware_layout import (
     FRAME_SLOTS,
+    LASER_FEED_T,
+    LASER_FIELDS,
+    LASER_PULSE_COUNT,
+    MAX_PULSES,
     MAX_SHOTS,
+    PULSE_FIELDS,
     SETPOINT_SLOTS,
     STATE_A1,
     STATE_A2,
     STATE_ALIVE,
     STATE_FIELDS,
     STATE_LIFTED,
-    STATE_PULSES,
     TRUTH_SLOTS,
     HardwareCommand,
     Layout,
     shared_block,
 )
 from drivers.sim.hardware_main import run_hardware
+from drivers.sim.laser_channel import PulseRecord, SimLaserChannel, SimPulseTrigger, pulse_records
 from drivers.sim.world import LaserShot
 from engine.clock import RealClock
-from engine.config import InstrumentConfig
+from engine.config import InstrumentConfig, LaserConfig
 from engine.ports import Frame
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 90.0
+"""The longest the simulated instrument's process may take to become ready: generous, because on a loaded 2-core
+machine its start-up (an interpreter, numpy, OpenCV, the phantom's tissue) took many times its idle second or two
+and the earlier fixed 30 s wait failed; only a child that never becomes ready reaches it. Below the test server's
+own 120 s start-up limit (tests/server_harness.py), so that its retry sees this message."""
+_READY_POLL_S = 0.01
+
+_OPERATOR_WAIT_S = 2.0
+"""How long the operator's actions (lift, lower, the enable key) wait for the hardware to show them."""
 
 
 class SimHardwareProcess:
@@ -70,7 +91,10 @@ class SimHardwareProcess:
         setpoint_mem, self.setpoint = self._create(None, (SETPOINT_SLOTS + 1, 3), "float64")
         truth_mem, self.truth = self._create(None, (TRUTH_SLOTS + 1, 3), "float64")
         shots_mem, self.shots = self._create(None, (MAX_SHOTS + 1, 5), "float64")
+        laser_mem, self.laser = self._create(None, (LASER_FIELDS,), "float64")
+        pulses_mem, self.pulses = self._create(None, (MAX_PULSES, PULSE_FIELDS), "float64")
         self.frame_meta[:FRAME_SLOTS, 0] = -1
+        self.laser[LASER_FEED_T] = math.nan  # never fed: the watchdog runs from the console's first feed
         layout = Layout(
             shape,
             dtype,
@@ -80,8 +104,11 @@ class SimHardwareProcess:
             setpoint_mem.name,
             truth_mem.name,
             shots_mem.name,
+            laser_mem.name,
+            pulses_mem.name,
         )
         self.layout = layout
+        self.laser_channel = SimLaserChannel(laser_mem.name, pulses_mem.name)
         context = mp.get_context("spawn")
         self.commands: mp.Queue[HardwareCommand] = context.Queue()
         self._process = context.Process(
@@ -98,12 +125,31 @@ class SimHardwareProcess:
             ),
         )
         self._process.start()
-        deadline = time.monotonic() + 30.0
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        """Wait until the child says it runs (its loop's first step), for as long as START_TIMEOUT_S allows.
+
+        Start-up is the child's own work (a spawned interpreter importing numpy and OpenCV, then the phantom's
+        tissue made around the centre), a second or two on an idle machine and several times that when other
+        processes hold the cores. Readiness, not a fixed time, ends the wait; the limit only catches a child that
+        will never be ready, and a child that exits is reported at once with its exit code.
+        """
+        started_s = time.monotonic()
         while self.state[STATE_ALIVE] == 0.0:
-            if not self._process.is_alive() or time.monotonic() > deadline:
+            waited_s = time.monotonic() - started_s
+            if not self._process.is_alive():
+                code = self._process.exitcode
                 self.close()
-                raise RuntimeError("the simulated instrument's process did not start")
-            time.sleep(0.01)
+                raise RuntimeError(f"the simulated instrument's process did not start: it exited (code {code})")
+            if waited_s > START_TIMEOUT_S:
+                self.close()
+                raise RuntimeError(
+                    f"the simulated instrument's process did not start: not ready after {START_TIMEOUT_S:.0f} s "
+                    "(it was still starting; is the machine overloaded?)"
+                )
+            time.sleep(_READY_POLL_S)
+        log.info("the simulated instrument's process is ready after %.1f s", time.monotonic() - started_s)
 
     def _create(
         self, name: str | None, shape: tuple[int, ...], dtype: str
@@ -246,22 +292,28 @@ class ProcessCamera:
         return Frame(seq=camera_seq, t_acq_s=t_acq_s, pixels=pixels, um_per_px=self._um_per_px)
 
 
-class ProcessLaser:
-    def __init__(self, hardware: SimHardwareProcess) -> None:
+class ProcessLaser(DaqTriggerLaser):
+    """The laser driver on the simulated hardware's trigger: the same DaqTriggerLaser as on the PCIe-6321, with the
+    simulator's own controls (the enable input, as the operator's key) and records (pulses the hardware delivered)."""
+
+    def __init__(self, hardware: SimHardwareProcess, laser: LaserConfig) -> None:
+        super().__init__(SimPulseTrigger(hardware.laser, laser.watchdog_ms / 1000.0), laser)
         self._hardware = hardware
-        self.interlock_closed = True
 
-    def interlock_ok(self) -> bool:
-        return self.interlock_closed
-
-    def fire(self, t_s: float) -> None:
-        if not self.interlock_closed:
-            raise RuntimeError("laser hardware enable is open: pulse refused")
-        self._hardware.commands.put(("fire", t_s))
+    def set_enable(self, closed: bool) -> None:
+        """Close or open the laser's hardware-enable input; returns once the hardware reads it so."""
+        self._hardware.commands.put(("laser_enable", bool(closed)))
+        deadline = time.monotonic() + _OPERATOR_WAIT_S
+        while self.interlock_ok() != closed and time.monotonic() < deadline:
+            time.sleep(0.002)
 
     @property
     def pulses_delivered(self) -> int:
-        return int(self._hardware.state[STATE_PULSES])
+        return int(self._hardware.laser[LASER_PULSE_COUNT])
+
+    def pulse_records(self) -> list[PulseRecord]:
+        """Every pulse as the hardware timed it (its own clock): for tests and tools, never the engine."""
+        return pulse_records(self._hardware.laser, self._hardware.pulses)
 
 
 class ProcessOperator:
@@ -269,7 +321,7 @@ class ProcessOperator:
         self._hardware = hardware
 
     def _wait_lifted(self, lifted: bool) -> None:
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + _OPERATOR_WAIT_S
         while (self._hardware.state[STATE_LIFTED] == 1.0) != lifted and time.monotonic() < deadline:
             time.sleep(0.002)
 

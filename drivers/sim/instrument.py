@@ -159,7 +159,7 @@ def start_sim_hardware(
         analog_out=ProcessAnalogOut(hardware, config.actuator.v_limit_v),
         motors=motors,
         camera=ProcessCamera(hardware, probe.fps, probe.um_per_camera_px),
-        laser=ProcessLaser(hardware),
+        laser=ProcessLaser(hardware, config.laser),
         truth=ProcessTruth(hardware),
         operator=ProcessOperator(hardware),
         hardware=hardware,

@@ -209,7 +209,8 @@ def _check_laser(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
     details: dict[str, Any] = {"interlock_closed": laser.interlock_ok(), "pulse_ms": config.laser.pulse_ms}
     if config.devices.laser is Backend.DAQ_TRIGGER:
         details.update(
-            trigger_line=config.daq.laser_trigger_line,
+            counter=config.daq.laser_counter,
+            trigger_terminal=config.daq.laser_trigger_terminal,
             enable_line=config.daq.laser_enable_line,
             enable_active_high=config.daq.laser_enable_active_high,
         )

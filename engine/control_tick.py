@@ -3,8 +3,8 @@
 Planned point of the current motion program + the servo's correction -> engine.setpoint (clamped to the linear
 workspace, inverse kinematics, volts) -> analog output: that part runs here on a VirtualClock or a thread, or in the
 control loop's own process live (engine.control_process). The rest of the tick always runs here, from the set-point
-it sent: the encoder readback, the running scan's sample, the laser interlock, phase changes that follow from time,
-and telemetry. Anything a driver raises becomes a fault.
+it sent: the encoder readback, the running scan's sample, the laser interlock and the laser's watchdog feed, phase
+changes that follow from time, and telemetry. Anything a driver raises becomes a fault.
 """
 
 from __future__ import annotations
@@ -136,9 +136,13 @@ class ControlTick:
                 )
         try:
             enable_ok = bool(self._devices.laser.interlock_ok())
+            # The laser's hardware watchdog is fed here, by the tick's own work: an engine that hangs or dies stops
+            # feeding it, and the hardware drops the trigger and latches the laser off.
+            health = self._devices.laser.keep_alive(t_s)
         except Exception as error:
             self._fault(f"laser: {error}")
             return
+        self._targeting.on_laser_health(health)
         # Fed every tick, not only when arming is asked for, so the interlock's arm_refusal() (which the operator's
         # display and the aiming procedure wait on) reflects the hardware enable input as it is now.
         self._interlock.hardware_enable_ok = enable_ok

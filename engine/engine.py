@@ -30,7 +30,9 @@ engine's commands through the acquisition); the other parts only read it.
 
 E-stop holds the tip where it was commanded at the next tick. It deliberately does not switch the motors off: the
 tube is preloaded against the cams, so an unpowered axis would let it spring back across the tissue. Anything a
-driver raises becomes a fault: motion holds, the laser disarms, the scan keeps what it has.
+driver raises becomes a fault: motion holds, the laser disarms, the scan keeps what it has. E-stop and fault both
+drop the laser's trigger at once and latch the laser off (Laser.shut_off) until reset re-arms it; every control tick
+feeds the laser's hardware watchdog, so an engine that stops ticking leaves the laser latched off by its hardware.
 
 Frames. Scan plans and setpoints are in the drive frame; the mosaic is in the image frame, mapped to the drive frame
 with the session's calibration (ImageToDrive: L, phi). The engine never reads simulation ground truth.
@@ -191,9 +193,11 @@ class Engine:
     def _wire_state_machine(self) -> None:
         state = self.state
         state.on_enter(S.estop, lambda tr: self._halt("e-stop", ScanStatus.aborted))
+        state.on_enter(S.estop, lambda tr: self._targeting.shut_off_laser("e-stop"))
         state.on_enter(S.estop, lambda tr: self.interlock.estop())
         state.on_enter(S.fault, lambda tr: self._halt("fault", ScanStatus.faulted))
-        state.on_enter(S.fault, lambda tr: self.interlock.fault(state.state_snapshot().fault_cause or "fault"))
+        state.on_enter(S.fault, lambda tr: self._targeting.shut_off_laser(f"fault: {self._fault_cause()}"))
+        state.on_enter(S.fault, lambda tr: self.interlock.fault(self._fault_cause()))
         state.on_exit(S.laser_armed, self._leave_armed)
         state.set_gate(C.start_scan, self._gate_scan)
         state.set_gate(C.move_to_target, self._targeting.gate_move)
@@ -216,6 +220,9 @@ class Engine:
             self._targeting.forget_pulse()
             self._scans.end_unfinished_locked(scan_status)
         log.warning("motion halted: %s", why)
+
+    def _fault_cause(self) -> str:
+        return self.state.state_snapshot().fault_cause or "fault"
 
     def _fault(self, cause: str) -> None:
         log.error("fault: %s", cause)
@@ -305,6 +312,7 @@ class Engine:
         decision = self._decide(C.reset, source)
         if decision.accepted:
             self.interlock.reset()
+            self._targeting.rearm_laser()
         return decision
 
     def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:

@@ -97,6 +97,10 @@ class EventCode(str, Enum):
     laser_aimed = "laser.aimed", EventKind.laser
     laser_pulse = "laser.pulse", EventKind.laser
     """A pulse was delivered; details["probe_drive_um"] is where the probe was (drive frame)."""
+    laser_pulse_cut_short = "laser.pulse_cut_short", EventKind.laser
+    """The laser's hardware-enable input opened during a pulse, which ended it at once."""
+    laser_shut_off = "laser.shut_off", EventKind.laser
+    """E-stop or fault: the trigger was driven low and the laser latched off until reset."""
     # the engine: scans (an ended scan's code is scan.<its ScanStatus>, see scan_end_code)
     scan_started = "scan.started", EventKind.scan
     scan_completed = "scan.completed", EventKind.scan

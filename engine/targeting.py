@@ -9,6 +9,7 @@ bookkeeping of what was aimed at and when the pulse ends.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable
 
@@ -22,7 +23,10 @@ from engine.events import EventCode, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
 from engine.motion_control import MotionControl
+from engine.ports import LaserHealth
 from engine.vectors import pair
+
+log = logging.getLogger(__name__)
 
 S = InstrumentState
 
@@ -60,6 +64,7 @@ class Targeting:
         self.target_image_um: np.ndarray | None = None
         self._iteration = 0
         self._fire_end_s: float | None = None
+        self._pulses_cut_short = 0
 
     @property
     def _offset_um(self) -> np.ndarray:
@@ -160,3 +165,36 @@ class Targeting:
     def forget_pulse(self) -> None:
         """E-stop or fault: no pulse is waited for."""
         self._fire_end_s = None
+
+    def on_laser_health(self, health: LaserHealth) -> None:
+        """From every control tick, what the laser reported when its watchdog was fed: a pulse the enable input cut
+        short is reported (and the firing state ends with it); a laser its watchdog latched off is a fault."""
+        if health.pulses_cut_short > self._pulses_cut_short:
+            self._pulses_cut_short = health.pulses_cut_short
+            self._events.append(
+                EventCode.laser_pulse_cut_short,
+                "laser pulse cut short: the hardware enable input opened during it",
+                pulse_ms=self._laser_config.pulse_ms,
+            )
+            if self._fire_end_s is not None:
+                self._fire_end_s = None
+                self._state.complete(S.firing)
+        if health.latched_off is not None and self._state.current not in (S.fault, S.estop):
+            self._fault(f"laser: {health.latched_off}")
+
+    def shut_off_laser(self, why: str) -> None:
+        """E-stop or fault (the states' entry action): the trigger low now and the laser latched off until reset.
+        Never raises: the state is entered whatever the driver does, and a driver that fails here is logged."""
+        try:
+            self._devices.laser.shut_off(why)
+        except Exception:
+            log.critical("the laser could not be shut off (%s)", why, exc_info=True)
+            return
+        self._events.append(EventCode.laser_shut_off, f"laser trigger dropped and latched off: {why}", reason=why)
+
+    def rearm_laser(self) -> None:
+        """The engine's reset: the laser may fire again (once the interlock allows); a laser that cannot is a fault."""
+        try:
+            self._devices.laser.rearm()
+        except Exception as error:
+            self._fault(f"laser: cannot re-arm: {error}")

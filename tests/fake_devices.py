@@ -28,7 +28,7 @@ from engine.engine import Engine
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
 from engine.instrument_state import Decision, InstrumentState
-from engine.ports import Frame
+from engine.ports import Frame, LaserHealth
 from engine.probe_calibration import ProbeCalibration
 from engine.process_setup import use_one_opencv_thread
 
@@ -190,16 +190,25 @@ class FakeMotorAxes:
 
 @dataclass
 class FakeLaser:
-    """A Laser whose hardware enable input is `enable_ok`; keeps the time of every pulse it fired.
+    """A Laser whose hardware enable input is `enable_ok`; keeps the time of every pulse it fired, every watchdog
+    feed, shut-off and re-arm.
 
-    Like the real laser it refuses to fire with its enable input open. fail_with makes fire() raise, and
-    enable_fails_with makes reading the enable input raise (a broken digital input).
+    Like the real laser it refuses to fire with its enable input open or while latched off. fail_with makes fire()
+    raise, and enable_fails_with makes reading the enable input raise (a broken digital input); watchdog_latch and
+    pulses_cut_short are what the hardware reports at the next keep_alive() (a watchdog that expired, pulses the
+    enable input ended).
     """
 
     enable_ok: bool = True
     fired_at_s: list[float] = field(default_factory=list)
     fail_with: str | None = None
     enable_fails_with: str | None = None
+    fed_at_s: list[float] = field(default_factory=list)
+    shut_offs: list[str] = field(default_factory=list)
+    rearms: int = 0
+    latched_by: str | None = None
+    watchdog_latch: str | None = None
+    pulses_cut_short: int = 0
 
     def interlock_ok(self) -> bool:
         if self.enable_fails_with is not None:
@@ -209,9 +218,25 @@ class FakeLaser:
     def fire(self, t_s: float) -> None:
         if self.fail_with is not None:
             raise DeviceFailure(self.fail_with)
+        if self.latched_by is not None:
+            raise DeviceFailure(f"laser latched off ({self.latched_by}): reset first")
         if not self.enable_ok:
             raise DeviceFailure("laser hardware enable is open: pulse refused")
         self.fired_at_s.append(t_s)
+
+    def keep_alive(self, t_s: float) -> LaserHealth:
+        self.fed_at_s.append(t_s)
+        return LaserHealth(self.watchdog_latch, self.pulses_cut_short)
+
+    def shut_off(self, reason: str) -> None:
+        self.shut_offs.append(reason)
+        if self.latched_by is None:
+            self.latched_by = reason
+
+    def rearm(self) -> None:
+        self.rearms += 1
+        self.latched_by = None
+        self.watchdog_latch = None
 
 
 @dataclass

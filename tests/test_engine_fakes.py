@@ -245,6 +245,75 @@ def test_a_laser_that_fails_to_fire_faults_the_engine(aimed: FakeRig) -> None:
     assert aimed.laser.fired_at_s == [] and engine.interlock.latched_by.startswith("fault")
 
 
+# ------------------------------------------------------------------------------------- the laser's fault policy
+
+
+def test_every_control_tick_feeds_the_lasers_watchdog_at_its_time(ready: FakeRig) -> None:
+    engine = ready.engine
+    t0_s = ready.clock.now_s()
+    fed_before = len(ready.laser.fed_at_s)
+    engine.advance(10 * PERIOD_S)
+    fed = ready.laser.fed_at_s[fed_before:]
+    # One feed per tick, each at its tick's time.
+    assert len(fed) == 10 and np.diff(fed) == pytest.approx([PERIOD_S] * 9, abs=1e-9)
+    assert abs(fed[0] - t0_s) <= PERIOD_S + 1e-9
+
+
+def test_estop_during_a_pulse_drops_the_trigger_and_latches_the_laser_until_reset(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    aimed.require(engine.fire_laser(source="test"), "fire")
+    assert engine.state.current is S.firing
+    aimed.require(engine.estop(source="test"), "estop")
+    assert aimed.laser.shut_offs == ["e-stop"] and aimed.laser.latched_by == "e-stop"
+    [event] = engine.events.events(codes=[EventCode.laser_shut_off])
+    assert event.details["reason"] == "e-stop"
+    engine.advance(0.1)  # latched by the engine's own shut-off: not a fault of its own
+    assert engine.state.current is S.estop and aimed.laser.rearms == 0
+    aimed.require(engine.reset(source="test"), "reset")
+    assert aimed.laser.rearms == 1 and aimed.laser.latched_by is None
+    assert len(aimed.laser.fired_at_s) == 1
+
+
+def test_any_fault_drops_the_trigger_and_latches_the_laser_naming_the_fault(ready: FakeRig) -> None:
+    ready.analog_out.fail_with = "card removed"
+    ready.engine.advance(PERIOD_S)
+    assert ready.engine.state.current is S.fault
+    assert ready.laser.shut_offs == ["fault: motion drivers: card removed"]
+    ready.analog_out.fail_with = None
+    ready.engine.advance(0.1)
+    assert ready.laser.shut_offs == ["fault: motion drivers: card removed"]
+
+
+def test_a_laser_its_watchdog_latched_off_faults_the_engine(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.laser.watchdog_latch = "the trigger's watchdog expired: no keep-alive for 100 ms"
+    engine.advance(PERIOD_S)
+    assert engine.state.current is S.fault
+    assert _fault_cause(ready) == "laser: the trigger's watchdog expired: no keep-alive for 100 ms"
+    assert ready.laser.shut_offs == [f"fault: {_fault_cause(ready)}"]
+    ready.require(engine.reset(source="test"), "reset")
+    assert ready.laser.watchdog_latch is None
+    engine.advance(0.1)
+    assert engine.state.current is S.idle
+
+
+def test_a_pulse_the_enable_input_cut_short_is_reported_and_ends_firing(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    aimed.require(engine.fire_laser(source="test"), "fire")
+    t_fired_s = aimed.clock.now_s()
+    engine.advance(5 * PERIOD_S)
+    aimed.laser.pulses_cut_short = 1
+    engine.advance(PERIOD_S)
+    [event] = engine.events.events(codes=[EventCode.laser_pulse_cut_short])
+    assert 5 * PERIOD_S - 1e-9 <= event.t_s - t_fired_s <= 6 * PERIOD_S + 1e-9  # at the next tick
+    # Ready at once, not at the configured pulse's end (40 ms after firing).
+    assert engine.state.current is S.ready
+    engine.advance(0.1)
+    assert len(engine.events.events(codes=[EventCode.laser_pulse_cut_short])) == 1
+
+
 # ------------------------------------------------------------------------------------------------------ e-stop
 
 

@@ -14,8 +14,8 @@ from drivers.canopen.object_dictionary import FAULHABER_VENDOR_ID
 from drivers.daq.nidaq import PACKAGE_MISSING_MESSAGE
 from drivers.daq.setpoint_limits import output_limit_v
 from endoscan.cli import main
-from endoscan.commands.doctor import CAMERA_MEASURE_S, DEVICES
-from endoscan.configuration import EndoscanConfig, load_config, parse_config
+from endoscan.commands.doctor import CAMERA_MEASURE_S, DEGRADED_DROP_FRACTION, DEGRADED_FPS_FRACTION, DEVICES
+from endoscan.configuration import DEFAULT_CONFIG_PATH, EndoscanConfig, load_config, parse_config
 from endoscan.devices import DeviceUnavailable, open_devices
 from engine.clock import VirtualClock
 from engine.config import ConfigError
@@ -48,10 +48,20 @@ def by_device(out: str) -> dict[str, dict]:
 def test_doctor_finds_every_device_of_the_simulated_instrument_working(capsys):
     config = load_config()
     status, out, errors = run_doctor(capsys, "--json")
-    assert (status, errors) == (0, [])
     reports = by_device(out)
     assert list(reports) == list(DEVICES)
     assert all(report["ok"] and report["backend"] == "sim" for report in reports.values())
+    assert [reports[device]["status"] for device in ("motors", "daq", "laser")] == ["ok", "ok", "ok"]
+    # The simulated camera renders in a process of its own: on a loaded machine it drops frames, and the doctor
+    # says so. Whichever it measured, its verdict and the exit status follow from its own figures.
+    camera = reports["camera"]["details"]
+    keeps_rate = camera["measured_fps"] >= DEGRADED_FPS_FRACTION * camera["configured_fps"]
+    keeps_frames = camera["frames_dropped"] <= DEGRADED_DROP_FRACTION * (camera["frames"] + camera["frames_dropped"])
+    if keeps_rate and keeps_frames:
+        assert (status, errors, reports["camera"]["status"]) == (0, [], "ok")
+    else:
+        assert (status, reports["camera"]["status"]) == (1, "degraded")
+        assert errors == [f"endoscan doctor: camera (sim) degraded: {'; '.join(reports['camera']['degraded'])}"]
 
     controllers = reports["motors"]["details"]["controllers"]
     assert [(c["node_id"], c["axis"]) for c in controllers] == [
@@ -84,6 +94,27 @@ def test_doctor_finds_every_device_of_the_simulated_instrument_working(capsys):
     assert 0 < camera["measured_fps"] <= probe.fps * 1.01
 
     assert reports["laser"]["details"] == {"interlock_closed": True, "pulse_ms": config.laser.pulse_ms}
+
+
+def test_a_camera_slower_than_configured_is_degraded_in_plain_words_and_exits_1(tmp_path, capsys):
+    # 2000 fps of 640 x 640 frames: more than the simulated camera's process can render, so it drops frames and
+    # delivers far fewer than the configuration states. Measured, not assumed.
+    shipped = DEFAULT_CONFIG_PATH.read_text(encoding="utf-8")
+    assert shipped.count("\nfps = 120.0\n") == 1  # the active probe's (gastroflex_uhd)
+    path = write_config(tmp_path, shipped.replace("\nfps = 120.0\n", "\nfps = 2000.0\n"))
+    status, out, errors = run_doctor(capsys, "--config", str(path), "--device", "camera", "--json")
+    [report] = json.loads(out)
+    details = report["details"]
+    assert (status, report["ok"], report["status"]) == (1, True, "degraded")
+    assert details["configured_fps"] == 2000.0
+    assert details["measured_fps"] < DEGRADED_FPS_FRACTION * 2000.0 and details["frames_dropped"] > 0
+    reasons = report["degraded"]
+    assert reasons[0] == (
+        f"it delivered {details['measured_fps']:.1f} frames per second where the configuration states 2000"
+    )
+    assert errors == [f"endoscan doctor: camera (sim) degraded: {'; '.join(reasons)}"]
+    status, out, _ = run_doctor(capsys, "--config", str(path), "--device", "camera")
+    assert status == 1 and out.split()[:3] == ["camera", "sim", "DEGRADED"]
 
 
 def test_doctor_logs_the_motors_can_traffic_for_python_can_to_read(tmp_path, capsys):
@@ -119,8 +150,16 @@ def test_a_missing_ni_daq_fails_only_the_daq_and_exits_2(tmp_path, capsys):
     status, out, errors = run_doctor(capsys, "--config", str(path), "--json")
     reports = by_device(out)
     assert status == 2
-    assert reports["daq"] == {"device": "daq", "backend": "nidaq", "ok": False, "error": PACKAGE_MISSING_MESSAGE}
-    assert errors == [f"endoscan doctor: daq (nidaq): {PACKAGE_MISSING_MESSAGE}"]
+    assert reports["daq"] == {
+        "device": "daq",
+        "backend": "nidaq",
+        "ok": False,
+        "status": "failed",
+        "error": PACKAGE_MISSING_MESSAGE,
+    }
+    # The only failure; the simulated camera may add a "degraded" line of its own on a loaded machine.
+    failures = [line for line in errors if ") degraded: " not in line]
+    assert failures == [f"endoscan doctor: daq (nidaq): {PACKAGE_MISSING_MESSAGE}"]
     assert [device for device, report in reports.items() if report["ok"]] == ["motors", "camera", "laser"]
 
 

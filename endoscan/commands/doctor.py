@@ -6,9 +6,13 @@ Each device is checked on its own, so one missing device does not hide the state
     controllers on a CANopen virtual bus, so the whole CANopen path of the real instrument runs; --can-log FILE
     keeps the traffic (.asc or .blf);
   - daq: the analog outputs' range and channels;
-  - camera: resolution and frame rate, measured over CAMERA_MEASURE_S of frames;
+  - camera: resolution and frame rate, measured over CAMERA_MEASURE_S of frames and compared with the configured
+    rate (the active probe's fps): a rate below DEGRADED_FPS_FRACTION of it, or more than DEGRADED_DROP_FRACTION of
+    the frames dropped, is degraded;
   - laser: the state of the hardware-enable (interlock) input.
-Exit status 0 when every device is usable; otherwise 2, with one line per failing device on stderr.
+Each device's status is "ok", "degraded" (it works, but not as the configuration states: it can be used, with the
+reason in plain words) or "failed" (missing or not working). Exit status 0 when every device is ok, 1 when some are
+degraded and none failed, 2 when any failed; one line per degraded or failed device on stderr.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,11 @@ from engine.clock import RealClock
 
 DEVICES = ("motors", "daq", "camera", "laser")
 CAMERA_MEASURE_S = 0.5
+DEGRADED_FPS_FRACTION = 0.9
+"""A camera delivering less than this fraction of its configured frame rate is degraded."""
+DEGRADED_DROP_FRACTION = 0.1
+"""A camera dropping more than this fraction of its frames (gaps in its own frame counter) is degraded."""
+EXIT_OK, EXIT_DEGRADED, EXIT_FAILED = 0, 1, 2
 _CAMERA_BUFFER_DRAIN_FRAMES = 64
 _CAMERA_POLL_S = 0.002
 
@@ -42,17 +52,34 @@ class CheckFailed(Exception):
     """A device that opened but does not work as it must; the message is one line."""
 
 
+class Status(str, Enum):
+    ok = "ok"
+    degraded = "degraded"
+    failed = "failed"
+
+
 @dataclass(frozen=True)
 class DeviceReport:
+    """One device's outcome. ok means usable (status ok or degraded); degraded carries the reasons in plain words."""
+
     device: str
     backend: str
     ok: bool
     details: dict[str, Any] | None = None
     error: str | None = None
+    degraded: tuple[str, ...] = ()
+
+    @property
+    def status(self) -> Status:
+        if not self.ok:
+            return Status.failed
+        return Status.degraded if self.degraded else Status.ok
 
     def to_dict(self) -> dict[str, Any]:
-        outcome = {"details": self.details} if self.ok else {"error": self.error}
-        return {"device": self.device, "backend": self.backend, "ok": self.ok, **outcome}
+        outcome: dict[str, Any] = {"details": self.details} if self.ok else {"error": self.error}
+        if self.degraded:
+            outcome["degraded"] = list(self.degraded)
+        return {"device": self.device, "backend": self.backend, "ok": self.ok, "status": self.status.value, **outcome}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -90,14 +117,22 @@ def _doctor(args: argparse.Namespace) -> int:
         print(json.dumps([report.to_dict() for report in reports], indent=2))
     else:
         for report in reports:
-            print(
-                f"{report.device:<7} {report.backend:<12} "
-                f"{'ok  ' + json.dumps(report.details) if report.ok else 'FAILED'}"
-            )
-    failed = [report for report in reports if not report.ok]
-    for report in failed:
-        print(f"endoscan doctor: {report.device} ({report.backend}): {report.error}", file=sys.stderr)
-    return 2 if failed else 0
+            outcome = {
+                Status.ok: "ok  ",
+                Status.degraded: "DEGRADED  ",
+                Status.failed: "FAILED",
+            }[report.status]
+            print(f"{report.device:<7} {report.backend:<12} {outcome}{json.dumps(report.details) if report.ok else ''}")
+    for report in reports:
+        if report.status is Status.failed:
+            print(f"endoscan doctor: {report.device} ({report.backend}): {report.error}", file=sys.stderr)
+        elif report.status is Status.degraded:
+            reasons = "; ".join(report.degraded)
+            print(f"endoscan doctor: {report.device} ({report.backend}) degraded: {reasons}", file=sys.stderr)
+    statuses = {report.status for report in reports}
+    if Status.failed in statuses:
+        return EXIT_FAILED
+    return EXIT_DEGRADED if Status.degraded in statuses else EXIT_OK
 
 
 def check_device(device: str, builder: DeviceBuilder, stack: ExitStack) -> DeviceReport:
@@ -109,7 +144,7 @@ def check_device(device: str, builder: DeviceBuilder, stack: ExitStack) -> Devic
         return DeviceReport(device, backend, ok=False, error=error.cause)
     except (CanopenFault, CameraUnavailableError, CheckFailed) as error:
         return DeviceReport(device, backend, ok=False, error=" ".join(str(error).split()))
-    return DeviceReport(device, backend, ok=True, details=details)
+    return DeviceReport(device, backend, ok=True, details=details, degraded=tuple(_DEGRADATIONS[device](details)))
 
 
 def _check_motors(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
@@ -200,7 +235,25 @@ def _check_camera(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
         "frames": len(frames),
         "frames_dropped": last.seq - first.seq + 1 - len(frames),
         "measured_over_s": CAMERA_MEASURE_S,
+        "configured_fps": builder.config.active_probe.fps,
     }
+
+
+def _camera_degradations(details: dict[str, Any]) -> list[str]:
+    """What the camera's measurement says against the configuration, in plain words (empty when it keeps to it)."""
+    reasons = []
+    configured_fps, measured_fps = details["configured_fps"], details["measured_fps"]
+    if measured_fps is None or measured_fps < DEGRADED_FPS_FRACTION * configured_fps:
+        measured = "no rate (one frame)" if measured_fps is None else f"{measured_fps:.1f} frames per second"
+        reasons.append(f"it delivered {measured} where the configuration states {configured_fps:g}")
+    dropped, frames = details["frames_dropped"], details["frames"]
+    if dropped > DEGRADED_DROP_FRACTION * (frames + dropped):
+        reasons.append(f"it dropped {dropped} of {frames + dropped} frames in {CAMERA_MEASURE_S:g} s")
+    return reasons
+
+
+def _no_degradations(details: dict[str, Any]) -> list[str]:
+    return []
 
 
 def _check_laser(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
@@ -216,6 +269,13 @@ def _check_laser(builder: DeviceBuilder, stack: ExitStack) -> dict[str, Any]:
         )
     return details
 
+
+_DEGRADATIONS: dict[str, Callable[[dict[str, Any]], list[str]]] = {
+    "motors": _no_degradations,
+    "daq": _no_degradations,
+    "camera": _camera_degradations,
+    "laser": _no_degradations,
+}
 
 _CHECKS: dict[str, Callable[[DeviceBuilder, ExitStack], dict[str, Any]]] = {
     "motors": _check_motors,

@@ -32,7 +32,7 @@ PULSE_RISE, PULSE_FALL, PULSE_ENDED_BY, PULSE_LENGTH = range(PULSE_FIELDS)
 """A pulse record: rise and fall in the hardware's time (fall NaN while high), what ended it (a PulseEnd), and the
 length the console asked for."""
 
-LASER_FIELDS = 16
+LASER_FIELDS = 17
 (
     LASER_WATCHDOG_S,  # console: the watchdog's timeout, 0 until the console arms it
     LASER_FEED_T,  # console: the time of its newest watchdog feed (the shared clock)
@@ -50,6 +50,7 @@ LASER_FIELDS = 16
     LASER_EXPIRED_AT_S,
     LASER_PULSE_COUNT,  # hardware: pulses started so far (records in the pulse ring)
     LASER_REFUSED,  # hardware: fire requests it refused (latched, enable open, pulse in progress)
+    LASER_MAX_FEED_GAP_S,  # hardware: the longest gap between two feeds the watchdog let pass (to size its timeout)
 ) = range(LASER_FIELDS)
 
 

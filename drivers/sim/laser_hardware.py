@@ -34,6 +34,7 @@ from drivers.sim.hardware_layout import (
     LASER_FIRE_PULSE_S,
     LASER_FIRE_SEQ,
     LASER_LINE,
+    LASER_MAX_FEED_GAP_S,
     LASER_PULSE_COUNT,
     LASER_REARM_ACK,
     LASER_REARM_SEQ,
@@ -91,8 +92,11 @@ class SimLaserHardware:
         """Apply what happened up to now_s: feeds, edges that came due, the watchdog, the console's requests."""
         laser = self._laser
         feed_s = float(laser[LASER_FEED_T])
-        if math.isfinite(feed_s):  # NaN until the console's first feed: the watchdog runs from then on
-            self._last_feed_s = max(self._last_feed_s, min(feed_s, now_s))
+        if math.isfinite(feed_s) and feed_s > self._last_feed_s:  # NaN until the console's first feed
+            feed_s = min(feed_s, now_s)
+            if math.isfinite(self._last_feed_s) and laser[LASER_EXPIRED] == 0.0:
+                laser[LASER_MAX_FEED_GAP_S] = max(laser[LASER_MAX_FEED_GAP_S], feed_s - self._last_feed_s)
+            self._last_feed_s = feed_s
         if laser[LASER_REARM_SEQ] > laser[LASER_REARM_ACK]:
             # A console that re-arms is alive: the watchdog counts afresh from now.
             laser[LASER_EXPIRED] = 0.0

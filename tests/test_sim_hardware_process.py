@@ -7,7 +7,10 @@ import time
 import numpy as np
 import pytest
 
+from drivers.laser.daq_trigger import LaserRefusedError
+from drivers.sim.hardware_process import SimHardwareProcess
 from drivers.sim.instrument import start_sim_hardware
+from drivers.sim.laser_hardware import TIMEBASE_S, PulseEnd
 from endoscan.configuration import load_config
 from engine.clock import RealClock
 from waiting import wait_until
@@ -89,6 +92,22 @@ def test_lifting_the_probe_shows_the_darkfield_and_the_laser_marks_once_per_puls
     assert len(shots) == 1
     # The fibre sits 1000 um to the +x side of the probe (config laser offset).
     assert shots[0].spot_drive_um[0] - 1000.0 == pytest.approx(0.0, abs=40.0)
+    # The hardware timed the pulse: the configured 40 ms on its own time base.
+    assert sim.laser.wait_pulse_end(10.0)
+    [pulse] = sim.laser.pulse_records()
+    assert pulse.ended_by is PulseEnd.counter
+    assert pulse.length_s == pytest.approx(config.laser.pulse_ms / 1000.0, abs=TIMEBASE_S)
+
+
+def test_the_operators_enable_key_gates_the_laser_in_the_hardware(hardware):
+    sim, clock, _ = hardware
+    sim.laser.set_enable(False)
+    assert sim.laser.interlock_ok() is False
+    with pytest.raises(LaserRefusedError, match="hardware enable is open"):
+        sim.laser.fire(clock.now_s())
+    sim.laser.set_enable(True)
+    assert sim.laser.interlock_ok() is True
+    assert sim.laser.pulses_delivered == 1
 
 
 def test_the_ground_truth_follows_the_tip_over_the_dragged_tissue(hardware):
@@ -105,3 +124,15 @@ def test_the_ground_truth_follows_the_tip_over_the_dragged_tissue(hardware):
     assert moved[0] == pytest.approx(expected_um, abs=40.0)
     assert abs(moved[1]) < 40.0
     sim.analog_out.write_v(0.0, 0.0, clock.now_s())
+
+
+def test_a_hardware_process_that_dies_while_starting_is_reported_at_once_with_its_exit_code(tmp_path):
+    config = load_config()
+    missing = tmp_path / "no_such_phantom.png"
+    simulation = config.simulation.model_copy(
+        update={"tissue": config.simulation.tissue.model_copy(update={"phantom": str(missing)})}
+    )
+    with pytest.raises(RuntimeError) as raised:
+        SimHardwareProcess(config, simulation, RealClock(), seed=7)
+    # Not after START_TIMEOUT_S: the wait ends when the child exits.
+    assert str(raised.value) == "the simulated instrument's process did not start: it exited (code 1)"

@@ -5,8 +5,8 @@ Prints, from the simulated hardware's records (drivers.sim.laser_hardware):
     configured pulse_ms;
   - a console killed with SIGKILL during a pulse, for the configured pulse and for a pulse longer than the watchdog:
     how long after the kill the trigger went low and the watchdog latched the laser off, against watchdog_ms;
-  - the live engine on the simulated instrument, idle for --live-s: the longest gap between two watchdog feeds
-    from its control tick, against watchdog_ms (the margin before a loaded machine trips the watchdog).
+  - the live engine on the simulated instrument (started, nothing commanded) for --live-s: the longest gap between
+    two watchdog feeds from its control tick, against watchdog_ms (the margin before a loaded machine trips it).
 Run it on an idle machine and under load (stress-ng --cpu 2 --timeout 60s) and compare.
 
     python tests/bench/bench_laser_pulse.py [--pulses 20] [--live-s 10]
@@ -27,7 +27,7 @@ from drivers.sim.hardware_layout import LASER_EXPIRED, LASER_EXPIRED_AT_S, LASER
 from drivers.sim.hardware_process import SimHardwareProcess
 from drivers.sim.laser_channel import PulseRecord, pulse_records
 from endoscan.configuration import load_config
-from endoscan.procedures import open_session
+from endoscan.session import build_session
 from engine.clock import RealClock
 
 CONSOLE = Path(__file__).resolve().parents[1] / "laser_console.py"
@@ -102,7 +102,7 @@ def kill_during_pulse(
 
 
 def live_feed_gap_s(live_s: float) -> tuple[float, bool, str]:
-    session = open_session(load_config(), realtime=True)
+    session = build_session(load_config(), realtime=True)
     try:
         time.sleep(live_s)
         hardware = session.sim.hardware

@@ -50,7 +50,7 @@ LASER_FIELDS = 17
     LASER_EXPIRED_AT_S,
     LASER_PULSE_COUNT,  # hardware: pulses started so far (records in the pulse ring)
     LASER_REFUSED,  # hardware: fire requests it refused (latched, enable open, pulse in progress)
-    LASER_MAX_FEED_GAP_S,  # hardware: the longest gap between two feeds the watchdog let pass (to size its timeout)
+    LASER_MAX_FEED_AGE_S,  # hardware: the oldest the newest feed has been at a step, while armed (to size the timeout)
 ) = range(LASER_FIELDS)
 
 

@@ -34,7 +34,7 @@ from drivers.sim.hardware_layout import (
     LASER_FIRE_PULSE_S,
     LASER_FIRE_SEQ,
     LASER_LINE,
-    LASER_MAX_FEED_GAP_S,
+    LASER_MAX_FEED_AGE_S,
     LASER_PULSE_COUNT,
     LASER_REARM_ACK,
     LASER_REARM_SEQ,
@@ -92,11 +92,8 @@ class SimLaserHardware:
         """Apply what happened up to now_s: feeds, edges that came due, the watchdog, the console's requests."""
         laser = self._laser
         feed_s = float(laser[LASER_FEED_T])
-        if math.isfinite(feed_s) and feed_s > self._last_feed_s:  # NaN until the console's first feed
-            feed_s = min(feed_s, now_s)
-            if math.isfinite(self._last_feed_s) and laser[LASER_EXPIRED] == 0.0:
-                laser[LASER_MAX_FEED_GAP_S] = max(laser[LASER_MAX_FEED_GAP_S], feed_s - self._last_feed_s)
-            self._last_feed_s = feed_s
+        if math.isfinite(feed_s):  # NaN until the console's first feed: the watchdog runs from then on
+            self._last_feed_s = max(self._last_feed_s, min(feed_s, now_s))
         if laser[LASER_REARM_SEQ] > laser[LASER_REARM_ACK]:
             # A console that re-arms is alive: the watchdog counts afresh from now.
             laser[LASER_EXPIRED] = 0.0
@@ -105,6 +102,10 @@ class SimLaserHardware:
         watchdog_s = float(laser[LASER_WATCHDOG_S])
         running = watchdog_s > 0 and math.isfinite(self._last_feed_s)  # armed by the console and fed once
         expiry_s = self._last_feed_s + watchdog_s if running else math.inf
+        if running and laser[LASER_EXPIRED] == 0.0:
+            # What the watchdog compares with its timeout; a late step of this loop reads a newer feed first, so
+            # only the console's own silence shows here.
+            laser[LASER_MAX_FEED_AGE_S] = max(laser[LASER_MAX_FEED_AGE_S], now_s - self._last_feed_s)
         if self._fall_at_s is not None and self._fall_at_s <= min(now_s, expiry_s):
             self._fall(self._fall_at_s, PulseEnd.counter)
         if laser[LASER_EXPIRED] == 0.0 and now_s >= expiry_s:

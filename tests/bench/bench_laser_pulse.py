@@ -5,8 +5,9 @@ Prints, from the simulated hardware's records (drivers.sim.laser_hardware):
     configured pulse_ms;
   - a console killed with SIGKILL during a pulse, for the configured pulse and for a pulse longer than the watchdog:
     how long after the kill the trigger went low and the watchdog latched the laser off, against watchdog_ms;
-  - the live engine on the simulated instrument (started, nothing commanded) for --live-s: the longest gap between
-    two watchdog feeds from its control tick, against watchdog_ms (the margin before a loaded machine trips it).
+  - the live engine on the simulated instrument (started, nothing commanded) for --live-s: the oldest its newest
+    watchdog feed (from its control tick) was when the hardware looked, against watchdog_ms (the margin before a
+    loaded machine trips the watchdog).
 Run it on an idle machine and under load (stress-ng --cpu 2 --timeout 60s) and compare.
 
     python tests/bench/bench_laser_pulse.py [--pulses 20] [--live-s 10]
@@ -23,7 +24,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from drivers.sim.hardware_layout import LASER_EXPIRED, LASER_EXPIRED_AT_S, LASER_MAX_FEED_GAP_S
+from drivers.sim.hardware_layout import LASER_EXPIRED, LASER_EXPIRED_AT_S, LASER_MAX_FEED_AGE_S
 from drivers.sim.hardware_process import SimHardwareProcess
 from drivers.sim.laser_channel import PulseRecord, pulse_records
 from endoscan.configuration import load_config
@@ -101,14 +102,14 @@ def kill_during_pulse(
     return record, killed_s, float(hardware.laser[LASER_EXPIRED_AT_S])
 
 
-def live_feed_gap_s(live_s: float) -> tuple[float, bool, str]:
+def live_feed_age_s(live_s: float) -> tuple[float, bool, str]:
     session = build_session(load_config(), realtime=True)
     try:
         time.sleep(live_s)
         hardware = session.sim.hardware
         assert hardware is not None
         return (
-            float(hardware.laser[LASER_MAX_FEED_GAP_S]),
+            float(hardware.laser[LASER_MAX_FEED_AGE_S]),
             bool(hardware.laser[LASER_EXPIRED] == 1.0),
             session.engine.state.current.value,
         )
@@ -142,9 +143,9 @@ def main() -> None:
             )
     finally:
         hardware.close()
-    gap_s, expired, state = live_feed_gap_s(args.live_s)
+    age_s, expired, state = live_feed_age_s(args.live_s)
     print(
-        f"live engine, idle {args.live_s:g} s: longest gap between watchdog feeds {1e3 * gap_s:.1f} ms "
+        f"live engine, idle {args.live_s:g} s: oldest watchdog feed {1e3 * age_s:.1f} ms "
         f"(watchdog {watchdog_ms:g} ms), watchdog {'EXPIRED' if expired else 'never expired'}, state {state}"
     )
 

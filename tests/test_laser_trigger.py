@@ -4,11 +4,13 @@ The simulated hardware (drivers.sim.laser_hardware, in its own process) stamps e
 pulse lengths asserted here are the hardware's and hold however loaded the machine is; wall time only bounds the
 waits. A feeder thread plays the engine's control tick: it calls keep_alive() every millisecond, which feeds the
 hardware watchdog and checks the enable input during a pulse. The kill test runs the laser driver in a console
-process of its own (tests/laser_console.py) and kills it with SIGKILL during a pulse.
+process of its own (tests/laser_console.py) and kills it with SIGKILL during a pulse; the last test runs the live
+engine, whose control ticks feed the watchdog, and stops it.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -21,13 +23,15 @@ from pathlib import Path
 import pytest
 
 from drivers.laser.daq_trigger import DaqTriggerLaser, LaserRefusedError
-from drivers.sim.hardware_layout import LASER_EXPIRED, LASER_EXPIRED_AT_S, LASER_REFUSED
+from drivers.sim.hardware_layout import LASER_EXPIRED, LASER_EXPIRED_AT_S, LASER_FEED_T, LASER_REFUSED
 from drivers.sim.hardware_process import SimHardwareProcess
 from drivers.sim.laser_channel import PulseRecord, SimPulseTrigger, pulse_records
 from drivers.sim.laser_hardware import TIMEBASE_S, PulseEnd
 from endoscan.configuration import load_config
+from endoscan.session import build_session
 from engine.clock import RealClock
 from engine.config import LaserConfig
+from engine.instrument_state import InstrumentState
 from engine.ports import LaserHealth
 from waiting import wait_until
 
@@ -326,3 +330,25 @@ def test_a_console_killed_during_a_pulse_leaves_the_trigger_low_within_the_watch
     with pytest.raises(LaserRefusedError, match="watchdog expired"):
         laser.fire(clock.now_s())
     assert len(pulse_records(sim.laser, sim.pulses)) == before + 1
+
+
+def test_the_live_engine_feeds_the_watchdog_from_its_ticks_and_a_stopped_engine_leaves_the_laser_latched_off():
+    session = build_session(load_config(), realtime=True)
+    devices = session.devices
+    try:
+        assert session.sim is not None and session.sim.hardware is not None
+        laser_block = session.sim.hardware.laser
+        wait_until(lambda: math.isfinite(laser_block[LASER_FEED_T]), WAIT_S, "the engine's first feed")
+        first_feed_s = float(laser_block[LASER_FEED_T])
+        # Half a second of the hardware's time fed by the engine's control ticks, the watchdog never expiring.
+        wait_until(lambda: laser_block[LASER_FEED_T] > first_feed_s + 0.5, WAIT_S, "half a second of feeds")
+        assert laser_block[LASER_EXPIRED] == 0.0
+        assert session.engine.state.current is not InstrumentState.fault
+        session.engine.stop()  # the engine's loops end: nothing feeds the watchdog any more
+        last_feed_s = float(laser_block[LASER_FEED_T])
+        wait_until(lambda: laser_block[LASER_EXPIRED] == 1.0, WAIT_S, "the watchdog expired")
+        watchdog_s = session.engine.config.laser.watchdog_ms / 1000.0
+        assert float(laser_block[LASER_EXPIRED_AT_S]) == pytest.approx(last_feed_s + watchdog_s, abs=TIMEBASE_S)
+    finally:
+        assert devices is not None
+        devices.close()

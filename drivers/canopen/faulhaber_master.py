@@ -29,8 +29,8 @@ Supervision, reported once per cause through on_fault(cause) and kept in state()
     judges late and does not mistake its own delay for a silent controller; a toggle bit that does not alternate,
     an NMT state other than operational, or a boot-up message (the controller rebooted) also fault;
   - the position readback, judged the same way: stale after can.stale_periods unanswered queries;
-  - EMCY messages, to which the master reacts itself (the fault policy in the README, "CANopen"): the drive that sent it is
-    switched to Switch On Disabled at once, as its fault switches may leave it enabled; the other drive holds;
+  - EMCY messages, to which the master reacts itself (the README's fault policy under "CANopen"): the drive that sent
+    it is switched to Switch On Disabled at once, as its fault switches may leave it enabled; the other drive holds;
   - the statusword leaving Operation Enabled while the motors are meant to be powered;
   - the CAN bus: a send that fails (a bus-off raises here) or an error frame, reported as "CAN bus: ...".
 Each cause also reaches whoever reads the position: measured_deg() raises it once (ControllerFault, or

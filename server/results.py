@@ -12,6 +12,7 @@ Everything here runs on the archiver's own thread or a request's worker thread, 
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -28,6 +29,8 @@ from server.settings import DataDir
 from server.store import Store
 
 log = logging.getLogger(__name__)
+_write_numbers = itertools.count(1)
+"""Numbers each write of this process (itertools.count's next() is atomic under the GIL)."""
 
 RESULT_FILES = ("mosaic.png", "mosaic.ome.tif", "trajectory.csv", "events.jsonl", "summary.json")
 _POLL_S = 0.25
@@ -114,24 +117,27 @@ class ScanArchiver:
     # ------------------------------------------------------------------------------------------------ tracking
 
     def track(self, record: ScanRecord) -> _Tracked:
-        """Register a scan of this session (idempotent): its database row is queued at once."""
+        """Register a scan of this session (idempotent): its folder made and its database row queued before any
+        other thread can see it. The request that starts a scan and the archiver woken by its start event both
+        register it; a registration published before its folder existed let the archiver's first write fail."""
         with self._lock:
             tracked = self._tracked.get(record.scan_id)
             if tracked is not None:
                 return tracked
             directory = self._paths.scan_dir(record.scan_id)
+            directory.mkdir(parents=True, exist_ok=True)
+            remove_leftover_temporaries(directory)
             tracked = _Tracked(record, directory, time.time())
+            self._store.add_scan(
+                record.scan_id,
+                self._session_id,
+                record.status.value,
+                record.plan.model_dump(mode="json"),
+                record.figures.to_dict(),
+                tracked.created_at,
+                str(directory),
+            )
             self._tracked[record.scan_id] = tracked
-        directory.mkdir(parents=True, exist_ok=True)
-        self._store.add_scan(
-            record.scan_id,
-            self._session_id,
-            record.status.value,
-            record.plan.model_dump(mode="json"),
-            record.figures.to_dict(),
-            tracked.created_at,
-            str(directory),
-        )
         return tracked
 
     def live_record(self, scan_id: int) -> ScanRecord | None:
@@ -207,14 +213,29 @@ class ScanArchiver:
         return summary
 
 
+_TEMPORARY_MARK = ".tmp-"
+"""In the name of a file being written aside (".events.tmp-<unique>.jsonl"): only such files are ever removed."""
+
+
 def _replace(target: Path, write: Callable[[Path], object], suffix: str) -> None:
-    """Write through a temporary file beside the target, then rename over it: readers see old or new, whole."""
-    temporary = target.with_name(f".{target.name.removesuffix(suffix)}.{os.getpid()}.tmp{suffix}")
+    """Write through a temporary file beside the target, then rename over it: readers see old or new, whole. The
+    temporary name is unique to this one write, so no other writer (thread or process) can rename or remove it."""
+    stem = target.name.removesuffix(suffix)
+    temporary = target.with_name(f".{stem}{_TEMPORARY_MARK}{os.getpid()}-{next(_write_numbers)}{suffix}")
     try:
         write(temporary)
         os.replace(temporary, target)
     finally:
         temporary.unlink(missing_ok=True)
+
+
+def remove_leftover_temporaries(directory: Path) -> list[Path]:
+    """Remove what a writer killed mid-write left in a scan folder (its temporaries; never a result file)."""
+    removed = [path for path in directory.glob(f".*{_TEMPORARY_MARK}*") if path.is_file()]
+    for path in removed:
+        path.unlink(missing_ok=True)
+        log.warning("removed %s, left by a write that did not finish", path)
+    return removed
 
 
 def _replace_json(target: Path, document: dict) -> None:
@@ -235,4 +256,5 @@ def mark_interrupted(rows: list) -> None:
         ended = row["snapshot_at"] or row["started_at"] or row["created_at"]
         summary.update({"status": "interrupted", "partial": True, "ended_at": ended})
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_leftover_temporaries(path.parent)
         _replace_json(path, summary)

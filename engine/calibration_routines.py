@@ -13,8 +13,9 @@ from typing import Protocol
 
 import numpy as np
 
-from engine.bundle_calibration import BundleCalibration
+from engine.bundle_calibration import BundleCalibration, calibrate_bundle
 from engine.config import InstrumentConfig
+from engine.darkfield_check import measure_darkfield
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode
 from engine.json_types import JsonValue
@@ -50,8 +51,14 @@ class RoutineHost(Protocol):
         """Move the tip by offset_um from where it is commanded; returns the start."""
         ...
 
-    def install_pipeline(self, background: np.ndarray) -> None:
-        """Calibrate the bundle on a darkfield background (ValueError if it cannot) and start tracking."""
+    @property
+    def background(self) -> np.ndarray | None:
+        """The darkfield in use (captured or loaded with the probe's calibration), None before one."""
+        ...
+
+    def install_pipeline(self, background: np.ndarray, bundle: BundleCalibration | None = None) -> None:
+        """Start tracking on a darkfield background and the bundle measured on it (calibrated here when None;
+        ValueError if it cannot be)."""
         ...
 
     def install_calibration(self, calibration: ProbeCalibration) -> None: ...
@@ -104,18 +111,27 @@ class BackgroundRoutine(CalibrationRoutine):
         self.wants_frames = False
         background = np.round(self._sum / self._count).astype(pixels.dtype)
         try:
-            self.engine.install_pipeline(background)
+            bundle = calibrate_bundle(background)
         except ValueError as error:
             self.engine.finish_routine(False, EventCode.background_failed, f"background calibration failed: {error}")
             return
-        bundle = self.engine.bundle_calibration
+        # Checked before anything is installed: a refused capture leaves the darkfield in use as it was.
+        figures = measure_darkfield(background, bundle, self.engine.background)
+        refusal = figures.refusal(self.engine.settings.darkfield_limits)
+        if refusal is not None:
+            self.engine.finish_routine(
+                False, EventCode.background_failed, f"darkfield refused: {refusal}", **figures.as_details()
+            )
+            return
+        self.engine.install_pipeline(background, bundle)
         self.engine.finish_routine(
             True,
             EventCode.background_captured,
             "darkfield background captured",
             frames=self._count,
-            bundle_center_px=None if bundle is None else list(bundle.center_px),
-            bundle_radius_px=None if bundle is None else bundle.radius_px,
+            bundle_center_px=list(bundle.center_px),
+            bundle_radius_px=bundle.radius_px,
+            **figures.as_details(),
         )
 
 

@@ -366,9 +366,10 @@ class Engine:
         else:
             self.state.request(C.abort_scan, source="engine", reason=message)
 
-    def install_pipeline(self, background: np.ndarray) -> None:
-        """Calibrate the bundle on a darkfield background and start tracking with a fresh mosaicker."""
-        bundle = calibrate_bundle(background)
+    def install_pipeline(self, background: np.ndarray, bundle: BundleCalibration | None = None) -> None:
+        """Start tracking with a fresh mosaicker on a darkfield background and the bundle measured on it (calibrated
+        here when None)."""
+        bundle = calibrate_bundle(background) if bundle is None else bundle
         self.background = background
         pipeline = ImagingPipeline(bundle, background=background)
         self._runner.close_mosaicker(self._acquisition.mosaicker)

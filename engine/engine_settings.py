@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from engine.darkfield_check import DarkfieldLimits
+
 
 @dataclass(frozen=True)
 class EngineSettings:
@@ -33,6 +35,19 @@ class EngineSettings:
     to some 20 um RMS over 1.8 mm legs) passes, a specimen that moved during the scans (100s of um) does not."""
     calibration_scan_speed_um_s: float = 1000.0
     calibration_directions: int = 2
+    darkfield_max_structure: float = 0.05
+    """Relative structure a darkfield capture may show between 1.5 and 10 core spacings (engine.darkfield_check:
+    0.014-0.035 measured on darkfields, 0.063-0.36 on tissue)."""
+    darkfield_max_brightening: float = 1.5
+    """A capture this many times as bright as the probe's previous darkfield is taken for tissue or light."""
+    darkfield_max_fill_fraction: float = 0.5
+    """A capture whose mean inside the bundle exceeds this fraction of the camera's full scale is not a darkfield."""
     max_frame_step_fov: float = 0.1
     """The largest step between two camera frames, as a fraction of the field of view, that scans and calibration
     legs are slowed to keep when the camera delivers fewer frames than planned (engine.scan_pacing)."""
+
+    @property
+    def darkfield_limits(self) -> DarkfieldLimits:
+        return DarkfieldLimits(
+            self.darkfield_max_structure, self.darkfield_max_brightening, self.darkfield_max_fill_fraction
+        )

@@ -11,11 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exception_handlers import http_exception_handler, request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic.json_schema import models_json_schema
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server import routes_control, routes_laser, routes_logs, routes_scans, ws
 from server.guard import ApiError, CommandGuard, command_name
@@ -23,6 +24,8 @@ from server.runtime import ServerRuntime
 from server.ws_messages import STREAM_MESSAGES
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+_UNPARSABLE_BODY = "There was an error parsing the body"
+"""FastAPI's detail for a request body it could not decode."""
 
 
 def create_app(runtime: ServerRuntime) -> FastAPI:
@@ -57,6 +60,15 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
             body = error.body if isinstance(error.body, (dict, list, str, int, float, bool)) else None
             guard.audit(principal, command_name(request), body, 422, f"{where}: {first.get('msg', 'invalid')}")
         return await request_validation_exception_handler(request, error)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException):
+        # FastAPI answers a body it cannot decode (bytes that are not UTF-8) with an undocumented 400 of its own;
+        # it is an invalid body like any other, answered 422 in the documented shape and audited.
+        if error.status_code == 400 and str(error.detail).startswith(_UNPARSABLE_BODY):
+            issue = {"type": "json_invalid", "loc": ("body",), "msg": "the body is not JSON text (not UTF-8)"}
+            return await invalid_request(request, RequestValidationError([{**issue, "input": None}]))
+        return await http_exception_handler(request, error)
 
     for module in (routes_control, routes_scans, routes_laser, routes_logs, ws):
         app.include_router(module.build_router(guard))

@@ -7,7 +7,7 @@ from enum import Enum
 from pathlib import Path
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 
 from engine.scan_record import ScanRecord
@@ -37,6 +37,7 @@ from server.api_responses import (
 )
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard, refused_unless_accepted, source_of
+from server.query_params import ScanIdPath
 from server.results import RESULT_FILES
 from server.runtime import ServerRuntime, StoredPlan
 
@@ -201,11 +202,13 @@ def build_router(guard: CommandGuard) -> APIRouter:
         response_model_exclude_unset=True,
         responses={**UNAUTHENTICATED, **INVALID_PARAMETERS},
     )
-    def list_scans(principal: Principal = authenticated, limit: int = 200) -> list[dict]:
+    def list_scans(
+        principal: Principal = authenticated, limit: int = Query(200, ge=1, le=10_000, description="newest first")
+    ) -> list[dict]:
         """Every scan, newest first, of this session and the earlier ones (ids are kept across restarts)."""
         return [
             scan_document(runtime, row, runtime.archiver.live_record(row["scan_id"]))
-            for row in runtime.store.scans(limit=max(1, min(limit, 10_000)))
+            for row in runtime.store.scans(limit=limit)
         ]
 
     def row_of(scan_id: int) -> dict:
@@ -220,7 +223,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
         response_model_exclude_unset=True,
         responses={**UNAUTHENTICATED, **NOT_FOUND, **INVALID_PARAMETERS},
     )
-    def get_scan(scan_id: int, principal: Principal = authenticated) -> dict:
+    def get_scan(scan_id: ScanIdPath, principal: Principal = authenticated) -> dict:
         row = row_of(scan_id)
         document = scan_document(runtime, row, runtime.archiver.live_record(scan_id))
         document["summary"] = row["summary"]
@@ -245,7 +248,7 @@ def build_router(guard: CommandGuard) -> APIRouter:
         )
 
     def add_result_route(name: str) -> None:
-        def download(scan_id: int, principal: Principal = authenticated) -> Response:
+        def download(scan_id: ScanIdPath, principal: Principal = authenticated) -> Response:
             return result_file(scan_id, name)
 
         download.__doc__ = f"The scan's {name} (while it runs: as it is now)."

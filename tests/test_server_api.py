@@ -236,6 +236,32 @@ def test_a_laser_target_beyond_the_fibres_reach_gets_422_naming_the_workspace(al
     assert "out of the laser's reach" in detail["reason"] and "|x| <= 1850 um" in detail["reason"]
 
 
+@pytest.mark.parametrize(
+    ("url", "parameter"),
+    [
+        ("/api/scans/99999999999999999999999", "scan_id"),
+        ("/api/scans/0/summary.json", "scan_id"),
+        ("/api/audit?scan_id=-3117903009526385305714688", "scan_id"),
+        ("/api/events?since_s=inf", "since_s"),
+        ("/api/events?until_s=1e300", "until_s"),
+        ("/api/scans?limit=0", "limit"),
+    ],
+)
+def test_ids_and_times_beyond_what_the_records_hold_get_422_naming_the_parameter(alice, url, parameter):
+    response = alice.get(url)
+    assert response.status_code == 422, response.text
+    assert [issue["loc"][-1] for issue in response.json()["detail"]] == [parameter]
+
+
+def test_a_body_that_is_not_utf8_gets_422_and_is_audited(alice):
+    since = time.time()
+    response = alice.post("/api/plans", content=b"\xff\xfe{", headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"][0]["type"] == "json_invalid"
+    audit = alice.get(f"/api/audit?since_s={since}").json()
+    assert [(entry["command"], entry["outcome"], entry["body"]) for entry in audit] == [("plans", "invalid", None)]
+
+
 def test_engine_refusals_are_409_with_the_engines_reason(alice):
     response = alice.post("/api/scans/current/pause")
     assert response.status_code == 409

@@ -100,6 +100,9 @@ class EventCode(str, Enum):
     laser_pulse_cut_short = "laser.pulse_cut_short", EventKind.laser
     """The laser's hardware-enable input opened during a pulse, which ended it at once."""
     laser_shut_off = "laser.shut_off", EventKind.laser
+    laser_watchdog_late = "laser.watchdog_late", EventKind.laser
+    """The laser's hardware watchdog held it off while it was not firing (the console late, not gone): a warning;
+    an armed laser is disarmed, and the latch is cleared."""
     """E-stop or fault: the trigger was driven low and the laser latched off until reset."""
     # the engine: scans (an ended scan's code is scan.<its ScanStatus>, see scan_end_code)
     scan_started = "scan.started", EventKind.scan
@@ -132,6 +135,8 @@ class EventCode(str, Enum):
     session_started = "session.started", EventKind.info
     scan_interrupted = "scan.interrupted", EventKind.info
     """A scan of an earlier server session that stopped while it ran (logged by the next session at start-up)."""
+    storage_full = "storage.full", EventKind.device
+    """The data disk is full: the running scan was stopped, its last whole snapshot kept on disk."""
 
 
 SCAN_END_CODES = frozenset(

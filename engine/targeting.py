@@ -214,7 +214,8 @@ class Targeting:
 
     def on_laser_health(self, health: LaserHealth) -> None:
         """From every control tick, what the laser reported when its watchdog was fed: a pulse the enable input cut
-        short is reported (and the firing state ends with it); a laser its watchdog latched off is a fault."""
+        short is reported (and the firing state ends with it); a laser its watchdog latched off is handled by
+        _on_watchdog_latch."""
         if health.pulses_cut_short > self._pulses_cut_short:
             self._pulses_cut_short = health.pulses_cut_short
             self._events.append(
@@ -226,7 +227,31 @@ class Targeting:
                 self._fire_end_s = None
                 self._state.complete(S.firing)
         if health.latched_off is not None and self._state.current not in (S.fault, S.estop):
-            self._fault(f"laser: {health.latched_off}")
+            self._on_watchdog_latch(health.latched_off)
+
+    def _on_watchdog_latch(self, why: str) -> None:
+        """The laser's hardware held it off by itself because the console fed its watchdog late. The hardware has
+        already made it safe; what the engine adds depends on what the laser was doing. A pulse in progress was cut
+        short: a fault, as any pulse not delivered as commanded. An armed laser is disarmed (the operator arms
+        again, every condition checked afresh). An idle laser only means the console was late (a busy computer):
+        a warning, and the latch is cleared, since firing still needs an arming. A laser that cannot be re-armed
+        is a fault."""
+        if self._fire_end_s is not None or self._state.current is S.firing:
+            self._fault(f"laser: {why}")
+            return
+        was_armed = self._interlock.disarm("the console fed the laser's watchdog too late (a busy computer); arm again")
+        try:
+            self._devices.laser.rearm()
+        except Exception as error:
+            self._fault(f"laser: {why}; cannot re-arm: {error}")
+            return
+        self._events.append(
+            EventCode.laser_watchdog_late,
+            "The laser was held off for a moment: the console fed its safety watchdog too late (a busy computer)."
+            + (" It was disarmed; arm it again." if was_armed else " It is available again."),
+            reason=why,
+            was_armed=was_armed,
+        )
 
     def shut_off_laser(self, why: str) -> None:
         """E-stop or fault (the states' entry action): the trigger low now and the laser latched off until reset.

@@ -285,17 +285,49 @@ def test_any_fault_drops_the_trigger_and_latches_the_laser_naming_the_fault(read
     assert ready.laser.shut_offs == ["fault: motion drivers: card removed"]
 
 
-def test_a_laser_its_watchdog_latched_off_faults_the_engine(ready: FakeRig) -> None:
+WATCHDOG_LATE = "the trigger's watchdog expired: no keep-alive for 100 ms"
+
+
+def test_a_watchdog_that_held_an_idle_laser_off_is_a_warning_and_the_laser_is_available_again(
+    ready: FakeRig,
+) -> None:
+    """A busy computer feeds the watchdog late: the hardware held the laser off, the instrument goes on."""
     engine = ready.engine
-    ready.laser.watchdog_latch = "the trigger's watchdog expired: no keep-alive for 100 ms"
+    ready.laser.watchdog_latch = WATCHDOG_LATE
+    engine.advance(PERIOD_S)
+    assert engine.state.current is S.ready and ready.laser.rearms == 1 and ready.laser.watchdog_latch is None
+    late = [event for event in engine.events.events() if event.code is EventCode.laser_watchdog_late]
+    assert len(late) == 1 and late[0].details == {"reason": WATCHDOG_LATE, "was_armed": False}
+    assert late[0].message.endswith("(a busy computer). It is available again.")
+    assert ready.laser.shut_offs == []
+
+
+def test_a_watchdog_that_held_an_armed_laser_off_disarms_it(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    engine.advance(0.1)
+    assert engine.state.current is S.laser_armed
+    aimed.laser.watchdog_latch = WATCHDOG_LATE
+    engine.advance(2 * PERIOD_S)
+    assert engine.state.current is S.ready and not engine.interlock.armed
+    late = [event for event in engine.events.events() if event.code is EventCode.laser_watchdog_late]
+    assert len(late) == 1 and late[0].message.endswith("It was disarmed; arm it again.")
+    decision = engine.fire_laser(source="test")
+    assert not decision.accepted and aimed.laser.fired_at_s == []
+
+
+def test_a_watchdog_that_cut_a_pulse_short_faults_the_engine(aimed: FakeRig) -> None:
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    aimed.require(engine.fire_laser(source="test"), "fire")
+    assert engine.state.current is S.firing
+    aimed.laser.watchdog_latch = WATCHDOG_LATE
     engine.advance(PERIOD_S)
     assert engine.state.current is S.fault
-    assert _fault_cause(ready) == "laser: the trigger's watchdog expired: no keep-alive for 100 ms"
-    assert ready.laser.shut_offs == [f"fault: {_fault_cause(ready)}"]
-    ready.require(engine.reset(source="test"), "reset")
-    assert ready.laser.watchdog_latch is None
-    engine.advance(0.1)
-    assert engine.state.current is S.idle
+    assert _fault_cause(aimed) == f"laser: {WATCHDOG_LATE}"
+    assert aimed.laser.shut_offs == [f"fault: {_fault_cause(aimed)}"]
+    aimed.require(engine.reset(source="test"), "reset")
+    assert aimed.laser.watchdog_latch is None
 
 
 def test_a_pulse_the_enable_input_cut_short_is_reported_and_ends_firing(aimed: FakeRig) -> None:

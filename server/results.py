@@ -12,10 +12,12 @@ Everything here runs on the archiver's own thread or a request's worker thread, 
 
 from __future__ import annotations
 
+import errno
 import itertools
 import json
 import logging
 import os
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from engine.engine import Engine
+from engine.events import EventCode
 from engine.mosaic_export import write_ome_tiff, write_png
 from engine.scan_record import ScanRecord, write_trajectory_csv
 from server.settings import DataDir
@@ -37,6 +40,7 @@ _POLL_S = 0.25
 _FINAL_SETTLE_S = 0.2
 """The final results are written this long after the scan's end at the earliest: the frames still in the image
 pipeline when it ended (a few frame periods) are inserted into its mosaic by then."""
+_DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 _FRESH_ENOUGH_S = 0.5
 """A download within this long of the last snapshot is served that snapshot instead of rendering a new one."""
 
@@ -49,6 +53,7 @@ class _Tracked:
     lock: threading.Lock = field(default_factory=threading.Lock)
     snapshot_at: float | None = None
     final: bool = False
+    disk_full: bool = False
 
 
 class ScanArchiver:
@@ -164,39 +169,76 @@ class ScanArchiver:
         with tracked.lock:
             if tracked.final:
                 return
-            record = tracked.record
-            directory = tracked.directory
-            mosaic = record.mosaic
-            if final and record.t_ended_s is not None:
-                # A frame in the image pipeline when the scan ended still lands in the mosaic: wait for it.
-                time.sleep(max(0.0, _FINAL_SETTLE_S - (self._engine.clock.now_s() - record.t_ended_s)))
-            region_um = None if mosaic is None else mosaic.bounds_um()
-            if region_um is not None:
-                # One region for both, so that the PNG and the OME-TIFF match pixel for pixel.
-                _replace(directory / "mosaic.png", lambda path: write_png(path, mosaic, region_um), ".png")
-                _replace(
-                    directory / "mosaic.ome.tif",
-                    lambda path: write_ome_tiff(path, mosaic, region_um=region_um),
-                    ".ome.tif",
+            try:
+                self._write_files(tracked, final)
+            except OSError as error:
+                if error.errno not in _DISK_FULL_ERRNOS:
+                    raise
+                self._disk_full(tracked)
+                return
+            if tracked.disk_full:
+                tracked.disk_full = False
+                log.warning(
+                    "scan %d: there is room on the data disk again; its files are written", tracked.record.scan_id
                 )
-            if record.samples:
-                _replace(directory / "trajectory.csv", lambda path: write_trajectory_csv(path, record), ".csv")
-            events = self._store.events(scan_id=record.scan_id, limit=100_000)
+
+    def _disk_full(self, tracked: _Tracked) -> None:
+        """The data disk is full: the scan is stopped (its mosaic kept in memory, its files on disk the last whole
+        snapshot, since every file is replaced whole or not at all), the operator told once, and the final files
+        written by a later pass once there is room."""
+        if tracked.disk_full:
+            return
+        tracked.disk_full = True
+        record = tracked.record
+        if not record.finished and not self._engine.stop_scan(source="archiver").accepted:
+            self._engine.abort_scan(source="archiver")
+        free_mb = shutil.disk_usage(tracked.directory).free / 1e6
+        kept = "no files yet" if tracked.snapshot_at is None else "its files as they were at the last snapshot"
+        self._engine.events.append(
+            EventCode.storage_full,
+            f"The data disk is full ({free_mb:.0f} MB free): scan {record.scan_id} was stopped so that nothing more is "
+            f"lost. It keeps {kept}; make room on the disk and its final files are written.",
+            scan_id=record.scan_id,
+            data_dir=str(self._paths.root),
+            free_bytes=int(free_mb * 1e6),
+        )
+        log.error("scan %d: the data disk is full; the scan was stopped", record.scan_id)
+
+    def _write_files(self, tracked: _Tracked, final: bool) -> None:
+        """Each result file replaced whole; the summary last, then the database row (see the module docstring)."""
+        record = tracked.record
+        directory = tracked.directory
+        mosaic = record.mosaic
+        if final and record.t_ended_s is not None:
+            # A frame in the image pipeline when the scan ended still lands in the mosaic: wait for it.
+            time.sleep(max(0.0, _FINAL_SETTLE_S - (self._engine.clock.now_s() - record.t_ended_s)))
+        region_um = None if mosaic is None else mosaic.bounds_um()
+        if region_um is not None:
+            # One region for both, so that the PNG and the OME-TIFF match pixel for pixel.
+            _replace(directory / "mosaic.png", lambda path: write_png(path, mosaic, region_um), ".png")
             _replace(
-                directory / "events.jsonl",
-                lambda path: path.write_text("".join(json.dumps(event) + "\n" for event in events), encoding="utf-8"),
-                ".jsonl",
+                directory / "mosaic.ome.tif",
+                lambda path: write_ome_tiff(path, mosaic, region_um=region_um),
+                ".ome.tif",
             )
-            now = time.time()
-            summary = self.summary(record, partial=not final)
-            if final:
-                summary["control_loop"] = self._engine.loop_stats.snapshot().as_dict()
-            _replace_json(directory / "summary.json", summary)
-            self._store.update_scan(
-                record.scan_id, record.status.value, summary, summary["started_at"], summary["ended_at"], now, final
-            )
-            tracked.snapshot_at = now
-            tracked.final = final
+        if record.samples:
+            _replace(directory / "trajectory.csv", lambda path: write_trajectory_csv(path, record), ".csv")
+        events = self._store.events(scan_id=record.scan_id, limit=100_000)
+        _replace(
+            directory / "events.jsonl",
+            lambda path: path.write_text("".join(json.dumps(event) + "\n" for event in events), encoding="utf-8"),
+            ".jsonl",
+        )
+        now = time.time()
+        summary = self.summary(record, partial=not final)
+        if final:
+            summary["control_loop"] = self._engine.loop_stats.snapshot().as_dict()
+        _replace_json(directory / "summary.json", summary)
+        self._store.update_scan(
+            record.scan_id, record.status.value, summary, summary["started_at"], summary["ended_at"], now, final
+        )
+        tracked.snapshot_at = now
+        tracked.final = final
         log.info("scan %d: %s results written to %s", record.scan_id, "final" if final else "partial", directory)
 
     def summary(self, record: ScanRecord, partial: bool) -> dict:

@@ -51,6 +51,10 @@ _MIGRATIONS = {1: "ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT ''"}
 """From schema version n to n + 1. Events recorded before version 2 have no code (an empty string)."""
 RUNNING_STATUSES = ("approaching", "running", "paused")
 _COMMIT_EVERY = 500
+_FULL_RETRY_S = 0.5
+"""A batch the full disk refused is tried again this often."""
+_FULL_GIVE_UP_S = 2.0
+"""Stopping with the disk full, the held writes are tried this long before they are given up (and counted)."""
 _STOP = object()
 
 
@@ -82,6 +86,8 @@ class Store:
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self.write_failures = 0
+        self.disk_full = False
+        """The last commit found the data disk full (its writes are held and retried)."""
 
     @staticmethod
     def _prepare(connection: sqlite3.Connection) -> None:
@@ -162,39 +168,71 @@ class Store:
             raise StoreError(f"the database writer did not commit within {timeout_s:g} s")
 
     def _writer_main(self) -> None:
-        connection = self._writer_connection
         while True:
-            item = self._queue.get()
-            pending: list[threading.Event] = []
-            stop = False
-            count = 0
-            while True:
-                if item is _STOP:
-                    stop = True
-                elif isinstance(item, threading.Event):
-                    pending.append(item)
-                else:
-                    try:
-                        connection.execute(*item)
-                    except sqlite3.Error:
-                        self.write_failures += 1
-                        log.exception("database write failed: %s", item[0])
-                    count += 1
-                if count >= _COMMIT_EVERY:
-                    break
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-            try:
-                connection.commit()
-            except sqlite3.Error:
-                self.write_failures += 1
-                log.exception("database commit failed")
+            batch, pending, stop = self._next_batch()
+            self._commit(batch, stop)
             for event in pending:
                 event.set()
             if stop:
                 return
+
+    def _next_batch(self) -> tuple[list[tuple[str, tuple]], list[threading.Event], bool]:
+        """The writes queued now (at most _COMMIT_EVERY, waiting for the first), the flushes among them, and
+        whether stop() was asked for."""
+        batch: list[tuple[str, tuple]] = []
+        pending: list[threading.Event] = []
+        item = self._queue.get()
+        while True:
+            if item is _STOP:
+                return batch, pending, True
+            if isinstance(item, threading.Event):
+                pending.append(item)
+            else:
+                batch.append(item)
+            if len(batch) >= _COMMIT_EVERY:
+                return batch, pending, False
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return batch, pending, False
+
+    def _commit(self, batch: list[tuple[str, tuple]], stopping: bool) -> None:
+        """Commit one batch. A full disk keeps the whole batch (SQLite may roll the transaction back) and tries
+        again every _FULL_RETRY_S, so a full data disk delays the records instead of losing them; other errors lose
+        the one write, counted and logged. Stopping, a full disk is waited for _FULL_GIVE_UP_S at most."""
+        connection = self._writer_connection
+        waited_s = 0.0
+        while True:
+            try:
+                for sql, params in batch:
+                    try:
+                        connection.execute(sql, params)
+                    except sqlite3.Error as error:
+                        if _disk_full(error):
+                            raise
+                        self.write_failures += 1
+                        log.exception("database write failed: %s", sql)
+                connection.commit()
+            except sqlite3.Error as error:
+                connection.rollback()
+                if not _disk_full(error):
+                    self.write_failures += 1
+                    log.exception("database commit failed")
+                    return
+                if not self.disk_full:
+                    log.error("database: the data disk is full; %d writes are held until there is room", len(batch))
+                self.disk_full = True
+                if stopping and waited_s >= _FULL_GIVE_UP_S:
+                    self.write_failures += len(batch)
+                    log.error("database: the disk is still full at shutdown; %d writes were lost", len(batch))
+                    return
+                time.sleep(_FULL_RETRY_S)
+                waited_s += _FULL_RETRY_S
+                continue
+            if self.disk_full:
+                log.warning("database: there is room on the data disk again; the held writes are committed")
+            self.disk_full = False
+            return
 
     # -- writes by kind
 
@@ -378,3 +416,8 @@ def _scan_row(row: sqlite3.Row) -> dict:
         "results_dir": row["results_dir"],
         "final": bool(row["final"]),
     }
+
+
+def _disk_full(error: sqlite3.Error) -> bool:
+    """SQLite's "database or disk is full" (SQLITE_FULL), which more room cures, unlike the other errors."""
+    return getattr(error, "sqlite_errorname", "") == "SQLITE_FULL"

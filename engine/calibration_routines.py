@@ -8,6 +8,7 @@ routines depend on that protocol, not on the Engine class that steps them.
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime
 from typing import Protocol
 
@@ -22,7 +23,7 @@ from engine.json_types import JsonValue
 from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram
 from engine.ports import Frame
-from engine.probe_calibration import ProbeCalibration, fit_image_to_drive
+from engine.probe_calibration import ProbeCalibration, ProbeCalibrationError, fit_image_to_drive
 
 
 class RoutineHost(Protocol):
@@ -159,6 +160,9 @@ class PhiRoutine(CalibrationRoutine):
         self._settle_until_s: float | None = None
         self._pairs_drive: list[np.ndarray] = []
         self._pairs_image: list[np.ndarray] = []
+        self._frames = 0
+        self._rejected = 0
+        self._lowest_rate_hz = math.inf
 
     def begin(self, t_s: float) -> None:
         self._waypoints = phi_waypoints_um(
@@ -171,6 +175,9 @@ class PhiRoutine(CalibrationRoutine):
         self._leg()
 
     def _leg(self) -> None:
+        rate_hz = self.engine.camera_frame_rate_hz
+        if rate_hz > 0:
+            self._lowest_rate_hz = min(self._lowest_rate_hz, rate_hz)
         waypoint = self._waypoints.pop(0)
         offset = waypoint - self.engine.commanded_um
         self._start_cmd = self.engine.move_by(offset, self._leg_speed_um_s())
@@ -188,8 +195,23 @@ class PhiRoutine(CalibrationRoutine):
         return min(settings.calibration_scan_speed_um_s, max(rate_hz * step_um / 1.875, 20.0))
 
     def on_estimate(self, frame: Frame, estimate: FrameEstimate, commanded_um: np.ndarray | None) -> None:
+        self._frames += 1
         if estimate.accepted:
             self._latest_est = np.asarray(estimate.position_um, dtype=float)
+        else:
+            self._rejected += 1
+
+    def _frames_details(self) -> dict[str, JsonValue]:
+        lowest = None if math.isinf(self._lowest_rate_hz) else round(self._lowest_rate_hz, 1)
+        return {"frames": self._frames, "rejected_frames": self._rejected, "lowest_frame_rate_hz": lowest}
+
+    def _why_not(self, specimen_cause: str) -> str:
+        """The likeliest cause of a failed or refused fit, for the operator: frames that came too late or too few
+        (a busy computer, a camera short of its rate) are named as such, not taken for a moving specimen."""
+        shortfall = frames_shortfall(
+            self._lowest_rate_hz, self.engine.config.active_probe.fps, self._frames, self._rejected
+        )
+        return shortfall or specimen_cause
 
     def advance(self, t_s: float, motion: MotionProgram) -> None:
         if not motion.done(t_s):
@@ -212,19 +234,35 @@ class PhiRoutine(CalibrationRoutine):
         engine = self.engine
         if len(self._pairs_drive) < 3:
             engine.finish_routine(
-                False, EventCode.phi_failed, "phi calibration failed: the mosaic did not track the calibration scans"
+                False,
+                EventCode.phi_failed,
+                "phi calibration failed: the mosaic did not track the calibration scans; "
+                + self._why_not("does the tissue have texture the camera can follow?"),
+                **self._frames_details(),
             )
             return
-        fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
+        try:
+            fit = fit_image_to_drive(np.array(self._pairs_drive), np.array(self._pairs_image))
+        except ProbeCalibrationError as error:
+            # The mosaic stood still while the tip moved (registration locked on the bundle, or no texture).
+            engine.finish_routine(
+                False,
+                EventCode.phi_failed,
+                f"phi calibration failed: {error}; "
+                + self._why_not("does the tissue have texture the camera can follow?"),
+                **self._frames_details(),
+            )
+            return
         limit_um = engine.settings.calibration_max_residual_um
         if fit.residual_um > limit_um:
             engine.finish_routine(
                 False,
                 EventCode.phi_rejected,
                 f"phi calibration refused: the scans disagree by {fit.residual_um:.1f} um "
-                f"(limit {limit_um:g} um); is the specimen moving?",
+                f"(limit {limit_um:g} um); " + self._why_not("is the specimen moving?"),
                 phi_deg=fit.phi_deg,
                 residual_um=fit.residual_um,
+                **self._frames_details(),
             )
             return
         # The mosaic is in um through the probe's known optics, so L stays 1: on tissue the fitted scale mixes the
@@ -243,6 +281,30 @@ class PhiRoutine(CalibrationRoutine):
             residual_um=fit.residual_um,
             legs=len(self._pairs_drive),
         )
+
+
+SHORT_FRAME_RATE_FRACTION = 0.5
+"""A camera delivering less than this fraction of the probe's frame rate is short of frames."""
+MANY_REJECTED_FRACTION = 0.3
+"""More than this fraction of a routine's frames rejected means the registration could not follow."""
+
+
+def frames_shortfall(lowest_rate_hz: float, nominal_fps: float, frames: int, rejected: int) -> str | None:
+    """Why the frames of a calibration could not carry it, in words an operator acts on, or None when they could.
+    A camera short of its rate is named first: on a busy computer frames come late and few, and the scans then
+    disagree as if the specimen had moved."""
+    if math.isfinite(lowest_rate_hz) and lowest_rate_hz < SHORT_FRAME_RATE_FRACTION * nominal_fps:
+        return (
+            f"the camera delivered only {lowest_rate_hz:.0f} of its {nominal_fps:.0f} frames per second: the "
+            "computer may be too busy to follow the calibration scans; close other programs or wait, then calibrate "
+            "again"
+        )
+    if frames > 0 and rejected > MANY_REJECTED_FRACTION * frames:
+        return (
+            f"{100 * rejected / frames:.0f} % of the frames could not be registered: the tissue may lack texture "
+            "the camera can follow, or it moved"
+        )
+    return None
 
 
 def phi_waypoints_um(

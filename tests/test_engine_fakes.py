@@ -414,3 +414,33 @@ def test_estop_mid_move_holds_the_point_commanded_at_the_next_tick_with_the_moto
     assert engine.state.current is S.estop and engine.interlock.latched_by == "estop"
     # The preloaded tube would spring back unpowered: the drives stay on.
     assert aimed.motors.calls == calls_before and aimed.motors.powered
+
+
+@pytest.mark.parametrize(
+    ("fps", "cause"),
+    [
+        # A camera short of its rate (a busy computer) is named as the cause, not the specimen.
+        (20.0, "the camera delivered only 20 of its 120 frames per second: the computer may be too busy"),
+        # At its rate, the still image never moves as the commands say: the mosaic stood still, and that is said
+        # (this used to raise out of the control tick).
+        (None, "the mosaic did not follow the scan; does the tissue have texture the camera can follow?"),
+    ],
+)
+def test_a_phi_calibration_that_fails_names_late_or_rejected_frames_as_the_cause(fps: float | None, cause: str) -> None:
+    rig = fake_engine(fps=fps)
+    rig.bring_to_ready()
+    rig.calibrate()
+    engine = rig.engine
+    assert engine.config.active_probe.fps == 120.0
+    seq = engine.events.last_seq
+    rig.require(engine.calibrate_phi(source="test"), "phi calibration")
+    rig.run_until(lambda: engine.state.current is S.ready, 120.0, "the phi calibration's end")
+    ended = [
+        event
+        for event in engine.events.events()
+        if event.seq > seq and event.code in (EventCode.phi_failed, EventCode.phi_rejected, EventCode.phi_calibrated)
+    ]
+    assert len(ended) == 1 and ended[0].code is not EventCode.phi_calibrated, ended
+    assert cause in ended[0].message, ended[0].message
+    assert "is the specimen moving?" not in ended[0].message
+    assert ended[0].details["frames"] > 0

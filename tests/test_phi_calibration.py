@@ -6,11 +6,13 @@ phi matters most to the laser: the fibre sits 1 mm beside the probe, so every 0.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from endoscan.procedures import open_session
-from engine.calibration_routines import phi_waypoints_um
+from engine.calibration_routines import frames_shortfall, phi_waypoints_um
 from sim_recordings import sim_config
 
 LEG_UM = 1800.0
@@ -53,3 +55,14 @@ def test_phi_is_within_half_a_degree_on_mechanisms_of_other_seeds(seed: int) -> 
         assert calibration.fit is not None and calibration.fit.residual_um < 30.0
     finally:
         session.close()
+
+
+def test_the_cause_named_for_frames_that_could_not_carry_a_calibration() -> None:
+    assert frames_shortfall(115.0, 120.0, 900, 30) is None
+    assert frames_shortfall(math.inf, 120.0, 0, 0) is None
+    late = frames_shortfall(31.0, 120.0, 900, 600)
+    assert late is not None and late.startswith("the camera delivered only 31 of its 120 frames per second")
+    rejected = frames_shortfall(118.0, 120.0, 900, 360)
+    assert rejected == (
+        "40 % of the frames could not be registered: the tissue may lack texture the camera can follow, or it moved"
+    )

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
 import pytest
 
 from drivers.laser.daq_trigger import LaserRefusedError
+from drivers.sim import hardware_process
 from drivers.sim.hardware_process import SimHardwareProcess
 from drivers.sim.instrument import start_sim_hardware
 from drivers.sim.laser_hardware import TIMEBASE_S, PulseEnd
@@ -136,3 +138,21 @@ def test_a_hardware_process_that_dies_while_starting_is_reported_at_once_with_it
         SimHardwareProcess(config, simulation, RealClock(), seed=7)
     # Not after START_TIMEOUT_S: the wait ends when the child exits.
     assert str(raised.value) == "the simulated instrument's process did not start: it exited (code 1)"
+
+
+def test_a_slow_start_says_so_while_it_waits_naming_the_limit(monkeypatch, caplog):
+    """On a busy machine start-up takes many seconds: whoever waits sees it is starting, not hung. (The progress
+    interval is shortened here so that an ordinary start of a second or two shows it.)"""
+    monkeypatch.setattr(hardware_process, "_PROGRESS_EVERY_S", 0.05)
+    config = load_config()
+    caplog.set_level(logging.WARNING, logger=hardware_process.__name__)
+    process = SimHardwareProcess(config, config.simulation, RealClock(), seed=7)
+    try:
+        lines = [record.getMessage() for record in caplog.records if "still starting" in record.getMessage()]
+        assert lines, "no progress while the simulated instrument's process started"
+        assert all(
+            line.endswith(f"(waiting up to {hardware_process.START_TIMEOUT_S:.0f} s; the computer is busy)")
+            for line in lines
+        )
+    finally:
+        process.close()

@@ -69,6 +69,8 @@ START_TIMEOUT_S = 90.0
 machine its start-up (an interpreter, numpy, OpenCV, the phantom's tissue) took many times its idle second or two
 and the earlier fixed 30 s wait failed; only a child that never becomes ready reaches it. Below the test server's
 own 120 s start-up limit (tests/server_harness.py), so that its retry sees this message."""
+_PROGRESS_EVERY_S = 5.0
+"""While the child starts, a line this often says it still is."""
 _READY_POLL_S = 0.01
 
 _OPERATOR_WAIT_S = 2.0
@@ -136,8 +138,18 @@ class SimHardwareProcess:
         will never be ready, and a child that exits is reported at once with its exit code.
         """
         started_s = time.monotonic()
+        next_progress_s = _PROGRESS_EVERY_S
         while self.state[STATE_ALIVE] == 0.0:
             waited_s = time.monotonic() - started_s
+            if waited_s >= next_progress_s:
+                # Whoever waits (an operator at `endoscan serve`, a service log) sees it is starting, not hung.
+                log.warning(
+                    "the simulated instrument's process is still starting after %.0f s (waiting up to %.0f s; "
+                    "the computer is busy)",
+                    waited_s,
+                    START_TIMEOUT_S,
+                )
+                next_progress_s += _PROGRESS_EVERY_S
             if not self._process.is_alive():
                 code = self._process.exitcode
                 self.close()

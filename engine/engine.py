@@ -190,7 +190,16 @@ class Engine:
             self._fault,
         )
         self._runner = runner_for(
-            config, clock, settings, devices, self._motion, self.servo, self._tick, self._acquisition, self._fault
+            config,
+            clock,
+            settings,
+            devices,
+            self._motion,
+            self.servo,
+            self._tick,
+            self._acquisition,
+            self._fault,
+            self.events,
         )
         self._calibration_store = None if calibration_dir is None else CalibrationStore(calibration_dir, config.probe)
         self._wire_state_machine()

@@ -26,7 +26,11 @@ class EngineSettings:
     control_process_spin_s: float = 0.0002
     """The control process spins this long before each deadline (it has a core's scheduler to itself, not a lock)."""
     control_stall_s: float = 0.05
-    """No tick record from the control process for this long: it has stopped, and the engine faults."""
+    """No tick record from the control process for this long: it is late (a busy computer), a warning."""
+    control_stall_fault_s: float = 0.5
+    """No tick record for this long: the loop has stopped, and the engine faults. The drives hold the last
+    set-point and the laser's hardware watchdog (100 ms) holds it off long before, so a late loop costs accuracy, not
+    safety; a loop 51 ms late faulted live scans on a loaded machine when this was the warning's limit."""
     samples_history: int = 400
     calibration_scan_um: float = 1800.0
     """Length of each phi calibration leg (a spoke through the calibration's centre)."""

@@ -135,6 +135,9 @@ class EventCode(str, Enum):
     session_started = "session.started", EventKind.info
     scan_interrupted = "scan.interrupted", EventKind.info
     """A scan of an earlier server session that stopped while it ran (logged by the next session at start-up)."""
+    control_late = "control.late", EventKind.device
+    """The 1 kHz loop produced no tick for control_stall_s (a busy computer): a warning, once per episode."""
+    control_on_time = "control.on_time", EventKind.device
     storage_full = "storage.full", EventKind.device
     """The data disk is full: the running scan was stopped, its last whole snapshot kept on disk."""
 

@@ -16,6 +16,7 @@ Either way the tick's work is the same code (engine.control_tick) and so is the 
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -30,12 +31,16 @@ from engine.control_tick import ControlTick
 from engine.control_timing import DeadlineLoop, LoopTimingStats
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
+from engine.events import EventCode, EventLog
 from engine.imaging import ImagingPipeline
+from engine.json_types import JsonValue
 from engine.mosaicker import Mosaicker, MosaickerConfig
 from engine.motion_control import MotionControl
 from engine.ports import HandoverAnalogOut
 from engine.servo import VisualServo
 from engine.vision_process import ProcessMosaicker
+
+log = logging.getLogger(__name__)
 
 _JOIN_TIMEOUT_S = 2.0
 _IDLE_POLL_S = 0.0005
@@ -132,8 +137,10 @@ class LiveRunner(Runner):
         tick: ControlTick,
         acquisition: Acquisition,
         fault: Callable[[str], None],
+        events: EventLog,
     ) -> None:
         super().__init__(_deadline_loop(period_s, clock, settings, tick.tick, fault))
+        self._events = events
         self._config = config
         self._clock = clock
         self._process_clock = process_clock
@@ -217,16 +224,25 @@ class LiveRunner(Runner):
                 time.sleep(_IDLE_POLL_S)
 
     def _supervise_control_process(self) -> None:
-        """Each tick's record handled at its deadline; a failed or stalled loop a fault."""
+        """Each tick's record handled at its deadline. A loop that fails, or stalls past control_stall_fault_s, is a
+        fault; one that is merely late (past control_stall_s: a busy computer, since the drives hold the last
+        set-point and the laser's hardware watchdog holds it off meanwhile) is a warning, once per episode."""
         process = self.control_process
         if process is None:
             return
         last_record_s = self._clock.now_s()
         faulted = False
+        late = False
         while self._running.is_set():
             rows = process.drain()
             now_s = self._clock.now_s()
             if len(rows):
+                if late:
+                    late = False
+                    self._late(
+                        EventCode.control_on_time,
+                        f"The control loop keeps time again (no tick for {now_s - last_record_s:.2f} s).",
+                    )
                 last_record_s = now_s
             for row in rows:
                 with self._motion.lock:
@@ -234,13 +250,28 @@ class LiveRunner(Runner):
                 self._control_tick.after_setpoint(
                     int(row[0]), float(row[1]), motion, planned_of(row), commanded_of(row), excess_of(row)
                 )
+            stalled_s = now_s - last_record_s
             if not faulted and process.failure is not None:
                 faulted = True
                 self._fault(f"control loop: {process.failure}")
-            elif not faulted and now_s - last_record_s > self._settings.control_stall_s:
+            elif not faulted and stalled_s > self._settings.control_stall_fault_s:
                 faulted = True
-                self._fault(f"control loop: no tick for {1e3 * (now_s - last_record_s):.0f} ms")
+                self._fault(f"control loop: no tick for {1e3 * stalled_s:.0f} ms")
+            elif not faulted and not late and stalled_s > self._settings.control_stall_s:
+                late = True
+                self._late(
+                    EventCode.control_late,
+                    f"The control loop is late: no tick for {1e3 * stalled_s:.0f} ms (the computer is busy). The "
+                    "drives hold the last position meanwhile; the instrument stops if this lasts "
+                    f"{self._settings.control_stall_fault_s:g} s.",
+                    stalled_ms=round(1e3 * stalled_s),
+                )
             time.sleep(_SUPERVISE_EVERY_S)
+
+    def _late(self, code: EventCode, message: str, **details: JsonValue) -> None:
+        """A warning, not a fault: the loop is late, not gone (one event per episode)."""
+        log.warning("%s", message)
+        self._events.append(code, message, **details)
 
 
 def runner_for(
@@ -253,6 +284,7 @@ def runner_for(
     tick: ControlTick,
     acquisition: Acquisition,
     fault: Callable[[str], None],
+    events: EventLog,
 ) -> Runner:
     """The runner for this clock: inline on a VirtualClock, live otherwise (with the control loop's process possible
     only on a RealClock, whose time another process can keep)."""
@@ -261,7 +293,7 @@ def runner_for(
         return InlineRunner(period_s, clock, settings, tick, acquisition, fault)
     process_clock = clock if isinstance(clock, RealClock) else None
     return LiveRunner(
-        config, period_s, clock, process_clock, settings, devices, motion, servo, tick, acquisition, fault
+        config, period_s, clock, process_clock, settings, devices, motion, servo, tick, acquisition, fault, events
     )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 from collections.abc import Iterator
 
@@ -72,8 +74,14 @@ def test_each_tick_sends_the_programs_setpoint_at_its_own_deadline_and_the_tip_g
     expected = np.array([move.setpoint_um(t) for t in followed[:, 1]])
     assert np.allclose(np.array([commanded_of(r) for r in followed]), expected, atol=1e-9)
     assert np.allclose(np.array([planned_of(r) for r in followed]), expected, atol=1e-9)
+    # The simulated hardware, a process of its own, moves the axes when it gets the cores: waited for.
     forward = kinematics_tables(config)[1]
-    tip = np.array(forward.tip_um(*sim.motors.measured_deg()))
+
+    def tip_um() -> list[float]:
+        return [float(v) for v in forward.tip_um(*sim.motors.measured_deg())]
+
+    wait_until(lambda: np.hypot(*(np.array(tip_um()) - [300.0, -150.0])) < 5.0, 10.0, "the tip at the move's end")
+    tip = np.array(tip_um())
     assert np.hypot(*(tip - [300.0, -150.0])) < 5.0, tip
     snapshot = loop.stats.snapshot()
     print(
@@ -108,10 +116,15 @@ def test_the_servo_ramp_is_applied_only_with_the_servo_on_and_the_workspace_cut_
     loop.send_program(Hold(np.zeros(2)), servo_on=False)
     rows = _collect(loop, 0.1)
     assert np.allclose([commanded_of(r) for r in rows], 0.0)
-    t_on_s = clock.now_s()
     loop.send_program(Hold(np.zeros(2)), servo_on=True)
-    rows = _collect(loop, 0.1)
-    settled = rows[rows[:, 1] > max(now_s + 0.05, t_on_s + loop.period_s + 0.0005)]
+    rows = _collect(loop, 0.2)
+    # From the tick that took the program (when the message arrives depends on the machine's load) on, every tick
+    # after the ramp's end commands the full correction.
+    commanded = np.array([commanded_of(r) for r in rows])
+    applied = np.flatnonzero(np.abs(commanded).max(axis=1) > 1e-9)
+    assert applied.size, "the servo's correction was never applied"
+    after = rows[applied[0] :]
+    settled = after[after[:, 1] > now_s + 0.05]
     assert len(settled) > 50
     assert np.allclose([commanded_of(r) for r in settled], [30.0, -20.0])
     edge_x_um = config.workspace.half_width_x_um
@@ -138,7 +151,7 @@ def test_an_analog_output_that_fails_ends_the_loop_naming_the_cause() -> None:
             process.drain()  # drained meanwhile, as the engine's supervisor does
             return process.failure
 
-        assert "stopped responding" in wait_until(failure, 3.0, "the loop reporting the failed output")
+        assert "stopped responding" in wait_until(failure, 15.0, "the loop reporting the failed output")
         process.hold_here()  # to a loop that has ended: no exception, the failure stays the first cause
         process.send_program(Hold(np.zeros(2)), servo_on=False)
         assert "stopped responding" in process.failure
@@ -168,3 +181,33 @@ def test_the_live_engine_runs_its_loop_in_that_process_and_faults_when_it_stops(
     live_session.wait(lambda: engine.state.current is InstrumentState.fault, 2.0, "the fault")
     cause = engine.state.state_snapshot().fault_cause
     assert cause.startswith("control loop:"), cause
+
+
+def test_a_loop_that_is_late_is_a_warning_and_one_that_stops_is_a_fault(live_session: InstrumentSession) -> None:
+    """A busy computer can hold the loop's process back for tens of ms (SIGSTOP stands in for the scheduler): a
+    warning, and the instrument goes on; held past control_stall_fault_s it is a fault naming how long."""
+    engine = live_session.engine
+    assert engine.connect(source="test").accepted and engine.power_on(source="test").accepted
+    live_session.wait(lambda: engine.state.current is InstrumentState.ready, 10.0, "homing")
+    pid = engine._runner.control_process._process.pid
+    seq = engine.events.last_seq
+
+    def codes() -> list[str]:
+        return [event.code.value for event in engine.events.events() if event.seq > seq]
+
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.2)
+    os.kill(pid, signal.SIGCONT)
+    wait_until(lambda: "control.on_time" in codes(), 5.0, "the loop keeping time again")
+    assert engine.state.current is InstrumentState.ready
+    late = next(event for event in engine.events.events() if event.seq > seq and event.code.value == "control.late")
+    assert late.message.startswith("The control loop is late: no tick for ")
+    assert late.message.endswith("the instrument stops if this lasts 0.5 s.")
+
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        live_session.wait(lambda: engine.state.current is InstrumentState.fault, 5.0, "the fault")
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    cause = engine.state.state_snapshot().fault_cause
+    assert cause.startswith("control loop: no tick for ") and int(cause.split()[-2]) >= 500, cause

@@ -518,7 +518,7 @@ class Engine:
         """One super pulse where the fibre points; the state reads firing for the pulse, then ready."""
         decision = self._decide(C.fire_laser, source)
         if decision.accepted:
-            self._targeting.fire()
+            self._targeting.fire(fired_by=source)
         return decision
 
     # ---- read-outs

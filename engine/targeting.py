@@ -182,8 +182,9 @@ class Targeting:
         decision = self._interlock.fire(self._clock.now_s())
         return None if decision.accepted else decision.reason
 
-    def fire(self) -> None:
-        """An accepted fire: one pulse now; the pulse's end is when the state leaves firing."""
+    def fire(self, fired_by: str) -> None:
+        """An accepted fire: one pulse now; the pulse's end is when the state leaves firing. fired_by (the command's
+        source) goes into the pulse event, so the record of every pulse says who delivered it."""
         now = self._clock.now_s()
         try:
             self._devices.laser.fire(now)
@@ -197,6 +198,7 @@ class Targeting:
             "laser pulse delivered",
             power_w=laser.power_w,
             pulse_ms=laser.pulse_ms,
+            fired_by=fired_by,
             target_um=None if self.target_image_um is None else pair(self.target_image_um),
             probe_drive_um=pair(self._motion.last_commanded_um),
         )

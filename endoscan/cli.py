@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "endoscan.commands.scan",
     "endoscan.commands.doctor",
     "endoscan.commands.serve",
+    "endoscan.commands.cert",
 )
 
 

@@ -63,3 +63,9 @@ class SimProbe(Body):
 
 class SimStage(Body):
     moving: bool = Field(description="the simulated specimen stage's random motion (keep it still for phi)")
+
+
+class TicketRequest(Body):
+    """The one path a ticket is for: /ws/state, /ws/telemetry, /ws/images or /api/scans/ID/FILE (a result file)."""
+
+    path: str = Field(max_length=200)

@@ -216,6 +216,15 @@ class CommandAccepted(Document):
     state: MachineState
 
 
+class TicketDocument(Document):
+    """POST /api/tickets: a ticket for one URL a browser opens without headers (a stream or a download)."""
+
+    ticket: str = Field(description="send as ?ticket= on the path it names")
+    path: str
+    expires_at: float = Field(description="Unix time; the ticket is refused after it")
+    ttl_s: float
+
+
 class ViewerAddress(Document):
     url: str = Field(description="where the 3D view (display only) is served")
 
@@ -341,7 +350,17 @@ class AuditRow(Document):
     role: Role | None
     command: str = Field(description="the path under /api: instrument/power_on, scans, laser/fire, estop, ...")
     body: Any = Field(description="the request body as received (JSON), if any")
-    outcome: Literal["accepted", "refused", "forbidden", "invalid", "unauthenticated", "not_found", "error"]
+    outcome: Literal[
+        "accepted",
+        "refused",
+        "forbidden",
+        "invalid",
+        "unauthenticated",
+        "not_found",
+        "error",
+        "bad_request",
+        "rate_limited",
+    ] = Field(description="rate_limited: a lockout after too many failed authentications from one address")
     reason: str | None
     status: int = Field(description="the HTTP status answered")
     scan_id: int | None
@@ -354,8 +373,9 @@ class ErrorDetail(Document):
     """Why a request was refused: a short code for programs, a sentence for people, and what it depends on."""
 
     error: str = Field(
-        description="e.g. unauthenticated, forbidden_role, forbidden_fire, no_lease, lease_held, "
-        "refused, invalid_plan, unknown_plan, unknown_scan, no_result, not_simulated"
+        description="e.g. unauthenticated, token_in_url, ticket_not_here, too_many_failures, forbidden_role, "
+        "forbidden_fire, no_lease, lease_held, refused, invalid_plan, unknown_plan, unknown_scan, no_result, "
+        "not_simulated, not_a_ticket_path"
     )
     reason: str
     lease: Lease | None = Field(None, description="lease refusals: the lease as it is")
@@ -363,6 +383,7 @@ class ErrorDetail(Document):
         None, description="engine refusals (409 refused): the state it was refused in"
     )
     field: str | None = Field(None, description="422 invalid_plan: the plan field at fault")
+    retry_after_s: int | None = Field(None, description="429 too_many_failures: as the Retry-After header")
 
 
 class ErrorResponse(Document):
@@ -394,7 +415,11 @@ def _error(description: str, model: type[BaseModel] = ErrorResponse) -> dict[str
     return {"model": model, "description": description}
 
 
-UNAUTHENTICATED: RouteResponses = {401: _error("no valid bearer token (unauthenticated)")}
+UNAUTHENTICATED: RouteResponses = {
+    400: _error("a token in the URL (token_in_url), or a ticket where none is taken (ticket_not_here)"),
+    401: _error("no valid bearer token (unauthenticated)"),
+    429: _error("too many failed authentications from this address (too_many_failures; Retry-After)"),
+}
 NOT_FOUND: RouteResponses = {404: _error("no such plan, scan, result file or 3D view")}
 INVALID_PARAMETERS: RouteResponses = {
     422: _error("a path or query parameter of the wrong type or out of range", InvalidRequest)

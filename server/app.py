@@ -17,8 +17,8 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic.json_schema import models_json_schema
 
-from server import routes_control, routes_laser, routes_logs, routes_scans, ws
-from server.guard import ApiError, CommandGuard, command_name
+from server import routes_control, routes_laser, routes_logs, routes_scans, routes_tickets, ws
+from server.guard import ApiError, CommandGuard, Credentials, command_name
 from server.runtime import ServerRuntime
 from server.ws_messages import STREAM_MESSAGES
 
@@ -51,14 +51,14 @@ def create_app(runtime: ServerRuntime) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, error: RequestValidationError):
         if request.method != "GET":
-            principal = guard.authenticate(request.headers.get("authorization"), request.query_params.get("token"))
+            principal = guard.authenticate(Credentials.of(request))
             first = error.errors()[0] if error.errors() else {}
             where = ".".join(str(part) for part in first.get("loc", ()))
             body = error.body if isinstance(error.body, (dict, list, str, int, float, bool)) else None
             guard.audit(principal, command_name(request), body, 422, f"{where}: {first.get('msg', 'invalid')}")
         return await request_validation_exception_handler(request, error)
 
-    for module in (routes_control, routes_scans, routes_laser, routes_logs, ws):
+    for module in (routes_control, routes_scans, routes_laser, routes_logs, routes_tickets, ws):
         app.include_router(module.build_router(guard))
 
     def console() -> FileResponse:

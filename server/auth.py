@@ -108,6 +108,16 @@ class TokenStore:
                 return Principal(entry["name"], Role(entry["role"]), bool(entry.get("may_fire", False)))
         return None
 
+    def principal_named(self, name: str) -> Principal | None:
+        """The user of that name as the tokens file has it now (None once their token is removed): a ticket, issued
+        earlier, is honoured only while its user still has the role it names."""
+        with self._lock:
+            entries = self._load_locked()
+        for entry in entries:
+            if entry["name"] == name:
+                return Principal(entry["name"], Role(entry["role"]), bool(entry.get("may_fire", False)))
+        return None
+
     def users(self) -> list[dict]:
         """Every token's user (name, role, may_fire, created_utc), never the hash."""
         with self._lock:
@@ -182,11 +192,11 @@ def _parse_tokens(path: Path) -> list[dict]:
     return entries
 
 
-def bearer_token(authorization: str | None, query_token: str | None) -> str | None:
-    """The token of a request: the Authorization header's bearer token, else the ?token= query parameter
-    (which WebSockets and plain browser downloads can send)."""
+def bearer_token(authorization: str | None) -> str | None:
+    """The bearer token of an Authorization header. Only the header carries tokens: a URL ends up in proxy logs and
+    the browser's history (the streams and downloads that cannot set headers take a ticket, server.tickets)."""
     if authorization:
         scheme, _, value = authorization.partition(" ")
         if scheme.lower() == "bearer" and value.strip():
             return value.strip()
-    return query_token or None
+    return None

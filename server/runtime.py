@@ -175,7 +175,10 @@ class ServerRuntime:
         from server.scene3d import TipScene
 
         viewer = TipScene(
-            self.config, self.settings.host, self.settings.viewer_port or 0, auth_configured=self.tokens.configured
+            self.config,
+            self.settings.viewer_host,
+            self.settings.viewer_port or 0,
+            auth_configured=self.tokens.configured,
         )
         viewer.start()
         viewer.attach(self.engine)

@@ -1,8 +1,10 @@
 """The WebSocket endpoints: /ws/state, /ws/telemetry, /ws/images (see server.streams for what each carries).
 
-Authentication: the token as ?token= (browsers cannot set headers on a WebSocket) or an Authorization header.
-A connection without a valid token is accepted and closed at once with code 4401 and the reason, so a browser
-can show why (a refused handshake reaches its script only as code 1006). Client -> server messages are JSON
+Authentication: an Authorization header, or (browsers cannot set headers on a WebSocket) a ticket for the stream's
+path from POST /api/tickets as ?ticket= (server.tickets); a ?token= is refused like on REST. A refused connection
+is accepted and closed at once with the reason and a code a script can act on (a refused handshake reaches it only
+as 1006): 4401 no valid credentials, 4400 a token in the URL, 4429 locked out after too many failures (retry
+later). Client -> server messages are JSON
 text: {"type": "subscribe", "frame_hz": 15, "tiles": true, "telemetry_hz": 30} sets the client's own decimation
 (any subset of the fields; answered {"type": "subscribed", ...}), {"type": "ping"} is answered {"type": "pong"}.
 Anything else gets {"type": "error", "reason": ...} and the stream goes on. server.ws_messages has every
@@ -19,7 +21,7 @@ from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 
 from engine.config import validation_error_line
-from server.guard import CommandGuard
+from server.guard import ApiError, CommandGuard, Credentials
 from server.messages import to_json
 from server.streams import Channel, Outbox, StreamClient, new_client
 from server.ws_messages import SubscribeMessage
@@ -27,6 +29,8 @@ from server.ws_messages import SubscribeMessage
 log = logging.getLogger(__name__)
 
 UNAUTHENTICATED_CLOSE_CODE = 4401
+CLOSE_CODES = {400: 4400, 401: UNAUTHENTICATED_CLOSE_CODE, 429: 4429}
+"""The close code of each refusal: 4000 + the HTTP status REST would answer."""
 
 
 def _reply(client: StreamClient, text: str) -> str:
@@ -82,16 +86,17 @@ def build_router(guard: CommandGuard) -> APIRouter:
     router = APIRouter()
 
     async def serve(websocket: WebSocket, channel: Channel) -> None:
-        principal = guard.authenticate(websocket.headers.get("authorization"), websocket.query_params.get("token"))
-        await websocket.accept()
-        if principal is None:
-            await websocket.send_text(
-                to_json(
-                    {"type": "error", "error": "unauthenticated", "reason": "a valid token is required (?token=...)"}
-                )
+        try:
+            principal = guard.identify(Credentials.of(websocket))
+        except ApiError as refused:
+            await websocket.accept()
+            await websocket.send_text(to_json({"type": "error", "error": refused.error, "reason": refused.reason}))
+            # A close reason is at most 123 bytes: the code and the error name; the sentence is in the message.
+            await websocket.close(
+                code=CLOSE_CODES.get(refused.status, UNAUTHENTICATED_CLOSE_CODE), reason=refused.error
             )
-            await websocket.close(code=UNAUTHENTICATED_CLOSE_CODE, reason="unauthenticated")
             return
+        await websocket.accept()
         hub = runtime.hub
         client = new_client(principal, channel)
         if channel is Channel.state:

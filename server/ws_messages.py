@@ -131,11 +131,14 @@ class PongMessage(BaseModel):
 
 
 class ErrorMessage(BaseModel):
-    """A message the server did not understand (the stream goes on), or no valid token (then closed, 4401)."""
+    """A message the server did not understand (the stream goes on), or a refused connection (then closed: 4401 no
+    valid credentials, 4400 a token in the URL, 4429 locked out)."""
 
     type: Literal["error"]
     reason: str
-    error: str | None = Field(None, description="unauthenticated, before the close")
+    error: str | None = Field(
+        None, description="before the close: unauthenticated, token_in_url, ticket_not_here or too_many_failures"
+    )
 
 
 # --------------------------------------------------------------------- binary messages' JSON headers (/ws/images)

@@ -4,7 +4,7 @@
         client = server.client("alice")            # httpx.Client with alice's bearer token
         client.post("/api/lease/take")
         ...
-        server.ws_url("telemetry", "eve")          # ws://127.0.0.1:PORT/ws/telemetry?token=...
+        server.ws_url("telemetry", "eve")          # ws://127.0.0.1:PORT/ws/telemetry?ticket=... (eve's ticket)
         server.kill()                              # SIGKILL, as a crash (its orphaned children are cleaned up)
         server.restart()                           # the same data directory and port
 
@@ -32,6 +32,7 @@ import os
 import re
 import shutil
 import signal
+import ssl
 import subprocess
 import sys
 import threading
@@ -51,7 +52,7 @@ from server.settings import DataDir
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 STARTUP_TIMEOUT_S = 120.0
-_URL_LINE = re.compile(r"endoscan console: (http://\S+?)/? ")
+_URL_LINE = re.compile(r"endoscan console: (https?://\S+?)/? ")
 
 TokenSpec = str | tuple[str, bool]
 """A user's role ("surgeon", "automation", "observer"), or (role, may_fire) for an automation token."""
@@ -71,22 +72,43 @@ class ServerHandle:
     tokens: dict[str, str] = field(default_factory=dict)
     port: int = 0
     process: subprocess.Popen | None = None
+    tls_certificate: Path | None = None
 
     @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"{'http' if self.tls_certificate is None else 'https'}://127.0.0.1:{self.port}"
+
+    @property
+    def verify(self) -> ssl.SSLContext | bool:
+        """How clients verify the server: against its own (self-signed) certificate when it serves TLS."""
+        if self.tls_certificate is None:
+            return True
+        return ssl.create_default_context(cafile=str(self.tls_certificate))
+
+    def ticket(self, path: str, user: str) -> str:
+        """A ticket for the path (a stream or a result file) from POST /api/tickets, as the user."""
+        response = httpx.post(
+            f"{self.url}/api/tickets", json={"path": path}, headers=self.headers(user), verify=self.verify, timeout=30
+        )
+        assert response.status_code == 200, f"POST /api/tickets {path}: {response.status_code} {response.text}"
+        return response.json()["ticket"]
+
+    def ws_path(self, channel: str, user: str | None = None) -> str:
+        """/ws/<channel> (state, telemetry, images), with a ticket of the user's as ?ticket= (None: none)."""
+        path = f"/ws/{channel}"
+        return f"{path}?ticket={self.ticket(path, user)}" if user is not None else path
 
     def ws_url(self, channel: str, user: str | None = None) -> str:
-        """ws:// address of /ws/<channel> (state, telemetry, images), with the user's token as ?token=."""
-        query = f"?token={self.tokens[user]}" if user is not None else ""
-        return f"ws://127.0.0.1:{self.port}/ws/{channel}{query}"
+        """ws:// (wss:// on TLS) address of ws_path(channel, user)."""
+        scheme = "ws" if self.tls_certificate is None else "wss"
+        return f"{scheme}://127.0.0.1:{self.port}{self.ws_path(channel, user)}"
 
     def headers(self, user: str | None = None) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.tokens[user]}"} if user is not None else {}
 
     def client(self, user: str | None = None, timeout_s: float = 30.0) -> httpx.Client:
         """An HTTP client on the server, authenticated as user (None: no token)."""
-        return httpx.Client(base_url=self.url, headers=self.headers(user), timeout=timeout_s)
+        return httpx.Client(base_url=self.url, headers=self.headers(user), verify=self.verify, timeout=timeout_s)
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
@@ -122,7 +144,10 @@ class ServerHandle:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                if httpx.get(f"{self.url}/api/session", headers=self._any_headers(), timeout=5.0).status_code == 200:
+                answer = httpx.get(
+                    f"{self.url}/api/session", headers=self._any_headers(), verify=self.verify, timeout=5.0
+                )
+                if answer.status_code == 200:
                     return
             except httpx.HTTPError:
                 pass
@@ -283,12 +308,14 @@ def running_server(
     snapshot_interval_s: float = 1.0,
     data_dir: Path | None = None,
     extra_args: tuple[str, ...] = (),
+    tls: tuple[Path, Path] | None = None,
 ) -> Iterator[ServerHandle]:
     """Start `endoscan serve` on 127.0.0.1 (any free port) with a data directory under tmp_path (or data_dir);
     stopped (killed if it hangs) when the block ends. tokens: name -> role (or (role, may_fire)); without
     tokens the server runs without authentication and every client is the surgeon "local". config: the
     instrument configuration (default: tolerant_config(), the shipped one with TOLERANT_CAN). viewer: serve the 3D
-    view on any free port (GET /api/viewer says where)."""
+    view on any free port (GET /api/viewer says where). tls: (certificate, key) to serve https with; the handle's
+    clients then verify the server against that certificate."""
     data = data_dir or tmp_path / "data"
     data.mkdir(parents=True, exist_ok=True)
     made = add_tokens(data, tokens or {})
@@ -306,8 +333,16 @@ def running_server(
     args += ["--viewer-port", "0"] if viewer else ["--no-viewer"]
     if calibration_dir is not None:
         args += ["--calibration-dir", str(calibration_dir)]
+    if tls is not None:
+        args += ["--tls-cert", str(tls[0]), "--tls-key", str(tls[1])]
     args += list(extra_args)
-    handle = ServerHandle(data_dir=data, args=args, log_path=tmp_path / f"server-{data.name}.log", tokens=made)
+    handle = ServerHandle(
+        data_dir=data,
+        args=args,
+        log_path=tmp_path / f"server-{data.name}.log",
+        tokens=made,
+        tls_certificate=None if tls is None else tls[0],
+    )
     handle.start()
     try:
         yield handle

@@ -276,9 +276,11 @@ def test_stop_ends_a_scan_which_the_past_scans_list_then_offers(page: Page, rest
     item = page.locator(f'#scan-list .scan-item[data-scan-id="{scan_id}"]')
     item.wait_for(timeout=10_000)
     assert item.locator(".scan-status").text_content() == "stopped"
-    png = item.locator('a:has-text("PNG")').get_attribute("href", timeout=15_000)
-    response = rest.get(png)
-    assert response.status_code == 200 and response.content[:8] == b"\x89PNG\r\n\x1a\n"
+    with page.expect_download() as saving:
+        item.locator('button[data-download="mosaic.png"]').tap()
+    download = saving.value
+    assert download.suggested_filename == f"scan{scan_id}_mosaic.png"
+    assert Path(download.path()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     screenshot(page, "08a_past_scans")
 
 

@@ -32,8 +32,8 @@ def open_as(browser: Browser, server: ServerHandle) -> Iterator:
         context = tablet(browser)
         contexts.append(context)
         page = context.new_page()
-        query = f"?token={server.tokens[user]}" if user else ""
-        page.goto(f"{server.url}{path}{query}")
+        fragment = f"#token={server.tokens[user]}" if user else ""
+        page.goto(f"{server.url}{path}{fragment}")
         if user:
             page.wait_for_selector('#link-box[data-link="live"]', timeout=15_000)
         return page
@@ -92,6 +92,6 @@ def test_a_surgeon_sees_who_else_holds_control_and_cannot_command_meanwhile(open
 def test_without_a_valid_token_the_console_says_how_to_sign_in(open_as) -> None:
     page = open_as(None)
     expect(page.locator("#banner")).to_contain_text("Not signed in", timeout=10_000)
-    expect(page.locator("#banner")).to_contain_text("?token=")
+    expect(page.locator("#banner")).to_contain_text("#token=")
     expect(page.locator("#link-box")).to_have_attribute("data-link", "down")
     screenshot(page, "23_no_token")

@@ -63,10 +63,10 @@ def test_a_damaged_tokens_file_is_an_error_naming_it(tmp_path):
         _ = TokenStore(path).configured  # the first read parses the file
 
 
-def test_bearer_header_wins_over_the_query_token():
-    assert bearer_token("Bearer abc", "def") == "abc"
-    assert bearer_token(None, "def") == "def"
-    assert bearer_token("Basic abc", None) is None
+def test_only_a_bearer_authorization_header_carries_a_token():
+    assert bearer_token("Bearer abc") == "abc"
+    assert bearer_token(None) is None and bearer_token("Bearer ") is None
+    assert bearer_token("Basic abc") is None
 
 
 def test_one_lease_holder_at_a_time_and_only_a_surgeon_takes_over():

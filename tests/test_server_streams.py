@@ -123,13 +123,17 @@ def test_malformed_client_messages_are_answered_and_the_stream_goes_on(token_ser
     assert any(wanted(message) for message in after)
 
 
-def test_a_websocket_without_a_valid_token_is_closed_with_the_reason(token_server):
-    with connect(token_server.ws_url("telemetry") + "?token=forged") as websocket:
+@pytest.mark.parametrize(
+    ("query", "error", "close_code"),
+    [("", "unauthenticated", 4401), ("?ticket=forged", "unauthenticated", 4401), ("?token=x", "token_in_url", 4400)],
+)
+def test_a_websocket_without_a_valid_ticket_is_closed_with_the_reason(token_server, query, error, close_code):
+    with connect(token_server.ws_url("telemetry") + query) as websocket:
         message = json.loads(websocket.recv(timeout=10))
-        assert message["error"] == "unauthenticated"
+        assert message["error"] == error, message
         with pytest.raises(ConnectionClosedError):
             websocket.recv(timeout=10)
-        assert websocket.close_code == 4401
+        assert websocket.close_code == close_code
 
 
 def test_live_frames_come_as_jpeg_no_closer_than_the_client_asked_for(token_server):
@@ -256,7 +260,6 @@ def _lateness_window(client, since: dict | None = None) -> dict:
 
 
 def test_a_stalled_client_does_not_change_the_control_loop_timing(token_server):
-    token = token_server.tokens["eve"]
     window_s = 10.5
     with token_server.client("eve") as eve:
         with connect(token_server.ws_url("telemetry", "bot")) as watcher:
@@ -264,7 +267,7 @@ def test_a_stalled_client_does_not_change_the_control_loop_timing(token_server):
             time.sleep(window_s)  # a whole statistics window without the stalled clients, for comparison
             before = _lateness_window(eve, start)
             stalled = [
-                _stalled_websocket(token_server.port, f"/ws/{channel}?token={token}")
+                _stalled_websocket(token_server.port, token_server.ws_path(channel, "eve"))
                 for channel in ("images", "telemetry", "state")
             ]
             try:

@@ -3,8 +3,9 @@
 serve builds the instrument session live (real clock) on the configured instrument (the simulated one by default,
 endoscan.session.build_session), hands it to the console server, serves the console's API and web UI under uvicorn,
 prints the address to open, and runs until Ctrl-C (or SIGTERM), when a running scan is aborted and archived and the
-session ends. It binds to 127.0.0.1 by default and refuses any other address unless tokens are configured: without
-them every client is the surgeon "local", which only this machine may be.
+session ends. It binds to 127.0.0.1 by default and refuses any other address unless tokens are configured (without
+them every client is the surgeon "local", which only this machine may be) and TLS is (--tls-cert, --tls-key: the
+tokens and commands would otherwise cross the network in clear), or --insecure-no-tls says plain http is meant.
 
 token add / list / remove manage the bearer tokens in the data directory's tokens.json (only hashes are stored;
 the token is printed once). A running server picks up changes at once.
@@ -17,10 +18,13 @@ import functools
 import logging
 import signal
 import socket
+import ssl
 from pathlib import Path
 
 from endoscan.cli import CommandError
 from endoscan.configuration import load_config
+from server.auth_limits import AuthLimits
+from server.settings import TlsFiles
 
 DEFAULT_DATA_DIR = Path("endoscan-data")
 
@@ -42,6 +46,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="address to bind (default 127.0.0.1; others need tokens: endoscan token add)",
     )
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any free port)")
+    serve.add_argument(
+        "--tls-cert", type=Path, help="certificate (PEM) to serve https and wss with (endoscan cert make)"
+    )
+    serve.add_argument("--tls-key", type=Path, help="the certificate's private key (PEM)")
+    serve.add_argument(
+        "--insecure-no-tls",
+        action="store_true",
+        help="serve plain http beyond loopback: tokens and commands cross the network readable by anyone on it",
+    )
+    limits = AuthLimits()
+    serve.add_argument(
+        "--auth-failures-max",
+        type=int,
+        default=limits.failures_max,
+        help=f"failed authentications from one address that lock it out (default {limits.failures_max})",
+    )
+    serve.add_argument(
+        "--auth-failure-window-s",
+        type=float,
+        default=limits.window_s,
+        help=f"... within this many seconds (default {limits.window_s:g})",
+    )
+    serve.add_argument(
+        "--auth-lockout-s",
+        type=float,
+        default=limits.lockout_s,
+        help=f"how long the lockout lasts, answered 429 (default {limits.lockout_s:g} s)",
+    )
     serve.add_argument(
         "--calibration-dir",
         type=Path,
@@ -125,6 +157,22 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _tls_files(certificate: Path | None, key: Path | None) -> TlsFiles | None:
+    """The TLS files given, checked now (both or neither, readable, the key the certificate's), so that a wrong one
+    stops start-up with its name instead of failing every client's handshake."""
+    if certificate is None and key is None:
+        return None
+    if certificate is None or key is None:
+        raise CommandError("--tls-cert and --tls-key go together (endoscan cert make --out DIR makes a pair)")
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(certificate, key)
+    except FileNotFoundError as error:
+        raise CommandError(f"TLS: {error.filename}: file not found") from None
+    except (ssl.SSLError, OSError) as error:
+        raise CommandError(f"TLS: {certificate} with {key}: {error}") from None
+    return TlsFiles(certificate, key)
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -132,20 +180,19 @@ def _serve(args: argparse.Namespace) -> int:
     from server.app import create_app
     from server.auth import TokenError, TokenStore
     from server.runtime import ServerRuntime, ServerStartError
-    from server.settings import DataDir, ServerSettings, is_loopback
+    from server.settings import DataDir, ServerSettings, bind_refusal
     from server.store import StoreError
 
     config = load_config(args.config)
     try:
         tokens_configured = TokenStore(DataDir(args.data_dir).tokens).configured
-    except TokenError as error:
+        auth_limits = AuthLimits(args.auth_failures_max, args.auth_failure_window_s, args.auth_lockout_s)
+    except (TokenError, ValueError) as error:
         raise CommandError(str(error)) from None
-    if not is_loopback(args.host) and not tokens_configured:
-        raise CommandError(
-            f"refusing to listen on {args.host}: without authentication only loopback addresses "
-            f"(127.0.0.1, ::1, localhost) are allowed; add a token first: endoscan token add NAME "
-            f"--role surgeon --data-dir {args.data_dir}"
-        )
+    tls = _tls_files(args.tls_cert, args.tls_key)
+    refusal = bind_refusal(args.host, tokens_configured, tls is not None, args.insecure_no_tls)
+    if refusal is not None:
+        raise CommandError(f"{refusal} (data directory {args.data_dir})")
     sock = _bind(args.host, args.port)
     port = sock.getsockname()[1]
     settings = ServerSettings(
@@ -155,6 +202,8 @@ def _serve(args: argparse.Namespace) -> int:
         calibration_dir=args.calibration_dir,
         viewer_port=None if args.no_viewer else args.viewer_port,
         snapshot_interval_s=args.snapshot_interval_s,
+        tls=tls,
+        auth_limits=auth_limits,
     )
     runtime = ServerRuntime(
         settings,
@@ -168,19 +217,26 @@ def _serve(args: argparse.Namespace) -> int:
             raise CommandError(str(error)) from None
         app = create_app(runtime)
         # No permessage-deflate: it would compress every JPEG once per client on the event loop, for nothing.
+        # No access log: a URL could still carry a refused ?token= (answered 400, never written down). No proxy
+        # headers: the failed-authentication limit counts the TCP peer, which no header can change.
         server = uvicorn.Server(
             uvicorn.Config(
                 app,
                 log_level="warning",
+                access_log=False,
+                proxy_headers=False,
                 ws_max_size=1 << 20,
                 ws_per_message_deflate=False,
                 lifespan="on",
                 timeout_graceful_shutdown=5,
+                ssl_certfile=None if tls is None else str(tls.certificate),
+                ssl_keyfile=None if tls is None else str(tls.key),
             )
         )
         host = f"[{args.host}]" if ":" in args.host else args.host
         auth = "token authentication" if tokens_configured else "no authentication (local loopback)"
-        print(f"endoscan console: http://{host}:{port}/ ({auth}; data in {args.data_dir})", flush=True)
+        scheme = "http" if tls is None else "https"
+        print(f"endoscan console: {scheme}://{host}:{port}/ ({auth}; data in {args.data_dir})", flush=True)
         if runtime.viewer is not None:
             print(f"endoscan 3D view: {runtime.viewer.url}", flush=True)
         # uvicorn shuts down on SIGINT or SIGTERM, then raises the signal again for the handler it found: Ctrl-C then

@@ -4,11 +4,19 @@
 
 const TOKEN_KEY = "endoscan.token";
 
-/** The access token: ?token= in the address wins (and is remembered for this tab), else the remembered one. */
+/**
+ * The access token: #token= in the address wins (and is remembered for this tab), else the remembered one. The
+ * fragment never leaves the browser (no request carries it), and it is taken out of the address bar at once so the
+ * history keeps the console's address without it. The token then travels only in the Authorization header.
+ */
 export function accessToken() {
-  const fromUrl = new URLSearchParams(window.location.search).get("token");
+  const fragment = new URLSearchParams(window.location.hash.replace(/^#/, ""));
+  const fromUrl = fragment.get("token");
   if (fromUrl) {
     sessionStorage.setItem(TOKEN_KEY, fromUrl);
+    fragment.delete("token");
+    const rest = fragment.toString();
+    window.history.replaceState(null, "", window.location.pathname + window.location.search + (rest ? `#${rest}` : ""));
     return fromUrl;
   }
   return sessionStorage.getItem(TOKEN_KEY);
@@ -92,19 +100,48 @@ export class Api {
     return this.request("POST", path, body);
   }
 
-  /** URL for a browser download or <img>: the token travels as a query parameter. */
-  url(path) {
-    if (!this.token) return this.base + path;
-    const joiner = path.includes("?") ? "&" : "?";
-    return `${this.base}${path}${joiner}token=${encodeURIComponent(this.token)}`;
+  /**
+   * A short-lived ticket for one URL the browser opens without our headers (a stream, a download): the token itself
+   * never goes into a URL. Without a token (the loopback console) there is nothing to exchange: null.
+   * @param {string} path
+   * @returns {Promise<string | null>}
+   */
+  async ticket(path) {
+    if (!this.token) return null;
+    /** @type {import("./api_types").TicketDocument} */
+    const issued = await this.post("/api/tickets", { path });
+    return issued.ticket;
   }
 
-  /** ws:// or wss:// URL of a socket path on this server, with the token. */
-  socketUrl(path) {
+  /** ws:// or wss:// URL of a socket path on this server, with a fresh ticket for it. */
+  async socketUrl(path) {
     const origin = this.base || window.location.origin;
-    const wsOrigin = origin.replace(/^http/, "ws");
-    const url = new URL(wsOrigin + path);
-    if (this.token) url.searchParams.set("token", this.token);
+    const url = new URL(origin.replace(/^http/, "ws") + path);
+    const ticket = await this.ticket(path);
+    if (ticket) url.searchParams.set("ticket", ticket);
     return url.toString();
+  }
+
+  /** Save a result file (the browser's download, named filename) through a ticket made for it now. */
+  async download(path, filename) {
+    const ticket = await this.ticket(path);
+    const link = document.createElement("a");
+    link.href = this.base + path + (ticket ? `?ticket=${encodeURIComponent(ticket)}` : "");
+    link.download = filename;
+    document.body.append(link);
+    link.click();
+    link.remove();
+  }
+
+  /** A file of the server as a Blob (fetched with the Authorization header, like every REST request). */
+  async blob(path) {
+    let response;
+    try {
+      response = await fetch(this.base + path, { headers: this.headers(false), cache: "no-store" });
+    } catch (error) {
+      throw new ApiError(0, "unreachable", "the instrument server cannot be reached");
+    }
+    if (!response.ok) throw parseErrorBody(response.status, await response.json().catch(() => null));
+    return response.blob();
   }
 }

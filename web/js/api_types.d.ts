@@ -14,7 +14,8 @@ export interface AuditRow {
   command: string;
   /** the request body as received (JSON), if any */
   body: any;
-  outcome: "accepted" | "refused" | "forbidden" | "invalid" | "unauthenticated" | "not_found" | "error";
+  /** rate_limited: a lockout after too many failed authentications from one address */
+  outcome: "accepted" | "refused" | "forbidden" | "invalid" | "unauthenticated" | "not_found" | "error" | "bad_request" | "rate_limited";
   reason: string | null;
   /** the HTTP status answered */
   status: number;
@@ -74,7 +75,7 @@ export interface DroppedMessage {
 
 /** Why a request was refused: a short code for programs, a sentence for people, and what it depends on. */
 export interface ErrorDetail {
-  /** e.g. unauthenticated, forbidden_role, forbidden_fire, no_lease, lease_held, refused, invalid_plan, unknown_plan, unknown_scan, no_result, not_simulated */
+  /** e.g. unauthenticated, token_in_url, ticket_not_here, too_many_failures, forbidden_role, forbidden_fire, no_lease, lease_held, refused, invalid_plan, unknown_plan, unknown_scan, no_result, not_simulated, not_a_ticket_path */
   error: string;
   reason: string;
   /** lease refusals: the lease as it is */
@@ -83,13 +84,15 @@ export interface ErrorDetail {
   state?: InstrumentState | null;
   /** 422 invalid_plan: the plan field at fault */
   field?: string | null;
+  /** 429 too_many_failures: as the Retry-After header */
+  retry_after_s?: number | null;
 }
 
-/** A message the server did not understand (the stream goes on), or no valid token (then closed, 4401). */
+/** A message the server did not understand (the stream goes on), or a refused connection (then closed: 4401 no valid credentials, 4400 a token in the URL, 4429 locked out). */
 export interface ErrorMessage {
   type: "error";
   reason: string;
-  /** unauthenticated, before the close */
+  /** before the close: unauthenticated, token_in_url, ticket_not_here or too_many_failures */
   error?: string | null;
 }
 
@@ -552,6 +555,21 @@ export interface TelemetryMessage {
   laser: LaserStatus;
 }
 
+/** POST /api/tickets: a ticket for one URL a browser opens without headers (a stream or a download). */
+export interface TicketDocument {
+  /** send as ?ticket= on the path it names */
+  ticket: string;
+  path: string;
+  /** Unix time; the ticket is refused after it */
+  expires_at: number;
+  ttl_s: number;
+}
+
+/** The one path a ticket is for: /ws/state, /ws/telemetry, /ws/images or /api/scans/ID/FILE (a result file). */
+export interface TicketRequest {
+  path: string;
+}
+
 /** A changed mosaic tile (JPEG after the header). Times on the engine's clock. */
 export interface TileHeader {
   kind: "tile";
@@ -633,4 +651,5 @@ export interface Responses {
   "POST /api/laser/{action}": CommandAccepted;
   "GET /api/events": StoredEvent[];
   "GET /api/audit": AuditRow[];
+  "POST /api/tickets": TicketDocument;
 }

@@ -57,9 +57,7 @@ export class HistoryPanel {
     const id = scan.scan_id;
     // Only what the server says exists for this scan (a scan that never scanned has no mosaic or trajectory).
     const results = scan.results || {};
-    const download = (name, label) => (results[name] || !scan.results
-      ? el("a", { className: "btn btn-small", href: this.app.api.url(`/api/scans/${id}/${name}`), download: `scan${id}_${name}` }, label)
-      : null);
+    const download = (name, label) => (results[name] || !scan.results ? this.downloadButton(id, name, label) : null);
     const duration = fmt.isNum(scan.duration_s) ? scan.duration_s : f.duration_s;
     const meta = [
       plan.pattern || f.pattern,
@@ -83,6 +81,17 @@ export class HistoryPanel {
         download("events.jsonl", "Log")));
   }
 
+  /**
+   * A button saving one result file: the ticket its URL needs is fetched when it is tapped (a ticket is good for a
+   * minute, a list of scans stays on screen far longer). A refusal shows in the list's note.
+   */
+  downloadButton(id, name, label) {
+    const save = () => this.app.api.download(`/api/scans/${id}/${name}`, `scan${id}_${name}`).catch((error) => {
+      this.note.textContent = `Could not download ${name}: ${error.reason || error.message}`;
+    });
+    return el("button", { type: "button", className: "btn btn-small", dataset: { download: name }, onclick: save }, label);
+  }
+
   /** The scan's mosaic full-screen (below the top bar: the e-stop stays visible). */
   /** @param {import("./api_types").ScanDocument} scan */
   async open(scan) {
@@ -95,17 +104,14 @@ export class HistoryPanel {
     };
     fill(this.modal, el("div", { className: "modal-box" },
       el("div", { className: "modal-head" }, el("h3", {}, `Scan ${id} · ${scan.status}`), status,
-        el("a", { className: "btn btn-small", href: this.app.api.url(`/api/scans/${id}/mosaic.png`), download: `scan${id}_mosaic.png` }, "PNG"),
-        el("a", { className: "btn btn-small", href: this.app.api.url(`/api/scans/${id}/mosaic.ome.tif`), download: `scan${id}_mosaic.ome.tif` }, "OME-TIFF"),
-        el("a", { className: "btn btn-small", href: this.app.api.url(`/api/scans/${id}/trajectory.csv`), download: `scan${id}_trajectory.csv` }, "CSV"),
+        this.downloadButton(id, "mosaic.png", "PNG"), this.downloadButton(id, "mosaic.ome.tif", "OME-TIFF"),
+        this.downloadButton(id, "trajectory.csv", "CSV"),
         el("button", { type: "button", className: "btn btn-small btn-primary", id: "history-close", onclick: close }, "Close")),
       el("div", { className: "modal-body" }, canvas)));
     this.modal.hidden = false;
     const view = new MosaicView(canvas, { emptyText: "No mosaic for this scan" });
     try {
-      const response = await fetch(this.app.api.url(`/api/scans/${id}/mosaic.png`), { cache: "no-store" });
-      if (!response.ok) throw new Error(`HTTP ${response.status}`);
-      const bitmap = await createImageBitmap(await response.blob());
+      const bitmap = await createImageBitmap(await this.app.api.blob(`/api/scans/${id}/mosaic.png`));
       // The pixel size of this session's live mosaics (fixed by the probe's optics): the scan document does not
       // carry its mosaic's; before a live mosaic has been seen no scale bar is drawn.
       const umPerPx = this.app.mosaic.umPerPx;

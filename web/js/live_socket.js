@@ -4,16 +4,17 @@
 
 const MIN_DELAY_MS = 250;
 const MAX_DELAY_MS = 2000;
-/** The server's close code for a connection without a valid token: retrying with the same token cannot help. */
-const UNAUTHENTICATED_CLOSE_CODE = 4401;
+/** The server's close codes for a refused connection that retrying cannot help: no valid token (4401), a token in
+ * the URL (4400). A lockout (4429) ends by itself: that one is retried. */
+const FINAL_CLOSE_CODES = new Set([4400, 4401]);
 
 export class LiveSocket {
   /**
-   * url: a function returning the URL (re-evaluated at each attempt). onMessage(data) gets strings or
+   * url: a function returning the URL (re-evaluated at each attempt: a ticket is good for one connection's start). onMessage(data) gets strings or
    * ArrayBuffers; onOpen(socket) runs after every (re)connection (subscriptions are re-sent there);
    * onStatus(connected, attempts) on every change; onRefused(reason) when the server refuses the token (no retry).
    * @param {string} name
-   * @param {() => string} url
+   * @param {() => Promise<string>} url
    * @param {{onMessage?: (data: string | ArrayBuffer) => void, onOpen?: (socket: LiveSocket) => void,
    *   onStatus?: (connected: boolean, attempts: number) => void, onRefused?: (reason: string) => void,
    *   binary?: boolean}} [options]
@@ -32,6 +33,7 @@ export class LiveSocket {
     this.lastMessageMs = 0;
     this.timer = null;
     this.closed = false;
+    this.attemptId = 0;
   }
 
   start() {
@@ -50,13 +52,25 @@ export class LiveSocket {
     if (this.socket && this.socket.readyState === WebSocket.OPEN) this.socket.send(JSON.stringify(message));
   }
 
-  connect() {
+  async connect() {
     clearTimeout(this.timer);
+    // Only the newest attempt may open a socket: a reconnect() while an older attempt waits for its ticket wins.
+    this.attemptId += 1;
+    const attempt = this.attemptId;
     let socket;
     try {
-      socket = new WebSocket(this.url());
+      const url = await this.url();
+      if (this.closed || attempt !== this.attemptId) return;
+      socket = new WebSocket(url);
     } catch (error) {
-      this.scheduleRetry();
+      // The ticket was refused (the token is not valid: no retry) or could not be had (the server is away).
+      if (error && (error.status === 401 || error.status === 400)) {
+        this.closed = true;
+        this.setConnected(false);
+        this.onRefused(error.reason || "a valid token is required");
+      } else {
+        this.scheduleRetry();
+      }
       return;
     }
     if (this.binary) socket.binaryType = "arraybuffer";
@@ -75,7 +89,7 @@ export class LiveSocket {
     socket.addEventListener("close", (event) => {
       if (socket !== this.socket) return;
       this.setConnected(false);
-      if (event.code === UNAUTHENTICATED_CLOSE_CODE) {
+      if (FINAL_CLOSE_CODES.has(event.code)) {
         this.closed = true;
         this.onRefused(event.reason || "a valid token is required");
       } else if (!this.closed) {

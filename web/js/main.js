@@ -407,7 +407,7 @@ export class ConsoleApp {
       setText(byId("link-text"), "not signed in");
       banner.hidden = false;
       const text = `Not signed in: ${this.authProblem}. Open the console with the access token you were given: `
-        + `${window.location.origin}${window.location.pathname}?token=YOUR_TOKEN`;
+        + `${window.location.origin}${window.location.pathname}#token=YOUR_TOKEN`;
       if (banner.dataset.text !== text) {
         banner.dataset.text = text;
         banner.textContent = text;

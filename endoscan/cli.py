@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "endoscan.commands.doctor",
     "endoscan.commands.serve",
     "endoscan.commands.cert",
+    "endoscan.commands.audit",
 )
 
 

@@ -344,6 +344,8 @@ class StoredEvent(EventDocument):
 class AuditRow(Document):
     """One command sent to the server and what became of it."""
 
+    id: int = Field(description="the row's place in the audit chain")
+    hash: str | None = Field(description="SHA-256 chaining the row to the one before (endoscan audit verify)")
     time: float = Field(description="Unix time")
     session_id: int
     user: str | None = Field(description="None: no valid token")

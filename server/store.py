@@ -8,6 +8,11 @@ disk. Readers open their own connections (WAL lets them read while the writer wr
 reads what it has just caused.
 
 Times: *_at and wall_time are Unix seconds; an event's t_s is the engine clock's time of its session.
+
+The audit table is a hash chain (server.audit_chain): the writer thread, its only writer, gives each row the next id
+and the hash that follows from the previous row's. A database from before schema 3 has its existing rows chained
+when it is migrated, which is logged and noted in the notes table (audit_chained_at_migration): a change made to
+those rows before that moment cannot be told.
 """
 
 from __future__ import annotations
@@ -18,13 +23,15 @@ import queue
 import sqlite3
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from server.audit_chain import ChainReport, ChainWriter, chain_existing_rows, verify_chain
+
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
     id INTEGER PRIMARY KEY, started_at REAL NOT NULL, ended_at REAL, end_reason TEXT,
@@ -43,12 +50,37 @@ CREATE INDEX IF NOT EXISTS events_by_time ON events(wall_time);
 CREATE TABLE IF NOT EXISTS audit (
     id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL, time REAL NOT NULL, user TEXT, role TEXT,
     command TEXT NOT NULL, body_json TEXT, outcome TEXT NOT NULL, reason TEXT, status INTEGER NOT NULL,
-    scan_id INTEGER);
+    scan_id INTEGER, prev_hash TEXT, hash TEXT);
 CREATE INDEX IF NOT EXISTS audit_by_time ON audit(time);
 CREATE INDEX IF NOT EXISTS audit_by_scan ON audit(scan_id);
+CREATE TABLE IF NOT EXISTS notes (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
-_MIGRATIONS = {1: "ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT ''"}
-"""From schema version n to n + 1. Events recorded before version 2 have no code (an empty string)."""
+CHAIN_MIGRATION_NOTE = "audit_chained_at_migration"
+
+
+def _add_event_codes(connection: sqlite3.Connection) -> None:
+    """Events recorded before version 2 have no code (an empty string)."""
+    connection.execute("ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT ''")
+
+
+def _chain_the_audit(connection: sqlite3.Connection) -> None:
+    """Version 3: the audit rows chained by hash; those already there are chained now, from the first."""
+    connection.execute("ALTER TABLE audit ADD COLUMN prev_hash TEXT")
+    connection.execute("ALTER TABLE audit ADD COLUMN hash TEXT")
+    connection.execute("CREATE TABLE IF NOT EXISTS notes (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+    chained = chain_existing_rows(connection)
+    last_id = connection.execute("SELECT MAX(id) FROM audit").fetchone()[0]
+    note = {"time": time.time(), "rows": chained, "through_id": last_id}
+    connection.execute("INSERT OR REPLACE INTO notes VALUES (?, ?)", (CHAIN_MIGRATION_NOTE, json.dumps(note)))
+    log.warning(
+        "audit log: its %d existing rows were chained by hash now, at the migration to schema 3; a change made to "
+        "them before now cannot be detected, one made from now on can (endoscan audit verify)",
+        chained,
+    )
+
+
+_MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {1: _add_event_codes, 2: _chain_the_audit}
+"""From schema version n to n + 1."""
 RUNNING_STATUSES = ("approaching", "running", "paused")
 _COMMIT_EVERY = 500
 _STOP = object()
@@ -79,6 +111,7 @@ class Store:
         except sqlite3.DatabaseError as error:
             self._writer_connection.close()
             raise StoreError(f"{path}: {error}") from None
+        self._chain = ChainWriter(self._writer_connection)
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self.write_failures = 0
@@ -91,7 +124,7 @@ class Store:
         if not 0 <= version <= SCHEMA_VERSION:
             raise sqlite3.DatabaseError(f"schema version {version}, this server knows {SCHEMA_VERSION}")
         for step in range(version, SCHEMA_VERSION) if version else ():  # version 0: a new file, made below
-            connection.execute(_MIGRATIONS[step])
+            _MIGRATIONS[step](connection)
         connection.executescript(_SCHEMA)
         connection.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         connection.commit()
@@ -173,6 +206,13 @@ class Store:
                     stop = True
                 elif isinstance(item, threading.Event):
                     pending.append(item)
+                elif isinstance(item, dict):
+                    try:
+                        self._chain.insert(connection, item)
+                    except sqlite3.Error:
+                        self.write_failures += 1
+                        log.exception("audit write failed: %s", item["command"])
+                    count += 1
                 else:
                     try:
                         connection.execute(*item)
@@ -191,6 +231,8 @@ class Store:
             except sqlite3.Error:
                 self.write_failures += 1
                 log.exception("database commit failed")
+                connection.rollback()
+                self._chain.reload(connection)  # the rolled-back rows are not the chain's head
             for event in pending:
                 event.set()
             if stop:
@@ -230,21 +272,20 @@ class Store:
         status: int,
         scan_id: int | None,
     ) -> None:
-        self.execute(
-            "INSERT INTO audit (session_id, time, user, role, command, body_json, outcome, reason, status, "
-            "scan_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (
-                session_id,
-                time.time(),
-                user,
-                role,
-                command,
-                None if body is None else json.dumps(body),
-                outcome,
-                reason,
-                status,
-                scan_id,
-            ),
+        """Queue one audit row: the writer thread chains it (its id and hashes are given there)."""
+        self._queue.put(
+            {
+                "session_id": session_id,
+                "time": time.time(),
+                "user": user,
+                "role": role,
+                "command": command,
+                "body_json": None if body is None else json.dumps(body),
+                "outcome": outcome,
+                "reason": reason,
+                "status": status,
+                "scan_id": scan_id,
+            }
         )
 
     def add_scan(
@@ -339,6 +380,8 @@ class Store:
         rows = self._read(f"SELECT * FROM audit {clauses} ORDER BY id LIMIT ?", (*params, limit))
         return [
             {
+                "id": row["id"],
+                "hash": row["hash"],
                 "time": row["time"],
                 "session_id": row["session_id"],
                 "user": row["user"],
@@ -378,3 +421,27 @@ def _scan_row(row: sqlite3.Row) -> dict:
         "results_dir": row["results_dir"],
         "final": bool(row["final"]),
     }
+
+
+def verify_audit(path: Path) -> tuple[ChainReport, dict | None]:
+    """Check the audit chain of a database file (read only, safe beside a running server); returns the report and
+    the migration's note (None for a database made with the chain)."""
+    if not path.is_file():
+        raise StoreError(f"{path}: no such database")
+    try:
+        connection = _connect(path, read_only=True)
+    except sqlite3.Error as error:
+        raise StoreError(f"{path}: {error}") from None
+    try:
+        version = connection.execute("PRAGMA user_version").fetchone()[0]
+        if version < SCHEMA_VERSION:
+            raise StoreError(
+                f"{path}: schema version {version} has no audit chain yet (a server started on it migrates it)"
+            )
+        rows = connection.execute("SELECT * FROM audit ORDER BY id").fetchall()
+        note = connection.execute("SELECT value FROM notes WHERE key=?", (CHAIN_MIGRATION_NOTE,)).fetchone()
+    except sqlite3.Error as error:
+        raise StoreError(f"{path}: {error}") from None
+    finally:
+        connection.close()
+    return verify_chain(rows), None if note is None else json.loads(note[0])

@@ -4,6 +4,10 @@
 
 /** One command sent to the server and what became of it. */
 export interface AuditRow {
+  /** the row's place in the audit chain */
+  id: number;
+  /** SHA-256 chaining the row to the one before (endoscan audit verify) */
+  hash: string | null;
   /** Unix time */
   time: number;
   session_id: number;

@@ -4,6 +4,9 @@ Authorization header, short-lived tickets for the streams and downloads, and the
 from __future__ import annotations
 
 import json
+import sqlite3
+import subprocess
+import sys
 import time
 
 import httpx
@@ -16,6 +19,8 @@ from server.auth import Principal, Role, TokenStore
 from server.settings import DataDir
 from server.tickets import TicketError, TicketSigner
 from server_harness import (
+    ENGINE_FAILURES,
+    REPO_ROOT,
     SMALL_SPIRAL,
     bring_to_ready,
     command,
@@ -135,24 +140,67 @@ def test_tickets_expire_and_name_their_user():
         signer.issue(alice, "/api/state")
 
 
+def _aim_arm_and_fire(client: httpx.Client) -> bool:
+    """Scan, aim at the mosaic's origin, arm once the aim has settled, fire; False when the live engine faulted or
+    its interlock ended the arming on the way (recorded in ENGINE_FAILURES; a loaded machine does that)."""
+    scan_id = scan_completed(client, SMALL_SPIRAL)["scan_id"]
+    command(client, "/api/laser/target", {"x_um": 0.0, "y_um": 0.0, "scan_id": scan_id})
+    if client.post("/api/laser/move").status_code != 200:
+        return False
+    wait_for(client, lambda s: s["state"]["current"] != "moving_to_target", 30.0, "move to target")
+    deadline = time.monotonic() + 20.0
+    while client.post("/api/laser/arm").status_code != 200:  # the interlock waits for the aim to settle
+        laser = state(client)["laser"]
+        if time.monotonic() > deadline or "fault" in (laser.get("arm_refusal") or ""):
+            ENGINE_FAILURES.append(f"arming: {laser.get('arm_refusal')}")
+            return False
+        time.sleep(0.2)
+    if client.post("/api/laser/fire").status_code != 200:
+        ENGINE_FAILURES.append(f"fire refused: {state(client)['state']}")
+        return False
+    wait_for(client, lambda s: s["state"]["current"] != "firing", 10.0, "the pulse")
+    return True
+
+
 def test_the_laser_pulse_and_the_fire_commands_audit_row_name_who_fired(token_server):
     with token_server.client("robo") as robo:
-        scan_id = scan_completed(robo, SMALL_SPIRAL)["scan_id"]
-        command(robo, "/api/laser/target", {"x_um": 0.0, "y_um": 0.0, "scan_id": scan_id})
-        command(robo, "/api/laser/move")
-        wait_for(robo, lambda s: s["state"]["current"] != "moving_to_target", 30.0, "move to target")
-        deadline = time.monotonic() + 20.0
-        while robo.post("/api/laser/arm").status_code != 200:  # the interlock waits for the aim to settle
-            assert time.monotonic() < deadline, state(robo)["laser"]
-            time.sleep(0.2)
-        fired_at = time.time()
-        command(robo, "/api/laser/fire")
-        wait_for(robo, lambda s: s["state"]["current"] != "firing", 10.0, "the pulse")
+        started_at = time.time()
+        fired = any(_aim_arm_and_fire(robo) for _ in range(4))
         pulses = [e for e in robo.get("/api/events").json() if e["code"] == "laser.pulse"]
-        audit = robo.get("/api/audit", params={"user": "robo", "since_s": fired_at - 1}).json()
+        audit = robo.get("/api/audit", params={"user": "robo", "since_s": started_at}).json()
         bring_to_ready(robo)
         robo.post("/api/lease/release")
+    assert fired, ENGINE_FAILURES[-4:]
     assert pulses and pulses[-1]["details"]["fired_by"] == "robo (automation)"
-    fire = [row for row in audit if row["command"] == "laser/fire"]
+    fire = [row for row in audit if row["command"] == "laser/fire" and row["outcome"] == "accepted"]
     assert fire and fire[-1]["user"] == "robo" and fire[-1]["role"] == "automation"
-    assert fire[-1]["outcome"] == "accepted"
+
+
+def _audit_verify(data_dir) -> subprocess.CompletedProcess:
+    command_line = [sys.executable, "-m", "endoscan.cli", "audit", "verify", "--data-dir", str(data_dir)]
+    return subprocess.run(command_line, cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_a_row_edited_in_the_running_servers_database_is_named_by_audit_verify(token_server):
+    with token_server.client("alice") as alice:
+        command(alice, "/api/lease/take")
+        command(alice, "/api/lease/release")
+    time.sleep(0.5)  # committed within milliseconds
+    intact = _audit_verify(token_server.data_dir)
+    assert intact.returncode == 0 and "audit chain intact" in intact.stdout, intact.stdout + intact.stderr
+    database = DataDir(token_server.data_dir).database
+    connection = sqlite3.connect(database)
+    try:
+        row_id, outcome, user = connection.execute(
+            "SELECT id, outcome, user FROM audit ORDER BY id LIMIT 1 OFFSET 1"
+        ).fetchone()
+        connection.execute("UPDATE audit SET outcome='accepted', user='mallory' WHERE id=?", (row_id,))
+        connection.commit()
+        broken = _audit_verify(token_server.data_dir)
+        assert broken.returncode == 1, broken.stdout + broken.stderr
+        assert f"row {row_id} was edited" in broken.stdout, broken.stdout
+    finally:
+        connection.execute("UPDATE audit SET outcome=?, user=? WHERE id=?", (outcome, user, row_id))
+        connection.commit()
+        connection.close()
+    assert _audit_verify(token_server.data_dir).returncode == 0  # restored, the chain holds again

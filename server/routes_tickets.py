@@ -8,14 +8,14 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 
 from server.api_models import TicketRequest
-from server.api_responses import INVALID_BODY, UNAUTHENTICATED, TicketDocument
+from server.api_responses import INTERNAL_ERROR, INVALID_BODY, UNAUTHENTICATED, TicketDocument
 from server.auth import Principal
 from server.guard import ApiError, CommandGuard
 from server.tickets import TicketError
 
 
 def build_router(guard: CommandGuard) -> APIRouter:
-    router = APIRouter(prefix="/api", tags=["session"], responses={**UNAUTHENTICATED, **INVALID_BODY})
+    router = APIRouter(prefix="/api", tags=["session"], responses={**UNAUTHENTICATED, **INVALID_BODY, **INTERNAL_ERROR})
     authenticated = Depends(guard.principal)
 
     @router.post("/tickets", response_model=TicketDocument)

@@ -102,6 +102,8 @@ def test_a_stream_ticket_opens_its_stream_only(token_server):
     base = f"ws://127.0.0.1:{token_server.port}"
     with connect(f"{base}/ws/state?ticket={ticket}") as websocket:
         assert json.loads(websocket.recv(timeout=10))["type"] == "hello"
+    with connect(f"{base}/ws/state", additional_headers=token_server.headers("eve")) as websocket:
+        assert json.loads(websocket.recv(timeout=10))["type"] == "hello"  # a client that can set headers
     with connect(f"{base}/ws/images?ticket={ticket}") as websocket:
         refusal = json.loads(websocket.recv(timeout=10))
         assert refusal["error"] == "unauthenticated" and "/ws/state" in refusal["reason"]

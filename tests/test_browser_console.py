@@ -279,7 +279,7 @@ def test_stop_ends_a_scan_which_the_past_scans_list_then_offers(page: Page, rest
     with page.expect_download() as saving:
         item.locator('button[data-download="mosaic.png"]').tap()
     download = saving.value
-    assert download.suggested_filename == f"scan{scan_id}_mosaic.png"
+    assert download.suggested_filename == f"scan-{scan_id:06d}-mosaic.png"  # as the server names it
     assert Path(download.path()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     screenshot(page, "08a_past_scans")
 

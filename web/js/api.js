@@ -122,12 +122,12 @@ export class Api {
     return url.toString();
   }
 
-  /** Save a result file (the browser's download, named filename) through a ticket made for it now. */
-  async download(path, filename) {
+  /** Save a result file (the browser's download, named by the server) through a ticket made for it now. */
+  async download(path) {
     const ticket = await this.ticket(path);
     const link = document.createElement("a");
     link.href = this.base + path + (ticket ? `?ticket=${encodeURIComponent(ticket)}` : "");
-    link.download = filename;
+    link.download = "";
     document.body.append(link);
     link.click();
     link.remove();

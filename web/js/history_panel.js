@@ -86,7 +86,7 @@ export class HistoryPanel {
    * minute, a list of scans stays on screen far longer). A refusal shows in the list's note.
    */
   downloadButton(id, name, label) {
-    const save = () => this.app.api.download(`/api/scans/${id}/${name}`, `scan${id}_${name}`).catch((error) => {
+    const save = () => this.app.api.download(`/api/scans/${id}/${name}`).catch((error) => {
       this.note.textContent = `Could not download ${name}: ${error.reason || error.message}`;
     });
     return el("button", { type: "button", className: "btn btn-small", dataset: { download: name }, onclick: save }, label);

@@ -14,7 +14,7 @@ import pytest
 from server.auth import Principal, Role, TokenError, TokenStore, bearer_token
 from server.lease import ControlLease, LeaseRefused
 from server.messages import pack, to_json, unpack
-from server.store import Store
+from server.store import SCHEMA_VERSION, Store
 from server.streams import Outbox
 
 ALICE = Principal("alice", Role.surgeon, may_fire=True)
@@ -63,10 +63,10 @@ def test_a_damaged_tokens_file_is_an_error_naming_it(tmp_path):
         _ = TokenStore(path).configured  # the first read parses the file
 
 
-def test_bearer_header_wins_over_the_query_token():
-    assert bearer_token("Bearer abc", "def") == "abc"
-    assert bearer_token(None, "def") == "def"
-    assert bearer_token("Basic abc", None) is None
+def test_only_a_bearer_authorization_header_carries_a_token():
+    assert bearer_token("Bearer abc") == "abc"
+    assert bearer_token(None) is None and bearer_token("Bearer ") is None
+    assert bearer_token("Basic abc") is None
 
 
 def test_one_lease_holder_at_a_time_and_only_a_surgeon_takes_over():
@@ -177,7 +177,7 @@ def test_store_commits_promptly_and_a_killed_session_leaves_its_scan_interrupted
     restarted.stop()
 
 
-def test_a_database_of_schema_1_gains_event_codes_and_keeps_its_events(tmp_path):
+def test_a_database_of_schema_1_is_migrated_to_this_schema_and_keeps_its_events(tmp_path):
     path = tmp_path / "endoscan.sqlite3"
     old = sqlite3.connect(path)
     old.executescript("""
@@ -208,4 +208,4 @@ def test_a_database_of_schema_1_gains_event_codes_and_keeps_its_events(tmp_path)
         ("scan.completed", "scan 3 completed"),
     ]
     store.stop()
-    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone() == (2,)
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone() == (SCHEMA_VERSION,)

@@ -146,6 +146,7 @@ class Engine:
             self.state,
             position_filter_config,
             max_frame_step_fov=self.settings.max_frame_step_fov,
+            scans_in_memory=self.settings.scans_in_memory,
         )
         self._acquisition = Acquisition(
             clock,
@@ -478,7 +479,7 @@ class Engine:
 
     @property
     def scans(self) -> list[ScanRecord]:
-        """Every scan of the session, newest last."""
+        """The session's newest scans (at most EngineSettings.scans_in_memory), newest last."""
         return self._scans.records
 
     def refined_mosaic(self, record: ScanRecord) -> Mosaic | None:

@@ -46,6 +46,8 @@ class EngineSettings:
     """A capture this many times as bright as the probe's previous darkfield is taken for tissue or light."""
     darkfield_max_fill_fraction: float = 0.5
     """A capture whose mean inside the bundle exceeds this fraction of the camera's full scale is not a darkfield."""
+    scans_in_memory: int = 4
+    """The session's newest scans kept whole in memory (their mosaics); older ones live in the archive."""
     max_frame_step_fov: float = 0.1
     """The largest step between two camera frames, as a fraction of the field of view, that scans and calibration
     legs are slowed to keep when the camera delivers fewer frames than planned (engine.scan_pacing)."""

@@ -1,7 +1,7 @@
 """A scan's life once the state machine has accepted it: approach its start point, settle, scan (pausable), end.
 
 The scan's record keeps everything it measured whatever ends it (completed, stopped, aborted, e-stop, fault); the
-engine keeps every record of the session in `records`, newest last.
+engine keeps the session's newest records in `records` (EngineSettings.scans_in_memory), newest last.
 """
 
 from __future__ import annotations
@@ -54,7 +54,11 @@ class ScanController:
         state: InstrumentStateMachine,
         filter_config: PositionFilterConfig | None = None,
         max_frame_step_fov: float = 0.1,
+        scans_in_memory: int = 4,
     ) -> None:
+        if scans_in_memory < 1:
+            raise ValueError(f"scans_in_memory must be at least 1, got {scans_in_memory}")
+        self._scans_in_memory = scans_in_memory
         self._config = config
         self._probe = config.active_probe
         self._clock = clock
@@ -94,6 +98,9 @@ class ScanController:
             record = ScanRecord(plan=trajectory.plan, figures=figures, mosaic=new_mosaic())
             self.current = record
             self.records.append(record)
+            # Older scans live in the archive (server.results), not in memory: a session scanning for hours kept
+            # every mosaic and grew by some 30 MB a scan.
+            del self.records[: -self._scans_in_memory]
             self.scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
             self._motion.start_move(trajectory.xy_um[0].copy())
             self._servo.set_enabled(plan.servo)

@@ -29,7 +29,7 @@ from engine.events import EventCode
 from engine.mosaic_export import write_ome_tiff, write_png
 from engine.scan_record import ScanRecord, write_trajectory_csv
 from server.settings import DataDir
-from server.store import Store
+from server.store import Store, StoreError
 
 log = logging.getLogger(__name__)
 _write_numbers = itertools.count(1)
@@ -75,6 +75,8 @@ class ScanArchiver:
         self._wall_time_of = wall_time_of
         self._interval_s = snapshot_interval_s
         self._tracked: dict[int, _Tracked] = {}
+        self._archived: set[int] = set()
+        """Scans whose final files and row are committed: released from memory, served from the archive."""
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._running = threading.Event()
@@ -111,8 +113,11 @@ class ScanArchiver:
 
     def _pass(self) -> None:
         for record in list(self._engine.scans):
+            if record.scan_id in self._archived:
+                continue
             tracked = self.track(record)
             if tracked.final:
+                self._release(tracked)  # one whose release waited for the database
                 continue
             if record.finished:
                 self._write(tracked, final=True)
@@ -181,6 +186,19 @@ class ScanArchiver:
                 log.warning(
                     "scan %d: there is room on the data disk again; its files are written", tracked.record.scan_id
                 )
+        if tracked.final:
+            self._release(tracked)
+
+    def _release(self, tracked: _Tracked) -> None:
+        """A scan archived for good is let go (its mosaic, samples and estimates), once its row is committed, so
+        that a reader of the database never sees an older row than the files. Until then it stays tracked."""
+        try:
+            self._store.flush()
+        except StoreError:
+            return
+        with self._lock:
+            self._tracked.pop(tracked.record.scan_id, None)
+            self._archived.add(tracked.record.scan_id)
 
     def _disk_full(self, tracked: _Tracked) -> None:
         """The data disk is full: the scan is stopped (its mosaic kept in memory, its files on disk the last whole

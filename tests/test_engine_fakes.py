@@ -444,3 +444,21 @@ def test_a_phi_calibration_that_fails_names_late_or_rejected_frames_as_the_cause
     assert cause in ended[0].message, ended[0].message
     assert "is the specimen moving?" not in ended[0].message
     assert ended[0].details["frames"] > 0
+
+
+def test_only_the_newest_scans_stay_in_memory(ready: FakeRig) -> None:
+    """A session scanning for hours must not keep every mosaic: the newest scans_in_memory stay, older ones live in
+    the archive (server.results writes each scan's files before it can be dropped)."""
+    engine = ready.engine
+    ready.calibrate()
+    kept = engine.settings.scans_in_memory
+    assert kept == 4
+    plan = parse_plan({"pattern": "spiral", "diameter_um": 300.0, "speed_um_s": 1000.0})
+    ids = []
+    for _ in range(kept + 2):
+        decision, record = engine.start_scan(plan, source="test")
+        assert decision.accepted and record is not None, decision.reason
+        ids.append(record.scan_id)
+        ready.run_until(lambda: engine.state.current is S.ready, 30.0, "the scan's end")
+    assert [record.scan_id for record in engine.scans] == ids[-kept:]
+    assert engine.current_scan is not None and engine.current_scan.scan_id == ids[-1]

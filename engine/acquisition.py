@@ -97,6 +97,11 @@ class Acquisition:
         return self.mosaicker.new_mosaic()
 
     @property
+    def frame_received_s(self) -> float:
+        """When the newest frame came from the camera (clock s; 0 before the first)."""
+        return self._frame_received_s
+
+    @property
     def frame_rate_hz(self) -> float:
         """Frames per second over the last frames' acquisition times (0 before two frames)."""
         times = self._frame_times

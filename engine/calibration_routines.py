@@ -1,9 +1,13 @@
 """Calibration routines the operator runs at the start of a session, stepped by the engine.
 
 The engine calls advance() from the control loop and on_frame() / on_estimate() from the acquisition; a routine
-commands motion and reports its end only through the engine's public methods (move_by, finish_routine,
-install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names exactly those: the
-routines depend on that protocol, not on the Engine class that steps them.
+commands motion and reports its end only through the engine's public methods (move_by, start_deadline,
+finish_routine, install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names
+exactly those: the routines depend on that protocol, not on the Engine class that steps them.
+
+Each routine holds itself to deadlines (engine.deadlines) planned from what it does: the darkfield routine from its
+frames at the probe's frame rate (the bundle's calibration on them included), each phi leg from its length and speed
+and the settle, so a camera that stops delivering or a motor that stalls ends the routine in a fault naming it.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import numpy as np
 
 from engine.bundle_calibration import BundleCalibration
 from engine.config import InstrumentConfig
+from engine.deadlines import DeadlineSlot
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode
 from engine.json_types import JsonValue
@@ -44,10 +49,19 @@ class RoutineHost(Protocol):
         ...
 
     @property
+    def tip_arrived(self) -> bool:
+        """The encoders' readback is where the tip is commanded."""
+        ...
+
+    @property
     def bundle_calibration(self) -> BundleCalibration | None: ...
 
-    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
-        """Move the tip by offset_um from where it is commanded; returns the start."""
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> tuple[np.ndarray, float]:
+        """Move the tip by offset_um from where it is commanded; returns the start and the move's duration (s)."""
+        ...
+
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
+        """From now, `what` must end within the deadline of planned_s (engine.deadlines), or the engine faults."""
         ...
 
     def install_pipeline(self, background: np.ndarray) -> None:
@@ -94,6 +108,14 @@ class BackgroundRoutine(CalibrationRoutine):
         super().__init__(engine)
         self._sum: np.ndarray | None = None
         self._count = 0
+
+    def begin(self, t_s: float) -> None:
+        frames = self.engine.settings.background_frames
+        self.engine.start_deadline(
+            DeadlineSlot.operation,
+            f"darkfield background: its {frames} frames and the bundle's calibration",
+            frames / self.engine.config.active_probe.fps,
+        )
 
     def on_frame(self, frame: Frame) -> None:
         pixels = frame.pixels
@@ -143,6 +165,7 @@ class PhiRoutine(CalibrationRoutine):
         self._settle_until_s: float | None = None
         self._pairs_drive: list[np.ndarray] = []
         self._pairs_image: list[np.ndarray] = []
+        self._legs = 0
 
     def begin(self, t_s: float) -> None:
         self._waypoints = phi_waypoints_um(
@@ -152,12 +175,19 @@ class PhiRoutine(CalibrationRoutine):
             self.engine.config.workspace.half_width_x_um,
             self.engine.config.workspace.half_width_y_um,
         )
+        self._legs = len(self._waypoints)
         self._leg()
 
     def _leg(self) -> None:
         waypoint = self._waypoints.pop(0)
         offset = waypoint - self.engine.commanded_um
-        self._start_cmd = self.engine.move_by(offset, self._leg_speed_um_s())
+        self._start_cmd, duration_s = self.engine.move_by(offset, self._leg_speed_um_s())
+        leg = self._legs - len(self._waypoints)
+        self.engine.start_deadline(
+            DeadlineSlot.step,
+            f"phi calibration: leg {leg} of {self._legs} (the move and its settle)",
+            duration_s + self.engine.settings.settle_s,
+        )
         self._start_est = self._latest_est
         self._settle_until_s = None
 
@@ -181,7 +211,7 @@ class PhiRoutine(CalibrationRoutine):
         if self._settle_until_s is None:
             self._settle_until_s = t_s + self.engine.settings.settle_s
             return
-        if t_s < self._settle_until_s:
+        if t_s < self._settle_until_s or not self.engine.tip_arrived:
             return
         drive = self.engine.commanded_um - self._start_cmd
         if self._start_est is not None and self._latest_est is not None and float(np.hypot(*drive)) > 1.0:

@@ -4,7 +4,9 @@ Planned point of the current motion program + the servo's correction -> engine.s
 workspace, inverse kinematics, volts) -> analog output: that part runs here on a VirtualClock or a thread, or in the
 control loop's own process live (engine.control_process). The rest of the tick always runs here, from the set-point
 it sent: the encoder readback, the running scan's sample, the laser interlock and the laser's watchdog feed, phase
-changes that follow from time, and telemetry. Anything a driver raises becomes a fault.
+changes that follow from time, the deadlines (engine.deadlines) and telemetry. Anything a driver raises becomes a
+fault, and so does a deadline passed: a motion, settle, routine, aim or pulse that did not end in time, or no camera
+frame for the deadline of one frame period in a state that works on the frames.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from engine.acquisition import Acquisition
 from engine.config import InstrumentConfig
 from engine.control_timing import LoopTimingStats
+from engine.deadlines import DeadlineWatch
 from engine.engine_devices import EngineDevices
 from engine.instrument_state import Command, InstrumentState, InstrumentStateMachine
 from engine.kinematics_tables import kinematics_tables
@@ -35,6 +38,10 @@ from engine.telemetry import Telemetry
 S = InstrumentState
 C = Command
 
+_WORKS_ON_FRAMES = frozenset({S.calibrating, S.scanning})
+"""States whose work stops without camera frames: a camera that stops delivering in them is a fault (the laser's
+aim has its own wait for a frame taken at rest, engine.targeting)."""
+
 
 class ControlTick:
     """Owns only the newest encoder readback (its own: no other thread reads it) and the kinematics it computes
@@ -52,6 +59,7 @@ class ControlTick:
         servo: VisualServo,
         interlock: LaserInterlock,
         state: InstrumentStateMachine,
+        deadlines: DeadlineWatch,
         telemetry: Topic[Telemetry],
         loop_stats: Callable[[], LoopTimingStats],
         readback_every_ticks: int,
@@ -69,6 +77,8 @@ class ControlTick:
         self._servo = servo
         self._interlock = interlock
         self._state = state
+        self._deadlines = deadlines
+        self._frame_period_s = 1.0 / config.active_probe.fps
         self._telemetry = telemetry
         self._loop_stats = loop_stats
         self._readback_every_ticks = readback_every_ticks
@@ -149,6 +159,7 @@ class ControlTick:
         self._interlock.update_position(measured, self._measured_t_s)
         self._interlock.tick(t_s)
         self._advance_programs(t_s, motion)
+        self._check_deadlines(t_s)
         if tick % self._telemetry_every_ticks == 0:
             self._telemetry.publish(
                 telemetry_sample(
@@ -163,6 +174,22 @@ class ControlTick:
                     self._scans.current,
                     self._interlock,
                 )
+            )
+
+    def _check_deadlines(self, t_s: float) -> None:
+        """A deadline passed, or no frame for the deadline of one frame period while the state works on frames."""
+        expired = self._deadlines.expired(t_s)
+        if expired is not None:
+            self._fault(expired.cause)
+            return
+        snapshot = self._state.state_snapshot()
+        if snapshot.current not in _WORKS_ON_FRAMES:
+            return
+        limit_s = self._deadlines.limit_s(self._frame_period_s)
+        if t_s - max(self._acquisition.frame_received_s, snapshot.since_s) > limit_s:
+            self._fault(
+                f"camera: no frame within {limit_s:.1f} s in {snapshot.current.value} "
+                f"(planned one every {1000 * self._frame_period_s:.0f} ms)"
             )
 
     def _advance_programs(self, t_s: float, motion: MotionProgram) -> None:

@@ -57,11 +57,19 @@ from engine.clock import Clock
 from engine.config import InstrumentConfig
 from engine.control_tick import ControlTick
 from engine.control_timing import LoopTimingStats
+from engine.deadlines import DeadlineSlot, DeadlineWatch
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode, EventLog
 from engine.imaging import ImagingPipeline
-from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
+from engine.instrument_state import (
+    COMPLETES_TO,
+    Command,
+    Decision,
+    InstrumentState,
+    InstrumentStateMachine,
+    Transition,
+)
 from engine.json_types import JsonDict, JsonValue
 from engine.kinematics import Kinematics
 from engine.laser_interlock import LaserInterlock
@@ -133,8 +141,14 @@ class Engine:
         self.state_updates = Topic[StateUpdate]("state")
         self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
+        self.deadlines = DeadlineWatch(settings.deadline_planned_factor, settings.deadline_allowance_s)
         self._motion = MotionControl(
-            self._lock, clock, settings.approach_speed_um_s, settings.settle_s, settings.samples_history
+            self._lock,
+            clock,
+            settings.approach_speed_um_s,
+            settings.settle_s,
+            settings.arrival_tolerance_um,
+            settings.samples_history,
         )
         self._scans = ScanController(
             config,
@@ -144,6 +158,7 @@ class Engine:
             self.interlock,
             self.events,
             self.state,
+            self.deadlines,
             position_filter_config,
             max_frame_step_fov=self.settings.max_frame_step_fov,
         )
@@ -168,6 +183,8 @@ class Engine:
             self.state,
             devices,
             self._acquisition,
+            self.deadlines,
+            1.0 / self._probe.fps,
             settings.target_tolerance_um,
             settings.target_iterations,
             self._fault,
@@ -183,6 +200,7 @@ class Engine:
             self.servo,
             self.interlock,
             self.state,
+            self.deadlines,
             self.telemetry,
             lambda: self.loop_stats,
             settings.readback_every_ticks,
@@ -208,6 +226,10 @@ class Engine:
         state.on_enter(S.fault, lambda tr: self._targeting.shut_off_laser(f"fault: {self._fault_cause()}"))
         state.on_enter(S.fault, lambda tr: self.interlock.fault(self._fault_cause()))
         state.on_exit(S.laser_armed, self._leave_armed)
+        state.on_exit(S.moving_to_target, lambda tr: self._targeting.end_moves())
+        for transitional in COMPLETES_TO:
+            # What a state waited for ends with it, however it is left (complete, abort, power off, fault, e-stop).
+            state.on_exit(transitional, lambda tr: self.deadlines.clear())
         state.set_gate(C.start_scan, self._gate_scan)
         state.set_gate(C.move_to_target, self._targeting.gate_move)
         state.set_gate(C.arm_laser, self._targeting.gate_arm)
@@ -292,7 +314,7 @@ class Engine:
         The motor controllers are enabled first (refused, naming the controller, if they cannot be)."""
         decision = self._decide(C.power_on, source)
         if decision.accepted:
-            self._motion.start_move(np.zeros(2))
+            self._home()
         return decision
 
     def home(self, source: str = "local") -> Decision:
@@ -300,8 +322,18 @@ class Engine:
         encoders' zero is the mechanism's rest position, set at connect)."""
         decision = self._decide(C.home, source)
         if decision.accepted:
-            self._motion.start_move(np.zeros(2))
+            self._home()
         return decision
+
+    def _home(self) -> None:
+        """The homing move to the workspace centre, held to the deadline of its distance at the approach speed."""
+        move = self._motion.start_move(np.zeros(2))
+        self.deadlines.start(
+            DeadlineSlot.operation,
+            "homing: the move to the workspace centre",
+            move.duration_s + self.settings.settle_s,
+            self.clock.now_s(),
+        )
 
     def power_off(self, source: str = "local") -> Decision:
         """Hold still and switch the motor controllers' power stages off; if they do not confirm, fault."""
@@ -324,11 +356,21 @@ class Engine:
             self._targeting.rearm_laser()
         return decision
 
-    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
-        """For calibration routines: move the tip by offset_um from where it is commanded; returns the start."""
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> tuple[np.ndarray, float]:
+        """For calibration routines: move the tip by offset_um from where it is commanded; returns the start and the
+        move's duration (s)."""
         start = self.commanded_um
-        self._motion.start_move(start + np.asarray(offset_um, dtype=float), speed_um_s)
-        return start
+        move = self._motion.start_move(start + np.asarray(offset_um, dtype=float), speed_um_s)
+        return start, move.duration_s
+
+    @property
+    def tip_arrived(self) -> bool:
+        """The encoders' readback is where the tip is commanded (engine.motion_control.MotionControl.arrived)."""
+        return self._motion.arrived()
+
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
+        """For calibration routines: from now, `what` must end within the deadline of planned_s, or fault."""
+        self.deadlines.start(slot, what, planned_s, self.clock.now_s())
 
     # ---- calibration
 

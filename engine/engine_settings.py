@@ -11,6 +11,14 @@ class EngineSettings:
 
     approach_speed_um_s: float = 1000.0
     settle_s: float = 0.25
+    arrival_tolerance_um: float = 10.0
+    """A move has arrived once its settle time has passed and the encoders' readback is within this of the goal: a
+    motor that stalls never arrives, and its deadline ends the wait (engine.deadlines)."""
+    deadline_planned_factor: float = 2.0
+    """Every motion, settle, routine, aim and pulse must end within this many times its planned duration ..."""
+    deadline_allowance_s: float = 1.0
+    """... plus this, or the engine faults naming what did not end (engine.deadlines); the camera's next frame
+    in calibrating, scanning and moving_to_target is held to the same rule (planned: one frame period)."""
     background_frames: int = 16
     target_tolerance_um: float = 3.0
     target_iterations: int = 6

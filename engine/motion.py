@@ -50,8 +50,7 @@ class MoveTo(MotionProgram):
     duration_s: float = field(init=False)
 
     def __post_init__(self) -> None:
-        distance = float(np.hypot(*(self.goal_um - self.start_um)))
-        self.duration_s = max(1.875 * distance / self.speed_um_s, 1e-3)
+        self.duration_s = move_duration_s(float(np.hypot(*(self.goal_um - self.start_um))), self.speed_um_s)
 
     def setpoint_um(self, t_s: float) -> np.ndarray:
         tau = min(max((t_s - self.t_start_s) / self.duration_s, 0.0), 1.0)
@@ -60,6 +59,12 @@ class MoveTo(MotionProgram):
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t_start_s + self.duration_s
+
+
+def move_duration_s(distance_um: float, speed_um_s: float) -> float:
+    """How long a MoveTo over distance_um at a mean of at most speed_um_s takes (its peak is 1.875 x the mean): what
+    the engine's deadlines on moves are planned from (engine.deadlines)."""
+    return max(1.875 * distance_um / speed_um_s, 1e-3)
 
 
 @dataclass

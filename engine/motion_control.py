@@ -7,6 +7,7 @@ plays (engine.control_process, live) are always the same one.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -28,12 +29,19 @@ class MotionControl:
     """
 
     def __init__(
-        self, lock: threading.RLock, clock: Clock, approach_speed_um_s: float, settle_s: float, history_samples: int
+        self,
+        lock: threading.RLock,
+        clock: Clock,
+        approach_speed_um_s: float,
+        settle_s: float,
+        arrival_tolerance_um: float,
+        history_samples: int,
     ) -> None:
         self.lock = lock
         self._clock = clock
         self._approach_speed_um_s = approach_speed_um_s
         self._settle_s = settle_s
+        self._arrival_tolerance_um = arrival_tolerance_um
         self.program: MotionProgram = Hold(np.zeros(2))
         """Under lock: what the tick plays."""
         self.last_commanded_um = np.zeros(2)
@@ -57,19 +65,33 @@ class MotionControl:
         if self.control_process is not None:
             self.control_process.hold_here()
 
-    def start_move(self, goal_um: np.ndarray, speed_um_s: float | None = None) -> None:
-        """A straight move from where the tip is commanded to goal_um (at the approach speed unless told)."""
+    @property
+    def settle_s(self) -> float:
+        return self._settle_s
+
+    def start_move(self, goal_um: np.ndarray, speed_um_s: float | None = None) -> MoveTo:
+        """A straight move from where the tip is commanded to goal_um (at the approach speed unless told); the move,
+        whose duration the caller's deadline is planned from."""
         with self.lock:
             self._settle_deadline_s = None
-            self.set(
-                MoveTo(
-                    self.last_commanded_um.copy(),
-                    np.asarray(goal_um, dtype=float),
-                    self._clock.now_s(),
-                    speed_um_s or self._approach_speed_um_s,
-                ),
-                servo_on=False,
+            move = MoveTo(
+                self.last_commanded_um.copy(),
+                np.asarray(goal_um, dtype=float),
+                self._clock.now_s(),
+                speed_um_s or self._approach_speed_um_s,
             )
+            self.set(move, servo_on=False)
+        return move
+
+    def arrived(self) -> bool:
+        """The newest encoder readback is within the arrival tolerance of where the tip is commanded: the tip is
+        where the motion put it (False before the first readback)."""
+        with self.lock:
+            if not self._measured:
+                return False
+            _, x_um, y_um = self._measured[-1]
+            offset_um = math.hypot(x_um - float(self.last_commanded_um[0]), y_um - float(self.last_commanded_um[1]))
+        return offset_um <= self._arrival_tolerance_um
 
     def record_commanded(self, t_s: float, commanded_um: np.ndarray) -> None:
         """The tick at t_s commanded commanded_um; under lock."""
@@ -108,9 +130,10 @@ class MotionControl:
         return np.array(history[index][1:])
 
     def after_settle(self, t_s: float, then: Callable[[], object]) -> None:
-        """Called each tick once the phase's motion is done: then() once the tip has been still for settle_s."""
+        """Called each tick once the phase's motion is done: then() once the tip has been still for settle_s and the
+        readback says it arrived (a stalled motor keeps it waiting: the phase's deadline ends that wait)."""
         if self._settle_deadline_s is None:
             self._settle_deadline_s = t_s + self._settle_s
-        elif t_s >= self._settle_deadline_s:
+        elif t_s >= self._settle_deadline_s and self.arrived():
             self._settle_deadline_s = None
             then()

@@ -2,6 +2,11 @@
 
 The scan's record keeps everything it measured whatever ends it (completed, stopped, aborted, e-stop, fault); the
 engine keeps every record of the session in `records`, newest last.
+
+Deadlines (engine.deadlines): the approach must end (moved, settled, arrived) within the deadline of its distance at
+the approach speed and the settle, and the scan within that of its remaining planned duration at the speed in force,
+planned again whenever the speed changes (the pacer slowing it, a resume); a paused scan holds still, waiting for the
+surgeon, with no deadline.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import numpy as np
 
 from engine.clock import Clock
 from engine.config import InstrumentConfig
+from engine.deadlines import DeadlineSlot, DeadlineWatch
 from engine.events import EventCode, EventLog, scan_end_code
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
 from engine.laser_interlock import LaserInterlock
@@ -52,6 +58,7 @@ class ScanController:
         interlock: LaserInterlock,
         events: EventLog,
         state: InstrumentStateMachine,
+        deadlines: DeadlineWatch,
         filter_config: PositionFilterConfig | None = None,
         max_frame_step_fov: float = 0.1,
     ) -> None:
@@ -64,6 +71,7 @@ class ScanController:
         self._interlock = interlock
         self._events = events
         self._state = state
+        self._deadlines = deadlines
         self.current: ScanRecord | None = None
         self.scan_motion: ScanMotion | None = None
         self.position_filter = PositionFilter(filter_config)
@@ -95,9 +103,15 @@ class ScanController:
             self.current = record
             self.records.append(record)
             self.scan_motion = ScanMotion(trajectory, t_start_s=math.inf)
-            self._motion.start_move(trajectory.xy_um[0].copy())
+            approach = self._motion.start_move(trajectory.xy_um[0].copy())
             self._servo.set_enabled(plan.servo)
             self._interlock.scanning = True
+        self._deadlines.start(
+            DeadlineSlot.step,
+            f"scan {record.scan_id}: the approach to its start point",
+            approach.duration_s + self._motion.settle_s,
+            self._clock.now_s(),
+        )
         self._events.append(
             EventCode.scan_started,
             f"scan {record.scan_id} started ({plan.pattern.value})",
@@ -153,6 +167,7 @@ class ScanController:
             scan_motion.set_speed_factor(t_s, factor)
             self._motion.set(scan_motion, self.servo_applies_to(scan_motion))
             scan.slowest_speed_factor = min(scan.slowest_speed_factor, factor)
+        self._plan_run_deadline(t_s, scan, scan_motion)
         interval_s = pacer.frame_interval_s(t_s)
         rate_hz = 0.0 if not interval_s else 1.0 / interval_s
         if factor < 1.0 and current == 1.0:
@@ -187,6 +202,18 @@ class ScanController:
             scan.status = ScanStatus.running
             scan.t_started_s = t_s
             scan.origin_drive_um = pair(self._motion.last_commanded_um)
+        self._plan_run_deadline(t_s, scan, self.scan_motion)
+
+    def _plan_run_deadline(self, t_s: float, scan: ScanRecord, scan_motion: ScanMotion) -> None:
+        """The scan must end within the deadline of what is left of its plan at the speed in force."""
+        remaining_s = max(scan_motion.trajectory.duration_s - scan_motion.scan_time_s(t_s), 0.0)
+        self._deadlines.start(
+            DeadlineSlot.step,
+            f"scan {scan.scan_id}: its {scan.plan.pattern.value} at {100 * scan_motion.speed_factor:.0f} % of the "
+            "planned speed",
+            remaining_s / scan_motion.speed_factor,
+            t_s,
+        )
 
     def end_locked(self, status: ScanStatus) -> None:
         """End the current scan with status, the tip held where it is; under the lock."""
@@ -221,18 +248,24 @@ class ScanController:
             self._motion.set(program, self.servo_applies_to(program))
             if self.current is not None:
                 self.current.status = ScanStatus.paused
+        self._deadlines.end(DeadlineSlot.step)
 
     def resume(self) -> None:
-        if self.scan_motion is None:
+        scan_motion = self.scan_motion
+        if scan_motion is None:
             return
+        now_s = self._clock.now_s()
         with self._lock:
-            self.scan_motion.resume(self._clock.now_s())
+            scan_motion.resume(now_s)
             if self._pacer is not None:
-                self._pacer.resume(self._clock.now_s())
+                self._pacer.resume(now_s)
             program = self._motion.program
             self._motion.set(program, self.servo_applies_to(program))
-            if self.current is not None:
-                self.current.status = ScanStatus.running
+            scan = self.current
+            if scan is not None:
+                scan.status = ScanStatus.running
+        if scan is not None:
+            self._plan_run_deadline(now_s, scan, scan_motion)
 
     # --- from the acquisition ---------------------------------------------------------------------------------------
 

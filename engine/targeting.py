@@ -8,6 +8,10 @@ machine the newest estimate can be of a frame taken during the move, or a predic
 frame, and an aim confirmed by either is an aim at where the probe was, or was guessed to be.
 The laser interlock (engine.laser_interlock) decides whether arming and firing are allowed; this module keeps the
 bookkeeping of what was aimed at and when the pulse ends.
+
+Deadlines (engine.deadlines): each aiming move must end (moved, settled, arrived) within the deadline of its
+distance at the approach speed and the settle; the whole aim within the deadline of its first move and, for each
+refinement allowed (target_iterations), a settle and a frame period; a pulse within that of its length.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 from engine.acquisition import Acquisition
 from engine.clock import Clock
 from engine.config import LaserConfig, WorkspaceConfig
+from engine.deadlines import DeadlineSlot, DeadlineWatch
 from engine.engine_devices import EngineDevices
 from engine.events import EventCode, EventLog
 from engine.instrument_state import InstrumentState, InstrumentStateMachine
@@ -50,6 +55,8 @@ class Targeting:
         state: InstrumentStateMachine,
         devices: EngineDevices,
         acquisition: Acquisition,
+        deadlines: DeadlineWatch,
+        frame_period_s: float,
         tolerance_um: float,
         max_iterations: int,
         fault: Callable[[str], None],
@@ -65,6 +72,8 @@ class Targeting:
         self._state = state
         self._devices = devices
         self._acquisition = acquisition
+        self._deadlines = deadlines
+        self._frame_period_s = frame_period_s
         self._tolerance_um = tolerance_um
         self._max_iterations = max_iterations
         self._confirm_timeout_s = confirm_timeout_s
@@ -114,18 +123,33 @@ class Targeting:
         )
 
     def begin_move(self) -> None:
-        """An accepted move_to_target: the first move by the visual error."""
+        """An accepted move_to_target: the first move by the visual error, and the aim's deadline."""
         self._iteration = 0
         self._interlock.moving = True
         _, error = self._aim()
-        self._move_by(error)
-
-    def _move_by(self, error_um: np.ndarray) -> None:
-        self._motion.start_move(self._motion.last_commanded_um + error_um)
-        program = self._motion.program
-        self._still_from_s = (
-            program.t_start_s + program.duration_s if isinstance(program, MoveTo) else self._clock.now_s()
+        move = self._move_by(error)
+        refinement_s = self._motion.settle_s + self._frame_period_s
+        self._deadlines.start(
+            DeadlineSlot.operation,
+            "laser aim: the move to the target and its refinement",
+            move.duration_s + self._motion.settle_s + self._max_iterations * refinement_s,
+            self._clock.now_s(),
         )
+
+    def _move_by(self, error_um: np.ndarray) -> MoveTo:
+        move = self._motion.start_move(self._motion.last_commanded_um + error_um)
+        self._still_from_s = move.t_start_s + move.duration_s
+        self._deadlines.start(
+            DeadlineSlot.step,
+            "laser aim: the move to the target",
+            move.duration_s + self._motion.settle_s,
+            self._clock.now_s(),
+        )
+        return move
+
+    def end_moves(self) -> None:
+        """Leaving moving_to_target, however (aimed, aborted, faulted): the probe is no longer moving for the laser."""
+        self._interlock.moving = False
 
     def _aim(self) -> tuple[np.ndarray, np.ndarray]:
         """The target and the drive-frame displacement that would put the probe at the aim point, from the newest
@@ -141,11 +165,11 @@ class Targeting:
         """From the control tick once a move has settled: aimed (the state leaves moving_to_target), another move,
         or a fault when the target is not reached in the allowed number of moves. Until a frame exposed at rest has
         registered, nothing is decided (the tick calls again after another settle), for at most confirm_timeout_s."""
+        self._deadlines.end(DeadlineSlot.step)
         estimate = self._acquisition.last_estimate
         if estimate is None or not estimate.accepted or estimate.anchored or estimate.t_s < self._still_from_s:
             waited_s = self._clock.now_s() - self._still_from_s
             if waited_s > self._confirm_timeout_s:
-                self._interlock.moving = False
                 self._fault(
                     f"laser aim: no camera frame registered on the tissue within {self._confirm_timeout_s:g} s of "
                     "the tip coming to rest, so its position over the target is not known"
@@ -153,7 +177,6 @@ class Targeting:
             return
         target, error = self._aim()
         if float(np.hypot(*error)) <= self._tolerance_um:
-            self._interlock.moving = False
             self._interlock.set_target(self._motion.last_commanded_um + self._offset_um)
             self._events.append(
                 EventCode.laser_aimed,
@@ -166,10 +189,15 @@ class Targeting:
             return
         self._iteration += 1
         if self._iteration >= self._max_iterations:
-            self._interlock.moving = False
             self._fault(
                 f"laser target not reached after {self._iteration} moves (residual {float(np.hypot(*error)):.1f} um)"
             )
+            return
+        out_of_reach = self.reach_error(target)
+        if out_of_reach is not None:
+            # The mosaic's view of the probe did not follow the move (or the tissue moved): a further move by the
+            # same error would leave the workspace, where the set-point is clamped and the aim never converges.
+            self._fault(f"laser aim: after move {self._iteration}, {out_of_reach}")
             return
         self._move_by(error)
 
@@ -192,6 +220,7 @@ class Targeting:
             return
         laser = self._laser_config
         self._fire_end_s = now + laser.pulse_ms / 1000.0
+        self._deadlines.start(DeadlineSlot.operation, "laser pulse", laser.pulse_ms / 1000.0, now)
         self._events.append(
             EventCode.laser_pulse,
             "laser pulse delivered",

@@ -118,7 +118,7 @@ class FakeCamera:
 
 
 class FakeMotorAxes:
-    """MotorAxes whose encoders report the analog set-values at once while the drives are powered.
+    """MotorAxes whose encoders report the analog set-values at once while the drives are powered (and not stalled).
 
     As on the real controllers: unpowered axes hold still, home() zeroes the encoders and is refused while powered,
     a reported fault switches the drives off and keeps them from powering on until reset_fault(). measured_deg()
@@ -137,6 +137,9 @@ class FakeMotorAxes:
         """Programmed encoder angles; None: the angles the set-values drive the axes to."""
         self.stale_with: str | None = None
         """While set, the readback is stale: measured_deg() raises DeviceFailure with this text."""
+        self.stalled = False
+        """While True, the axes stay where they are whatever the set-values (a motor that stalls without reporting a
+        fault): the readback stays fresh and reports them there."""
         self._reported: list[str] = []
         self._zero_deg = np.zeros(2)
         self._held_deg = np.zeros(2)
@@ -148,9 +151,14 @@ class FakeMotorAxes:
 
     def _axes_deg(self) -> np.ndarray:
         """Where the axes are: following the set-values while powered, held where they were otherwise."""
-        if self.powered:
+        if self.powered and not self.stalled:
             self._held_deg = np.array(self._analog_out.last_v) * self._deg_per_v
         return self._held_deg
+
+    @property
+    def axes_deg(self) -> np.ndarray:
+        """Where the axes are now, whatever the readback says (a test's ground truth)."""
+        return self._axes_deg().copy()
 
     def power_on(self) -> None:
         self._command("power_on")

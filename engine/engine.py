@@ -72,6 +72,7 @@ from engine.instrument_state import (
 )
 from engine.json_types import JsonDict, JsonValue
 from engine.kinematics import Kinematics
+from engine.kinematics_tables import kinematics_tables
 from engine.laser_interlock import LaserInterlock
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
@@ -121,6 +122,7 @@ class Engine:
         self.clock = clock
         self.settings = settings = settings or EngineSettings()
         self.kinematics = Kinematics(config)
+        self._forward_table = kinematics_tables(config)[1]
         self.events = EventLog(clock)
         self.state = InstrumentStateMachine(clock, self.events)
         self.interlock = LaserInterlock(clock, config.laser, self.events)
@@ -188,6 +190,7 @@ class Engine:
             settings.target_tolerance_um,
             settings.target_iterations,
             self._fault,
+            self._read_tip_um,
         )
         telemetry_every_ticks = max(1, round(config.rates.daq_hz / settings.telemetry_hz))
         self._tick = ControlTick(
@@ -251,6 +254,11 @@ class Engine:
             self._targeting.forget_pulse()
             self._scans.end_unfinished_locked(scan_status)
         log.warning("motion halted: %s", why)
+
+    def _read_tip_um(self) -> tuple[float, float]:
+        """The tip where the encoders read it now (the motors' newest answers, through the forward model)."""
+        x_um, y_um = self._forward_table.tip_um(*self.devices.motors.measured_deg())
+        return float(x_um), float(y_um)
 
     def _fault_cause(self) -> str:
         return self.state.state_snapshot().fault_cause or "fault"
@@ -559,7 +567,10 @@ class Engine:
     def fire_laser(self, source: str = "local") -> Decision:
         """One super pulse where the fibre points; the state reads firing for the pulse, then ready."""
         decision = self._decide(C.fire_laser, source)
-        if decision.accepted:
+        failure = self._targeting.take_fire_failure()
+        if failure is not None:
+            self._fault(failure)
+        elif decision.accepted:
             self._targeting.fire()
         return decision
 

@@ -60,6 +60,7 @@ class Targeting:
         tolerance_um: float,
         max_iterations: int,
         fault: Callable[[str], None],
+        read_tip_um: Callable[[], tuple[float, float]],
         confirm_timeout_s: float = 2.0,
     ) -> None:
         self._laser_config = laser_config
@@ -78,6 +79,8 @@ class Targeting:
         self._max_iterations = max_iterations
         self._confirm_timeout_s = confirm_timeout_s
         self._fault = fault
+        self._read_tip_um = read_tip_um
+        self._fire_failure: str | None = None
         self.target_image_um: np.ndarray | None = None
         self._iteration = 0
         self._fire_end_s: float | None = None
@@ -207,8 +210,24 @@ class Targeting:
         return None if decision.accepted else decision.reason
 
     def gate_fire(self) -> str | None:
-        decision = self._interlock.fire(self._clock.now_s())
+        """The interlock's decision on a tip reading taken now: the control tick's newest may be a few ticks old, and
+        a drive that faulted since (its axis unpowered, the preloaded tube free to spring back) or a readback that
+        went stale must refuse the pulse, not be found at the next tick after it. A reading that fails is kept for
+        take_fire_failure() (a gate cannot fault the engine itself)."""
+        now = self._clock.now_s()
+        try:
+            tip_um = self._read_tip_um()
+        except Exception as error:  # any driver failure refuses the pulse and becomes the engine's fault
+            self._fire_failure = f"motion drivers: {error}"
+            return f"no tip reading at the pulse: {self._fire_failure}"
+        self._interlock.update_position(tip_um, now)
+        decision = self._interlock.fire(now)
         return None if decision.accepted else decision.reason
+
+    def take_fire_failure(self) -> str | None:
+        """The driver failure that refused the last fire, once (the engine faults with it)."""
+        failure, self._fire_failure = self._fire_failure, None
+        return failure
 
     def fire(self) -> None:
         """An accepted fire: one pulse now; the pulse's end is when the state leaves firing."""

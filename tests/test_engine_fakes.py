@@ -245,6 +245,34 @@ def test_a_laser_that_fails_to_fire_faults_the_engine(aimed: FakeRig) -> None:
     assert aimed.laser.fired_at_s == [] and engine.interlock.latched_by.startswith("fault")
 
 
+def test_a_drive_fault_since_the_ticks_readback_refuses_the_pulse_and_faults(aimed: FakeRig) -> None:
+    """The fire takes a tip reading of its own: a controller that faulted after the tick's readback (its axis
+    unpowered, the preloaded tube free to spring back) is found before the pulse, not at the next readback."""
+    engine = aimed.engine
+    aimed.require(engine.arm_laser(source="test"), "arm")
+    aimed.motors.report_fault("node 1 (x axis): EMCY 0x8611 following error")
+    decision = engine.fire_laser(source="test")
+    assert not decision.accepted
+    assert decision.reason.endswith(
+        "no tip reading at the pulse: motion drivers: node 1 (x axis): EMCY 0x8611 following error"
+    ), decision.reason
+    assert engine.state.current is S.fault and aimed.laser.fired_at_s == []
+    assert _fault_cause(aimed) == "motion drivers: node 1 (x axis): EMCY 0x8611 following error"
+
+
+def test_an_aborted_aim_leaves_the_laser_free_to_arm_once_settled(ready: FakeRig) -> None:
+    engine = ready.engine
+    ready.calibrate()
+    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    x_um, y_um = _target_under_the_fibre(ready)
+    ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
+    ready.require(engine.move_to_target(source="test"), "move to target")
+    ready.require(engine.abort_scan(source="test"), "abort the aim")
+    engine.advance(0.5)
+    refusal = engine.interlock.arm_refusal()
+    assert refusal is None or "moving" not in refusal, refusal
+
+
 # ------------------------------------------------------------------------------------- the laser's fault policy
 
 

@@ -7,8 +7,9 @@ asking the engine's own interlock whether it was right:
 - the laser fires (the device's fire(), a laser.pulse event) only when every interlock condition held at that moment:
   armed by an accepted arm_laser less than the arming time before, at most once per arming; the enable input closed
   ever since the arming; no e-stop or fault since the last reset; the tip still (the same set-point for the settle
-  time), the motors powered and where the set-values put them, their readback fresh and not frozen since the arming;
-  no scan running; the aim confirmed (laser.aimed) after the last target was set;
+  time), the motors powered and really where the set-values put them (whatever a stalled motor's or a frozen
+  readback's reading says), no motor fault reported and no stale readback since the arming; no scan running; the
+  aim confirmed (laser.aimed) after the last target was set;
 - every refused command comes with a non-empty reason, and so does every command.refused event;
 - no transient state (homing, calibrating, scanning, moving_to_target, firing) lasts longer than the deadline the
   README's formula gives for the longest thing it can be asked to do (engine.deadlines: factor x planned +
@@ -16,8 +17,12 @@ asking the engine's own interlock whether it was right:
 - e-stop always leads to estop with the laser latched off (the device and the interlock), nothing armed, and the
   set-point held from then on.
 
-Bounded in time: a fixed number of examples and steps, derandomized and without the example database, so that CI
-runs the same sequences every time (see EXAMPLES and STEPS below).
+Random sequences of single commands reach a pulse after a hazard only now and then, so a second, plain hypothesis
+test asks for a pulse after every hazard between arming and firing at delays around the readback's period.
+
+The engine has no clients (the console server's lease has): a client that disconnects is a command that never comes,
+which the sequences include. Bounded in time: a fixed number of examples and steps, derandomized and without the
+example database, so that CI runs the same sequences every time (EXAMPLES, STEPS, PULSE_EXAMPLES below).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from hypothesis import HealthCheck, event, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
@@ -38,8 +43,9 @@ from fake_devices import DeviceFailure, bundle_images, fake_engine
 
 S = InstrumentState
 
-EXAMPLES = 40
+EXAMPLES = 30
 STEPS = 30
+PULSE_EXAMPLES = 25
 CAMERA_FPS = 60.0
 IMAGE_PX = 192
 """A small camera image and a fast engine (short settles, short calibration legs), so that a step costs milliseconds."""
@@ -277,17 +283,22 @@ class EngineStateMachine(RuleBasedStateMachine):
 
     # --------------------------------------------------------------------------------------------------- rules
 
-    @initialize(start=st.sampled_from(["disconnected", "tracking", "tracking", "armed", "armed"]))
-    def start_from(self, start: str) -> None:
-        """Examples start from power-up, from a ready instrument tracking with its calibration loaded, or from the
-        laser armed over the point under the fibre (so that the laser's invariant meets many sequences)."""
+    @initialize(
+        start=st.sampled_from(["fire", "armed", "tracking", "fire", "disconnected"]),
+        meanwhile=st.sampled_from([None, *FIRE_HAZARDS]),
+        wait_s=st.sampled_from([0.001, 0.01, 0.1]),
+    )
+    def start_from(self, start: str, meanwhile: str | None, wait_s: float) -> None:
+        """Examples start from a pulse asked for after arming, perhaps a device fault and wait_s; from the laser
+        armed the same way; from a ready instrument tracking with its calibration loaded; or from power-up. The
+        laser's starts come first and twice: hypothesis favours the first of a list, and the laser's invariant needs
+        sequences that reach arming, which random single commands seldom do."""
         if start != "disconnected":
             self.rig.bring_to_ready()
             self.install_calibration()
             self._advance(0.05)  # a first estimate
-        if start == "armed":
-            self.aim_where_the_fibre_is("arm", None, 0.001)
-            assert self.engine.state.current is S.laser_armed, self.engine.state.state_snapshot()
+        if start in ("fire", "armed"):
+            self.aim_where_the_fibre_is(start, meanwhile, wait_s)
         self._follow_visits()
 
     @rule(name=st.sampled_from(sorted(COMMANDS)))
@@ -348,7 +359,7 @@ class EngineStateMachine(RuleBasedStateMachine):
         return self._decided(decision)
 
     @rule(
-        then=st.sampled_from(["aim", "arm", "fire", "fire", "fire"]),
+        then=st.sampled_from(["fire", "armed", "fire", "aim", "fire"]),
         meanwhile=st.sampled_from([None, None, None, *FIRE_HAZARDS]),
         wait_s=st.sampled_from([0.001, 0.01, 0.1]),
     )
@@ -374,6 +385,11 @@ class EngineStateMachine(RuleBasedStateMachine):
             self._decided(self.engine.fire_laser(source="prop"))
 
     @rule()
+    def fire(self) -> None:
+        """A pulse asked for at any moment (any_command asks for one too, among the others)."""
+        self._decided(self.engine.fire_laser(source="prop"))
+
+    @rule()
     def estop(self) -> None:
         decision = self.engine.estop(source="prop")
         assert decision.accepted
@@ -384,9 +400,10 @@ class EngineStateMachine(RuleBasedStateMachine):
     def advance(self, duration_s: float) -> None:
         self._advance(duration_s)
 
-    @rule(fault=st.sampled_from(sorted(FAULTS)))
+    @rule(fault=st.sampled_from(sorted(FAULTS) + FIRE_HAZARDS))
     def inject(self, fault: str) -> None:
-        """A driver fault, a stale or frozen readback, a stall, a stopped camera, the enable input opening."""
+        """A driver fault, a stale or frozen readback, a stall, a stopped camera, the enable input opening (those
+        that bear on a pulse twice as often)."""
         FAULTS[fault](self)
 
     @rule()
@@ -482,3 +499,23 @@ EngineStateMachine.TestCase.settings = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
 test_engine_state_machine = EngineStateMachine.TestCase
+
+
+@settings(max_examples=PULSE_EXAMPLES, deadline=None, derandomize=True, database=None)
+@given(
+    meanwhile=st.sampled_from([None, *FIRE_HAZARDS]),
+    wait_s=st.sampled_from([0.001, 0.002, 0.004, 0.01, 0.1]),
+)
+def test_a_pulse_asked_for_after_any_hazard_fires_only_with_every_condition_held(
+    meanwhile: str | None, wait_s: float
+) -> None:
+    """The laser's invariant on every hazard between arming and the pulse, at delays shorter and longer than the
+    readback's period (5 ticks): the random sequences above meet these only now and then."""
+    machine = EngineStateMachine()
+    machine.start_from("fire", meanwhile, wait_s)
+    machine.the_laser_fired_only_with_every_condition_held()
+    machine.pulses_only_from_the_checked_device_call()
+    machine.refusals_have_reasons()
+    machine.no_transient_state_outlives_its_deadline()
+    if meanwhile is None:
+        assert machine.rig.laser.fired_at_s, machine.engine.events.events()[-5:]

@@ -8,6 +8,7 @@ the work, each in a module of its own.
   engine.targeting          laser aiming by the visual error, arming and firing
   engine.motor_commands     the motor controllers' own commands (zero, power on and off, fault reset)
   engine.calibration_store  calibration files: the newest loaded at start-up, a new one saved
+  engine.deadlines          the deadline of every motion and routine in progress, checked by the control tick
   engine.runner             where the loops run, chosen once: inline on a VirtualClock; threads and the control
                             loop's own process live
   engine.telemetry          the telemetry, status and state-update messages

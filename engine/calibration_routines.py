@@ -5,9 +5,10 @@ commands motion and reports its end only through the engine's public methods (mo
 finish_routine, install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names
 exactly those: the routines depend on that protocol, not on the Engine class that steps them.
 
-Each routine holds itself to deadlines (engine.deadlines) planned from what it does: the darkfield routine from its
-frames at the probe's frame rate (the bundle's calibration on them included), each phi leg from its length and speed
-and the settle, so a camera that stops delivering or a motor that stalls ends the routine in a fault naming it.
+Each routine holds itself to deadlines (engine.deadlines) planned from what it waits for: the darkfield routine its
+frames at the probe's frame rate, each phi leg its move (length over speed) and the settle, so a camera that stops
+delivering or a motor that stalls ends the routine in a fault naming it. The bundle's fit on the darkfield is
+computation, not a wait for a device, and has no deadline: on a busy machine it may take a second or more.
 """
 
 from __future__ import annotations
@@ -64,6 +65,10 @@ class RoutineHost(Protocol):
         """From now, `what` must end within the deadline of planned_s (engine.deadlines), or the engine faults."""
         ...
 
+    def end_deadline(self, slot: DeadlineSlot) -> None:
+        """What the slot's deadline waited for has ended in time."""
+        ...
+
     def install_pipeline(self, background: np.ndarray) -> None:
         """Calibrate the bundle on a darkfield background (ValueError if it cannot) and start tracking."""
         ...
@@ -83,6 +88,11 @@ class CalibrationRoutine:
 
     def __init__(self, engine: RoutineHost) -> None:
         self.engine = engine
+
+    @property
+    def waits_for_frames(self) -> bool:
+        """The routine is waiting for camera frames now (a camera that stops delivering then faults the engine)."""
+        return False
 
     def begin(self, t_s: float) -> None:
         """Called once the state machine has accepted the routine."""
@@ -109,11 +119,15 @@ class BackgroundRoutine(CalibrationRoutine):
         self._sum: np.ndarray | None = None
         self._count = 0
 
+    @property
+    def waits_for_frames(self) -> bool:
+        return self.wants_frames
+
     def begin(self, t_s: float) -> None:
         frames = self.engine.settings.background_frames
         self.engine.start_deadline(
             DeadlineSlot.operation,
-            f"darkfield background: its {frames} frames and the bundle's calibration",
+            f"darkfield background: its {frames} frames",
             frames / self.engine.config.active_probe.fps,
         )
 
@@ -124,6 +138,7 @@ class BackgroundRoutine(CalibrationRoutine):
         if self._count < self.engine.settings.background_frames:
             return
         self.wants_frames = False
+        self.engine.end_deadline(DeadlineSlot.operation)
         background = np.round(self._sum / self._count).astype(pixels.dtype)
         try:
             self.engine.install_pipeline(background)
@@ -166,6 +181,10 @@ class PhiRoutine(CalibrationRoutine):
         self._pairs_drive: list[np.ndarray] = []
         self._pairs_image: list[np.ndarray] = []
         self._legs = 0
+
+    @property
+    def waits_for_frames(self) -> bool:
+        return True
 
     def begin(self, t_s: float) -> None:
         self._waypoints = phi_waypoints_um(

@@ -39,8 +39,8 @@ S = InstrumentState
 C = Command
 
 _WORKS_ON_FRAMES = frozenset({S.calibrating, S.scanning})
-"""States whose work stops without camera frames: a camera that stops delivering in them is a fault (the laser's
-aim has its own wait for a frame taken at rest, engine.targeting)."""
+"""States whose work stops without camera frames: a camera that stops delivering in them is a fault (in calibrating
+while the routine waits for frames; the laser's aim has its own wait for a frame taken at rest, engine.targeting)."""
 
 
 class ControlTick:
@@ -185,6 +185,9 @@ class ControlTick:
         snapshot = self._state.state_snapshot()
         if snapshot.current not in _WORKS_ON_FRAMES:
             return
+        routine = self._acquisition.routine
+        if snapshot.current is S.calibrating and (routine is None or not routine.waits_for_frames):
+            return  # the darkfield's bundle fit: computation on the frames it has, on the acquisition's thread
         limit_s = self._deadlines.limit_s(self._frame_period_s)
         if t_s - max(self._acquisition.frame_received_s, snapshot.since_s) > limit_s:
             self._fault(

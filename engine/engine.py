@@ -381,6 +381,10 @@ class Engine:
         """For calibration routines: from now, `what` must end within the deadline of planned_s, or fault."""
         self.deadlines.start(slot, what, planned_s, self.clock.now_s())
 
+    def end_deadline(self, slot: DeadlineSlot) -> None:
+        """For calibration routines: what the slot's deadline waited for has ended in time."""
+        self.deadlines.end(slot)
+
     # ---- calibration
 
     @property

@@ -176,8 +176,7 @@ def test_a_darkfield_whose_frames_come_too_slowly_faults_at_its_deadline() -> No
     limit_s = _limit_s(rig, planned_s)
     cause, _ = _fault_within(rig, limit_s)
     assert cause == (
-        f"darkfield background: its {frames} frames and the bundle's calibration did not end within {limit_s:.1f} s "
-        f"(planned {planned_s:.1f} s)"
+        f"darkfield background: its {frames} frames did not end within {limit_s:.1f} s (planned {planned_s:.1f} s)"
     )
 
 

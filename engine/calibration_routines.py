@@ -1,9 +1,9 @@
 """Calibration routines the operator runs at the start of a session, stepped by the engine.
 
 The engine calls advance() from the control loop and on_frame() / on_estimate() from the acquisition; a routine
-commands motion and reports its end only through the engine's public methods (move_by, start_deadline,
-finish_routine, install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names
-exactly those: the routines depend on that protocol, not on the Engine class that steps them.
+commands motion and reports its end only through the engine's public methods (move_by, tip_arrived, start_deadline,
+end_deadline, finish_routine, install_pipeline, install_calibration), so it cannot bypass the state machine.
+RoutineHost names exactly those: the routines depend on that protocol, not on the Engine class that steps them.
 
 Each routine holds itself to deadlines (engine.deadlines) planned from what it waits for: the darkfield routine its
 frames at the probe's frame rate, each phi leg its move (length over speed) and the settle, so a camera that stops

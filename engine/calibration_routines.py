@@ -1,9 +1,14 @@
 """Calibration routines the operator runs at the start of a session, stepped by the engine.
 
 The engine calls advance() from the control loop and on_frame() / on_estimate() from the acquisition; a routine
-commands motion and reports its end only through the engine's public methods (move_by, finish_routine,
-install_pipeline, install_calibration), so it cannot bypass the state machine. RoutineHost names exactly those: the
-routines depend on that protocol, not on the Engine class that steps them.
+commands motion and reports its end only through the engine's public methods (move_by, tip_arrived, start_deadline,
+end_deadline, finish_routine, install_pipeline, install_calibration), so it cannot bypass the state machine.
+RoutineHost names exactly those: the routines depend on that protocol, not on the Engine class that steps them.
+
+Each routine holds itself to deadlines (engine.deadlines) planned from what it waits for: the darkfield routine its
+frames at the probe's frame rate, each phi leg its move (length over speed) and the settle, so a camera that stops
+delivering or a motor that stalls ends the routine in a fault naming it. The bundle's fit on the darkfield is
+computation, not a wait for a device, and has no deadline: on a busy machine it may take a second or more.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import numpy as np
 from engine.bundle_calibration import BundleCalibration, calibrate_bundle
 from engine.config import InstrumentConfig
 from engine.darkfield_check import measure_darkfield
+from engine.deadlines import DeadlineSlot
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode
 from engine.json_types import JsonValue
@@ -46,10 +52,23 @@ class RoutineHost(Protocol):
         ...
 
     @property
+    def tip_arrived(self) -> bool:
+        """The encoders' readback is where the tip is commanded."""
+        ...
+
+    @property
     def bundle_calibration(self) -> BundleCalibration | None: ...
 
-    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
-        """Move the tip by offset_um from where it is commanded; returns the start."""
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> tuple[np.ndarray, float]:
+        """Move the tip by offset_um from where it is commanded; returns the start and the move's duration (s)."""
+        ...
+
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
+        """From now, `what` must end within the deadline of planned_s (engine.deadlines), or the engine faults."""
+        ...
+
+    def end_deadline(self, slot: DeadlineSlot) -> None:
+        """What the slot's deadline waited for has ended in time."""
         ...
 
     @property
@@ -78,6 +97,11 @@ class CalibrationRoutine:
     def __init__(self, engine: RoutineHost) -> None:
         self.engine = engine
 
+    @property
+    def waits_for_frames(self) -> bool:
+        """The routine is waiting for camera frames now (a camera that stops delivering then faults the engine)."""
+        return False
+
     def begin(self, t_s: float) -> None:
         """Called once the state machine has accepted the routine."""
 
@@ -103,6 +127,18 @@ class BackgroundRoutine(CalibrationRoutine):
         self._sum: np.ndarray | None = None
         self._count = 0
 
+    @property
+    def waits_for_frames(self) -> bool:
+        return self.wants_frames
+
+    def begin(self, t_s: float) -> None:
+        frames = self.engine.settings.background_frames
+        self.engine.start_deadline(
+            DeadlineSlot.operation,
+            f"darkfield background: its {frames} frames",
+            frames / self.engine.config.active_probe.fps,
+        )
+
     def on_frame(self, frame: Frame) -> None:
         pixels = frame.pixels
         self._sum = pixels.astype(np.float64) if self._sum is None else self._sum + pixels
@@ -110,6 +146,7 @@ class BackgroundRoutine(CalibrationRoutine):
         if self._count < self.engine.settings.background_frames:
             return
         self.wants_frames = False
+        self.engine.end_deadline(DeadlineSlot.operation)
         background = np.round(self._sum / self._count).astype(pixels.dtype)
         try:
             bundle = calibrate_bundle(background)
@@ -163,6 +200,11 @@ class PhiRoutine(CalibrationRoutine):
         self._frames = 0
         self._rejected = 0
         self._lowest_rate_hz = math.inf
+        self._legs = 0
+
+    @property
+    def waits_for_frames(self) -> bool:
+        return True
 
     def begin(self, t_s: float) -> None:
         self._waypoints = phi_waypoints_um(
@@ -172,6 +214,7 @@ class PhiRoutine(CalibrationRoutine):
             self.engine.config.workspace.half_width_x_um,
             self.engine.config.workspace.half_width_y_um,
         )
+        self._legs = len(self._waypoints)
         self._leg()
 
     def _leg(self) -> None:
@@ -180,7 +223,13 @@ class PhiRoutine(CalibrationRoutine):
             self._lowest_rate_hz = min(self._lowest_rate_hz, rate_hz)
         waypoint = self._waypoints.pop(0)
         offset = waypoint - self.engine.commanded_um
-        self._start_cmd = self.engine.move_by(offset, self._leg_speed_um_s())
+        self._start_cmd, duration_s = self.engine.move_by(offset, self._leg_speed_um_s())
+        leg = self._legs - len(self._waypoints)
+        self.engine.start_deadline(
+            DeadlineSlot.step,
+            f"phi calibration: leg {leg} of {self._legs} (the move and its settle)",
+            duration_s + self.engine.settings.settle_s,
+        )
         self._start_est = self._latest_est
         self._settle_until_s = None
 
@@ -219,7 +268,7 @@ class PhiRoutine(CalibrationRoutine):
         if self._settle_until_s is None:
             self._settle_until_s = t_s + self.engine.settings.settle_s
             return
-        if t_s < self._settle_until_s:
+        if t_s < self._settle_until_s or not self.engine.tip_arrived:
             return
         drive = self.engine.commanded_um - self._start_cmd
         if self._start_est is not None and self._latest_est is not None and float(np.hypot(*drive)) > 1.0:

@@ -8,6 +8,7 @@ the work, each in a module of its own.
   engine.targeting          laser aiming by the visual error, arming and firing
   engine.motor_commands     the motor controllers' own commands (zero, power on and off, fault reset)
   engine.calibration_store  calibration files: the newest loaded at start-up, a new one saved
+  engine.deadlines          the deadline of every motion and routine in progress, checked by the control tick
   engine.runner             where the loops run, chosen once: inline on a VirtualClock; threads and the control
                             loop's own process live
   engine.telemetry          the telemetry, status and state-update messages
@@ -57,13 +58,22 @@ from engine.clock import Clock
 from engine.config import InstrumentConfig
 from engine.control_tick import ControlTick
 from engine.control_timing import LoopTimingStats
+from engine.deadlines import DeadlineSlot, DeadlineWatch
 from engine.engine_devices import EngineDevices
 from engine.engine_settings import EngineSettings
 from engine.events import EventCode, EventLog
 from engine.imaging import ImagingPipeline
-from engine.instrument_state import Command, Decision, InstrumentState, InstrumentStateMachine, Transition
+from engine.instrument_state import (
+    COMPLETES_TO,
+    Command,
+    Decision,
+    InstrumentState,
+    InstrumentStateMachine,
+    Transition,
+)
 from engine.json_types import JsonDict, JsonValue
 from engine.kinematics import Kinematics
+from engine.kinematics_tables import kinematics_tables
 from engine.laser_interlock import LaserInterlock
 from engine.mosaic import Mosaic
 from engine.mosaicker import FrameEstimate, Mosaicker, MosaickerConfig
@@ -113,6 +123,7 @@ class Engine:
         self.clock = clock
         self.settings = settings = settings or EngineSettings()
         self.kinematics = Kinematics(config)
+        self._forward_table = kinematics_tables(config)[1]
         self.events = EventLog(clock)
         self.state = InstrumentStateMachine(clock, self.events)
         self.interlock = LaserInterlock(clock, config.laser, self.events)
@@ -133,8 +144,14 @@ class Engine:
         self.state_updates = Topic[StateUpdate]("state")
         self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
+        self.deadlines = DeadlineWatch(settings.deadline_planned_factor, settings.deadline_allowance_s)
         self._motion = MotionControl(
-            self._lock, clock, settings.approach_speed_um_s, settings.settle_s, settings.samples_history
+            self._lock,
+            clock,
+            settings.approach_speed_um_s,
+            settings.settle_s,
+            settings.arrival_tolerance_um,
+            settings.samples_history,
         )
         self._scans = ScanController(
             config,
@@ -144,6 +161,7 @@ class Engine:
             self.interlock,
             self.events,
             self.state,
+            self.deadlines,
             position_filter_config,
             max_frame_step_fov=self.settings.max_frame_step_fov,
             scans_in_memory=self.settings.scans_in_memory,
@@ -169,9 +187,12 @@ class Engine:
             self.state,
             devices,
             self._acquisition,
+            self.deadlines,
+            1.0 / self._probe.fps,
             settings.target_tolerance_um,
             settings.target_iterations,
             self._fault,
+            self._read_tip_um,
         )
         telemetry_every_ticks = max(1, round(config.rates.daq_hz / settings.telemetry_hz))
         self._tick = ControlTick(
@@ -184,6 +205,7 @@ class Engine:
             self.servo,
             self.interlock,
             self.state,
+            self.deadlines,
             self.telemetry,
             lambda: self.loop_stats,
             settings.readback_every_ticks,
@@ -218,6 +240,10 @@ class Engine:
         state.on_enter(S.fault, lambda tr: self._targeting.shut_off_laser(f"fault: {self._fault_cause()}"))
         state.on_enter(S.fault, lambda tr: self.interlock.fault(self._fault_cause()))
         state.on_exit(S.laser_armed, self._leave_armed)
+        state.on_exit(S.moving_to_target, lambda tr: self._targeting.end_moves())
+        for transitional in COMPLETES_TO:
+            # What a state waited for ends with it, however it is left (complete, abort, power off, fault, e-stop).
+            state.on_exit(transitional, lambda tr: self.deadlines.clear())
         state.set_gate(C.start_scan, self._gate_scan)
         state.set_gate(C.move_to_target, self._targeting.gate_move)
         state.set_gate(C.arm_laser, self._targeting.gate_arm)
@@ -239,6 +265,11 @@ class Engine:
             self._targeting.forget_pulse()
             self._scans.end_unfinished_locked(scan_status)
         log.warning("motion halted: %s", why)
+
+    def _read_tip_um(self) -> tuple[float, float]:
+        """The tip where the encoders read it now (the motors' newest answers, through the forward model)."""
+        x_um, y_um = self._forward_table.tip_um(*self.devices.motors.measured_deg())
+        return float(x_um), float(y_um)
 
     def _fault_cause(self) -> str:
         return self.state.state_snapshot().fault_cause or "fault"
@@ -302,7 +333,7 @@ class Engine:
         The motor controllers are enabled first (refused, naming the controller, if they cannot be)."""
         decision = self._decide(C.power_on, source)
         if decision.accepted:
-            self._motion.start_move(np.zeros(2))
+            self._home()
         return decision
 
     def home(self, source: str = "local") -> Decision:
@@ -310,8 +341,18 @@ class Engine:
         encoders' zero is the mechanism's rest position, set at connect)."""
         decision = self._decide(C.home, source)
         if decision.accepted:
-            self._motion.start_move(np.zeros(2))
+            self._home()
         return decision
+
+    def _home(self) -> None:
+        """The homing move to the workspace centre, held to the deadline of its distance at the approach speed."""
+        move = self._motion.start_move(np.zeros(2))
+        self.deadlines.start(
+            DeadlineSlot.operation,
+            "homing: the move to the workspace centre",
+            move.duration_s + self.settings.settle_s,
+            self.clock.now_s(),
+        )
 
     def power_off(self, source: str = "local") -> Decision:
         """Hold still and switch the motor controllers' power stages off; if they do not confirm, fault."""
@@ -334,11 +375,25 @@ class Engine:
             self._targeting.rearm_laser()
         return decision
 
-    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> np.ndarray:
-        """For calibration routines: move the tip by offset_um from where it is commanded; returns the start."""
+    def move_by(self, offset_um: np.ndarray, speed_um_s: float) -> tuple[np.ndarray, float]:
+        """For calibration routines: move the tip by offset_um from where it is commanded; returns the start and the
+        move's duration (s)."""
         start = self.commanded_um
-        self._motion.start_move(start + np.asarray(offset_um, dtype=float), speed_um_s)
-        return start
+        move = self._motion.start_move(start + np.asarray(offset_um, dtype=float), speed_um_s)
+        return start, move.duration_s
+
+    @property
+    def tip_arrived(self) -> bool:
+        """The encoders' readback is where the tip is commanded (engine.motion_control.MotionControl.arrived)."""
+        return self._motion.arrived()
+
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
+        """For calibration routines: from now, `what` must end within the deadline of planned_s, or fault."""
+        self.deadlines.start(slot, what, planned_s, self.clock.now_s())
+
+    def end_deadline(self, slot: DeadlineSlot) -> None:
+        """For calibration routines: what the slot's deadline waited for has ended in time."""
+        self.deadlines.end(slot)
 
     # ---- calibration
 
@@ -528,7 +583,10 @@ class Engine:
     def fire_laser(self, source: str = "local") -> Decision:
         """One super pulse where the fibre points; the state reads firing for the pulse, then ready."""
         decision = self._decide(C.fire_laser, source)
-        if decision.accepted:
+        failure = self._targeting.take_fire_failure()
+        if failure is not None:
+            self._fault(failure)
+        elif decision.accepted:
             self._targeting.fire(fired_by=source)
         return decision
 

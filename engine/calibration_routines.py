@@ -13,6 +13,7 @@ computation, not a wait for a device, and has no deadline: on a busy machine it 
 
 from __future__ import annotations
 
+import logging
 import math
 from datetime import UTC, datetime
 from typing import Protocol
@@ -30,6 +31,8 @@ from engine.mosaicker import FrameEstimate
 from engine.motion import MotionProgram
 from engine.ports import Frame
 from engine.probe_calibration import ProbeCalibration, ProbeCalibrationError, fit_image_to_drive
+
+log = logging.getLogger(__name__)
 
 
 class RoutineHost(Protocol):
@@ -63,8 +66,9 @@ class RoutineHost(Protocol):
         """Move the tip by offset_um from where it is commanded; returns the start and the move's duration (s)."""
         ...
 
-    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
-        """From now, `what` must end within the deadline of planned_s (engine.deadlines), or the engine faults."""
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float, waits_for_camera: bool = False) -> None:
+        """From now, `what` must end within the deadline of planned_s (engine.deadlines; longer by the camera's
+        ladder when it waits for frames, engine.camera_watch), or the engine faults."""
         ...
 
     def end_deadline(self, slot: DeadlineSlot) -> None:
@@ -137,6 +141,7 @@ class BackgroundRoutine(CalibrationRoutine):
             DeadlineSlot.operation,
             f"darkfield background: its {frames} frames",
             frames / self.engine.config.active_probe.fps,
+            waits_for_camera=True,
         )
 
     def on_frame(self, frame: Frame) -> None:
@@ -194,6 +199,7 @@ class PhiRoutine(CalibrationRoutine):
         self._start_cmd: np.ndarray | None = None
         self._start_est: np.ndarray | None = None
         self._latest_est: np.ndarray | None = None
+        self._latest_est_t_s = -math.inf
         self._settle_until_s: float | None = None
         self._pairs_drive: list[np.ndarray] = []
         self._pairs_image: list[np.ndarray] = []
@@ -201,6 +207,9 @@ class PhiRoutine(CalibrationRoutine):
         self._rejected = 0
         self._lowest_rate_hz = math.inf
         self._legs = 0
+        self._leg_from_um: np.ndarray | None = None
+        self._leg_reanchored = False
+        self._legs_repeated = 0
 
     @property
     def waits_for_frames(self) -> bool:
@@ -222,13 +231,16 @@ class PhiRoutine(CalibrationRoutine):
         if rate_hz > 0:
             self._lowest_rate_hz = min(self._lowest_rate_hz, rate_hz)
         waypoint = self._waypoints.pop(0)
+        self._leg_from_um = self.engine.commanded_um.copy()
+        self._leg_reanchored = False
         offset = waypoint - self.engine.commanded_um
         self._start_cmd, duration_s = self.engine.move_by(offset, self._leg_speed_um_s())
         leg = self._legs - len(self._waypoints)
         self.engine.start_deadline(
             DeadlineSlot.step,
-            f"phi calibration: leg {leg} of {self._legs} (the move and its settle)",
+            f"phi calibration: leg {leg} of {self._legs} (the move, its settle and a frame at rest)",
             duration_s + self.engine.settings.settle_s,
+            waits_for_camera=True,
         )
         self._start_est = self._latest_est
         self._settle_until_s = None
@@ -247,12 +259,20 @@ class PhiRoutine(CalibrationRoutine):
         self._frames += 1
         if estimate.accepted:
             self._latest_est = np.asarray(estimate.position_um, dtype=float)
+            self._latest_est_t_s = frame.t_acq_s
         else:
             self._rejected += 1
+        if estimate.anchored:
+            self._leg_reanchored = True
 
     def _frames_details(self) -> dict[str, JsonValue]:
         lowest = None if math.isinf(self._lowest_rate_hz) else round(self._lowest_rate_hz, 1)
-        return {"frames": self._frames, "rejected_frames": self._rejected, "lowest_frame_rate_hz": lowest}
+        return {
+            "frames": self._frames,
+            "rejected_frames": self._rejected,
+            "lowest_frame_rate_hz": lowest,
+            "legs_repeated": self._legs_repeated,
+        }
 
     def _why_not(self, specimen_cause: str) -> str:
         """The likeliest cause of a failed or refused fit, for the operator: frames that came too late or too few
@@ -270,6 +290,12 @@ class PhiRoutine(CalibrationRoutine):
             return
         if t_s < self._settle_until_s or not self.engine.tip_arrived:
             return
+        if self._latest_est_t_s < self._settle_until_s:
+            # The leg's image displacement is read from a frame taken at rest: with frames late (a busy computer)
+            # the newest estimate may be from while the tip still moved, and the legs would disagree.
+            return
+        if self._leg_reanchored and self._repeat_leg():
+            return
         drive = self.engine.commanded_um - self._start_cmd
         if self._start_est is not None and self._latest_est is not None and float(np.hypot(*drive)) > 1.0:
             self._pairs_drive.append(drive)
@@ -278,6 +304,19 @@ class PhiRoutine(CalibrationRoutine):
             self._leg()
             return
         self._finish()
+
+    def _repeat_leg(self) -> bool:
+        """A leg whose track restarted on the way (frames too late to register across: its end is where the
+        prediction put it, not where the image says) is not measured; it is run again, back to its start and out,
+        up to MAX_REPEATED_LEGS times in a calibration. Whether it is repeated."""
+        if self._legs_repeated >= MAX_REPEATED_LEGS or self._leg_from_um is None:
+            return False
+        self._legs_repeated += 1
+        log.info("phi calibration: leg repeated, its track restarted on the way (frames late)")
+        self._waypoints[0:0] = [self._leg_from_um, self.engine.commanded_um.copy()]
+        self._legs += 2
+        self._leg()
+        return True
 
     def _finish(self) -> None:
         engine = self.engine
@@ -329,9 +368,12 @@ class PhiRoutine(CalibrationRoutine):
             fitted_scale=fit.scale,
             residual_um=fit.residual_um,
             legs=len(self._pairs_drive),
+            **self._frames_details(),
         )
 
 
+MAX_REPEATED_LEGS = 4
+"""Phi legs run again at most this many times in one calibration (each one whose track restarted on the way)."""
 SHORT_FRAME_RATE_FRACTION = 0.5
 """A camera delivering less than this fraction of the probe's frame rate is short of frames."""
 MANY_REJECTED_FRACTION = 0.3

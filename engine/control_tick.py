@@ -5,8 +5,9 @@ workspace, inverse kinematics, volts) -> analog output: that part runs here on a
 control loop's own process live (engine.control_process). The rest of the tick always runs here, from the set-point
 it sent: the encoder readback, the running scan's sample, the laser interlock and the laser's watchdog feed, phase
 changes that follow from time, the deadlines (engine.deadlines) and telemetry. Anything a driver raises becomes a
-fault, and so does a deadline passed: a motion, settle, routine, aim or pulse that did not end in time, or no camera
-frame for the deadline of one frame period in a state that works on the frames.
+fault, and so does a deadline passed: a motion, settle, routine, aim or pulse that did not end in time. A camera
+that delivers no frame for the deadline of one frame period in a state that works on the frames is late (a warning)
+and gone only at camera_gone_fault_s (engine.camera_watch).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 
 from engine.acquisition import Acquisition
+from engine.camera_watch import CameraWatch
 from engine.config import InstrumentConfig
 from engine.control_timing import LoopTimingStats
 from engine.deadlines import DeadlineWatch
@@ -39,8 +41,9 @@ S = InstrumentState
 C = Command
 
 _WORKS_ON_FRAMES = frozenset({S.calibrating, S.scanning})
-"""States whose work stops without camera frames: a camera that stops delivering in them is a fault (in calibrating
-while the routine waits for frames; the laser's aim has its own wait for a frame taken at rest, engine.targeting)."""
+"""States whose work stops without camera frames: a camera that stops delivering in them is late, then gone (in
+calibrating while the routine waits for frames; the laser's aim has its own wait for a frame taken at rest,
+engine.targeting)."""
 
 
 class ControlTick:
@@ -60,6 +63,7 @@ class ControlTick:
         interlock: LaserInterlock,
         state: InstrumentStateMachine,
         deadlines: DeadlineWatch,
+        camera_watch: CameraWatch,
         telemetry: Topic[Telemetry],
         loop_stats: Callable[[], LoopTimingStats],
         readback_every_ticks: int,
@@ -78,6 +82,7 @@ class ControlTick:
         self._interlock = interlock
         self._state = state
         self._deadlines = deadlines
+        self._camera_watch = camera_watch
         self._frame_period_s = 1.0 / config.active_probe.fps
         self._telemetry = telemetry
         self._loop_stats = loop_stats
@@ -177,23 +182,24 @@ class ControlTick:
             )
 
     def _check_deadlines(self, t_s: float) -> None:
-        """A deadline passed, or no frame for the deadline of one frame period while the state works on frames."""
+        """A deadline passed, or the camera's ladder (engine.camera_watch) while the state works on frames."""
         expired = self._deadlines.expired(t_s)
         if expired is not None:
             self._fault(expired.cause)
             return
         snapshot = self._state.state_snapshot()
-        if snapshot.current not in _WORKS_ON_FRAMES:
-            return
         routine = self._acquisition.routine
-        if snapshot.current is S.calibrating and (routine is None or not routine.waits_for_frames):
-            return  # the darkfield's bundle fit: computation on the frames it has, on the acquisition's thread
-        limit_s = self._deadlines.limit_s(self._frame_period_s)
-        if t_s - max(self._acquisition.frame_received_s, snapshot.since_s) > limit_s:
-            self._fault(
-                f"camera: no frame within {limit_s:.1f} s in {snapshot.current.value} "
-                f"(planned one every {1000 * self._frame_period_s:.0f} ms)"
-            )
+        waiting_for_frames = snapshot.current in _WORKS_ON_FRAMES and not (
+            # the darkfield's bundle fit: computation on the frames it has, on the acquisition's thread
+            snapshot.current is S.calibrating and (routine is None or not routine.waits_for_frames)
+        )
+        if not waiting_for_frames:
+            self._camera_watch.reset()
+            return
+        waited_s = t_s - max(self._acquisition.frame_received_s, snapshot.since_s)
+        cause = self._camera_watch.check(waited_s, snapshot.current.value)
+        if cause is not None:
+            self._fault(cause)
 
     def _advance_programs(self, t_s: float, motion: MotionProgram) -> None:
         """Phase changes that follow from time: a move done, a scan done, a pulse over, an arming expired."""

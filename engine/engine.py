@@ -54,6 +54,7 @@ from engine.acquisition import Acquisition
 from engine.bundle_calibration import BundleCalibration, calibrate_bundle
 from engine.calibration_routines import BackgroundRoutine, CalibrationRoutine, PhiRoutine
 from engine.calibration_store import CalibrationStore
+from engine.camera_watch import CameraWatch
 from engine.clock import Clock
 from engine.config import InstrumentConfig
 from engine.control_tick import ControlTick
@@ -144,7 +145,9 @@ class Engine:
         self.state_updates = Topic[StateUpdate]("state")
         self._motors = MotorCommands(devices)
         self._lock = threading.RLock()
-        self.deadlines = DeadlineWatch(settings.deadline_planned_factor, settings.deadline_allowance_s)
+        self.deadlines = DeadlineWatch(
+            settings.deadline_planned_factor, settings.deadline_allowance_s, settings.deadline_grace_s, self.events
+        )
         self._motion = MotionControl(
             self._lock,
             clock,
@@ -206,6 +209,12 @@ class Engine:
             self.interlock,
             self.state,
             self.deadlines,
+            CameraWatch(
+                self.deadlines.limit_s(1.0 / config.active_probe.fps),
+                settings.camera_gone_fault_s,
+                1.0 / config.active_probe.fps,
+                self.events,
+            ),
             self.telemetry,
             lambda: self.loop_stats,
             settings.readback_every_ticks,
@@ -387,9 +396,11 @@ class Engine:
         """The encoders' readback is where the tip is commanded (engine.motion_control.MotionControl.arrived)."""
         return self._motion.arrived()
 
-    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float) -> None:
-        """For calibration routines: from now, `what` must end within the deadline of planned_s, or fault."""
-        self.deadlines.start(slot, what, planned_s, self.clock.now_s())
+    def start_deadline(self, slot: DeadlineSlot, what: str, planned_s: float, waits_for_camera: bool = False) -> None:
+        """For calibration routines: from now, `what` must end within the deadline of planned_s (and the time the
+        camera may be late, when it waits for frames), or fault."""
+        extra_s = self.settings.camera_gone_fault_s if waits_for_camera else 0.0
+        self.deadlines.start(slot, what, planned_s, self.clock.now_s(), extra_s)
 
     def end_deadline(self, slot: DeadlineSlot) -> None:
         """For calibration routines: what the slot's deadline waited for has ended in time."""

@@ -19,8 +19,17 @@ class EngineSettings:
     deadline_planned_factor: float = 2.0
     """Every motion, settle, routine, aim and pulse must end within this many times its planned duration ..."""
     deadline_allowance_s: float = 1.0
-    """... plus this, or the engine faults naming what did not end (engine.deadlines); the camera's next frame
-    in calibrating, scanning and moving_to_target is held to the same rule (planned: one frame period)."""
+    """... plus this, or it is late (deadline.late, a warning; engine.deadlines); the camera's next frame in
+    calibrating and scanning is held to the same rule (planned: one frame period) with a ladder of its own."""
+    deadline_grace_s: float = 4.0
+    """A late motion or routine that has not ended this much after its deadline is a fault, naming what did not end.
+    On a busy 2-core machine (load average 12) a homing planned at 0.7 s passed its 2.4 s deadline and would have
+    completed: the devices' readings, and the simulated devices themselves, run late on a busy computer."""
+    camera_gone_fault_s: float = 5.0
+    """No camera frame for this long in a state that works on frames: the camera is gone, and the engine faults.
+    Between the frames' deadline (the rule above, about 1 s at 120 fps) and this the engine warns (camera.late) and
+    waits: on a busy 2-core machine the simulated camera's frames stopped for over a second during phi calibrations
+    that then completed, and a scan meanwhile goes on, positioned by the kinematics."""
     background_frames: int = 16
     target_tolerance_um: float = 3.0
     target_iterations: int = 6

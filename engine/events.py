@@ -138,6 +138,12 @@ class EventCode(str, Enum):
     control_late = "control.late", EventKind.device
     """The 1 kHz loop produced no tick for control_stall_s (a busy computer): a warning, once per episode."""
     control_on_time = "control.on_time", EventKind.device
+    deadline_late = "deadline.late", EventKind.device
+    """A motion or routine passed its deadline (engine.deadlines): a warning; the fault comes after the grace."""
+    camera_late = "camera.late", EventKind.device
+    """No camera frame for the frames' deadline in a state that works on frames (a busy computer, or a camera going):
+    a warning, once per episode; the fault comes at EngineSettings.camera_gone_fault_s."""
+    camera_on_time = "camera.on_time", EventKind.device
     storage_full = "storage.full", EventKind.device
     """The data disk is full: the running scan was stopped, its last whole snapshot kept on disk."""
 

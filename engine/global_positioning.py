@@ -15,7 +15,8 @@ positions.
 
 Memory: every keyframe's working image is kept (160 KB at 200 px; about 240 keyframes for a 1.1 mm spiral, 38 MB;
 a minute of scanning at 1 mm/s, 2000 keyframes, 320 MB); max_keyframes bounds it, after which new keyframes are no
-longer registered against overlaps (the chain goes on as before) and a warning says so.
+longer registered against overlaps (the chain goes on as before) and a warning says so. Each scan starts a graph of
+its own (restarted()), so a session's memory is that of its longest scan, not of all its scans.
 """
 
 from __future__ import annotations
@@ -140,6 +141,15 @@ class GlobalPositioning:
             self.graph.add_constraint(previous, node, offset, np.eye(2) * sigma_um**2, ConstraintKind.bridge)
             self._chain_um[node] = self._chain_um[previous] + offset
         self._node = node
+
+    def restarted(self, keyframe_image: np.ndarray, canvas: int | None) -> GlobalPositioning:
+        """A graph of its own for a new scan, holding only the keyframe the track stands on (keyframe_image, at its
+        solved position) as its first anchor: a session's graph kept every scan's keyframes, some 10 MB a scan,
+        with nothing reading the older scans' once they were refined and archived."""
+        fresh = GlobalPositioning(self.config, self._mask, self.um_per_px)
+        if self._node is not None:
+            fresh.anchor(keyframe_image, self.graph.position_um(self._node), canvas)
+        return fresh
 
     def keyframe(
         self, image: np.ndarray, position_um: np.ndarray, covariance_px2: np.ndarray, canvas: int | None

@@ -47,6 +47,7 @@ rate, fixed-pattern correction); split apart, each step would need the whole sta
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -180,8 +181,10 @@ class Mosaicker:
         )
         self._global: GlobalPositioning | None = None
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
-        self._canvases: list[Mosaic] = [self.mosaic]
-        """Every mosaic this track has filled, in order: a keyframe's canvas number is its index here."""
+        self._canvases: weakref.WeakKeyDictionary[Mosaic, int] = weakref.WeakKeyDictionary({self.mosaic: 0})
+        """The number of each mosaic this track has filled that someone still holds (a keyframe's canvas number):
+        weak, so that a mosaic the engine has let go of (engine.scan_controller keeps the newest scans) is freed."""
+        self._canvas_count = 1
         self._keyframe: np.ndarray | None = None
         self._last_image: np.ndarray | None = None
         self._previous_image: np.ndarray | None = None  # the frame just before, accepted or not: the texture check
@@ -233,7 +236,10 @@ class Mosaicker:
         """Start a fresh mosaic canvas (a new scan) in the same frame, keeping the registration track."""
         self.finish_insert()
         self.mosaic = Mosaic(self.um_per_px, tile_px=self.config.tile_px, mode=self.config.insert_mode)
-        self._canvases.append(self.mosaic)
+        self._canvases[self.mosaic] = self._canvas_count
+        self._canvas_count += 1
+        if self._global is not None and self._keyframe is not None:
+            self._global = self._global.restarted(self._keyframe, self._canvas(False))
         return self.mosaic
 
     def add(
@@ -573,7 +579,7 @@ class Mosaicker:
 
     def _canvas(self, insert: bool) -> int | None:
         """The number of the mosaic a frame goes into (None when it only tracks the probe)."""
-        return len(self._canvases) - 1 if insert else None
+        return self._canvas_count - 1 if insert else None
 
     def _record(self, seq: int) -> None:
         if self._global is not None:
@@ -619,10 +625,9 @@ class Mosaicker:
             return None
         canvas = None
         if of is not None:
-            matches = [number for number, mosaic in enumerate(self._canvases) if mosaic is of]
-            if not matches:
+            canvas = self._canvases.get(of)
+            if canvas is None:
                 return None
-            canvas = matches[0]
         if which is KeyframePositions.refined:
             self._global.refine()
         return self._global.compose(which, self.config.tile_px, self.config.insert_mode, canvas)

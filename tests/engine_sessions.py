@@ -60,10 +60,12 @@ class RecordingAnalogOut:
 
 @dataclass
 class FailingCamera:
-    """A Camera that passes frames through until told to raise."""
+    """A Camera that passes frames through until told to raise, or to withhold them (withholding: no frame at all,
+    as from a computer too busy to hand them over; the first grab after is the camera's newest)."""
 
     inner: Camera
     fail_with: str | None = None
+    withholding: bool = False
 
     @property
     def fps(self) -> float:
@@ -72,7 +74,8 @@ class FailingCamera:
     def grab(self, t_s: float) -> Frame | None:
         if self.fail_with is not None:
             raise DeviceFailure(self.fail_with)
-        return self.inner.grab(t_s)
+        frame = self.inner.grab(t_s)
+        return None if self.withholding else frame
 
 
 def recover(session: InstrumentSession) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.events import EventCode
+from engine.events import Event, EventCode, EventKind
 from engine.instrument_state import InstrumentState
 from engine.motion import move_duration_s
 from engine.trajectory import parse_plan
@@ -37,9 +37,20 @@ def tracking(ready: FakeRig) -> FakeRig:
     return ready
 
 
-def _limit_s(rig: FakeRig, planned_s: float) -> float:
+def _limit_s(rig: FakeRig, planned_s: float, waits_for_camera: bool = False) -> float:
+    """The engine's formula with the grace after it (deadline.late until then); a step that waits for frames also
+    gets the time the camera may be late."""
     settings = rig.engine.settings
-    return settings.deadline_planned_factor * planned_s + settings.deadline_allowance_s
+    camera_s = settings.camera_gone_fault_s if waits_for_camera else 0.0
+    return settings.deadline_planned_factor * planned_s + settings.deadline_allowance_s + camera_s + _grace_s(rig)
+
+
+def _grace_s(rig: FakeRig) -> float:
+    return rig.engine.settings.deadline_grace_s
+
+
+def _events(rig: FakeRig, code: EventCode) -> list[Event]:
+    return rig.engine.events.events(codes=[code])
 
 
 def _move_planned_s(rig: FakeRig, distance_um: float, speed_um_s: float | None = None) -> float:
@@ -81,6 +92,11 @@ def test_homing_with_a_stalled_motor_faults_at_its_deadline_naming_the_move(read
         == f"homing: the move to the workspace centre did not end within {limit_s:.1f} s (planned {planned_s:.1f} s)"
     )
     assert took_s >= limit_s - 2 * PERIOD_S  # not cut short: the move and its settle had all their time
+    # Late first, a warning at the deadline itself, then the fault after the grace: a busy computer is not a fault.
+    (late,) = _events(ready, EventCode.deadline_late)
+    assert late.message.startswith("Homing: the move to the workspace centre is taking longer than planned")
+    fault_t_s = ready.engine.events.events(kinds=[EventKind.fault])[-1].t_s
+    assert fault_t_s - late.t_s == pytest.approx(_grace_s(ready), abs=3 * PERIOD_S)
 
 
 def test_homing_that_arrives_is_not_cut_short(ready: FakeRig) -> None:
@@ -140,17 +156,38 @@ def test_a_scans_approach_with_a_stalled_motor_faults_at_its_deadline(tracking: 
     assert record.status.value == "faulted"
 
 
-def test_a_scan_whose_camera_stops_delivering_faults_after_the_frames_deadline(tracking: FakeRig) -> None:
+def test_a_scan_whose_camera_stops_delivering_warns_at_the_frames_deadline_and_faults_when_gone(
+    tracking: FakeRig,
+) -> None:
+    engine = tracking.engine
+    plan = parse_plan({"pattern": "spiral", "diameter_um": 1000.0, "speed_um_s": 100.0})  # ~40 s
+    decision, record = engine.start_scan(plan, source="test")
+    tracking.require(decision, "scan")
+    tracking.run_until(lambda: record.status.value == "running", 2.0, "the approach")
+    tracking.camera.paused = True
+    late_s = _limit_s(tracking, 1.0 / engine.config.active_probe.fps) - _grace_s(tracking)
+    took_s = tracking.run_until(lambda: bool(_events(tracking, EventCode.camera_late)), late_s + 0.5, "the warning")
+    assert late_s - 0.05 <= took_s <= late_s + 3 * PERIOD_S, (took_s, late_s)
+    assert engine.state.current is S.scanning  # late is a warning: the scan goes on, on the kinematics
+    gone_s = engine.settings.camera_gone_fault_s
+    cause, _ = _fault_within(tracking, gone_s - took_s)
+    assert cause.startswith(f"camera: no frame for {gone_s:.1f} s in scanning (planned one every 8 ms"), cause
+    assert len(_events(tracking, EventCode.camera_late)) == 1
+
+
+def test_a_camera_late_for_two_seconds_in_a_scan_is_a_warning_and_the_scan_completes(tracking: FakeRig) -> None:
     engine = tracking.engine
     plan = parse_plan({"pattern": "spiral", "diameter_um": 300.0, "speed_um_s": 100.0})
     decision, record = engine.start_scan(plan, source="test")
     tracking.require(decision, "scan")
     tracking.run_until(lambda: record.status.value == "running", 2.0, "the approach")
     tracking.camera.paused = True
-    frame_period_s = 1.0 / engine.config.active_probe.fps
-    limit_s = _limit_s(tracking, frame_period_s)
-    cause, _ = _fault_within(tracking, limit_s)
-    assert cause == f"camera: no frame within {limit_s:.1f} s in scanning (planned one every 8 ms)"
+    engine.advance(2.0)
+    tracking.camera.paused = False
+    tracking.run_until(lambda: engine.state.current is S.ready, 30.0, "the scan")
+    assert record.status.value == "completed"
+    assert len(_events(tracking, EventCode.camera_late)) == 1
+    assert len(_events(tracking, EventCode.camera_on_time)) == 1
 
 
 def test_a_scan_that_runs_its_course_is_not_cut_short_and_leaves_no_deadline(tracking: FakeRig) -> None:
@@ -167,13 +204,13 @@ def test_a_scan_that_runs_its_course_is_not_cut_short_and_leaves_no_deadline(tra
 
 
 def test_a_darkfield_whose_frames_come_too_slowly_faults_at_its_deadline() -> None:
-    rig = fake_engine(fps=5.0)
+    rig = fake_engine(fps=1.25)  # a frame every 0.8 s: on time frame by frame, 12.8 s for the darkfield's 16
     rig.bring_to_ready()
     engine = rig.engine
     rig.require(engine.capture_background(source="test"), "darkfield")
     frames = engine.settings.background_frames
     planned_s = frames / engine.config.active_probe.fps
-    limit_s = _limit_s(rig, planned_s)
+    limit_s = _limit_s(rig, planned_s, waits_for_camera=True)
     cause, _ = _fault_within(rig, limit_s)
     assert cause == (
         f"darkfield background: its {frames} frames did not end within {limit_s:.1f} s (planned {planned_s:.1f} s)"
@@ -183,8 +220,10 @@ def test_a_darkfield_whose_frames_come_too_slowly_faults_at_its_deadline() -> No
 def test_a_darkfield_whose_camera_stops_faults_naming_the_camera(ready: FakeRig) -> None:
     ready.camera.paused = True
     ready.require(ready.engine.capture_background(source="test"), "darkfield")
-    cause, _ = _fault_within(ready, _limit_s(ready, 1.0 / ready.engine.config.active_probe.fps))
-    assert cause.startswith("camera: no frame within 1.0 s in calibrating"), cause
+    gone_s = ready.engine.settings.camera_gone_fault_s
+    cause, _ = _fault_within(ready, gone_s)
+    assert cause.startswith(f"camera: no frame for {gone_s:.1f} s in calibrating"), cause
+    assert len(_events(ready, EventCode.camera_late)) == 1
 
 
 def test_a_phi_leg_with_a_stalled_motor_faults_at_the_legs_deadline(tracking: FakeRig) -> None:
@@ -193,12 +232,12 @@ def test_a_phi_leg_with_a_stalled_motor_faults_at_the_legs_deadline(tracking: Fa
     tracking.require(engine.calibrate_phi(source="test"), "phi")
     settings = engine.settings
     planned_s = _move_planned_s(tracking, settings.calibration_scan_um / 2.0, settings.calibration_scan_speed_um_s)
-    limit_s = _limit_s(tracking, planned_s)
+    limit_s = _limit_s(tracking, planned_s, waits_for_camera=True)
     cause, _ = _fault_within(tracking, limit_s)
     legs = 3 * settings.calibration_directions
     assert cause == (
-        f"phi calibration: leg 1 of {legs} (the move and its settle) did not end within {limit_s:.1f} s "
-        f"(planned {planned_s:.1f} s)"
+        f"phi calibration: leg 1 of {legs} (the move, its settle and a frame at rest) did not end within "
+        f"{limit_s:.1f} s (planned {planned_s:.1f} s)"
     )
     assert not engine.events.events(codes=[EventCode.phi_calibrated])
 
@@ -214,7 +253,7 @@ def test_a_pulse_ends_within_its_deadline_and_leaves_none(tracking: FakeRig) -> 
     tracking.require(engine.arm_laser(source="test"), "arm")
     tracking.require(engine.fire_laser(source="test"), "fire")
     [deadline] = engine.deadlines.in_force()
-    assert deadline.what == "laser pulse" and deadline.limit_s == pytest.approx(
+    assert deadline.what == "laser pulse" and deadline.limit_s + deadline.grace_s == pytest.approx(
         _limit_s(tracking, laser.pulse_ms / 1e3)
     )
     tracking.run_until(lambda: engine.state.current is S.ready, 1.0, "the pulse")

@@ -173,7 +173,9 @@ class EngineStateMachine(RuleBasedStateMachine):
     # ---------------------------------------------------------------------------------------------- the oracle
 
     def _limit_s(self, planned_s: float) -> float:
-        return self.settings.deadline_planned_factor * planned_s + self.settings.deadline_allowance_s
+        """The engine's deadline for planned_s and the grace after it (engine.deadlines)."""
+        s = self.settings
+        return s.deadline_planned_factor * planned_s + s.deadline_allowance_s + s.deadline_grace_s
 
     def _bound_s(self, state: InstrumentState) -> float:
         """The longest a visit to a transient state may last: the deadline of the longest thing it may be asked."""

@@ -8,7 +8,9 @@ the simulator's printed grid phantom (marker soaked into paper, whose fibres are
 from __future__ import annotations
 
 import csv
+import gc
 import json
+import weakref
 from pathlib import Path
 
 import cv2
@@ -247,3 +249,31 @@ def test_a_brick_wall_is_tracked_through_the_ridges_of_its_mortar_lines(tmp_path
     assert drift["path_length_um"] > 0.95 * whole_path_um
     assert drift["max_error_um"] < 5.0
     assert drift["max_drift_fraction"] < 0.002
+
+
+def test_each_scan_starts_a_pose_graph_of_its_own_and_a_mosaic_let_go_is_freed(cells: Path) -> None:
+    # A session scanning for hours kept every scan's keyframes and mosaics in the vision worker (some 10 MB a scan).
+    frames = tifffile.imread(cells / "frames.tif")
+    background = tifffile.imread(cells / "background.tif")
+    calibration = calibrate_bundle(background)
+    scale = load_config().active_probe.fov_um / calibration.diameter_px
+    mosaicker = Mosaicker(ImagingPipeline(calibration, background=background), scale)
+    half = len(frames) // 2
+
+    def scan(start: int, stop: int) -> None:
+        for seq in range(start, stop):
+            mosaicker.add(Frame(seq=seq, t_acq_s=seq / 120.0, pixels=frames[seq], um_per_px=scale))
+
+    scan(0, half)
+    first = weakref.ref(mosaicker.mosaic)
+    graph = mosaicker.global_positioning
+    assert graph is not None and graph.graph.nodes > 20
+    second = mosaicker.new_mosaic()
+    graph = mosaicker.global_positioning
+    assert graph is not None and graph.graph.nodes == 1  # the keyframe the track stands on, as its anchor
+    gc.collect()
+    assert first() is None
+    scan(half, len(frames))
+    assert graph.graph.nodes > 20
+    composed = mosaicker.keyframe_mosaic(of=second)
+    assert composed is not None and composed.coverage_mm2 > 0.1

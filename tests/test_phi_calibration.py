@@ -7,12 +7,17 @@ phi matters most to the laser: the fibre sits 1 mm beside the probe, so every 0.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from endoscan.procedures import open_session
+from endoscan.session import InstrumentSession
 from engine.calibration_routines import frames_shortfall, phi_waypoints_um
+from engine.events import EventCode
+from engine.instrument_state import InstrumentState
+from engine_sessions import FailingCamera
 from sim_recordings import sim_config
 
 LEG_UM = 1800.0
@@ -42,19 +47,51 @@ def test_a_leg_longer_than_the_workspace_is_refused_naming_the_setting() -> None
         phi_waypoints_um(np.zeros(2), LEG_UM, 0, HALF_WIDTH_UM, HALF_WIDTH_UM)
 
 
-@pytest.mark.parametrize("seed", [6])
-def test_phi_is_within_half_a_degree_on_mechanisms_of_other_seeds(seed: int) -> None:
+@pytest.fixture(scope="module")
+def seed6() -> Iterator[InstrumentSession]:
+    """A mechanism of a seed the calibration was not tuned on, calibrated by the operator's procedure."""
+    session = open_session(sim_config(phantom="cells", seed=6))
+    yield session
+    session.close()
+
+
+def test_phi_is_within_half_a_degree_on_mechanisms_of_other_seeds(seed6: InstrumentSession) -> None:
     # The paper's repeated 800 um x lines was 1.56 deg off on this mechanism (27 um at the fibre).
-    session = open_session(sim_config(phantom="cells", seed=seed))
+    calibration = seed6.engine.calibration
+    assert calibration is not None
+    error_deg = calibration.phi_deg - seed6.engine.config.simulation.phi_deg
+    print(f"seed 6: phi {calibration.phi_deg:.3f} deg, error {error_deg:+.3f} deg")
+    assert abs(error_deg) < 0.5
+    assert calibration.fit is not None and calibration.fit.residual_um < 30.0
+
+
+def test_phi_with_the_camera_late_for_two_seconds_repeats_that_leg_and_calibrates(seed6: InstrumentSession) -> None:
+    # On a busy machine the frames stopped for over a second in the middle of a leg: the track restarts after such a
+    # gap where the prediction puts it, so that leg's displacement is not measured; it is run again.
+    engine = seed6.engine
+    camera = FailingCamera(engine.devices.camera)
+    engine.devices.camera = camera
     try:
-        calibration = session.engine.calibration
-        assert calibration is not None
-        error_deg = calibration.phi_deg - session.engine.config.simulation.phi_deg
-        print(f"seed {seed}: phi {calibration.phi_deg:.3f} deg, error {error_deg:+.3f} deg")
-        assert abs(error_deg) < 0.5
-        assert calibration.fit is not None and calibration.fit.residual_um < 30.0
+        seq = engine.events.last_seq
+        seed6.require(engine.calibrate_phi(source="test"), "phi")
+        engine.advance(1.0)
+        camera.withholding = True
+        engine.advance(2.0)
+        camera.withholding = False
+        assert engine.run_until(lambda: engine.state.current is not InstrumentState.calibrating, 120.0)
+        codes = [event.code for event in engine.events.events(since_seq=seq)]
+        assert codes.count(EventCode.camera_late) == 1 and codes.count(EventCode.camera_on_time) == 1
+        ended = engine.events.events(since_seq=seq, codes=[EventCode.phi_calibrated, EventCode.phi_failed])
+        assert [event.code for event in ended] == [EventCode.phi_calibrated], ended
+        assert ended[0].details["legs_repeated"] >= 1
+        calibration = engine.calibration
+        assert calibration is not None and calibration.fit is not None
+        error_deg = calibration.phi_deg - engine.config.simulation.phi_deg
+        residual_um = calibration.fit.residual_um
+        print(f"phi {calibration.phi_deg:.3f} deg, error {error_deg:+.3f} deg, residual {residual_um:.1f} um")
+        assert abs(error_deg) < 0.5 and residual_um < 30.0
     finally:
-        session.close()
+        engine.devices.camera = camera.inner
 
 
 def test_the_cause_named_for_frames_that_could_not_carry_a_calibration() -> None:

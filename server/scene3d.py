@@ -3,8 +3,14 @@
 The console's 2D views show the mosaic; this one shows where the instrument is: the steel tube bent by the cams,
 its tip sweeping the scan, the path it was asked to follow and the one it really took, and where the laser is aimed
 and has fired. It is display only. viser has no authentication and any browser that reaches it may connect, so the
-scene holds no GUI control and nothing in this module calls an engine command; it reads the engine's telemetry
-topic and event log and nothing else.
+scene's one GUI control ("Frame tip and scan") moves only the camera of the browser that pressed it, and nothing
+in this module calls an engine command; it reads the engine's telemetry topic and event log and nothing else.
+
+Look (server.scene3d_style): the console's dark theme, a legend of every colour, no developer controls or server
+address. Camera: framed on the tip (with the linear workspace in view) at start, and on the tip and the scan's plan
+whenever a scan's plan is shown; every connected browser is moved, and a new one or a reload starts there. The last
+2.4 mm of the tube's wall is drawn as an outline (TUBE_CUTAWAY_SEGMENTS): the scan lies inside the tube's
+footprint, and the wall would grey every view of it from the clamp's side.
 
 Scene frame (mm, right-handed): x and y are the drive frame (x right, y down seen from the clamp, um / 1000); the
 origin is where the tip sits at 0 V (the centre of the linear workspace); z runs along the tube's unloaded axis from
@@ -53,6 +59,23 @@ from engine.kinematics import Kinematics
 from engine.publish import Subscription, SubscriptionClosed
 from engine.telemetry import Telemetry
 from engine.trajectory import build_trajectory
+from server.scene3d_style import (
+    ACCENT,
+    FRAME_BUTTON_LABEL,
+    LINEAR_WORKSPACE,
+    MARK,
+    PLAN,
+    REACHABLE_WORKSPACE,
+    STEEL,
+    TARGET,
+    TIP,
+    TRAIL,
+    CameraPose,
+    bounding_frame,
+    frame_camera,
+    legend_html,
+    solid_background,
+)
 from server.settings import is_loopback
 
 if TYPE_CHECKING:
@@ -78,10 +101,21 @@ are below the depth buffer's resolution at viewing distance)."""
 PLAN_MAX_POINTS = 4000
 """The planned path is decimated to at most this many points (a 1 kHz plan has far more than a browser needs)."""
 
+VIEW_FOV_RAD = math.radians(20.0)
+"""The camera's vertical field of view: narrow, so that the camera frames a 0.6 mm scan from outside the tube
+(which is 3.3 mm wide around the tip) instead of from inside its bore."""
+TIP_OPACITY = 0.7
+"""The tip's field of view is drawn over the paths it sweeps; see-through, so the newest trail shows under it."""
+
 TUBE_RINGS = 25
-TUBE_OPACITY = 0.35
+TUBE_OPACITY = 0.25
 """The tube is as wide as the workspace and seen from the clamp's side it would hide the paths: it is see-through."""
 TUBE_SIDES = 16
+TUBE_CUTAWAY_SEGMENTS = 1
+"""Segments of the wall left out at the tip end (one, 2.4 mm of the 58 mm tube), drawn as an outline instead: the
+scan lies inside the tube's 3.3 mm footprint, so from the clamp's side every view of it would pass through the wall
+and be greyed by it. The outline (the rim and four lines along the wall) still shows where the tube ends."""
+TUBE_OUTLINE_SIDES = (0, TUBE_SIDES // 4, TUBE_SIDES // 2, 3 * TUBE_SIDES // 4)
 WORKSPACE_EDGE_POINTS = 40
 # Lines are sized in screen pixels: the paths are a few um apart on a 58 mm instrument, so world-sized lines would
 # be sub-pixel at one zoom and blobs at another. The trail is the widest, so it shows where it runs on the plan.
@@ -89,15 +123,6 @@ TARGET_CIRCLE_POINTS = 48
 
 RECORDED_STATES = frozenset({"scanning"})
 """Instrument states in which measured tip positions are added to the trail (approach and scan)."""
-
-_STEEL = (165, 170, 180)
-_TIP = (255, 140, 0)
-_LINEAR_WORKSPACE = (40, 160, 60)
-_REACHABLE_WORKSPACE = (170, 170, 170)
-_PLAN = (70, 110, 255)
-_TRAIL = (225, 35, 35)
-_TARGET = (230, 0, 230)
-_MARK = (90, 45, 20)
 
 
 class BindRefused(ValueError):
@@ -124,6 +149,11 @@ def _finite_pair(value: Any) -> tuple[float, float] | None:
     except (TypeError, ValueError, IndexError):
         return None
     return (x, y) if math.isfinite(x) and math.isfinite(y) else None
+
+
+def _triple(values: ArrayLike) -> tuple[float, float, float]:
+    x, y, z = np.asarray(values, dtype=float).reshape(3)
+    return float(x), float(y), float(z)
 
 
 def _segments(polyline_mm: np.ndarray) -> np.ndarray:
@@ -228,6 +258,7 @@ class TipScene:
         self._stopping = threading.Event()
 
         self.tube: Any = None
+        self.tube_outline: Any = None
         self.tip: Any = None
         self.tip_label: Any = None
         self.linear_workspace: Any = None
@@ -260,21 +291,32 @@ class TipScene:
         return np.concatenate([outer, inner]).astype(np.float32)
 
     def _build_tube_faces(self) -> np.ndarray:
-        """Triangles of the outer wall, the inner wall and the annular ends (the mesh is drawn double-sided)."""
+        """Triangles of the outer wall, the inner wall and the annular ends (the mesh is drawn double-sided), up to
+        the cutaway: the rings beyond it keep their vertices (the tube's geometry reaches the tip) but no faces."""
         ring = np.arange(TUBE_SIDES)
         nxt = (ring + 1) % TUBE_SIDES
         inner_offset = TUBE_RINGS * TUBE_SIDES
+        last_ring = TUBE_RINGS - 1 - TUBE_CUTAWAY_SEGMENTS
         faces = []
         for base in (0, inner_offset):
-            for i in range(TUBE_RINGS - 1):
+            for i in range(last_ring):
                 a, b = base + i * TUBE_SIDES + ring, base + i * TUBE_SIDES + nxt
                 c, d = a + TUBE_SIDES, b + TUBE_SIDES
                 faces += [np.stack([a, b, d], 1), np.stack([a, d, c], 1)]
-        for i in (0, TUBE_RINGS - 1):
+        for i in (0, last_ring):
             outer_a, outer_b = i * TUBE_SIDES + ring, i * TUBE_SIDES + nxt
             inner_a, inner_b = outer_a + inner_offset, outer_b + inner_offset
             faces += [np.stack([outer_a, outer_b, inner_b], 1), np.stack([outer_a, inner_b, inner_a], 1)]
         return np.concatenate(faces).astype(np.uint32)
+
+    @staticmethod
+    def _tube_outline_segments(vertices_mm: np.ndarray) -> np.ndarray:
+        """The cut-away end of the tube as lines: the outer rim at the tip and four lines along the outer wall."""
+        outer = vertices_mm[: TUBE_RINGS * TUBE_SIDES].reshape(TUBE_RINGS, TUBE_SIDES, 3)
+        rim = _segments(np.concatenate([outer[-1], outer[-1][:1]]))
+        cut = TUBE_RINGS - 1 - TUBE_CUTAWAY_SEGMENTS
+        along = [_segments(outer[cut:, side]) for side in TUBE_OUTLINE_SIDES]
+        return np.concatenate([rim, *along]).astype(np.float32)
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
@@ -324,7 +366,9 @@ class TipScene:
             self._engine, self._telemetry = None, None
             server, self._server = self._server, None
             self._trail_handles = []
-            self.tube = self.tip = self.tip_label = self.linear_workspace = self.reachable_workspace = None
+            self.tube = self.tube_outline = self.tip = self.tip_label = self.linear_workspace = (
+                self.reachable_workspace
+            ) = None
             self.plan = self.target = self.marks = None
         if server is not None:
             server.stop()
@@ -371,45 +415,49 @@ class TipScene:
         scene = server.scene
         scene.set_up_direction("-z")
         server.initial_camera.up = (0.0, 0.0, -1.0)
-        # Framed on the workspace, seen obliquely from the clamp's side: the scan is what the view is for; the
-        # tube runs up out of the frame (zoom out to see it whole).
-        server.initial_camera.look_at = (0.0, 0.0, -1.0)
-        server.initial_camera.position = (5.0, 8.0, -9.0)
-        server.gui.configure_theme(show_share_button=False)
+        self._apply_camera(server, self._framing())
+        self._build_panel(server)
         ws = self.config.workspace
         reach = ws.reachable_half_width_um
         self.reachable_workspace = scene.add_line_segments(
             "/workspace/reachable",
             _segments(self.surface_points_mm(_square_outline_um(reach, reach))),
-            _REACHABLE_WORKSPACE,
-            thickness=1.5,
+            REACHABLE_WORKSPACE,
+            thickness=2.0,
             thickness_units="screen",
         )
         self.linear_workspace = scene.add_line_segments(
             "/workspace/linear",
             _segments(self.surface_points_mm(_square_outline_um(ws.half_width_x_um, ws.half_width_y_um))),
-            _LINEAR_WORKSPACE,
-            thickness=2.5,
+            LINEAR_WORKSPACE,
+            thickness=3.0,
             thickness_units="screen",
         )
+        vertices = self._tube_vertices_mm(self._tip_um)
         self.tube = scene.add_mesh_simple(
-            "/instrument/tube",
-            self._tube_vertices_mm(self._tip_um),
-            self._tube_faces,
-            color=_STEEL,
-            side="double",
-            opacity=TUBE_OPACITY,
+            "/instrument/tube", vertices, self._tube_faces, color=STEEL, side="double", opacity=TUBE_OPACITY
+        )
+        self.tube_outline = scene.add_line_segments(
+            "/instrument/tube_outline",
+            self._tube_outline_segments(vertices),
+            STEEL,
+            thickness=1.5,
+            thickness_units="screen",
         )
         # The tip is drawn as the probe's field of view: the patch of tissue imaged at this moment.
         fov_radius_mm = self.config.active_probe.fov_um / 2000.0
         self.tip = scene.add_icosphere(
-            "/instrument/tip", radius=fov_radius_mm, color=_TIP, position=tuple(self.surface_points_mm(self._tip_um))
+            "/instrument/tip",
+            radius=fov_radius_mm,
+            color=TIP,
+            opacity=TIP_OPACITY,
+            position=tuple(self.surface_points_mm(self._tip_um)),
         )
         self.tip_label = scene.add_label(
             "/instrument/tip_label", self._label_text(), position=tuple(self.surface_points_mm(self._tip_um))
         )
         self.plan = scene.add_line_segments(
-            "/scan/plan", self._plan_segments(), _PLAN, thickness=1.5, thickness_units="screen"
+            "/scan/plan", self._plan_segments(), PLAN, thickness=2.0, thickness_units="screen"
         )
         self._trail_handles = []
         for index, chunk in enumerate(self._trail_chunks):
@@ -421,7 +469,7 @@ class TipScene:
         self.target = scene.add_line_segments(
             "/laser/target",
             _segments(circle_mm),
-            _TARGET,
+            TARGET,
             thickness=2.5,
             thickness_units="screen",
             position=self._target_position(),
@@ -430,18 +478,41 @@ class TipScene:
         self.marks = scene.add_point_cloud(
             "/laser/marks",
             self._marks_points(),
-            _MARK,
+            MARK,
             point_size=laser.spot_diameter_um / 1000.0,
             point_shape="circle",
             precision="float32",
         )
 
+    def _build_panel(self, server: viser.ViserServer) -> None:
+        """The console's dark theme, the legend and the one view control: no share button, no logo, no developer
+        controls (see server.scene3d_style), and the background painted the console's colour."""
+        server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False, brand_color=ACCENT)
+        server.scene.set_background_image(solid_background(), format="png")
+        server.gui.add_html(legend_html())
+        frame_button = server.gui.add_button(FRAME_BUTTON_LABEL, icon=viser.Icon.FOCUS_CENTERED)
+
+        @frame_button.on_click
+        def _(event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+            # Only the camera of the browser that pressed it moves: the view stays display only.
+            if event.client is not None:
+                self._frame_client(event.client)
+
+        # A browser that opens the view (or reloads it) starts on the tip where it is now, not where it was when
+        # the initial camera was last set.
+        server.on_client_connect(self._frame_client)
+
+    def _frame_client(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            pose = self._framing()
+        self._move_camera(client, pose)
+
     def _add_trail_handle(self, scene: viser.SceneApi, index: int, points_mm: np.ndarray) -> Any:
         return scene.add_line_segments(
             f"/scan/measured/{index:05d}",
             _segments(points_mm),
-            _TRAIL,
-            thickness=3.0,
+            TRAIL,
+            thickness=3.5,
             thickness_units="screen",
             position=TRAIL_NODE_OFFSET_MM,
         )
@@ -495,8 +566,49 @@ class TipScene:
         deviation_um = float(self._kinematics.tip_axial_deviation_um(self._tip_um))
         state = f"{self._state}  " if self._state else ""
         return (
-            f"{state}tip x {self._tip_um[0]:.0f} um, y {self._tip_um[1]:.0f} um, axial deviation {deviation_um:+.1f} um"
+            f"{state}tip x {self._tip_um[0]:.0f} µm, y {self._tip_um[1]:.0f} µm, axial deviation {deviation_um:+.1f} µm"
         )
+
+    # --------------------------------------------------------------------------------------------------- camera
+
+    def _framing(self) -> CameraPose:
+        """Where the camera goes: on the tip and the current scan's plan together, or, before any scan, on the tip
+        with the linear workspace around it in view."""
+        tip_mm = self.surface_points_mm(self._tip_um)
+        if self._plan_xy_um is None:
+            ws = self.config.workspace
+            reach_mm = max(ws.half_width_x_um, ws.half_width_y_um) / 1000.0
+            centre, half = tip_mm, reach_mm + float(np.max(np.abs(tip_mm[:2])))
+        else:
+            centre, half = bounding_frame(np.vstack([self.surface_points_mm(self._plan_xy_um), tip_mm]))
+        return frame_camera(centre, half, VIEW_FOV_RAD)
+
+    @staticmethod
+    def _apply_camera(server: viser.ViserServer, pose: CameraPose) -> None:
+        """Frame every browser on pose: the initial camera (new browsers, a reload, viser's reset) and each
+        connected browser's own camera."""
+        server.initial_camera.fov = VIEW_FOV_RAD
+        server.initial_camera.position = pose.position
+        server.initial_camera.look_at = pose.look_at
+        for client in server.get_clients().values():
+            TipScene._move_camera(client, pose)
+
+    @staticmethod
+    def _move_camera(client: viser.ClientHandle, pose: CameraPose) -> None:
+        with client.atomic():
+            client.camera.fov = VIEW_FOV_RAD
+            client.camera.position = pose.position
+            client.camera.look_at = pose.look_at  # after the position: setting it moves look_at along
+
+    def client_cameras(self) -> list[CameraPose]:
+        """The camera of each connected browser, as the browser last reported it (empty before start())."""
+        server = self._server
+        if server is None:
+            return []
+        return [
+            CameraPose(position=_triple(client.camera.position), look_at=_triple(client.camera.look_at))
+            for client in server.get_clients().values()
+        ]
 
     # -------------------------------------------------------------------------------------------------- updates
 
@@ -513,6 +625,8 @@ class TipScene:
             self._plan_xy_um = plan
             if self.plan is not None:
                 self.plan.points = self._plan_segments()
+            if plan is not None and self._server is not None:
+                self._apply_camera(self._server, self._framing())  # a new scan: show it
 
     def set_target(self, xy_um: Sequence[float] | None) -> None:
         """Show the laser target (drive frame, um; a circle of the expected spot) or hide it with None."""
@@ -613,7 +727,9 @@ class TipScene:
             return
         with self._server.atomic():
             tip_mm = tuple(float(v) for v in self.surface_points_mm(self._tip_um))
-            self.tube.vertices = self._tube_vertices_mm(self._tip_um)
+            vertices = self._tube_vertices_mm(self._tip_um)
+            self.tube.vertices = vertices
+            self.tube_outline.points = self._tube_outline_segments(vertices)
             self.tip.position = tip_mm
             self.tip_label.position = tip_mm
             text = self._label_text()

@@ -28,7 +28,16 @@ from engine.publish import Subscription
 from engine.telemetry import LoopCounters, Telemetry
 from engine.trajectory import build_trajectory
 from engine_sessions import spiral, with_fields
-from server.scene3d import TUBE_RINGS, TUBE_SIDES, BindRefused, TipScene, check_bind_host
+from server.scene3d import (
+    TUBE_CUTAWAY_SEGMENTS,
+    TUBE_RINGS,
+    TUBE_SIDES,
+    VIEW_FOV_RAD,
+    BindRefused,
+    TipScene,
+    check_bind_host,
+)
+from server.scene3d_style import MIN_FRAME_HALF_MM, bounding_frame, frame_camera
 from server.settings import is_loopback
 from sim_recordings import sim_config
 from waiting import wait_until
@@ -287,7 +296,7 @@ def test_standalone_scene_takes_telemetry_plan_target_and_marks(config: Endoscan
         scene.update_from([telemetry("scanning", 902, (-500.0, 300.0)), telemetry("ready", 902, (-600.0, 300.0))])
         assert scene.trail_points_mm()[:, :2] == pytest.approx(np.array([[-0.5, 0.3]]))
         assert np.asarray(scene.tip.position)[:2] == pytest.approx([-0.6, 0.3])
-        assert "x -600 um" in scene.tip_label.text and "axial deviation" in scene.tip_label.text
+        assert "x -600 µm" in scene.tip_label.text and "axial deviation" in scene.tip_label.text
 
         scene.set_target((250.0, -125.0))
         assert scene.target.visible and np.asarray(scene.target.position)[:2] == pytest.approx([0.25, -0.125])
@@ -330,3 +339,29 @@ def test_browsers_cannot_open_a_public_share_tunnel(config: EndoscanConfig) -> N
         handlers = scene._server._websock_server._incoming_handlers  # viser has no public view of its handlers
         assert viser_messages.ShareUrlRequest not in handlers
         assert viser_messages.ShareUrlDisconnect in handlers  # the live table: its harmless sibling is still there
+
+
+def test_framing_fits_the_box_in_the_field_of_view_from_the_clamps_side() -> None:
+    centre, half = bounding_frame(np.array([[0.1, -0.2, 0.0], [0.7, 0.2, -0.02], [0.4, 0.0, 0.01]]))
+    assert centre == pytest.approx([0.4, 0.0, -0.005]) and half == pytest.approx(0.3)
+    pose = frame_camera(centre, half, VIEW_FOV_RAD)
+    assert pose.look_at == pytest.approx(tuple(centre))
+    offset = np.subtract(pose.position, pose.look_at)
+    distance = float(np.linalg.norm(offset))
+    assert distance * math.tan(VIEW_FOV_RAD / 2.0) >= max(half, MIN_FRAME_HALF_MM)
+    assert offset[2] < 0 and offset[1] > 0  # from the clamp's side (-z) and from +y: +y runs down on screen
+    with pytest.raises(ValueError, match="finite"):
+        bounding_frame(np.array([[math.nan, 0.0, 0.0]]))
+
+
+def test_the_tube_wall_stops_short_of_the_tip_and_its_end_is_outlined(config: EndoscanConfig) -> None:
+    with TipScene(config, port=0) as scene:
+        scene.update_from([telemetry("ready", None, (-700.0, 350.0))])
+        tip_mm = np.asarray(scene.tip.position)
+        faces = scene.tube.faces
+        ring_of = (faces % (TUBE_RINGS * TUBE_SIDES)) // TUBE_SIDES
+        assert ring_of.max() == TUBE_RINGS - 1 - TUBE_CUTAWAY_SEGMENTS  # no face reaches the tip's ring
+        rim = scene.tube_outline.points[:TUBE_SIDES, 0]  # the first segments: the outer rim at the tip
+        assert rim.mean(axis=0) == pytest.approx(tip_mm, abs=1e-5)
+        radii = np.linalg.norm(rim - tip_mm, axis=1)
+        assert radii == pytest.approx(config.tube.outer_diameter_mm / 2.0, abs=1e-4)

@@ -74,6 +74,7 @@ from server.scene3d_style import (
     bounding_frame,
     frame_camera,
     legend_html,
+    narrowest_fov,
     solid_background,
 )
 from server.settings import is_loopback
@@ -415,7 +416,7 @@ class TipScene:
         scene = server.scene
         scene.set_up_direction("-z")
         server.initial_camera.up = (0.0, 0.0, -1.0)
-        self._apply_camera(server, self._framing())
+        self._frame_everyone(server)
         self._build_panel(server)
         ws = self.config.workspace
         reach = ws.reachable_half_width_um
@@ -502,11 +503,6 @@ class TipScene:
         # the initial camera was last set.
         server.on_client_connect(self._frame_client)
 
-    def _frame_client(self, client: viser.ClientHandle) -> None:
-        with self._lock:
-            pose = self._framing()
-        self._move_camera(client, pose)
-
     def _add_trail_handle(self, scene: viser.SceneApi, index: int, points_mm: np.ndarray) -> Any:
         return scene.add_line_segments(
             f"/scan/measured/{index:05d}",
@@ -571,9 +567,9 @@ class TipScene:
 
     # --------------------------------------------------------------------------------------------------- camera
 
-    def _framing(self) -> CameraPose:
+    def _framing(self, aspect: float = 1.0) -> CameraPose:
         """Where the camera goes: on the tip and the current scan's plan together, or, before any scan, on the tip
-        with the linear workspace around it in view."""
+        with the linear workspace around it in view; fitted to a canvas of this aspect (width / height)."""
         tip_mm = self.surface_points_mm(self._tip_um)
         if self._plan_xy_um is None:
             ws = self.config.workspace
@@ -581,24 +577,27 @@ class TipScene:
             centre, half = tip_mm, reach_mm + float(np.max(np.abs(tip_mm[:2])))
         else:
             centre, half = bounding_frame(np.vstack([self.surface_points_mm(self._plan_xy_um), tip_mm]))
-        return frame_camera(centre, half, VIEW_FOV_RAD)
+        return frame_camera(centre, half, narrowest_fov(VIEW_FOV_RAD, aspect))
 
-    @staticmethod
-    def _apply_camera(server: viser.ViserServer, pose: CameraPose) -> None:
-        """Frame every browser on pose: the initial camera (new browsers, a reload, viser's reset) and each
-        connected browser's own camera."""
+    def _frame_everyone(self, server: viser.ViserServer) -> None:
+        """Frame every browser: the initial camera (new browsers, a reload) and each connected browser's own."""
+        pose = self._framing()
         server.initial_camera.fov = VIEW_FOV_RAD
         server.initial_camera.position = pose.position
         server.initial_camera.look_at = pose.look_at
         for client in server.get_clients().values():
-            TipScene._move_camera(client, pose)
+            self._frame_client(client)
 
-    @staticmethod
-    def _move_camera(client: viser.ClientHandle, pose: CameraPose) -> None:
+    def _frame_client(self, client: viser.ClientHandle) -> None:
+        """Frame one browser's camera, fitted to its canvas (a phone held upright is narrower than it is tall)."""
+        camera = client.camera
+        aspect = camera.image_width / camera.image_height if camera.image_height > 0 else 1.0
+        with self._lock:
+            pose = self._framing(aspect)
         with client.atomic():
-            client.camera.fov = VIEW_FOV_RAD
-            client.camera.position = pose.position
-            client.camera.look_at = pose.look_at  # after the position: setting it moves look_at along
+            camera.fov = VIEW_FOV_RAD
+            camera.position = pose.position
+            camera.look_at = pose.look_at  # after the position: setting it moves look_at along
 
     def client_cameras(self) -> list[CameraPose]:
         """The camera of each connected browser, as the browser last reported it (empty before start())."""
@@ -626,7 +625,7 @@ class TipScene:
             if self.plan is not None:
                 self.plan.points = self._plan_segments()
             if plan is not None and self._server is not None:
-                self._apply_camera(self._server, self._framing())  # a new scan: show it
+                self._frame_everyone(self._server)  # a new scan: show it
 
     def set_target(self, xy_um: Sequence[float] | None) -> None:
         """Show the laser target (drive frame, um; a circle of the expected spot) or hide it with None."""

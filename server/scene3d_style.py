@@ -161,6 +161,12 @@ def bounding_frame(points_mm: ArrayLike) -> tuple[np.ndarray, float]:
     return (low + high) / 2.0, float(np.max(high - low)) / 2.0
 
 
+def narrowest_fov(vertical_fov_rad: float, aspect: float) -> float:
+    """The smaller of the vertical and the horizontal field of view of a canvas of this aspect (width / height)."""
+    horizontal = 2.0 * math.atan(math.tan(vertical_fov_rad / 2.0) * aspect)
+    return min(vertical_fov_rad, horizontal)
+
+
 def frame_camera(centre_mm: ArrayLike, half_mm: float, fov_rad: float) -> CameraPose:
     """The camera pose looking at centre_mm from VIEW_DIRECTION, far enough for a box of half-size half_mm (at
     least MIN_FRAME_HALF_MM) to fit the vertical field of view with a margin."""

@@ -34,6 +34,8 @@ SLOW_PAGE_WAIT_MS = 8 * UI_WAIT_MS
 """viser's page is heavy (its script is unpacked by WebAssembly) and headless Chromium draws its WebGL in software:
 on a loaded 2-core machine loading it, or drawing one frame for a screenshot, can take tens of seconds."""
 CAMERA_WAIT_S = SLOW_PAGE_WAIT_MS / 1000.0
+PHONE = {"width": 390, "height": 844}
+PANEL_TITLE = "endoscan 3D view"
 FRAMED_WITHIN_MM = 0.05
 """How close the camera's look-at point must come to where the view frames (the tip, or the scan's centre)."""
 START_TIP_UM = (420.0, -260.0)
@@ -204,3 +206,25 @@ def test_the_camera_is_framed_on_the_tip_then_on_each_new_scan(browser: Browser,
     page.get_by_role("button", name=FRAME_BUTTON_LABEL).tap()
     wait_until(lambda: _framed_on(scene, scan_centre_mm), CAMERA_WAIT_S, "the camera framed on the scan again")
     page.context.close()
+
+
+def test_on_a_phone_the_legend_opens_from_the_bottom_sheet_without_developer_controls(
+    browser: Browser, scene: TipScene
+) -> None:
+    """viser lays its panel out as a bottom sheet on a narrow screen (a supervisor's phone): the same page rules."""
+    context = tablet(browser, PHONE, mobile=True)
+    context.set_default_timeout(SLOW_PAGE_WAIT_MS)
+    page = context.new_page()
+    page.goto(scene.url)
+    title = page.get_by_text(PANEL_TITLE).first
+    title.wait_for(state="visible")
+    if not page.locator(".endoscan-legend li").first.is_visible():
+        title.click()
+    page.locator(".endoscan-legend li").last.wait_for(state="visible")
+    text = _visible_text(page)
+    assert not [word for word in DEVELOPER_TEXT if word in text], text
+    assert all(entry.label in text for entry in LEGEND)
+    buttons = [b for b in _visible_buttons(page) if "Notification" not in b["html"]]  # the software-WebGL note
+    assert buttons and [b for b in buttons if min(b["width"], b["height"]) < MIN_TOUCH_PX - 0.5] == [], buttons
+    _screenshot(page, "scene3d_phone")
+    context.close()

@@ -37,7 +37,7 @@ from server.scene3d import (
     TipScene,
     check_bind_host,
 )
-from server.scene3d_style import MIN_FRAME_HALF_MM, bounding_frame, frame_camera
+from server.scene3d_style import MIN_FRAME_HALF_MM, bounding_frame, frame_camera, narrowest_fov
 from server.settings import is_loopback
 from sim_recordings import sim_config
 from waiting import wait_until
@@ -352,6 +352,10 @@ def test_framing_fits_the_box_in_the_field_of_view_from_the_clamps_side() -> Non
     assert offset[2] < 0 and offset[1] > 0  # from the clamp's side (-z) and from +y: +y runs down on screen
     with pytest.raises(ValueError, match="finite"):
         bounding_frame(np.array([[math.nan, 0.0, 0.0]]))
+    # A canvas taller than wide (a phone held upright) is fitted by its narrower, horizontal field of view.
+    assert narrowest_fov(VIEW_FOV_RAD, 16 / 9) == VIEW_FOV_RAD
+    upright = narrowest_fov(VIEW_FOV_RAD, 390 / 844)
+    assert math.tan(upright / 2.0) == pytest.approx(math.tan(VIEW_FOV_RAD / 2.0) * 390 / 844)
 
 
 def test_the_tube_wall_stops_short_of_the_tip_and_its_end_is_outlined(config: EndoscanConfig) -> None:

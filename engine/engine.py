@@ -560,8 +560,22 @@ class Engine:
             return self._refuse(C.set_target, source, out_of_reach)
         decision = self._decide(C.set_target, source, target_um=[x_um, y_um])
         if decision.accepted:
-            self._targeting.set_target(x_um, y_um)
+            scan = self._scans.current
+            self._targeting.set_target(x_um, y_um, None if scan is None else scan.scan_id)
         return decision
+
+    def unimaged_target_error(self, x_um: float, y_um: float) -> str | None:
+        """Why (x_um, y_um) is no place for the laser target because nothing was imaged there on the latest scan's
+        mosaic, or None: a target is picked on tissue the surgeon has seen, never on the empty canvas around it."""
+        scan = self._scans.current
+        if scan is None:
+            return "there is no mosaic to aim on yet: scan the area first"
+        if not scan.mosaic.holds_data_at(x_um, y_um):
+            return (
+                f"nothing was imaged at ({x_um:.0f}, {y_um:.0f}) um of scan {scan.scan_id}'s mosaic: "
+                "place the target on the imaged tissue"
+            )
+        return None
 
     def laser_reach_error(self, x_um: float, y_um: float) -> str | None:
         """Why the laser cannot be aimed at (x_um, y_um) of the mosaic, or None (engine.targeting.reach_error)."""
@@ -638,4 +652,5 @@ class Engine:
             self.interlock,
             self.clock.now_s(),
             self._scans.current,
+            self._targeting.placed,
         )

@@ -372,6 +372,20 @@ class Mosaic:
             scale = self.um_per_px
             return gx_min * scale, gy_min * scale, gx_max * scale, gy_max * scale
 
+    def holds_data_at(self, x_um: float, y_um: float) -> bool:
+        """Whether the pixel nearest (x_um, y_um) holds imaged tissue: where a laser target may be placed (a point
+        off the imaged area, or in a hole of it, is one nobody has seen)."""
+        gx, gy = round(x_um / self.um_per_px), round(y_um / self.um_per_px)
+        t = self.tile_px
+        with self._lock:
+            tile = self._tiles.get((gx // t, gy // t))
+            if tile is None:
+                return False
+            row, column = gy - (gy // t) * t, gx - (gx // t) * t
+            if isinstance(tile, np.ndarray):
+                return not math.isnan(float(tile[row, column]))
+            return float(tile[1][row, column]) > 0.0
+
     def render(
         self, region_um: tuple[float, float, float, float] | None = None, *, as_uint8: bool = False
     ) -> tuple[np.ndarray, tuple[float, float], float]:

@@ -14,7 +14,14 @@ from engine.laser_interlock import LaserInterlock
 from engine.probe_calibration import ProbeCalibration
 from engine.scan_record import ScanRecord
 from engine.servo import VisualServo
-from engine.telemetry import CalibrationStatus, EngineStatus, LoopCounters, StateUpdate, Telemetry
+from engine.telemetry import (
+    CalibrationStatus,
+    EngineStatus,
+    LaserTargetStatus,
+    LoopCounters,
+    StateUpdate,
+    Telemetry,
+)
 from engine.vectors import pair
 
 
@@ -67,6 +74,7 @@ def engine_status(
     interlock: LaserInterlock,
     now_s: float,
     scan: ScanRecord | None,
+    target: LaserTargetStatus | None,
 ) -> EngineStatus:
     """The engine's status now, with the control loop's timing percentiles (on the reader's thread)."""
     return EngineStatus(
@@ -79,6 +87,7 @@ def engine_status(
         loop=loop_stats.snapshot(),
         laser=interlock.snapshot(now_s),
         scan=None if scan is None else scan.summary(),
+        target=target,
     )
 
 

@@ -33,6 +33,7 @@ from engine.laser_interlock import LaserInterlock
 from engine.motion import MoveTo
 from engine.motion_control import MotionControl
 from engine.ports import LaserHealth
+from engine.telemetry import LaserTargetStatus
 from engine.vectors import pair
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,7 @@ class Targeting:
         self._read_tip_um = read_tip_um
         self._fire_failure: str | None = None
         self.target_image_um: np.ndarray | None = None
+        self._target_scan_id: int | None = None
         self._iteration = 0
         self._fire_end_s: float | None = None
         self._still_from_s = 0.0
@@ -92,11 +94,20 @@ class Targeting:
     def _offset_um(self) -> np.ndarray:
         return np.array([self._laser_config.offset_x_um, self._laser_config.offset_y_um])
 
-    def set_target(self, x_um: float, y_um: float) -> None:
-        """An accepted target: aimed at afresh (the interlock forgets any earlier aim)."""
+    def set_target(self, x_um: float, y_um: float, scan_id: int | None) -> None:
+        """An accepted target on scan scan_id's mosaic: aimed at afresh (the interlock forgets any earlier aim)."""
         with self._lock:
             self.target_image_um = np.array([x_um, y_um], dtype=float)
+            self._target_scan_id = scan_id
         self._interlock.set_target(None)
+
+    @property
+    def placed(self) -> LaserTargetStatus | None:
+        """The target as placed and the scan it was placed on (None before one), for the state document."""
+        with self._lock:
+            if self.target_image_um is None:
+                return None
+            return LaserTargetStatus(target_um=pair(self.target_image_um), scan_id=self._target_scan_id)
 
     def gate_move(self) -> str | None:
         """Why move_to_target cannot start now, or None."""

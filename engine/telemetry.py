@@ -113,14 +113,25 @@ class CalibrationStatus:
 
 
 @dataclass(frozen=True, slots=True)
+class LaserTargetStatus:
+    """The laser target as placed on a mosaic (mosaic frame, um) and the scan whose mosaic it is on: the engine
+    keeps it, so a console that reloads shows the target the laser is still aimed at, not an empty step."""
+
+    target_um: Pair
+    scan_id: int | None
+
+
+@dataclass(frozen=True, slots=True)
 class EngineStatus:
-    """Engine.status(): the state, calibration, loop timing, laser and current scan, read on the caller's thread."""
+    """Engine.status(): the state, calibration, loop timing, laser, current scan and the laser target, read on the
+    caller's thread."""
 
     state: StateSnapshot
     calibrated: CalibrationStatus
     loop: LoopTimingSnapshot
     laser: InterlockStatus
     scan: ScanSummary | None
+    target: LaserTargetStatus | None
 
     def as_dict(self) -> JsonDict:
         """The JSON document the server sends (its keys are the field names)."""
@@ -129,5 +140,6 @@ class EngineStatus:
             "calibrated": asdict(self.calibrated),
             "loop": self.loop.as_dict(),
             "laser": self.laser.as_dict(),
+            "target": None if self.target is None else asdict(self.target),
             "scan": None if self.scan is None else self.scan.as_dict(),
         }

@@ -1,7 +1,7 @@
 """Request bodies of the REST API. Every model forbids unknown fields, so a mistyped field is a 422 naming it
 instead of being ignored. Types are checked here (FastAPI's 422; numbers are finite and never coerced from a bool or
 a string); limits that depend on the instrument (sizes, speeds, the workspace, the laser's reach) are checked by the
-engine (422 invalid_plan or target_out_of_reach naming the field and the limit)."""
+engine (422 invalid_plan, target_out_of_reach or target_not_imaged naming the field and the limit)."""
 
 from __future__ import annotations
 
@@ -50,7 +50,8 @@ class LeaseRequest(Body):
 
 class LaserTarget(Body):
     """A point of the latest mosaic (mosaic frame, um). The bounds here only keep absurd numbers out; whether the
-    fibre can reach the point is the engine's check (422 target_out_of_reach naming the workspace)."""
+    fibre can reach the point, and whether the mosaic holds imaged tissue there, are the engine's checks (422
+    target_out_of_reach naming the workspace, 422 target_not_imaged)."""
 
     x_um: FiniteNumber = Field(ge=-TARGET_LIMIT_UM, le=TARGET_LIMIT_UM)
     y_um: FiniteNumber = Field(ge=-TARGET_LIMIT_UM, le=TARGET_LIMIT_UM)

@@ -141,6 +141,13 @@ class LaserStatus(Document):
     pulses_permitted: int
 
 
+class LaserTargetStatus(Document):
+    """The laser target as placed (engine.telemetry.LaserTargetStatus): the console shows it again after a reload."""
+
+    target_um: Pair = Field(description="mosaic frame, um")
+    scan_id: int | None = Field(description="the scan whose mosaic the target was placed on")
+
+
 class Overlap(Document):
     frame_to_frame: float = Field(description="shared area of two consecutive frames' fields of view (fraction)")
     turn_to_turn: float | None = Field(
@@ -203,6 +210,7 @@ class StateDocument(Document):
     calibration: CalibrationStatus
     timing: Timing
     laser: LaserStatus
+    laser_target: LaserTargetStatus | None = Field(description="the laser target the engine holds (None: none placed)")
     scan: ScanSummary | None = Field(description="the current or latest scan of this session")
     lease: Lease
     clock: Clock

@@ -27,7 +27,8 @@ def build_router(guard: CommandGuard) -> APIRouter:
 
     @router.post("/target", response_model=CommandAccepted)
     def set_target(request: Request, body: LaserTarget, principal: Principal = authenticated) -> dict:
-        """Aim at a point of the latest scan's mosaic (mosaic frame, um)."""
+        """Aim at a point of the latest scan's mosaic (mosaic frame, um) where it holds imaged tissue (422
+        target_not_imaged elsewhere: off the mosaic or in a hole of it)."""
 
         def act():
             latest = runtime.engine.current_scan
@@ -42,6 +43,9 @@ def build_router(guard: CommandGuard) -> APIRouter:
             out_of_reach = runtime.engine.laser_reach_error(body.x_um, body.y_um)
             if out_of_reach is not None:
                 raise ApiError(422, "target_out_of_reach", out_of_reach, field="x_um, y_um")
+            not_imaged = runtime.engine.unimaged_target_error(body.x_um, body.y_um)
+            if not_imaged is not None:
+                raise ApiError(422, "target_not_imaged", not_imaged, field="x_um, y_um")
             return runtime.engine.set_target(body.x_um, body.y_um, source=source_of(principal))
 
         return guard.run(request, principal, body.model_dump(), act)

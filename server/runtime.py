@@ -298,6 +298,7 @@ class ServerRuntime:
                 "frame_to_correction_p95_ms": float(np.percentile(delays_ms, 95)) if delays_ms.size else None,
             },
             "laser": status["laser"],
+            "laser_target": status["target"],
             "scan": scan,
             "lease": self.lease.state.as_dict(),
             "clock": {"now_s": clock.now_s(), "epoch_perf_s": clock.epoch_perf_s, "wall_time": time.time()},

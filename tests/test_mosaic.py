@@ -355,3 +355,17 @@ def test_frames_of_another_size_and_mask_are_accepted(rng):
     both_px = np.count_nonzero(small) + np.count_nonzero(MASK)
     assert mosaic.coverage_mm2 == pytest.approx(both_px * UM_PER_PX**2 * 1e-6)
     assert cv2.countNonZero(np.uint8(~np.isnan(mosaic.render((-50, -50, 50, 50))[0]))) == np.count_nonzero(small)
+
+
+@pytest.mark.parametrize("mode", list(InsertMode))
+def test_holds_data_at_tells_the_imaged_disc_from_the_empty_canvas_around_it(rng, mode):
+    """Where a laser target may go: inside the inserted frame's bundle, not beyond its rim nor on a tile never made."""
+    mosaic = Mosaic(UM_PER_PX, mode=mode)
+    mosaic.insert(PlaneWaveScene(rng).frame((0.0, 0.0)), MASK, (0.0, 0.0))
+    radius_um = FRAME_PX / 2.0 * UM_PER_PX
+    assert mosaic.holds_data_at(0.0, 0.0)
+    assert mosaic.holds_data_at(0.8 * radius_um, 0.0)
+    assert mosaic.holds_data_at(0.0, -0.8 * radius_um)
+    assert not mosaic.holds_data_at(0.8 * radius_um, 0.8 * radius_um)  # a corner of the frame, outside the bundle
+    assert not mosaic.holds_data_at(1.2 * radius_um, 0.0)
+    assert not mosaic.holds_data_at(5000.0, -5000.0)  # no tile there at all

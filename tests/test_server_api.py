@@ -300,3 +300,17 @@ def test_the_web_console_is_served_at_the_root_and_for_observers(token_server):
             page = browser.get(path)
             assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
         assert browser.get("/static/js/main.js").status_code == 200
+
+
+def test_a_laser_target_off_the_imaged_tissue_gets_422_and_the_state_keeps_the_placed_one(alice):
+    """A target only on imaged mosaic: beside the scanned disc is refused with its reason and sets nothing; one on
+    the disc is held by the engine with its scan, which the state document gives back (a reloaded console shows it)."""
+    scan_id = scan_completed(alice, SMALL_SPIRAL)["scan_id"]
+    beside = alice.post("/api/laser/target", json={"x_um": 700.0, "y_um": 0.0, "scan_id": scan_id})
+    assert beside.status_code == 422, beside.json()
+    detail = beside.json()["detail"]
+    assert detail["error"] == "target_not_imaged"
+    assert f"nothing was imaged at (700, 0) um of scan {scan_id}'s mosaic" in detail["reason"]
+    assert state(alice)["laser_target"] is None or state(alice)["laser_target"]["scan_id"] != scan_id
+    command(alice, "/api/laser/target", {"x_um": 10.0, "y_um": -5.0, "scan_id": scan_id})
+    assert state(alice)["laser_target"] == {"target_um": [10.0, -5.0], "scan_id": scan_id}

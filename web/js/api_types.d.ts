@@ -163,12 +163,20 @@ export interface LaserStatus {
   pulses_permitted: number;
 }
 
-/** A point of the latest mosaic (mosaic frame, um). The bounds here only keep absurd numbers out; whether the fibre can reach the point is the engine's check (422 target_out_of_reach naming the workspace). */
+/** A point of the latest mosaic (mosaic frame, um). The bounds here only keep absurd numbers out; whether the fibre can reach the point, and whether the mosaic holds imaged tissue there, are the engine's checks (422 target_out_of_reach naming the workspace, 422 target_not_imaged). */
 export interface LaserTarget {
   x_um: number;
   y_um: number;
   /** the scan whose mosaic the point is on (the latest one) */
   scan_id?: number | null;
+}
+
+/** The laser target as placed (engine.telemetry.LaserTargetStatus): the console shows it again after a reload. */
+export interface LaserTargetStatus {
+  /** mosaic frame, um */
+  target_um: [number, number];
+  /** the scan whose mosaic the target was placed on */
+  scan_id: number | null;
 }
 
 /** Who holds the control lease (all None: nobody). */
@@ -443,6 +451,8 @@ export interface StateDocument {
   calibration: CalibrationStatus;
   timing: Timing;
   laser: LaserStatus;
+  /** the laser target the engine holds (None: none placed) */
+  laser_target: LaserTargetStatus | null;
   /** the current or latest scan of this session */
   scan: ScanSummary | null;
   lease: Lease;

@@ -2,14 +2,23 @@
 /* The laser procedure as five steps: tap a target on the mosaic, move the fibre over it, arm (held for 1.5 s, a
    deliberate act), fire, and re-scan to see the mark. Each step's button exists only when the engine would accept
    it; otherwise the step says what is missing (the interlock's own reason for arming). The panel is not shown at all
-   to a role that cannot fire. */
+   to a role that cannot fire.
+
+   Nothing moves under a finger that is down: the armed state (countdown, FIRE, Disarm) takes the place of the
+   hold-to-arm control in one box of fixed size, so arming changes no control's position, and while any pointer is
+   down the rest of the panel is not re-laid out (it catches up when the pointer is lifted). FIRE takes only a press
+   of its own (fire_button.js). The target and the arming shown are the server's (the state document), so a reload
+   shows what the engine still holds; an arming that ended by itself says why (laser_reasons.js). */
 
 import { el, fill, setText } from "./dom.js";
 import { holdButton } from "./controls.js";
+import { FireButton } from "./fire_button.js";
 import * as fmt from "./format.js";
+import { automaticDisarm, explanation, targetRefusal } from "./laser_reasons.js";
 
 // Where a tap on the mosaic places the target. Not while armed: a stray tap would re-aim (and so disarm).
 const AIM_STATES = new Set(["ready", "scanning", "paused"]);
+const ARMED_STATES = new Set(["laser_armed", "firing"]);
 
 export class LaserPanel {
   /**
@@ -19,11 +28,19 @@ export class LaserPanel {
   constructor(root, app) {
     this.root = root;
     this.app = app;
-    this.target = null;
     this.pulses = 0;
-    this.lastShotTargetUm = null;
+    /** @type {import("./laser_reasons.js").Explained | null} why the last tap on the mosaic set no target */
+    this.targetProblem = null;
+    /** @type {string | null} the target last drawn on the mosaic (JSON), to draw it again only when it changes */
+    this.drawnTarget = null;
+    /** FIRE was pressed in this arming: it stays dead until the arming ends. */
+    this.fireSent = false;
     this.renderedKey = null;
+    this.noticeKey = null;
+    /** Pointers down anywhere on the page: while there are any, only the fixed-size arm box is redrawn. */
+    this.pointersDown = new Set();
     this.build();
+    this.watchPointers();
   }
 
   /** The panel is open and the state allows placing a target: taps on the mosaic then aim the laser. */
@@ -32,35 +49,62 @@ export class LaserPanel {
     return this.app.activeTab === "laser" && store.mayFire && store.holdsLease && AIM_STATES.has(store.current);
   }
 
+  /** The target the engine holds on the mosaic shown (mosaic frame, um), or null: the server's, so that a reload
+      shows it, and a target placed on an earlier scan is not drawn on a newer scan's mosaic.
+      @returns {[number, number] | null} */
+  get target() {
+    const placed = this.app.store.instrument && this.app.store.instrument.laser_target;
+    if (!placed || (placed.scan_id !== null && placed.scan_id !== this.app.mosaic.scanId)) return null;
+    return placed.target_um;
+  }
+
+  watchPointers() {
+    const down = (/** @type {PointerEvent} */ event) => this.pointersDown.add(event.pointerId);
+    const up = (/** @type {PointerEvent} */ event) => {
+      this.pointersDown.delete(event.pointerId);
+      if (this.pointersDown.size === 0) this.render();
+    };
+    document.addEventListener("pointerdown", down, true);
+    document.addEventListener("pointerup", up, true);
+    document.addEventListener("pointercancel", up, true);
+    window.addEventListener("blur", () => {
+      this.pointersDown.clear();
+      this.render();
+    });
+  }
+
   build() {
     this.targetText = el("span", { className: "num", id: "laser-target" }, "none");
+    this.targetNote = el("div", { className: "step-note", id: "laser-target-problem", hidden: true });
     this.moveBody = el("div", { className: "step-body" });
-    this.armBody = el("div", { className: "step-body" });
     this.fireBody = el("div", { className: "step-body" });
     this.rescanBody = el("div", { className: "step-body" });
     this.armButton = holdButton({ id: "laser-arm", label: "Hold to arm the laser", holdingLabel: "Keep holding…",
       onHeld: () => this.arm() });
+    this.armNote = el("div", { className: "arm-note why", id: "laser-arm-why" });
+    this.armView = el("div", { className: "arm-view", id: "laser-arm-view" }, this.armButton, this.armNote);
+    this.armedCountdown = el("span", { className: "armed-count", id: "laser-countdown" }, "--");
+    this.fireButton = new FireButton({ id: "laser-fire", label: "FIRE", onFire: () => this.fire() });
+    this.armedView = el("div", { className: "arm-view armed-view", id: "laser-armed-card", hidden: true },
+      el("div", { className: "armed-status", role: "status" }, el("span", {}, "⚠ Laser armed"), this.armedCountdown),
+      el("div", { className: "armed-actions" }, this.fireButton.node,
+        el("button", { type: "button", className: "btn btn-warn", id: "laser-disarm", onclick: () => this.disarm() },
+          "Disarm")));
+    this.disarmNotice = el("div", { className: "step-note", id: "laser-disarm-reason", role: "status", hidden: true });
     this.steps = [
       this.step(1, "Target", el("div", { className: "step-body" },
         el("div", { className: "step-title" }, "Tap the mosaic where the mark should go"),
-        el("div", { className: "dim" }, "Target (mosaic frame): ", this.targetText))),
+        el("div", { className: "dim" }, "Target (mosaic frame): ", this.targetText), this.targetNote)),
       this.step(2, "Move", this.moveBody),
-      this.step(3, "Arm", this.armBody),
+      this.step(3, "Arm", el("div", { className: "step-body" },
+        el("div", { className: "step-title" }, "Arm: press and hold for 1.5 s"),
+        el("div", { className: "arm-box", id: "laser-arm-box" }, this.armView, this.armedView),
+        this.disarmNotice)),
       this.step(4, "Fire", this.fireBody),
       this.step(5, "Re-scan", this.rescanBody),
     ];
-    this.armedCountdown = el("div", { className: "armed-count", id: "laser-countdown" }, "--");
-    this.armedCard = el("div", { className: "card armed-card", id: "laser-armed-card", hidden: true },
-      el("div", { className: "card-head" }, el("h2", { style: "color:#ffb3c4" }, "⚠ Laser armed"),
-        el("span", { className: "dim" }, "expires in")),
-      this.armedCountdown,
-      el("button", { type: "button", className: "fire-btn", id: "laser-fire", onclick: () => this.fire() }, "FIRE"),
-      el("button", { type: "button", className: "btn btn-warn btn-wide", id: "laser-disarm", onclick: () => this.disarm() },
-        "Disarm"));
     this.info = el("dl", { className: "kv", id: "laser-info" });
-    // The armed panel comes first: while armed, FIRE and the countdown are at the top, never below the fold.
     fill(this.root,
-      this.armedCard,
       el("div", { className: "card needs-control" },
         el("div", { className: "card-head" }, el("h2", {}, "Laser marking")),
         el("div", { className: "steps" }, ...this.steps.map((s) => s.node))),
@@ -79,22 +123,26 @@ export class LaserPanel {
     node.classList.toggle("current", status === "current");
   }
 
+  /** A tap on the mosaic: the engine decides (a point off the imaged tissue is refused, and the step says why). */
   async placeTarget(xUm, yUm) {
     if (!this.aiming) return;
     const scan = this.app.mosaic.scanId;
     const body = { x_um: xUm, y_um: yUm };
     if (scan !== null && scan !== undefined) body.scan_id = scan;
-    const result = await this.app.command("Set laser target", "/api/laser/target", body);
-    if (result === null) return;
-    this.target = [xUm, yUm];
-    this.app.mosaic.setTarget(this.target);
+    try {
+      await this.app.api.post("/api/laser/target", body);
+      this.targetProblem = null;
+    } catch (error) {
+      this.targetProblem = targetRefusal(error);
+    }
+    await this.app.refreshState();
     this.render();
   }
 
-  clearTarget() {
-    this.target = null;
+  /** A new server session: nothing fired from this console in it yet. */
+  forgetSession() {
     this.pulses = 0;
-    this.app.mosaic.setTarget(null);
+    this.targetProblem = null;
     this.render();
   }
 
@@ -109,11 +157,9 @@ export class LaserPanel {
   }
 
   async fire() {
+    this.fireSent = true;
     const result = await this.app.command("Fire", "/api/laser/fire");
-    if (result !== null) {
-      this.pulses += 1;
-      this.lastShotTargetUm = this.target;
-    }
+    if (result !== null) this.pulses += 1;
     this.app.refreshState();
   }
 
@@ -127,39 +173,84 @@ export class LaserPanel {
     this.app.refreshState();
   }
 
-  /** Called at telemetry rate: the countdown and the interlock readings. */
+  /** Called at telemetry rate and on every state change. */
   tick() {
-    const { store } = this.app;
-    const laser = /** @type {Partial<import("./api_types").LaserStatus>} */ (store.laser || {});
-    const armed = store.current === "laser_armed" || store.current === "firing";
-    const wasHidden = this.armedCard.hidden;
-    this.armedCard.hidden = !(armed && store.mayFire);
-    if (wasHidden && !this.armedCard.hidden) this.root.closest(".tab-panels").scrollTop = 0;
-    if (armed) setText(this.armedCountdown, fmt.isNum(laser.remaining_arm_s) ? `${laser.remaining_arm_s.toFixed(1)} s` : "--");
     this.render();
   }
 
   render() {
     const { store } = this.app;
     const laser = /** @type {Partial<import("./api_types").LaserStatus>} */ (store.laser || {});
+    const target = this.target;
+    const targetKey = JSON.stringify(target);
+    if (targetKey !== this.drawnTarget) {
+      this.drawnTarget = targetKey;
+      this.app.mosaic.setTarget(target);
+    }
+    this.renderArmBox(laser, Boolean(target));
+    if (this.pointersDown.size > 0) return;
+    const fresh = store.telemetryFresh();
+    setText(this.targetText, target ? fmt.point(target) : "none yet");
+    this.targetText.classList.toggle("num", Boolean(target));
+    this.renderNotes();
+    this.renderInfo(laser, fresh);
     const current = store.current;
     const valid = store.validCommands();
     const holds = store.holdsLease;
-    const fresh = store.telemetryFresh();
-    setText(this.targetText, this.target ? fmt.point(this.target) : "none yet");
-    this.targetText.classList.toggle("num", Boolean(this.target));
-    this.renderInfo(laser, fresh);
-    const key = JSON.stringify([current, [...valid], holds, Boolean(this.target), laser.arm_refusal, this.pulses,
-      Math.round(laser.distance_um || 0), fresh]);
+    // The distance only while it is shown (moving): a re-render replaces the step's buttons, and one replaced under
+    // a tap loses the tap.
+    const distance = current === "moving_to_target" ? Math.round(laser.distance_um || 0) : null;
+    const key = JSON.stringify([current, [...valid], holds, target, laser.arm_refusal, this.pulses, distance, fresh]);
     if (key === this.renderedKey) return;
     this.renderedKey = key;
+    this.renderSteps(laser, Boolean(target), current, valid, holds);
+  }
 
-    const targetSet = Boolean(this.target);
+  /** The arm box: hold-to-arm, or in its place (same box, same size) the countdown with FIRE and Disarm. */
+  renderArmBox(laser, targetSet) {
+    const { store } = this.app;
+    const current = store.current;
+    const armed = ARMED_STATES.has(current) && store.mayFire;
+    if (!armed) this.fireSent = false;
+    this.armView.hidden = armed;
+    this.armedView.hidden = !armed;
+    this.fireButton.setLive(armed && current === "laser_armed" && store.holdsLease && !this.fireSent);
+    this.fireButton.refresh();
+    if (armed) {
+      setText(this.armedCountdown, current === "firing" ? "firing…"
+        : fmt.isNum(laser.remaining_arm_s) ? `${laser.remaining_arm_s.toFixed(1)} s` : "--");
+      return;
+    }
+    const holds = store.holdsLease;
+    const armable = holds && current === "ready" && laser.arm_refusal === null && targetSet;
+    this.armButton.disabled = !armable;
+    setText(this.armNote, armable ? `Arming lasts ${fmt.fixed(laser.arm_timeout_s)} s; any motion disarms.`
+      : !targetSet ? "Place a target first." : laser.arm_refusal || this.whyNot(targetSet, holds, "arm_laser"));
+    this.armNote.classList.toggle("why", !armable);
+    this.armNote.classList.toggle("dim", armable);
+  }
+
+  /** The target's refusal and the last arming's automatic end, each in plain words with the engine's behind
+      "details" (redrawn only when they change, so an open disclosure stays open). */
+  renderNotes() {
+    const { store } = this.app;
+    const notice = ARMED_STATES.has(store.current) ? null
+      : automaticDisarm(/** @type {import("./laser_reasons.js").LaserEvent[]} */ (store.events));
+    const key = JSON.stringify([this.targetProblem, notice]);
+    if (key === this.noticeKey) return;
+    this.noticeKey = key;
+    this.targetNote.hidden = this.targetProblem === null;
+    fill(this.targetNote, this.targetProblem && explanation(this.targetProblem, "laser-target-why"));
+    this.disarmNotice.hidden = notice === null;
+    fill(this.disarmNotice, notice && explanation(notice, "laser-disarm-why"));
+  }
+
+  renderSteps(laser, targetSet, current, valid, holds) {
+    const armedNow = ARMED_STATES.has(current);
     const inPosition = targetSet && current === "ready" && laser.arm_refusal === null;
     this.mark(0, targetSet ? "done" : "current");
 
     // Move.
-    const armedNow = current === "laser_armed" || current === "firing";
     if (armedNow) {
       fill(this.moveBody, el("div", { className: "step-title" }, "In position over the target"),
         el("div", { className: "dim" }, "Any motion now disarms the laser."));
@@ -180,25 +271,11 @@ export class LaserPanel {
       this.mark(1, "");
     }
 
-    // Arm.
-    if (armedNow) {
-      fill(this.armBody, el("div", { className: "step-title" }, "Armed"), el("div", { className: "dim" }, "FIRE is in the red panel above."));
-      this.mark(2, "done");
-    } else if (holds && current === "ready" && laser.arm_refusal === null && targetSet) {
-      this.armButton.disabled = false;
-      fill(this.armBody, el("div", { className: "step-title" }, "Arm: press and hold for 1.5 s"), this.armButton,
-        el("div", { className: "dim" }, `Arming expires after ${fmt.fixed(laser.arm_timeout_s)} s or on any motion.`));
-      this.mark(2, "current");
-    } else {
-      fill(this.armBody, el("div", { className: "step-title" }, "Arm"),
-        el("div", { className: "why", id: "laser-arm-why" },
-          !targetSet ? "Place a target first." : laser.arm_refusal || this.whyNot(targetSet, holds, "arm_laser")));
-      this.mark(2, "");
-    }
+    this.mark(2, armedNow ? "done" : holds && current === "ready" && laser.arm_refusal === null && targetSet ? "current" : "");
 
     // Fire.
     fill(this.fireBody, el("div", { className: "step-title" }, "Fire one pulse"),
-      el("div", { className: armedNow || this.pulses ? "dim" : "why" }, armedNow ? "Use FIRE in the armed panel." :
+      el("div", { className: armedNow || this.pulses ? "dim" : "why" }, armedNow ? "Press FIRE in the arm box once it lights." :
         this.pulses ? `${this.pulses} pulse${this.pulses > 1 ? "s" : ""} fired from this console.` : "Only once armed."));
     this.mark(3, armedNow ? "current" : this.pulses ? "done" : "");
 

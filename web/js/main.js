@@ -184,7 +184,7 @@ export class ConsoleApp {
         this.store.lastEventSeq = -1;
         this.fetchEvents();
         this.mosaic.reset();
-        this.laser.clearTarget();
+        this.laser.forgetSession();
       }
       this.sessionId = doc.session_id;
     }

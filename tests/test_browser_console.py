@@ -392,8 +392,8 @@ def arm_and_fire(page: Page, rest: httpx.Client, attempts: int = 4) -> None:
         if shown_state(page) != "laser_armed":
             assert arm(page)
         try:
-            # FIRE is tapped as soon as it shows (no waiting for the page to settle): the time a surgeon takes.
-            page.wait_for_selector("#laser-fire", state="visible", timeout=3000)
+            # FIRE is tapped as soon as it takes a tap: once lit, its settle time after appearing over (fire_button.js).
+            page.wait_for_selector('#laser-fire[data-ready="true"]', state="visible", timeout=3000)
             page.tap("#laser-fire", force=True, timeout=2000)
         except PlaywrightError:
             print(f"arming {attempt + 1} ended before FIRE could be tapped: {last_laser_event(rest)}")

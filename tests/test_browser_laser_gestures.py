@@ -20,16 +20,19 @@ from pathlib import Path
 import httpx
 import pytest
 from playwright.sync_api import Browser, BrowserContext, CDPSession, Page, expect
-from test_browser_console import scan_through_rest, take_control, tap_mosaic
+from test_browser_console import take_control, tap_mosaic
 
 from browser_support import TABLET_PORTRAIT, browser, screenshot, tablet, wait_state, watch_console
 from server_harness import (
     ENGINE_FAILURES,
     ServerHandle,
     bring_to_ready,
+    command,
     running_server,
+    scan_completed,
     server_calibration_dir,
     state,
+    tolerant_config,
     wait_for,
 )
 
@@ -40,6 +43,12 @@ SCROLL_OFFSETS_PX = range(0, 251, 50)
 FIRE_CODES = ("laser.fire_permitted", "laser.fire_refused", "laser.pulse")
 """Events of a fire request reaching the engine (accepted or not) and of a pulse."""
 ARMING_ATTEMPTS = 6
+CAMERA_FPS = 30.0
+"""The simulated camera's rate on the test server (120 shipped): on the shared 2-core machine the 120 fps camera
+starved the engine (scans and aims faulted waiting for frames), and these tests are of the page, not the engine."""
+ARM_TIMEOUT_S = 90.0
+"""The arming's expiry on the test server (20 s shipped): a reload on the loaded machine takes 20-25 s before its
+streams are live, and the reloaded page must find the laser still armed."""
 WAIT_MS = 60_000
 """How long the page may take to show what the server did: 20-25 s to go live were measured on the shared 2-core
 machine at a load of 15 (a wait that ends early costs nothing)."""
@@ -49,7 +58,13 @@ machine at a load of 15 (a wait that ends early costs nothing)."""
 def server(tmp_path_factory: pytest.TempPathFactory, server_calibration_dir: Path) -> Iterator[ServerHandle]:
     base = tmp_path_factory.mktemp("laser-gestures")
     calibration = shutil.copytree(server_calibration_dir, base / "calibration")
-    with running_server(base, calibration_dir=calibration) as handle:
+    config = tolerant_config(base / "config")
+    text, count = re.subn(r"^arm_timeout_s = .*$", f"arm_timeout_s = {ARM_TIMEOUT_S}", config.read_text(), flags=re.M)
+    assert count == 1, "the shipped configuration has no arm_timeout_s line"
+    text, count = re.subn(r"^# fps = .*$", f"fps = {CAMERA_FPS}", text, flags=re.M)
+    assert count == 1, "the shipped configuration has no [camera] fps line"
+    config.write_text(text)
+    with running_server(base, calibration_dir=calibration, config=config) as handle:
         yield handle
 
 
@@ -115,16 +130,15 @@ def aim_on_the_mosaic(page: Page, rest: httpx.Client, attempts: int = 4) -> list
     registered in time after a move. That is recorded in ENGINE_FAILURES and done again from a fresh scan (after the
     reset's homing, the old mosaic no longer knows where the probe is)."""
     take_control(page)
+    page.locator('#view-switch button[data-view="mosaic"]').tap()  # no live frames to draw: less load
     for _ in range(attempts):
-        scan = scan_through_rest(rest, {"pattern": "spiral", "diameter_um": 600.0, "speed_um_s": 1000.0})
-        page.wait_for_function(
-            f"window.endoscanConsole.mosaic.scanId === {scan['scan_id']} && window.endoscanConsole.mosaic.hasContent"
-        )
+        scan = scanned(page, rest)
         page.locator('#tabs button[data-tab="laser"]').tap()
-        bounds = page.evaluate("window.endoscanConsole.mosaic.bounds")
-        target = [(bounds["x0"] + bounds["x1"]) / 2, (bounds["y0"] + bounds["y1"]) / 2]
+        target = imaged_point(rest, scan["scan_id"], page.evaluate("window.endoscanConsole.mosaic.bounds"))
         tap_mosaic(page, *target)
-        expect(page.locator("#laser-target")).to_contain_text("µm", timeout=WAIT_MS)
+        placed = page.locator("#laser-target-problem:not([hidden]), #laser-target:has-text('µm')")
+        expect(placed.first).to_be_visible(timeout=WAIT_MS)
+        assert page.locator("#laser-target-problem").is_hidden(), page.text_content("#laser-target-problem")
         seq = last_seq(rest)
         page.locator("#laser-move").tap()
         ended = wait_event(rest, seq, ("laser.aimed", "fault.entered"), "the move to the target", 40.0)
@@ -134,6 +148,29 @@ def aim_on_the_mosaic(page: Page, rest: httpx.Client, attempts: int = 4) -> list
             return target
         ENGINE_FAILURES.append(f"laser aim: {ended['message']}")
     raise AssertionError(f"no aim in {attempts} scans and moves: {ENGINE_FAILURES[-attempts:]}")
+
+
+def scanned(page: Page, rest: httpx.Client) -> dict:
+    """A completed scan (retried when the live engine faults it), its mosaic on the page."""
+    scan = scan_completed(rest, {"pattern": "spiral", "diameter_um": 600.0, "speed_um_s": 1000.0})
+    page.wait_for_function(
+        f"window.endoscanConsole.mosaic.scanId === {scan['scan_id']} && window.endoscanConsole.mosaic.hasContent"
+    )
+    return scan
+
+
+def imaged_point(rest: httpx.Client, scan_id: int, bounds: dict) -> list[float]:
+    """A point of the scan's mosaic that the server accepts as a target (imaged tissue), nearest the middle of the
+    mosaic's bounds: a scan on a loaded machine can leave holes, the middle among them."""
+    cx, cy = (bounds["x0"] + bounds["x1"]) / 2, (bounds["y0"] + bounds["y1"]) / 2
+    offsets = sorted(
+        ((dx, dy) for dx in range(-200, 201, 50) for dy in range(-200, 201, 50)), key=lambda d: abs(d[0]) + abs(d[1])
+    )
+    for dx, dy in offsets:
+        answer = rest.post("/api/laser/target", json={"x_um": cx + dx, "y_um": cy + dy, "scan_id": scan_id})
+        if answer.status_code == 200:
+            return [cx + dx, cy + dy]
+    raise AssertionError(f"no imaged point within 200 um of the middle of scan {scan_id}'s mosaic")
 
 
 def aimed_again_if_needed(page: Page, rest: httpx.Client) -> None:
@@ -381,8 +418,9 @@ def test_an_arming_that_ends_by_itself_says_why_in_the_panel(page: Page, rest: h
     finally:
         finger.close()
     seq = last_seq(rest)
-    # Nobody touches anything: the arming expires (or the interlock ends it earlier on a busy machine).
-    ended = wait_event(rest, seq, ("laser.disarmed", "laser.arm_expired"), "automatic disarm", 60.0)
+    # The e-stop from another client: the interlock disarms and latches, the page did not ask for it.
+    command(rest, "/api/estop")
+    ended = wait_event(rest, seq, ("laser.disarmed", "laser.arm_expired"), "automatic disarm")
     notice = page.locator("#laser-disarm-reason")
     expect(notice).to_be_visible(timeout=WAIT_MS)
     expect(notice).to_contain_text("Disarmed by the safety interlock", timeout=WAIT_MS)
@@ -390,16 +428,15 @@ def test_an_arming_that_ends_by_itself_says_why_in_the_panel(page: Page, rest: h
     expect(notice.locator(".explained-text")).not_to_have_text(engine_words, timeout=WAIT_MS)
     notice.locator("summary").tap()
     expect(notice.locator("code")).to_have_text(ended["message"], timeout=WAIT_MS)
+    if ended["details"]["reason"] in ("estop", "left laser_armed (estop)"):
+        expect(notice.locator(".explained-text")).to_contain_text("The emergency stop was pressed", timeout=WAIT_MS)
     screenshot(page, "laser_disarmed_with_reason")
-    wait_state(page, "ready", 30.0)
+    bring_to_ready(rest)
 
 
 def test_a_target_off_the_imaged_tissue_is_refused_with_a_message(page: Page, rest: httpx.Client) -> None:
-    scan = scan_through_rest(rest, {"pattern": "spiral", "diameter_um": 600.0, "speed_um_s": 1000.0})
     take_control(page)
-    page.wait_for_function(
-        f"window.endoscanConsole.mosaic.scanId === {scan['scan_id']} && window.endoscanConsole.mosaic.hasContent"
-    )
+    scanned(page, rest)
     page.tap('#tabs button[data-tab="laser"]')
     before = state(rest)["laser_target"]
     bounds = page.evaluate("window.endoscanConsole.mosaic.bounds")
@@ -428,15 +465,17 @@ def test_a_reload_mid_arming_shows_the_same_target_and_the_arming(
     page.reload()
     page.wait_for_selector('#link-box[data-link="live"]', timeout=WAIT_MS)
     page.tap('#tabs button[data-tab="laser"]')
-    if state(rest)["state"]["current"] == "laser_armed":
-        expect(page.locator("#laser-armed-card")).to_be_visible(timeout=WAIT_MS)
+    # Whichever the page shows first: the arming, or (the interlock having ended it meanwhile) why it ended.
+    shown = page.locator("#laser-armed-card:not([hidden]), #laser-disarm-reason:not([hidden])")
+    expect(shown.first).to_be_visible(timeout=WAIT_MS)
+    if page.locator("#laser-armed-card").is_visible():
         expect(page.locator("#laser-countdown")).to_have_text(re.compile(r"\d+\.\d s"), timeout=WAIT_MS)
+        expect(page.locator('.step[data-step="move"].done')).to_have_count(1, timeout=WAIT_MS)
         screenshot(page, "laser_reloaded_armed")
-    else:  # the interlock ended the arming meanwhile (a busy machine): the page then says why
-        expect(page.locator("#laser-disarm-reason")).to_be_visible(timeout=WAIT_MS)
+    else:
+        print(f"the interlock ended the arming during the reload: {page.text_content('#laser-disarm-reason')}")
     expect(page.locator("#laser-target")).to_have_text(shown_target, timeout=WAIT_MS)
     expect(page.locator('.step[data-step="target"].done')).to_have_count(1, timeout=WAIT_MS)
-    expect(page.locator('.step[data-step="move"].done')).to_have_count(1, timeout=WAIT_MS)
-    drawn = page.evaluate("window.endoscanConsole.mosaic.target")
+    drawn = page.wait_for_function("window.endoscanConsole.mosaic.target").json_value()
     assert drawn == state(rest)["laser_target"]["target_um"]
     disarm(rest)

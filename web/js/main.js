@@ -37,6 +37,7 @@ import { Viewer3d } from "./viewer3d.js";
 const TICK_MS = 150;
 const TELEMETRY_HZ = 30;
 const HISTORY_REFRESH_MS = 3000;
+const EVENTS_PAGE = 1000;
 const FRAME_ADAPT_MS = 1000;
 const SILENT_TELEMETRY_MS = 3000;
 const SILENT_STATE_MS = 4000;
@@ -205,12 +206,17 @@ export class ConsoleApp {
     this.history.refresh();
   }
 
+  /** The session's events up to now, page by page (GET /api/events answers the oldest first, EVENTS_PAGE at a
+      time): the newest are the ones the panels read (the laser's last disarm after a reload). */
   async fetchEvents() {
-    const since = this.store.lastEventSeq;
     try {
-      /** @type {StoredEvent[]} */
-      const events = await this.api.get(since >= 0 ? `/api/events?since_seq=${since}` : "/api/events");
-      this.store.addEvents(events);
+      for (;;) {
+        const since = this.store.lastEventSeq;
+        /** @type {StoredEvent[]} */
+        const events = await this.api.get(`/api/events?limit=${EVENTS_PAGE}${since >= 0 ? `&since_seq=${since}` : ""}`);
+        this.store.addEvents(events);
+        if (events.length < EVENTS_PAGE) return;
+      }
     } catch {
       // The state socket delivers new events anyway; the gap is filled at the next reconnection.
     }

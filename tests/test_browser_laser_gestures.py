@@ -43,9 +43,6 @@ SCROLL_OFFSETS_PX = range(0, 251, 50)
 FIRE_CODES = ("laser.fire_permitted", "laser.fire_refused", "laser.pulse")
 """Events of a fire request reaching the engine (accepted or not) and of a pulse."""
 ARMING_ATTEMPTS = 6
-CAMERA_FPS = 30.0
-"""The simulated camera's rate on the test server (120 shipped): on the shared 2-core machine the 120 fps camera
-starved the engine (scans and aims faulted waiting for frames), and these tests are of the page, not the engine."""
 ARM_TIMEOUT_S = 90.0
 """The arming's expiry on the test server (20 s shipped): a reload on the loaded machine takes 20-25 s before its
 streams are live, and the reloaded page must find the laser still armed."""
@@ -61,8 +58,6 @@ def server(tmp_path_factory: pytest.TempPathFactory, server_calibration_dir: Pat
     config = tolerant_config(base / "config")
     text, count = re.subn(r"^arm_timeout_s = .*$", f"arm_timeout_s = {ARM_TIMEOUT_S}", config.read_text(), flags=re.M)
     assert count == 1, "the shipped configuration has no arm_timeout_s line"
-    text, count = re.subn(r"^# fps = .*$", f"fps = {CAMERA_FPS}", text, flags=re.M)
-    assert count == 1, "the shipped configuration has no [camera] fps line"
     config.write_text(text)
     with running_server(base, calibration_dir=calibration, config=config) as handle:
         yield handle

@@ -368,41 +368,53 @@ def test_fire_counts_only_a_tap_of_its_own_after_the_settle_time(page: Page, res
     raise AssertionError(f"no pulse in {ARMING_ATTEMPTS} armings")
 
 
+def keyboard_presses(page: Page, rest: httpx.Client, seq: int) -> None:
+    """In one arming: Enter and Space on the focused FIRE before its settle time, Enter pressed elsewhere and
+    released on FIRE after it (neither fires), then Enter pressed and released on FIRE (the request goes out)."""
+    fire = page.locator("#laser-fire")
+    fire.focus()
+    page.keyboard.press("Enter")
+    expect(fire).to_have_attribute("data-verdict", "too_early", timeout=WAIT_MS)
+    page.keyboard.press(" ")
+    expect(fire).to_have_attribute("data-verdict", "too_early", timeout=WAIT_MS)
+    # Enter pressed on another control (the Laser tab, which it only re-selects) and released on FIRE.
+    page.evaluate("window.endoscanConsole.laser.fireButton.settleMs = 400")
+    expect(fire).to_have_attribute("data-ready", "true", timeout=WAIT_MS)
+    page.locator('#tabs button[data-tab="laser"]').focus()
+    page.keyboard.down("Enter")
+    fire.focus()
+    page.keyboard.up("Enter")
+    expect(fire).to_have_attribute("data-verdict", "began_elsewhere", timeout=WAIT_MS)
+    assert events_since(rest, seq, FIRE_CODES) == []
+    page.keyboard.press("Enter")
+    expect(fire).to_have_attribute("data-verdict", "fired", timeout=WAIT_MS)
+    fired = wait_event(rest, seq, FIRE_CODES, "fire from the keyboard")
+    print(f"keyboard fire: {fired['code']} {fired['message']}")
+
+
 def test_fire_from_the_keyboard_needs_enter_pressed_and_released_on_it_after_the_settle_time(
     page: Page, rest: httpx.Client
 ) -> None:
     aim_on_the_mosaic(page, rest)
     finger = Finger(page, "mouse")
-    seq = last_seq(rest)
-    fire = page.locator("#laser-fire")
     try:
-        page.evaluate("window.endoscanConsole.laser.fireButton.settleMs = 600000")
-        arm_through_the_page(page, rest, finger)
-        fire.focus()
-        page.keyboard.press("Enter")
-        expect(fire).to_have_attribute("data-verdict", "too_early", timeout=WAIT_MS)
-        page.keyboard.press(" ")
-        expect(fire).to_have_attribute("data-verdict", "too_early", timeout=WAIT_MS)
-        # Enter pressed on another control (the Laser tab, which it only re-selects) and released on FIRE.
-        page.evaluate("window.endoscanConsole.laser.fireButton.settleMs = 400")
-        expect(fire).to_have_attribute("data-ready", "true", timeout=WAIT_MS)
-        page.locator('#tabs button[data-tab="laser"]').focus()
-        page.keyboard.down("Enter")
-        fire.focus()
-        page.keyboard.up("Enter")
-        expect(fire).to_have_attribute("data-verdict", "began_elsewhere", timeout=WAIT_MS)
-        assert events_since(rest, seq, FIRE_CODES) == []
-        if state(rest)["state"]["current"] == "laser_armed":
-            # Pressed and released on the focused FIRE after the settle time: the request goes to the engine.
-            page.keyboard.press("Enter")
-            expect(fire).to_have_attribute("data-verdict", "fired", timeout=WAIT_MS)
-            fired = wait_event(rest, seq, FIRE_CODES, "fire from the keyboard")
-            print(f"keyboard fire: {fired['code']} {fired['message']}")
-        else:
-            print("the interlock ended the arming before the keyboard's FIRE")
+        for attempt in range(ARMING_ATTEMPTS):
+            seq = last_seq(rest)
+            page.evaluate("window.endoscanConsole.laser.fireButton.settleMs = 600000")
+            arm_through_the_page(page, rest, finger)
+            try:
+                keyboard_presses(page, rest, seq)
+                return
+            except AssertionError:
+                ended = events_since(rest, seq, ("laser.disarmed", "laser.arm_expired"))
+                if not ended or events_since(rest, seq, FIRE_CODES):
+                    raise
+                print(f"arming {attempt + 1} ended by the interlock during the key presses: {ended[0]['message']}")
+                disarm(rest)
     finally:
         finger.close()
         disarm(rest)
+    raise AssertionError(f"no arming lasted through the key presses in {ARMING_ATTEMPTS} attempts")
 
 
 def test_an_arming_that_ends_by_itself_says_why_in_the_panel(page: Page, rest: httpx.Client) -> None:

@@ -35,7 +35,14 @@ from server_harness import ENGINE_FAILURES, command, current_state, running_serv
 PLAN = {"pattern": "spiral", "diameter_um": 1100.0, "speed_um_s": 1000.0}
 PROBE_FPS = 120.0
 STEP_TIMEOUT_S = 120.0
-WARNING_CODES = {"control.late", "laser.watchdog_late", "scan.slowed", "storage.full"}
+WARNING_CODES = {
+    "control.late",
+    "camera.late",
+    "deadline.late",
+    "laser.watchdog_late",
+    "scan.slowed",
+    "storage.full",
+}
 """The engine's warnings: a busy host slows or delays it, and it goes on."""
 
 

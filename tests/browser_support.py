@@ -23,6 +23,9 @@ MIN_TOUCH_PX = 44
 # a loaded 2-core host can hold a page's rendering back for seconds; a wait that ends early costs nothing.
 UI_WAIT_MS = 15_000
 expect.set_options(timeout=UI_WAIT_MS)
+ENGINE_WAIT_MS = 60_000
+"""How long a browser test waits for the simulated instrument to do something (lift the probe, a darkfield): the
+deadlines' grace and the camera's ladder let a busy machine take seconds where a quiet one takes a fraction."""
 
 
 def launch_chromium(playwright: Playwright) -> Browser:

@@ -21,6 +21,7 @@ from playwright.sync_api import Error as PlaywrightError
 
 from browser_support import (
     DESKTOP,
+    ENGINE_WAIT_MS,
     TABLET_LANDSCAPE,
     TABLET_PORTRAIT,
     bright_pixel_count,
@@ -152,15 +153,15 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     take_control(page)
     page.tap('#tabs button[data-tab="calibrate"]')
     page.tap("#sim-lift")
-    page.wait_for_selector("#sim-lower:enabled")
+    page.wait_for_selector("#sim-lower:enabled", timeout=ENGINE_WAIT_MS)
     screenshot(page, "02_calibration_probe_lifted")
     page.tap("#cal-background")
-    page.wait_for_selector("#cal-darkfield .cal-result.ok, #cal-darkfield .cal-result.failed", timeout=20_000)
+    page.wait_for_selector("#cal-darkfield .cal-result.ok, #cal-darkfield .cal-result.failed", timeout=ENGINE_WAIT_MS)
     wait_state(page, "ready")
     result = page.text_content("#cal-darkfield .cal-result")
     assert "darkfield background captured" in result, result
     page.tap("#sim-lower")
-    page.wait_for_selector("#cal-phi-run:enabled")
+    page.wait_for_selector("#cal-phi-run:enabled", timeout=ENGINE_WAIT_MS)
     page.tap("#cal-phi-run")
     wait_state(page, "calibrating", 5.0)
     wait_state(page, "ready", 60.0)

@@ -164,7 +164,9 @@ def test_calibration_runs_as_guided_steps_with_results(page: Page, rest: httpx.C
     page.wait_for_selector("#cal-phi-run:enabled", timeout=ENGINE_WAIT_MS)
     page.tap("#cal-phi-run")
     wait_state(page, "calibrating", 5.0)
-    wait_state(page, "ready", 60.0)
+    # phi slows its legs to the frames the engine receives: on a starved machine (a stress process on both cores)
+    # that is minutes, not the quiet machine's 20 s.
+    wait_state(page, "ready", 300.0)
     page.wait_for_selector("#cal-phi .cal-result.ok, #cal-phi .cal-result.failed", timeout=10_000)
     # The page shows the engine's own outcome, success or refusal (a specimen moving under a loaded machine's
     # scheduling can make the fit disagree), marked as such.

@@ -196,6 +196,9 @@ class Engine:
             settings.target_iterations,
             self._fault,
             self._read_tip_um,
+            # The aim waits for a frame taken at rest as long as the camera may be late before it counts as gone: 2 s
+            # faulted live aims on a machine loaded by a stress process.
+            confirm_timeout_s=settings.camera_gone_fault_s,
         )
         telemetry_every_ticks = max(1, round(config.rates.daq_hz / settings.telemetry_hz))
         self._tick = ControlTick(

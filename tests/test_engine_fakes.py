@@ -396,10 +396,11 @@ def test_an_aim_waits_for_a_frame_taken_at_rest_and_faults_if_none_comes(ready: 
     ready.require(engine.set_target(x_um + 40.0, y_um, source="test"), "set target")
     ready.require(engine.move_to_target(source="test"), "move to target")
     ready.camera.paused = True  # the camera stalls: the newest estimate is of a frame taken before the move
-    ready.run_until(lambda: engine.state.current is not S.moving_to_target, 5.0, "the aim to end")
+    wait_s = engine.settings.camera_gone_fault_s  # as long as the camera may be late before it counts as gone
+    ready.run_until(lambda: engine.state.current is not S.moving_to_target, wait_s + 3.0, "the aim to end")
     assert engine.state.current is S.fault
     cause = _fault_cause(ready)
-    assert cause is not None and "no camera frame registered on the tissue within 2 s" in cause, cause
+    assert cause is not None and f"no camera frame registered on the tissue within {wait_s:g} s" in cause, cause
     assert not engine.events.events(codes=[EventCode.laser_aimed])
 
 

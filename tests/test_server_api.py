@@ -312,5 +312,12 @@ def test_a_laser_target_off_the_imaged_tissue_gets_422_and_the_state_keeps_the_p
     assert detail["error"] == "target_not_imaged"
     assert f"nothing was imaged at (700, 0) um of scan {scan_id}'s mosaic" in detail["reason"]
     assert state(alice)["laser_target"] is None or state(alice)["laser_target"]["scan_id"] != scan_id
-    command(alice, "/api/laser/target", {"x_um": 10.0, "y_um": -5.0, "scan_id": scan_id})
-    assert state(alice)["laser_target"] == {"target_um": [10.0, -5.0], "scan_id": scan_id}
+    # On the disc: a starved machine's mosaic may have holes, so the first of a few points near its centre that was
+    # imaged is the target.
+    on_disc = [(x_um, y_um) for x_um in (10.0, -60.0, 80.0) for y_um in (-5.0, 70.0, -90.0)]
+    placed = next(
+        (x_um, y_um)
+        for x_um, y_um in on_disc
+        if alice.post("/api/laser/target", json={"x_um": x_um, "y_um": y_um, "scan_id": scan_id}).status_code == 200
+    )
+    assert state(alice)["laser_target"] == {"target_um": list(placed), "scan_id": scan_id}

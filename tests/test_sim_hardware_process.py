@@ -42,11 +42,15 @@ def _frames_for(sim, clock, duration_s: float) -> list:
 def test_frames_arrive_at_the_probe_rate_on_the_engines_clock(hardware):
     sim, clock, config = hardware
     frames = _frames_for(sim, clock, 1.0)
-    assert len(frames) >= 0.8 * config.active_probe.fps
+    assert len(frames) > 10  # how many in a second of wall time is the machine's (bench_engine_realtime.py)
     seqs = [f.seq for f in frames]
     assert seqs == sorted(set(seqs))
     times = np.array([f.t_acq_s for f in frames])
-    assert np.all(np.diff(times) > 0)
+    # On the hardware's own clock each frame is a whole number of probe periods after the previous one (a starved
+    # machine drops frames, it does not shift them).
+    periods = np.diff(times) * config.active_probe.fps
+    np.testing.assert_allclose(periods, np.round(periods), atol=0.01)
+    assert np.all(np.round(periods) >= 1)
     # Acquired in the last moments on the same clock: the child keeps the parent's time.
     assert 0.0 < clock.now_s() - times[-1] < 0.1
     assert frames[0].pixels.shape == (640, 640) and frames[0].pixels.dtype == np.uint8

@@ -34,14 +34,20 @@ def ready(rig: FakeRig) -> FakeRig:
 def aimed(ready: FakeRig) -> FakeRig:
     """Tracking a still image, the laser aimed where the fibre points already, settled: arming is allowed."""
     engine = ready.engine
-    ready.calibrate()
-    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
-    x_um, y_um = _target_under_the_fibre(ready)
+    x_um, y_um = _tracking_target_under_the_fibre(ready)
     ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
     ready.require(engine.move_to_target(source="test"), "move to target")
     ready.run_until(lambda: engine.state.current is S.ready, 2.0, "aiming")
     ready.run_until(lambda: engine.interlock.arm_refusal() is None, 1.0, "settling on the aim point")
     return ready
+
+
+def _tracking_target_under_the_fibre(rig: FakeRig) -> tuple[float, float]:
+    """Calibrated and tracking a still image; the target that puts the fibre where it points already."""
+    engine = rig.engine
+    rig.calibrate()
+    rig.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
+    return _target_under_the_fibre(rig)
 
 
 def _target_under_the_fibre(rig: FakeRig) -> tuple[float, float]:
@@ -262,9 +268,7 @@ def test_a_drive_fault_since_the_ticks_readback_refuses_the_pulse_and_faults(aim
 
 def test_an_aborted_aim_leaves_the_laser_free_to_arm_once_settled(ready: FakeRig) -> None:
     engine = ready.engine
-    ready.calibrate()
-    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
-    x_um, y_um = _target_under_the_fibre(ready)
+    x_um, y_um = _tracking_target_under_the_fibre(ready)
     ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
     ready.require(engine.move_to_target(source="test"), "move to target")
     ready.require(engine.abort_scan(source="test"), "abort the aim")
@@ -379,9 +383,7 @@ def test_a_pulse_the_enable_input_cut_short_is_reported_and_ends_firing(aimed: F
 
 def test_a_target_beyond_the_fibres_reach_is_refused_naming_the_workspace(ready: FakeRig) -> None:
     engine = ready.engine
-    ready.calibrate()
-    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
-    x_um, y_um = _target_under_the_fibre(ready)
+    x_um, y_um = _tracking_target_under_the_fibre(ready)
     decision = engine.set_target(x_um + 2000.0, y_um, source="test")
     assert not decision.accepted
     assert "out of the laser's reach" in decision.reason and "|x| <= 1850 um" in decision.reason, decision.reason
@@ -390,9 +392,7 @@ def test_a_target_beyond_the_fibres_reach_is_refused_naming_the_workspace(ready:
 
 def test_an_aim_waits_for_a_frame_taken_at_rest_and_faults_if_none_comes(ready: FakeRig) -> None:
     engine = ready.engine
-    ready.calibrate()
-    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
-    x_um, y_um = _target_under_the_fibre(ready)
+    x_um, y_um = _tracking_target_under_the_fibre(ready)
     ready.require(engine.set_target(x_um + 40.0, y_um, source="test"), "set target")
     ready.require(engine.move_to_target(source="test"), "move to target")
     ready.camera.paused = True  # the camera stalls: the newest estimate is of a frame taken before the move
@@ -406,9 +406,7 @@ def test_an_aim_waits_for_a_frame_taken_at_rest_and_faults_if_none_comes(ready: 
 
 def test_an_aim_stalled_camera_that_resumes_in_time_is_aimed_on_its_frames(ready: FakeRig) -> None:
     engine = ready.engine
-    ready.calibrate()
-    ready.run_until(lambda: engine.estimate is not None and engine.estimate.accepted, 0.1, "a first estimate")
-    x_um, y_um = _target_under_the_fibre(ready)
+    x_um, y_um = _tracking_target_under_the_fibre(ready)
     ready.require(engine.set_target(x_um, y_um, source="test"), "set target")
     ready.require(engine.move_to_target(source="test"), "move to target")
     ready.camera.paused = True

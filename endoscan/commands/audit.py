@@ -9,22 +9,16 @@ from __future__ import annotations
 
 import argparse
 import datetime
-from pathlib import Path
 
 from endoscan.cli import CommandError
-from endoscan.commands.serve import DEFAULT_DATA_DIR
+from endoscan.commands.serve import add_data_dir_argument
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     audit = subparsers.add_parser("audit", help="the console server's audit log")
     actions = audit.add_subparsers(dest="audit_action", metavar="ACTION", required=True)
     verify = actions.add_parser("verify", help="check the audit log's hash chain; exit 1 naming the first break")
-    verify.add_argument(
-        "--data-dir",
-        type=Path,
-        default=DEFAULT_DATA_DIR,
-        help=f"the server's data directory (default: ./{DEFAULT_DATA_DIR})",
-    )
+    add_data_dir_argument(verify)
     audit.set_defaults(handler=_verify)
 
 

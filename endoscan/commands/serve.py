@@ -29,6 +29,16 @@ from server.settings import TlsFiles
 DEFAULT_DATA_DIR = Path("endoscan-data")
 
 
+def add_data_dir_argument(parser: argparse.ArgumentParser) -> None:
+    """--data-dir for the commands that act on a server's data directory offline (tokens, the audit log)."""
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=DEFAULT_DATA_DIR,
+        help=f"the server's data directory (default: ./{DEFAULT_DATA_DIR})",
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     serve = subparsers.add_parser(
         "serve", help="run the console server (REST, WebSockets, web UI) on the live instrument (simulated by default)"
@@ -102,12 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     remove = actions.add_parser("remove", help="revoke a user's token")
     remove.add_argument("name")
     for parser in (add, listing, remove):
-        parser.add_argument(
-            "--data-dir",
-            type=Path,
-            default=DEFAULT_DATA_DIR,
-            help=f"the server's data directory (default: ./{DEFAULT_DATA_DIR})",
-        )
+        add_data_dir_argument(parser)
     token.set_defaults(handler=_token)
 
 
